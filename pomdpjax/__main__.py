@@ -1,0 +1,3 @@
+from pomdpjax.cli import main
+
+raise SystemExit(main())

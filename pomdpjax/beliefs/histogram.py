@@ -1,0 +1,86 @@
+"""Exact (tabular) beliefs: a probability vector over enumerated states."""
+from __future__ import annotations
+
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pomdpjax.beliefs.base import Belief
+from pomdpjax.models.tabular import TabularPOMDP, validate_distribution
+from pomdpjax.pytree import pytree_dataclass
+
+__all__ = ["Histogram"]
+
+
+@pytree_dataclass
+class Histogram(Belief):
+    """An exact belief over ``S`` enumerated states, updated by Bayes' rule.
+
+    Attributes:
+      probs: float32[S], sums to one.
+      states: the enumerated states, a pytree with leading axis ``S`` (for a
+        tabular model, ``arange(S)``). ``sample`` returns one of them.
+      log_evidence: float32 scalar, ``log p(o | b, a)`` of the last update
+        (``-inf`` when the observation was impossible under the belief; the belief
+        is then the predicted one, not NaN).
+    """
+
+    probs: jax.Array
+    states: Any
+    log_evidence: jax.Array
+
+    @classmethod
+    def create(cls, probs: Any, states: Any = None) -> "Histogram":
+        """Validated constructor. ``states`` defaults to ``arange(S)``."""
+        p = np.asarray(probs, dtype=np.float64)
+        if p.ndim != 1:
+            raise ValueError(f"probs must have shape [S], got {p.shape}")
+        validate_distribution(p, "probs", ("s",))
+        if states is None:
+            states = jnp.arange(p.shape[0], dtype=jnp.int32)
+        n = jax.tree_util.tree_leaves(states)[0].shape[0]
+        if n != p.shape[0]:
+            raise ValueError(f"states has leading axis {n}, expected S={p.shape[0]} (len(probs))")
+        return cls(jnp.asarray(p, jnp.float32), states, jnp.zeros((), jnp.float32))
+
+    @classmethod
+    def from_model(cls, model: Any) -> "Histogram":
+        """The model's initial belief over ``model.enumerate_states()`` (traceable)."""
+        states = model.enumerate_states()
+        if isinstance(model, TabularPOMDP):
+            probs = model.b0
+        else:
+            probs = jnp.exp(jax.vmap(model.init_log_prob)(states))
+        probs = jnp.asarray(probs / probs.sum(), jnp.float32)
+        return cls(probs, states, jnp.zeros((), jnp.float32))
+
+    def sample(self, key: jax.Array) -> Any:
+        i = jax.random.categorical(key, jnp.log(self.probs))
+        return jax.tree_util.tree_map(lambda x: x[i], self.states)
+
+    def mean(self, fn=lambda s: s) -> jax.Array:
+        """Expectation of ``fn(state)`` under the belief."""
+        vals = jax.vmap(fn)(self.states)
+        return jnp.tensordot(self.probs, vals.astype(jnp.float32), axes=(0, 0))
+
+    def update(self, key: jax.Array, model: Any, action: jax.Array, observation: Any) -> "Histogram":
+        """Exact Bayes update ``b'(s') ∝ O(o|s',a) Σ_s T(s'|s,a) b(s)``; ``key`` unused."""
+        del key
+        if isinstance(model, TabularPOMDP):
+            pred = self.probs @ model.T[action]                       # [S]
+            log_pred = jnp.log(pred)
+            log_lik = jnp.log(model.O[action, :, observation])       # [S]
+        else:
+            log_t = jax.vmap(lambda s: jax.vmap(
+                lambda s2: model.transition_log_prob(s2, s, action))(self.states))(self.states)  # [S, S']
+            log_pred = jax.nn.logsumexp(jnp.log(self.probs)[:, None] + log_t, axis=0)
+            log_lik = jax.vmap(lambda s2: model.obs_log_prob(observation, s2, action))(self.states)
+        log_post = log_pred + log_lik
+        log_z = jax.nn.logsumexp(log_post)
+        ok = jnp.isfinite(log_z)
+        post = jnp.where(ok, jnp.exp(log_post - jnp.where(ok, log_z, 0.0)), jnp.exp(log_pred))
+        chex.assert_shape(post, self.probs.shape)
+        return Histogram(post.astype(jnp.float32), self.states, log_z.astype(jnp.float32))

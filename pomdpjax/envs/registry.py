@@ -1,0 +1,75 @@
+"""The environment registry: ``pomdpjax.make("rocksample-7-8")``.
+
+A registered entry is a factory ``(**kwargs) -> model`` and, optionally, a default
+belief factory ``(key, model) -> belief`` that the command line uses. Names are
+case-insensitive. A name may be a pattern with integer fields (``rocksample-N-K``):
+the factory receives the fields as positional arguments.
+"""
+from __future__ import annotations
+
+import dataclasses
+import re
+from typing import Any, Callable
+
+__all__ = ["register", "make", "make_belief", "list_envs", "EnvSpec"]
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvSpec:
+    name: str
+    factory: Callable[..., Any]
+    belief: Callable[[Any, Any], Any] | None
+    pattern: re.Pattern | None
+    description: str
+
+
+_ENVS: dict[str, EnvSpec] = {}
+
+
+def register(name: str, factory: Callable[..., Any], belief: Callable | None = None,
+             description: str = "") -> None:
+    """Register ``factory`` under ``name``; ``N``/``K`` style fields in ``name``
+    written as ``{n}`` become integer arguments (``"rocksample-{n}-{k}"``)."""
+    key = name.lower()
+    pattern = None
+    if "{" in key:
+        rx = re.sub(r"\\\{\w+\\\}", r"(\\d+)", re.escape(key))
+        pattern = re.compile(rf"^{rx}$")
+    _ENVS[key] = EnvSpec(key, factory, belief, pattern, description)
+
+
+def _lookup(name: str) -> tuple[EnvSpec, tuple[int, ...]]:
+    key = str(name).lower()
+    if key in _ENVS and _ENVS[key].pattern is None:
+        return _ENVS[key], ()
+    for spec in _ENVS.values():
+        if spec.pattern is not None:
+            m = spec.pattern.match(key)
+            if m:
+                return spec, tuple(int(g) for g in m.groups())
+    raise ValueError(f"unknown environment {name!r}; valid names: {', '.join(list_envs())}")
+
+
+def make(name: str, **kwargs: Any) -> Any:
+    """Build the registered model ``name`` (keyword arguments go to its factory).
+
+    Raises:
+      ValueError: for an unknown name, listing the valid ones.
+    """
+    spec, fields = _lookup(name)
+    return spec.factory(*fields, **kwargs)
+
+
+def make_belief(name: str, key: Any, model: Any) -> Any:
+    """The registered default initial belief of ``name`` for ``model``."""
+    spec, _ = _lookup(name)
+    if spec.belief is None:
+        from pomdpjax.beliefs import Particles
+
+        return Particles.from_model(key, model, 1000)
+    return spec.belief(key, model)
+
+
+def list_envs() -> list[str]:
+    """Sorted registered names (patterns shown with their fields)."""
+    return sorted(_ENVS)

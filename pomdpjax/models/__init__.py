@@ -1,0 +1,12 @@
+"""Model protocol, composable parts, tabular and linear-Gaussian models."""
+from pomdpjax.models.agent import Agent, Environment, Problem
+from pomdpjax.models.base import (POMDP, BlackboxPOMDP, ComposedPOMDP, InitialStateModel,
+                                  ObservationModel, PolicyModel, RewardModel, Step,
+                                  TransitionModel, check_action)
+from pomdpjax.models.gaussian import LinearGaussianPOMDP, mvn_log_prob
+from pomdpjax.models.tabular import TabularPOMDP, tabular_pomdp, tabulate
+
+__all__ = ["Agent", "Environment", "Problem", "POMDP", "BlackboxPOMDP", "ComposedPOMDP",
+           "InitialStateModel", "ObservationModel", "PolicyModel", "RewardModel", "Step",
+           "TransitionModel", "check_action", "LinearGaussianPOMDP", "mvn_log_prob",
+           "TabularPOMDP", "tabular_pomdp", "tabulate"]
