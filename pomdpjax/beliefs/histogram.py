@@ -69,9 +69,8 @@ class Histogram(Belief):
     def update(self, key: jax.Array, model: Any, action: jax.Array, observation: Any) -> "Histogram":
         """Exact Bayes update ``b'(s') ∝ O(o|s',a) Σ_s T(s'|s,a) b(s)``; ``key`` unused."""
         del key
-        if isinstance(model, TabularPOMDP):
-            pred = self.probs @ model.T[action]                       # [S]
-            log_pred = jnp.log(pred)
+        if hasattr(model, "predict") and hasattr(model, "O"):   # (sparse) tabular models
+            log_pred = jnp.log(model.predict(self.probs, action))    # [S]
             log_lik = jnp.log(model.O[action, :, observation])       # [S]
         else:
             log_t = jax.vmap(lambda s: jax.vmap(

@@ -120,9 +120,21 @@ class TabularPOMDP(POMDP):
     def as_tabular(self):
         return self
 
+    # ----- the linear-algebra interface shared with SparseTabularPOMDP --------
+    # Exact beliefs and offline solvers only use these three methods, so any
+    # finite model representation that provides them (dense here, sparse
+    # successor lists elsewhere) works with them.
     def expected_reward(self) -> jax.Array:
         """float32[A, S]: ``R(a, s) = sum_s' T[a, s, s'] R[a, s, s']``."""
         return jnp.einsum("ast,ast->as", self.T, self.R)
+
+    def predict(self, probs: jax.Array, action: jax.Array) -> jax.Array:
+        """float32[S']: ``sum_s probs[s] T[a, s, s']`` for probs float32[S]."""
+        return probs @ self.T[action]
+
+    def expect_next(self, values: jax.Array, action: jax.Array) -> jax.Array:
+        """float32[..., S]: ``sum_s' T[a, s, s'] values[..., s']`` for values float32[..., S']."""
+        return jnp.einsum("st,...t->...s", self.T[action], values)
 
 
 def tabular_pomdp(
