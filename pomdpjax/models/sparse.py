@@ -1,0 +1,358 @@
+"""Tabular POMDPs with sparse transitions: successor lists instead of a dense T.
+
+A dense ``T[A, S, S']`` is quadratic in the number of states: RockSample(7, 8)
+flattened from its POMDPX file has 12,800 states and 13 actions, so a dense
+float32 T would take 8.5 GB although every row has a single successor. Here each
+row ``(a, s)`` keeps its at most ``K`` successors:
+
+* ``next_states[a, s, k]`` (int32) — the k-th successor of ``s`` under ``a``;
+* ``next_probs[a, s, k]`` (float32) — its probability; rows are padded with
+  probability 0 (padding entries point at ``s`` itself, so every index is valid).
+
+The same successor may appear twice in a row (its probabilities then add up);
+:func:`sparse_from_triples` merges duplicates when it packs rows.
+
+Rewards are stored as their expectation ``R[a, s] = sum_s' T(s'|s,a) R(s, a, s')``:
+a per-successor reward would cost another ``[A, S, K]`` array and nothing that
+plans or updates beliefs needs more than the expectation (the value of a policy
+only depends on ``R(a, s)``). The generative ``reward(s, a, s')`` therefore
+returns ``R[a, s]`` whatever ``s'`` is; simulated returns have the same
+expectation as under the original ``R(s, a, s')`` but not the same variance.
+
+The model provides the linear-algebra interface shared with
+:class:`~pomdpjax.models.tabular.TabularPOMDP` (``expected_reward``, ``predict``,
+``expect_next``, ``O``, ``b0``, ``terminal``, ``num_states``, ``num_obs``), so
+exact :class:`~pomdpjax.beliefs.Histogram` beliefs and offline solvers written
+against that interface work on either, and the generative protocol, so the
+episode runner and the particle filters work too.
+"""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pomdpjax.models.base import POMDP, check_action
+from pomdpjax.models.tabular import TabularPOMDP, _fmt, tabular_pomdp, validate_distribution
+from pomdpjax.pytree import pytree_dataclass, static_field
+
+__all__ = ["SparseTabularPOMDP", "sparse_tabular_pomdp", "sparse_from_triples", "to_sparse"]
+
+
+@pytree_dataclass
+class SparseTabularPOMDP(POMDP):
+    """A finite POMDP whose transitions are lists of at most ``K`` successors.
+
+    Attributes:
+      next_states: int32[A, S, K] successor indices (padding points at ``s``).
+      next_probs: float32[A, S, K] their probabilities (padding is 0); each row
+        ``next_probs[a, s]`` sums to one.
+      O: float32[A, S', O] observation probabilities ``O[a, s', o]`` (dense).
+      R: float32[A, S] expected immediate reward ``R(a, s)`` (the per-successor
+        reward ``R(s, a, s')`` is folded into its expectation over ``s'``).
+      b0: float32[S] initial state distribution.
+      terminal: bool[S] terminal states (absorbing for the runner).
+      discount: static float.
+      state_names, action_names, obs_names: optional static tuples of names.
+    """
+
+    next_states: jax.Array
+    next_probs: jax.Array
+    O: jax.Array
+    R: jax.Array
+    b0: jax.Array
+    terminal: jax.Array
+    discount: float = static_field()
+    state_names: tuple | None = static_field(default=None)
+    action_names: tuple | None = static_field(default=None)
+    obs_names: tuple | None = static_field(default=None)
+
+    # ----- sizes ---------------------------------------------------------------
+    @property
+    def num_actions(self) -> int:
+        return self.next_states.shape[0]
+
+    @property
+    def num_states(self) -> int:
+        return self.next_states.shape[1]
+
+    @property
+    def num_successors(self) -> int:
+        """K, the length of every successor list."""
+        return self.next_states.shape[2]
+
+    @property
+    def num_obs(self) -> int:
+        return self.O.shape[2]
+
+    # ----- generative protocol -------------------------------------------------
+    def init_state(self, key):
+        return jax.random.categorical(key, jnp.log(self.b0)).astype(jnp.int32)
+
+    def init_log_prob(self, state):
+        return jnp.log(self.b0[state])
+
+    def transition(self, key, state, action):
+        check_action(action, self.num_actions)
+        k = jax.random.categorical(key, jnp.log(self.next_probs[action, state]))
+        return self.next_states[action, state, k].astype(jnp.int32)
+
+    def transition_log_prob(self, next_state, state, action):
+        hit = self.next_states[action, state] == next_state
+        return jnp.log(jnp.sum(jnp.where(hit, self.next_probs[action, state], 0.0)))
+
+    def observe(self, key, next_state, action):
+        check_action(action, self.num_actions)
+        return jax.random.categorical(key, jnp.log(self.O[action, next_state])).astype(jnp.int32)
+
+    def obs_log_prob(self, observation, next_state, action):
+        return jnp.log(self.O[action, next_state, observation])
+
+    def reward(self, state, action, next_state):
+        """``R[a, s]``: the expected reward (``next_state`` is unused, see the module doc)."""
+        check_action(action, self.num_actions)
+        del next_state
+        return self.R[action, state]
+
+    def is_terminal(self, state):
+        return self.terminal[state]
+
+    def enumerate_states(self):
+        return jnp.arange(self.num_states, dtype=jnp.int32)
+
+    def as_tabular(self):
+        """The model itself: it already offers the tabular linear-algebra interface.
+
+        Use :meth:`to_dense` for a :class:`TabularPOMDP` with an explicit ``T``.
+        """
+        return self
+
+    # ----- the linear-algebra interface shared with TabularPOMDP ---------------
+    def expected_reward(self) -> jax.Array:
+        """float32[A, S]: ``R(a, s)`` (stored as such)."""
+        return self.R
+
+    def predict(self, probs: jax.Array, action: jax.Array) -> jax.Array:
+        """float32[S']: ``sum_s probs[s] T[a, s, s']`` for probs float32[S] (scatter-add).
+
+        ``action`` may be traced; ``vmap`` over ``probs`` and/or ``action`` works.
+        """
+        idx = self.next_states[action]                       # [S, K]
+        mass = probs[:, None] * self.next_probs[action]      # [S, K]
+        return jnp.zeros(probs.shape[-1:], mass.dtype).at[idx.reshape(-1)].add(mass.reshape(-1))
+
+    def expect_next(self, values: jax.Array, action: jax.Array) -> jax.Array:
+        """float32[..., S]: ``sum_s' T[a, s, s'] values[..., s']`` for values float32[..., S'] (gather)."""
+        gathered = jnp.take(values, self.next_states[action], axis=-1)   # [..., S, K]
+        return jnp.sum(gathered * self.next_probs[action], axis=-1)
+
+    # ----- conversions -----------------------------------------------------------
+    def to_dense(self) -> TabularPOMDP:
+        """The same model with a dense ``T[A, S, S']`` (``R[a, s, s'] = R[a, s]``).
+
+        Raises ``ValueError`` when the dense arrays would exceed 2**28 entries.
+        """
+        A, S, K = self.next_states.shape
+        if A * S * S > 2**28:
+            raise ValueError(f"to_dense: T[A={A}, S={S}, S={S}] has {A * S * S:,} entries, "
+                             "more than 2**28; keep the sparse model")
+        ns = np.asarray(self.next_states)
+        T = np.zeros((A, S, S), np.float64)
+        a_idx, s_idx, _ = np.indices(ns.shape)
+        np.add.at(T, (a_idx.ravel(), s_idx.ravel(), ns.ravel()),
+                  np.asarray(self.next_probs, np.float64).ravel())
+        R = np.broadcast_to(np.asarray(self.R, np.float64)[:, :, None], (A, S, S))
+        return tabular_pomdp(T, np.asarray(self.O, np.float64), R, np.asarray(self.b0, np.float64),
+                             self.discount, np.asarray(self.terminal), atol=1e-5,
+                             state_names=self.state_names, action_names=self.action_names,
+                             obs_names=self.obs_names)
+
+
+def sparse_tabular_pomdp(
+    next_states: Any,
+    next_probs: Any,
+    O: Any,
+    R: Any,
+    b0: Any,
+    discount: float,
+    terminal: Any = None,
+    *,
+    state_names: Sequence[str] | None = None,
+    action_names: Sequence[str] | None = None,
+    obs_names: Sequence[str] | None = None,
+    atol: float = 1e-6,
+    renormalize: bool = False,
+) -> SparseTabularPOMDP:
+    """Build a validated :class:`SparseTabularPOMDP`.
+
+    Args:
+      next_states: int[A, S, K] successor indices in ``[0, S)``.
+      next_probs: [A, S, K] their probabilities (padding 0); rows sum to one.
+      O: [A, S, O] observation probabilities ``O[a, s', o]``.
+      R: [A, S] expected rewards ``R(a, s)``.
+      b0: [S] initial belief.
+      discount: in (0, 1].
+      terminal: optional bool[S].
+      atol: tolerance on row sums.
+      renormalize: divide each row by its sum instead of rejecting rows that miss 1
+        by more than ``atol`` (negative entries and all-zero rows are still errors).
+
+    Raises:
+      ValueError: naming the argument, the offending index and what was expected.
+    """
+    ns = np.asarray(next_states)
+    P = np.asarray(next_probs, dtype=np.float64)
+    O = np.asarray(O, dtype=np.float64)
+    R = np.asarray(R, dtype=np.float64)
+    b0 = np.asarray(b0, dtype=np.float64)
+    if ns.ndim != 3:
+        raise ValueError(f"next_states must have shape [A, S, K], got {ns.shape}")
+    if not np.issubdtype(ns.dtype, np.integer):
+        raise TypeError(f"next_states must hold integer state indices, got dtype {ns.dtype}")
+    A, S, K = ns.shape
+    if P.shape != (A, S, K):
+        raise ValueError(f"next_probs must have shape [A={A}, S={S}, K={K}] like next_states, got {P.shape}")
+    bad = (ns < 0) | (ns >= S)
+    if np.any(bad):
+        idx = tuple(np.argwhere(bad)[0])
+        raise ValueError(f"next_states{_fmt(idx, ('a', 's', 'k'))} = {int(ns[idx])} is out of range: "
+                         f"expected a state index in [0, {S})")
+    if O.ndim != 3 or O.shape[:2] != (A, S):
+        raise ValueError(f"O must have shape [A={A}, S={S}, O] (O[a, s', o]), got {O.shape}")
+    if R.shape != (A, S):
+        raise ValueError(f"R must have shape [A={A}, S={S}] (expected reward R(a, s)), got {R.shape}")
+    if b0.shape != (S,):
+        raise ValueError(f"b0 must have shape [S={S}], got {b0.shape}")
+    if not np.all(np.isfinite(R)):
+        idx = tuple(np.argwhere(~np.isfinite(R))[0])
+        raise ValueError(f"R{_fmt(idx, ('a', 's'))} is {R[idx]}: expected a finite reward")
+    if not (0.0 < float(discount) <= 1.0):
+        raise ValueError(f"discount must be in (0, 1], got {discount}")
+    axes = {"next_probs": ("a", "s", "k"), "O": ("a", "s_next", "o"), "b0": ("s",)}
+    if renormalize:
+        arrs = {"next_probs": P, "O": O, "b0": b0}
+        for name, arr in arrs.items():
+            if np.any(arr < 0):
+                validate_distribution(arr, name, axes[name])  # raises on the negative entry
+            sums = arr.sum(-1, keepdims=True)
+            if np.any(sums <= 0):
+                idx = tuple(np.argwhere(sums[..., 0] <= 0)[0]) if sums.ndim > 1 else ()
+                raise ValueError(f"{name}{_fmt(idx, axes[name])} is all zeros: cannot renormalise")
+            arr /= sums
+    validate_distribution(P, "next_probs", axes["next_probs"], atol)
+    validate_distribution(O, "O", axes["O"], atol)
+    validate_distribution(b0, "b0", axes["b0"], atol)
+    if terminal is None:
+        terminal = np.zeros(S, dtype=bool)
+    terminal = np.asarray(terminal, dtype=bool)
+    if terminal.shape != (S,):
+        raise ValueError(f"terminal must have shape [S={S}], got {terminal.shape}")
+    for names, n, label in ((state_names, S, "state_names"), (action_names, A, "action_names"),
+                            (obs_names, O.shape[2], "obs_names")):
+        if names is not None and len(names) != n:
+            raise ValueError(f"{label} has {len(names)} names, expected {n}")
+    # Padding (probability 0) points at the row's own state: harmless and canonical.
+    ns = np.where(P > 0, ns, np.arange(S)[None, :, None])
+    return SparseTabularPOMDP(
+        next_states=jnp.asarray(ns, jnp.int32),
+        next_probs=jnp.asarray(P, jnp.float32),
+        O=jnp.asarray(O, jnp.float32),
+        R=jnp.asarray(R, jnp.float32),
+        b0=jnp.asarray(b0, jnp.float32),
+        terminal=jnp.asarray(terminal),
+        discount=float(discount),
+        state_names=tuple(state_names) if state_names is not None else None,
+        action_names=tuple(action_names) if action_names is not None else None,
+        obs_names=tuple(obs_names) if obs_names is not None else None,
+    )
+
+
+def sparse_from_triples(
+    num_actions: int,
+    num_states: int,
+    a: Any,
+    s: Any,
+    s_next: Any,
+    p: Any,
+    K: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Pack COO transition entries into padded successor lists (vectorised numpy).
+
+    Entries with the same ``(a, s, s_next)`` are summed; zero-probability entries
+    are dropped. Rows with no entry get a single padding slot (probability 0),
+    which :func:`sparse_tabular_pomdp` then reports as a row summing to 0.
+
+    Args:
+      num_actions, num_states: A and S.
+      a, s, s_next: int arrays [N] of indices.
+      p: float array [N] of probabilities.
+      K: list length; default the longest row. Must be at least that.
+
+    Returns:
+      ``(next_states int32[A, S, K], next_probs float64[A, S, K])``.
+    """
+    A, S = int(num_actions), int(num_states)
+    a = np.asarray(a, np.int64).ravel()
+    s = np.asarray(s, np.int64).ravel()
+    s2 = np.asarray(s_next, np.int64).ravel()
+    p = np.asarray(p, np.float64).ravel()
+    if not (a.shape == s.shape == s2.shape == p.shape):
+        raise ValueError(f"a, s, s_next and p must have the same length, got "
+                         f"{a.shape}, {s.shape}, {s2.shape}, {p.shape}")
+    for name, arr, n in (("a", a, A), ("s", s, S), ("s_next", s2, S)):
+        if arr.size and (arr.min() < 0 or arr.max() >= n):
+            i = int(np.argmax((arr < 0) | (arr >= n)))
+            raise ValueError(f"{name}[{i}] = {int(arr[i])} is out of range: expected [0, {n})")
+    keep = p != 0
+    a, s, s2, p = a[keep], s[keep], s2[keep], p[keep]
+    key = (a * S + s) * S + s2
+    uniq, inv = np.unique(key, return_inverse=True)
+    probs = np.bincount(inv, weights=p, minlength=uniq.size)
+    row = uniq // S                       # a * S + s, sorted
+    col = uniq % S
+    counts = np.bincount(row, minlength=A * S)
+    need = max(int(counts.max()) if counts.size else 0, 1)
+    if K is None:
+        K = need
+    elif K < need:
+        r = int(np.argmax(counts))
+        raise ValueError(f"K={K} is too small: row (a={r // S}, s={r % S}) has {need} successors")
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    pos = np.arange(uniq.size) - starts[row]
+    ns = np.broadcast_to(np.arange(S, dtype=np.int32)[None, :, None], (A, S, K)).copy()
+    P = np.zeros((A, S, K), np.float64)
+    ns.reshape(A * S, K)[row, pos] = col
+    P.reshape(A * S, K)[row, pos] = probs
+    return ns, P
+
+
+def to_sparse(model: TabularPOMDP, K: int | None = None) -> SparseTabularPOMDP:
+    """Convert a dense :class:`TabularPOMDP` to successor lists.
+
+    ``K`` defaults to the largest number of non-zero entries in a row of ``T``;
+    a smaller ``K`` is an error (it would drop probability mass). ``R(s, a, s')``
+    is folded into ``R(a, s)`` (``model.expected_reward()``).
+    """
+    T = np.asarray(model.T, np.float64)
+    A, S, _ = T.shape
+    nz = T > 0
+    need = max(int(nz.sum(-1).max()), 1)
+    if K is None:
+        K = need
+    elif K < need:
+        a, s = np.unravel_index(int(np.argmax(nz.sum(-1))), (A, S))
+        raise ValueError(f"K={K} is too small: T[a={a}, s={s}] has {need} non-zero successors")
+    order = np.argsort(~nz, axis=-1, kind="stable")[..., :min(K, S)]
+    probs = np.take_along_axis(T, order, axis=-1)
+    if K > S:
+        pad = K - S
+        order = np.concatenate([order, np.zeros((A, S, pad), order.dtype)], -1)
+        probs = np.concatenate([probs, np.zeros((A, S, pad))], -1)
+    R = np.einsum("ast,ast->as", T, np.asarray(model.R, np.float64))
+    return sparse_tabular_pomdp(order, probs, np.asarray(model.O, np.float64), R,
+                                np.asarray(model.b0, np.float64), model.discount,
+                                np.asarray(model.terminal), atol=1e-5,
+                                state_names=model.state_names, action_names=model.action_names,
+                                obs_names=model.obs_names)
