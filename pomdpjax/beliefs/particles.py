@@ -106,18 +106,21 @@ class Particles(Belief):
         init = (k_loop, self.states, jnp.zeros((), jnp.int32), jnp.zeros((), jnp.int32), self.states)
         _, buf, count, _, last = jax.lax.while_loop(cond, body, init)
 
+        # Fill the slots no proposal matched: copies of the survivors, or of the
+        # unconditioned proposals when nothing matched; then reinvigorate them.
         slot = jnp.arange(n)
-        src = jax.random.randint(k_fill, (n,), 0, jnp.maximum(count, 1))
-        fill = _take(buf, src)
+        any_kept = count > 0
+        idx = jnp.where(any_kept, jax.random.randint(k_fill, (n,), 0, jnp.maximum(count, 1)), slot)
+        pool = jax.tree_util.tree_map(lambda b, l: jnp.where(any_kept, b, l), buf, last)
+        fill = _take(pool, idx)
         if self.reinvigorate is not None:
             fill = jax.vmap(self.reinvigorate, in_axes=(0, 0, None, None))(
                 jax.random.split(k_inv, n), fill, action, observation)
         keep = slot < count
 
-        def pick(b, f, l):
-            m = keep.reshape((n,) + (1,) * (b.ndim - 1))
-            return jnp.where(count > 0, jnp.where(m, b, f), l)
+        def pick(b, f):
+            return jnp.where(keep.reshape((n,) + (1,) * (b.ndim - 1)), b, f)
 
-        states = jax.tree_util.tree_map(pick, buf, fill, last)
+        states = jax.tree_util.tree_map(pick, buf, fill)
         chex.assert_trees_all_equal_shapes(states, self.states)
         return Particles(states, (n - count).astype(jnp.int32), self.max_rounds, self.reinvigorate)
