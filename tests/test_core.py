@@ -13,7 +13,7 @@ from pomdpjax.beliefs import Gaussian, Histogram, Particles, WeightedParticles
 from pomdpjax.envs.tiger import LISTEN, OPEN_LEFT, OPEN_RIGHT, make_tiger
 from pomdpjax.models import BlackboxPOMDP, LinearGaussianPOMDP, tabular_pomdp
 from pomdpjax.policies import Planner, belief_policy, belief_update, fixed_sequence_policy, random_policy
-from pomdpjax.pytree import pytree_dataclass
+from pomdpjax.pytree import pytree_dataclass, replace
 from pomdpjax.simulate import evaluate, run_episode
 
 jax.config.update("jax_enable_x64", False)
@@ -89,8 +89,7 @@ def test_gradient_flows_through_exact_belief_update(tiger):
     # d/dnoise of log p(o=left | uniform belief, listen) is 0 (it is always 1/2), while
     # the posterior b(L) = 1 - noise has derivative -1: both by hand.
     def post_left(noise):
-        m = pj.models.ComposedPOMDP(**{**tiger.__dict__,
-                                      "observation_model": type(tiger.observation_model)(noise)})
+        m = replace(tiger, observation_model=type(tiger.observation_model)(noise))
         return Histogram.from_model(m).update(None, m, LISTEN, 0).probs[0]
 
     np.testing.assert_allclose(jax.grad(post_left)(jnp.float32(0.15)), -1.0, atol=1e-5)
@@ -318,8 +317,7 @@ def test_vmap_over_models_for_domain_randomisation(tiger):
     noises = jnp.array([0.0, 0.15, 0.4])
 
     def post(noise):
-        m = pj.models.ComposedPOMDP(**{**tiger.__dict__,
-                                      "observation_model": type(tiger.observation_model)(noise)})
+        m = replace(tiger, observation_model=type(tiger.observation_model)(noise))
         return Histogram.from_model(m).update(None, m, LISTEN, 0).probs[0]
 
     np.testing.assert_allclose(jax.vmap(post)(noises), 1 - noises, atol=1e-6)
