@@ -1,24 +1,35 @@
-"""Command line: ``python -m pomdpjax eval ...``.
+"""Command line: ``python -m pomdpjax eval ...`` (the main job) and ``solve``.
 
 ``eval`` evaluates a solver over many seeds on a registered environment (or a
-``.pomdp`` / ``.pomdpx`` file) and prints a summary, or with ``--json`` one JSON
-object with at least ``env``, ``solver``, ``episodes``, ``mean_discounted_return``,
-``stderr``, ``mean_steps``, ``env_steps_per_s``, ``compile_s`` and ``wall_s``. This
-contract is stable; solvers add fields (``sims_per_s``, ``plan_s_per_step``).
+``.pomdp`` / ``.pomdpx`` file): chunks of episodes sharded over every local device
+(one per CPU core), optionally split over ``jax.distributed`` processes, written to
+``--out`` as they finish and resumable with ``--resume``. It shows a progress bar on
+stderr and a summary table at the end, or with ``--json`` one JSON object with at
+least ``env``, ``solver``, ``episodes``, ``mean_discounted_return``, ``stderr``,
+``mean_steps``, ``env_steps_per_s``, ``compile_s`` and ``wall_s``. This contract is
+stable; solvers add fields (``sims_per_s``, ``plan_s_per_step``, ``tree_full_steps``).
 
-Bad input (unknown names, non-positive counts, missing files) prints one line to
-stderr and exits with status 2.
+Bad input (unknown names, non-positive counts, missing files, an unreachable
+coordinator) prints one line to stderr and exits with status 2.
 """
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import json
 import os
 import sys
 import time
 from typing import Any, Sequence
 
-__all__ = ["main", "UsageError", "load_env"]
+__all__ = ["main", "UsageError", "load_env", "build_parser", "load_config"]
+
+_OFFLINE_CLI = "pomdpjax.solvers.offline_cli"
+_SETTING_KEYS = ("sims", "max_depth", "exploration_const", "particles", "time_limit")
+_DEFAULTS = {"env": "tiger", "solver": "random", "episodes": 1000, "max_steps": 100, "seed": 0}
+_CONFIG_KEYS = {"env", "solver", "episodes", "max_steps", "seed", "chunk_size", "devices",
+                "settings", "out"}
 
 
 class UsageError(Exception):
@@ -38,21 +49,64 @@ def _positive_int(name: str):
     return parse
 
 
+def _nonneg_int(name: str):
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}")
+        if v < 0:
+            raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {v}")
+        return v
+
+    return parse
+
+
+def _is_file_env(name: str) -> bool:
+    return name.endswith((".pomdp", ".pomdpx")) or os.path.sep in name
+
+
+def _check_env_name(name: str) -> None:
+    """Fail fast (before devices or processes are set up) on a bad ``--env``."""
+    if _is_file_env(name):
+        if not os.path.isfile(name):
+            raise UsageError(f"--env: file not found: {name}")
+        return
+    from pomdpjax.envs import registry
+
+    try:
+        registry._lookup(name)
+    except ValueError as e:
+        raise UsageError(f"--env: {e}")
+
+
+def _check_solver_name(name: str) -> None:
+    from pomdpjax import solvers
+
+    if str(name).lower() not in solvers.list_solvers():
+        raise UsageError(f"--solver: unknown solver {name!r}; valid names: "
+                         f"{', '.join(solvers.list_solvers())}")
+
+
 def load_env(name: str) -> tuple[Any, Any]:
     """``(model, belief_factory)`` for a registry name or a model file path.
 
-    ``belief_factory(key, model) -> belief``.
+    ``belief_factory(key, model) -> belief``. Models read from a file get an exact
+    :class:`pomdpjax.beliefs.Histogram` over their initial distribution.
     """
     from pomdpjax import envs
 
-    if name.endswith((".pomdp", ".pomdpx")) or os.path.sep in name:
-        if not os.path.exists(name):
+    if _is_file_env(name):
+        if not os.path.isfile(name):
             raise UsageError(f"--env: file not found: {name}")
         try:
             from pomdpjax.models import io as model_io
         except ImportError as e:  # pragma: no cover - io lands with the offline solvers
             raise UsageError(f"--env: reading model files needs pomdpjax.models.io ({e})")
-        model = model_io.load_model(name)
+        try:
+            model = model_io.load_model(name)
+        except (ValueError, OSError) as e:
+            raise UsageError(f"--env: cannot read {name}: {e}")
 
         def hist(key, m):
             from pomdpjax.beliefs import Histogram
@@ -67,57 +121,224 @@ def load_env(name: str) -> tuple[Any, Any]:
     return model, lambda key, m: envs.make_belief(name, key, m)
 
 
+def load_config(path: str) -> dict:
+    """Read an ``eval`` configuration file (TOML).
+
+    Keys (all optional): ``env``, ``episodes``, ``max_steps``, ``seed``,
+    ``chunk_size``, ``devices``, ``out``; ``solver`` either a name or a table with
+    ``name`` and the solver's settings; ``settings`` a table of solver settings::
+
+        env = "rocksample-7-8"
+        episodes = 300
+        [solver]
+        name = "pomcp"
+        sims = 100
+        max_depth = 20
+
+    Returns:
+      A flat dict: the top-level keys plus ``settings`` (dict).
+    """
+    import tomllib
+
+    if not os.path.isfile(path):
+        raise UsageError(f"--config: file not found: {path}")
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as e:
+        raise UsageError(f"--config: {path} is not valid TOML: {e}")
+    unknown = sorted(set(data) - _CONFIG_KEYS)
+    if unknown:
+        raise UsageError(f"--config: unknown key(s) {', '.join(unknown)} in {path}; valid keys: "
+                         f"{', '.join(sorted(_CONFIG_KEYS))}")
+    cfg = dict(data)
+    settings = dict(cfg.pop("settings", {}) or {})
+    solver = cfg.get("solver")
+    if isinstance(solver, dict):
+        solver = dict(solver)
+        if "name" not in solver:
+            raise UsageError(f"--config: the [solver] table in {path} needs a name")
+        cfg["solver"] = solver.pop("name")
+        settings.update(solver)
+    for k in ("episodes", "max_steps", "chunk_size", "devices"):
+        if k in cfg and (not isinstance(cfg[k], int) or isinstance(cfg[k], bool) or cfg[k] <= 0):
+            raise UsageError(f"--config: {k} must be a positive integer, got {cfg[k]!r} in {path}")
+    if "seed" in cfg and (not isinstance(cfg["seed"], int) or isinstance(cfg["seed"], bool)):
+        raise UsageError(f"--config: seed must be an integer, got {cfg['seed']!r} in {path}")
+    for k in ("env", "solver", "out"):
+        if k in cfg and not isinstance(cfg[k], str):
+            raise UsageError(f"--config: {k} must be a string, got {cfg[k]!r} in {path}")
+    cfg["settings"] = settings
+    return cfg
+
+
 def _add_eval(sub) -> None:
-    p = sub.add_parser("eval", help="evaluate a solver over many seeds")
-    p.add_argument("--env", default="tiger", help="registry name or .pomdp/.pomdpx file")
-    p.add_argument("--solver", default="random", help="solver name (see --list)")
-    p.add_argument("--episodes", type=_positive_int("--episodes"), default=1000)
-    p.add_argument("--max-steps", type=_positive_int("--max-steps"), default=100)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--chunk-size", type=_positive_int("--chunk-size"), default=None,
-                   help="episodes per compiled batch")
-    p.add_argument("--sims", type=_positive_int("--sims"), default=None, help="simulations per step")
-    p.add_argument("--max-depth", type=_positive_int("--max-depth"), default=None)
-    p.add_argument("--exploration-const", type=float, default=None)
-    p.add_argument("--particles", type=_positive_int("--particles"), default=None)
-    p.add_argument("--time-limit", type=float, default=None, help="seconds (offline solvers)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--list", action="store_true", help="list environments and solvers")
+    p = sub.add_parser("eval", help="evaluate a solver over many seeds (the main job)",
+                       description="Evaluate a solver over many seeds: sharded over the local "
+                                   "devices, optionally over processes, resumable.")
+    g = p.add_argument_group("problem")
+    g.add_argument("--env", default=None, help="registry name or .pomdp/.pomdpx file "
+                                               "(default tiger)")
+    g.add_argument("--solver", default=None, help="solver name (see --list; default random)")
+    g.add_argument("--config", default=None, help="TOML file with env, solver and settings "
+                                                  "(command-line flags override it)")
+    g.add_argument("--episodes", type=_positive_int("--episodes"), default=None,
+                   help="number of episodes (default 1000)")
+    g.add_argument("--max-steps", type=_positive_int("--max-steps"), default=None,
+                   help="steps per episode at most (default 100)")
+    g.add_argument("--seed", type=int, default=None, help="base seed (default 0)")
+    s = p.add_argument_group("solver settings")
+    s.add_argument("--sims", type=_positive_int("--sims"), default=None, help="simulations per step")
+    s.add_argument("--max-depth", type=_positive_int("--max-depth"), default=None)
+    s.add_argument("--exploration-const", type=float, default=None)
+    s.add_argument("--particles", type=_positive_int("--particles"), default=None)
+    s.add_argument("--time-limit", type=float, default=None, help="seconds (offline solvers)")
+    r = p.add_argument_group("execution")
+    r.add_argument("--chunk-size", type=_positive_int("--chunk-size"), default=None,
+                   help="episodes per chunk: the unit compiled, written and resumed")
+    r.add_argument("--devices", type=_positive_int("--devices"), default=None,
+                   help="local devices to shard over (default: one per CPU core)")
+    r.add_argument("--no-cache", action="store_true",
+                   help="do not use the persistent compilation cache")
+    r.add_argument("--cache-dir", default=None,
+                   help="compilation cache directory (default $POMDPJAX_CACHE_DIR or "
+                        "~/.cache/pomdpjax/jax)")
+    r.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="jax.distributed coordinator (process 0 serves it)")
+    r.add_argument("--num-processes", type=_positive_int("--num-processes"), default=None)
+    r.add_argument("--process-id", type=_nonneg_int("--process-id"), default=None)
+    r.add_argument("--coordinator-timeout", type=float, default=60.0,
+                   help="seconds to wait for the coordinator and the other processes")
+    o = p.add_argument_group("output")
+    o.add_argument("--out", default=None, metavar="DIR",
+                   help="write chunks, episodes.jsonl and summary.json here")
+    o.add_argument("--resume", action="store_true", help="continue the run in --out")
+    o.add_argument("--plot", nargs="?", const="", default=None, metavar="FILE",
+                   help="save a figure of the returns (default DIR/returns.png or returns.png)")
+    o.add_argument("--json", action="store_true", help="print one JSON object")
+    o.add_argument("--quiet", action="store_true", help="no progress bar")
+    o.add_argument("--list", action="store_true", help="list environments and solvers")
 
 
-def _solver_settings(args: argparse.Namespace) -> dict:
-    keys = ("sims", "max_depth", "exploration_const", "particles", "time_limit")
-    return {k: getattr(args, k) for k in keys}
+def _merge(args: argparse.Namespace) -> dict:
+    """Command-line flags over ``--config`` over the defaults."""
+    cfg = load_config(args.config) if args.config else {"settings": {}}
+    job = dict(_DEFAULTS)
+    job.update({k: v for k, v in cfg.items() if k != "settings"})
+    for k in ("env", "solver", "episodes", "max_steps", "seed", "chunk_size", "devices", "out"):
+        v = getattr(args, k)
+        if v is not None:
+            job[k] = v
+    settings = {k: None for k in _SETTING_KEYS}
+    settings.update(cfg["settings"])
+    for k in _SETTING_KEYS:
+        v = getattr(args, k)
+        if v is not None:
+            settings[k] = v
+    job["settings"] = settings
+    job.setdefault("chunk_size", None)
+    job.setdefault("devices", None)
+    job.setdefault("out", None)
+    return job
+
+
+def _distributed(args: argparse.Namespace) -> tuple[str, int, int] | None:
+    given = [args.coordinator is not None, args.num_processes is not None,
+             args.process_id is not None]
+    if not any(given):
+        return None
+    if not all(given):
+        raise UsageError("--coordinator, --num-processes and --process-id go together")
+    if args.process_id >= args.num_processes:
+        raise UsageError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
+    from pomdpjax.batch import _split_address
+
+    try:
+        _split_address(args.coordinator)
+    except ValueError as e:
+        raise UsageError(f"--{e}")
+    return args.coordinator, args.num_processes, args.process_id
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    import jax
-
-    from pomdpjax import envs, solvers
-    from pomdpjax.simulate import evaluate
+    t_start = time.perf_counter()
+    from pomdpjax import batch
 
     if args.list:
+        from pomdpjax import envs, solvers
+
         print("environments:", ", ".join(envs.list_envs()))
         print("solvers:", ", ".join(solvers.list_solvers()))
         return 0
-    model, belief_factory = load_env(args.env)
+    job = _merge(args)
+    _check_env_name(job["env"])
+    _check_solver_name(job["solver"])
+    dist = _distributed(args)
+    if args.resume and not job["out"]:
+        raise UsageError("--resume needs --out DIR (the run to continue)")
+    if args.coordinator_timeout <= 0:
+        raise UsageError(f"--coordinator-timeout must be positive, got {args.coordinator_timeout}")
+
+    # Devices and processes must be set up before JAX creates its backend.
+    batch.configure_host_devices(job["devices"])
+    if dist is not None:
+        try:
+            batch.init_distributed(*dist, timeout_s=args.coordinator_timeout)
+        except (ConnectionError, ValueError) as e:
+            raise UsageError(f"--coordinator: {e}")
+    if not args.no_cache:
+        try:
+            batch.enable_compilation_cache(args.cache_dir)
+        except OSError as e:
+            raise UsageError(f"--cache-dir: cannot use {args.cache_dir or batch.default_cache_dir()}: {e}")
+
+    import jax
+
+    from pomdpjax import solvers
+
+    model, belief_factory = load_env(job["env"])
     try:
-        planner = solvers.make_solver(args.solver, model, _solver_settings(args))
+        planner = solvers.make_solver(job["solver"], model, job["settings"])
     except ValueError as e:
         raise UsageError(f"--solver: {e}")
-    key = jax.random.key(args.seed)
 
     def belief0(k):
         return belief_factory(k, model)
 
-    t0 = time.perf_counter()
-    res = evaluate(key, model, model, belief0, planner, args.episodes, args.max_steps,
-                   chunk_size=args.chunk_size)
-    wall_s = time.perf_counter() - t0
-    out = {"env": args.env, "solver": args.solver, "seed": args.seed,
-           "max_steps": args.max_steps, **res.summary, "wall_s": wall_s}
-    for k, v in res.info.items():
-        out[f"mean_{k}"] = float(v.mean()) if v.size else float("nan")
+    settings = {k: v for k, v in job["settings"].items() if v is not None}
+    meta = {"env": job["env"], "solver": job["solver"], "settings": settings}
+    pid = jax.process_index()
+    try:
+        res = batch.run_batch(jax.random.key(job["seed"]), model, model, belief0, planner,
+                              job["episodes"], job["max_steps"], chunk_size=job["chunk_size"],
+                              devices=job["devices"], out_dir=job["out"], resume=args.resume,
+                              meta=meta, progress=not args.quiet)
+    except batch.RunDirError as e:
+        raise UsageError(f"--out: {e}")
+    except ValueError as e:
+        if "devices must be" in str(e):
+            raise UsageError(f"--devices: {e} (set XLA_FLAGS={batch._DEVICE_FLAG}=N for more)")
+        raise
+    wall_s = time.perf_counter() - t_start
+    out = {"env": job["env"], "solver": job["solver"], "seed": job["seed"],
+           "max_steps": job["max_steps"], "settings": settings, **res.summary, "wall_s": wall_s}
+    if out.get("tree_full_steps", 0) > 0:
+        print(f"pomdpjax: warning: the search tree was full on {out['tree_full_steps']} of "
+              f"{out['total_steps']} steps; later simulations were not stored (raise the "
+              f"tree capacity or lower --sims)", file=sys.stderr)
+    if pid != 0:
+        print(f"process {pid}: done; results gathered by process 0", file=sys.stderr)
+        return 0
+    if job["out"]:
+        batch.write_summary(job["out"], out)
+    if args.plot is not None:
+        path = args.plot or (os.path.join(job["out"], "returns.png") if job["out"] else "returns.png")
+        try:
+            batch.plot_returns(path, res.discounted_returns,
+                               title=f"{job['env']} / {job['solver']}: {res.summary['episodes']} episodes")
+        except ImportError:
+            raise UsageError("--plot needs matplotlib (pip install 'pomdpjax[notebooks]')")
+        out["plot"] = str(path)
     if args.json:
         print(json.dumps(out))
     else:
@@ -126,24 +347,62 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def _table(out: dict) -> str:
+    settings = ", ".join(f"{k}={v}" for k, v in out.get("settings", {}).items())
     rows = [
-        ("environment", out["env"]), ("solver", out["solver"]), ("episodes", out["episodes"]),
+        ("environment", out["env"]),
+        ("solver", out["solver"] + (f" ({settings})" if settings else "")),
+        ("episodes", f"{out['episodes']} on {out['devices']} device(s), "
+                     f"{out['processes']} process(es)"),
         ("discounted return", f"{out['mean_discounted_return']:.4f} ± {out['stderr']:.4f} (s.e.)"),
         ("95% interval", f"[{out['ci95_low']:.4f}, {out['ci95_high']:.4f}]"),
         ("undiscounted return", f"{out['mean_return']:.4f}"),
         ("mean steps", f"{out['mean_steps']:.2f}"),
+        ("planning time / step", _fmt_s(out["plan_s_per_step"]) + " (amortised over devices)"),
+    ]
+    if "sims_per_s" in out:
+        rows.append(("simulations / s", f"{out['sims_per_s']:,.0f}"))
+    if "tree_full_steps" in out:
+        rows.append(("steps with full tree", f"{out['tree_full_steps']} of {out['total_steps']}"))
+    rows += [
         ("env steps / s", f"{out['env_steps_per_s']:,.0f}"),
         ("compile s", f"{out['compile_s']:.2f}"), ("run s", f"{out['run_s']:.2f}"),
         ("wall s", f"{out['wall_s']:.2f}"),
     ]
+    if out.get("resumed_episodes"):
+        rows.append(("resumed episodes", f"{out['resumed_episodes']} (loaded from --out)"))
+    if out.get("plot"):
+        rows.append(("plot", out["plot"]))
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+def _fmt_s(s: float) -> str:
+    if s != s:
+        return "n/a"
+    if s >= 1:
+        return f"{s:.2f} s"
+    if s >= 1e-3:
+        return f"{s * 1e3:.2f} ms"
+    return f"{s * 1e6:.2f} µs"
+
+
+def _offline_cli():
+    """The ``solve`` subcommand's module, or ``None`` before it exists."""
+    try:
+        if importlib.util.find_spec(_OFFLINE_CLI) is None:
+            return None
+    except ModuleNotFoundError:
+        return None
+    return importlib.import_module(_OFFLINE_CLI)
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pomdpjax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     _add_eval(sub)
+    offline = _offline_cli()
+    if offline is not None:
+        offline.add_parser(sub)
     return parser
 
 
@@ -153,8 +412,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "eval":
             return cmd_eval(args)
+        if args.command == "solve":
+            return int(_offline_cli().run(args) or 0)
         parser.error(f"unknown command {args.command}")
     except UsageError as e:
         print(f"pomdpjax: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("pomdpjax: interrupted; finished chunks are kept in --out (continue with --resume)",
+              file=sys.stderr)
+        return 130
     return 0
