@@ -30,3 +30,6 @@ def load_model(path: Any, renormalize: bool = False, **kwargs: Any):
     if p.endswith(".pomdp"):
         return read_pomdp(p, renormalize=renormalize, **kwargs)
     raise ValueError(f"load_model: {p}: expected a .pomdp or .pomdpx file")
+
+
+from pomdpjax.models.io.pomdpx import read_pomdpx  # noqa: E402
