@@ -11,4 +11,17 @@ def _hist(key, model):
 
 register("tiger", make_tiger, belief=_hist, description="Tiger, listen noise 0.15, γ = 0.95")
 
+# --- classic domains (see docs/envs.md) ---
+from pomdpjax.envs import lightdark, loadunload, rocksample, tag  # noqa: E402
+from pomdpjax.envs._beliefs import gaussian_lightdark, particles_1000  # noqa: E402
+
+register("rocksample-{n}-{k}", rocksample.make_rocksample, belief=particles_1000,
+         description="RockSample(n, k); standard layouts for 7-8 and 11-11, seeded otherwise")
+register("tag", tag.make_tag, belief=particles_1000,
+         description="Tag (Pineau et al. 2003), 870 states, numbered as TagAvoid.pomdp")
+register("lightdark", lightdark.make_lightdark, belief=gaussian_lightdark,
+         description="LightDark (Platt et al. 2010), continuous 2-D, discrete moves + stop")
+register("loadunload", loadunload.make_loadunload, belief=_hist,
+         description="Load/Unload (Meuleau et al. 1999), corridor of n=5 cells")
+
 __all__ = ["list_envs", "make", "make_belief", "register", "make_tiger"]

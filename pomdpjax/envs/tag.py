@@ -1,0 +1,239 @@
+"""Tag (Pineau, Gordon & Thrun 2003), numbered as ``TagAvoid.pomdp`` (APPL).
+
+The map has 29 cells: two full rows of 10 at the bottom and three rows of 3 above
+columns 5-7. Cells are numbered row by row from the bottom, west to east::
+
+    row 4:                26 27 28
+    row 3:                23 24 25
+    row 2:                20 21 22
+    row 1:  10 11 12 13 14 15 16 17 18 19
+    row 0:   0  1  2  3  4  5  6  7  8  9
+
+``NORTH`` goes up a row (row + 1). A move into a wall leaves the mover in place.
+
+Actions (``int32``): ``0 NORTH, 1 SOUTH, 2 EAST, 3 WEST, 4 TAG``.
+
+Dynamics, matching ``../shared/data/pomdp/TagAvoid.pomdp`` entry for entry:
+
+* a move costs 1; the robot moves deterministically; the opponent then moves
+  *away from the robot's position before the move*: with probability
+  ``p_away / 2`` (0.4) along x away from the robot and ``p_away / 2`` along y
+  away from it, and stays with probability ``1 - p_away`` (0.2). When the two
+  share a column (row), the x (y) share is split equally between both directions.
+  A move into a wall is a stay;
+* ``TAG`` in the opponent's cell pays +10 and enters the terminal (tagged) state;
+  elsewhere it costs 10 and nothing moves.
+* The initial state is uniform over the 29 x 29 (robot, opponent) cells.
+
+Observations (``int32``, 30 values as in the file): after a move, ``29`` (SEEN)
+when the robot and the opponent share a cell, else the robot's own cell ``0..28``.
+After ``TAG`` and in the tagged state the observation is the robot's cell. The
+robot's position is therefore fully observed; the opponent only when co-located.
+
+State: :class:`TagState` ``(robot int32, opponent int32, tagged bool)``. Its index
+``robot * 30 + opponent`` (``robot * 30 + 29`` when tagged) is the file's state
+number; the tagged state keeps the robot's cell and sets ``opponent = robot``.
+
+Departure from the file: the file has no terminal states, so it keeps charging 1
+for moves in its absorbing tagged states (``TAG`` is free there); here the tagged
+state is terminal and every reward from it is 0. Values of every policy that stops
+at the tag are the same.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pomdpjax.models.base import POMDP, check_action
+from pomdpjax.pytree import pytree_dataclass, static_field
+
+__all__ = ["Tag", "TagState", "make_tag", "CELLS", "NEIGHBORS", "NUM_CELLS", "SEEN",
+           "NORTH", "SOUTH", "EAST", "WEST", "TAG"]
+
+NORTH, SOUTH, EAST, WEST, TAG = 0, 1, 2, 3, 4
+ACTIONS = ("north", "south", "east", "west", "tag")
+NUM_CELLS = 29
+SEEN = 29
+
+#: int32[29, 2], ``(column, row)`` of each cell.
+CELLS = np.array([(c, 0) for c in range(10)] + [(c, 1) for c in range(10)]
+                 + [(c, r) for r in (2, 3, 4) for c in (5, 6, 7)], dtype=np.int32)
+_DIRS = np.array([[0, 1], [0, -1], [1, 0], [-1, 0]], dtype=np.int32)  # N, S, E, W as (dcol, drow)
+
+
+def _neighbors() -> np.ndarray:
+    where = {tuple(c): i for i, c in enumerate(CELLS)}
+    nb = np.zeros((NUM_CELLS, 4), np.int32)
+    for i, c in enumerate(CELLS):
+        for d, delta in enumerate(_DIRS):
+            nb[i, d] = where.get(tuple(c + delta), i)
+    return nb
+
+
+#: int32[29, 4], the cell reached from each cell by N, S, E, W (itself at a wall).
+NEIGHBORS = _neighbors()
+
+
+@pytree_dataclass
+class TagState:
+    """A Tag state.
+
+    Attributes:
+      robot: int32 cell of the robot (0..28).
+      opponent: int32 cell of the opponent (0..28; equal to ``robot`` once tagged).
+      tagged: bool, the terminal state.
+    """
+
+    robot: jax.Array
+    opponent: jax.Array
+    tagged: jax.Array
+
+
+@pytree_dataclass
+class Tag(POMDP):
+    """Tag (see the module docstring).
+
+    Attributes (leaves): p_away (0.8), move_cost (1), tag_reward (10), tag_penalty (10).
+    Static: discount (0.95).
+    """
+
+    p_away: jax.Array
+    move_cost: jax.Array
+    tag_reward: jax.Array
+    tag_penalty: jax.Array
+    discount: float = static_field(default=0.95)
+
+    num_actions = 5
+    num_obs = 30
+    num_states = NUM_CELLS * (NUM_CELLS + 1)
+
+    # ----- the opponent ----------------------------------------------------------
+    def opponent_moves(self, robot: jax.Array, opponent: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The opponent's move distribution given both cells before the move.
+
+        Returns:
+          (dest int32[5], prob float32[5]) over (stay, N, S, E, W); blocked moves
+          have ``dest == opponent``.
+        """
+        cells = jnp.asarray(CELLS)
+        rc, oc = cells[robot], cells[opponent]
+        half = 0.5 * self.p_away
+        dx, dy = oc[0] - rc[0], oc[1] - rc[1]
+
+        def away(delta, positive):
+            return jnp.where(delta == 0, 0.5 * half, jnp.where((delta > 0) == positive, half, 0.0))
+
+        prob = jnp.stack([1.0 - self.p_away, away(dy, True), away(dy, False),
+                          away(dx, True), away(dx, False)]).astype(jnp.float32)
+        dest = jnp.concatenate([opponent[None], jnp.asarray(NEIGHBORS)[opponent]]).astype(jnp.int32)
+        return dest, prob
+
+    # ----- generative interface ----------------------------------------------------
+    def init_state(self, key: jax.Array) -> TagState:
+        cells = jax.random.randint(key, (2,), 0, NUM_CELLS, dtype=jnp.int32)
+        return TagState(cells[0], cells[1], jnp.asarray(False))
+
+    def transition(self, key: jax.Array, state: TagState, action: jax.Array) -> TagState:
+        check_action(action, self.num_actions)
+        a = jnp.asarray(action, jnp.int32)
+        robot = jnp.asarray(state.robot, jnp.int32)
+        opp = jnp.asarray(state.opponent, jnp.int32)
+        tagged = jnp.asarray(state.tagged, bool)
+        dest, prob = self.opponent_moves(robot, opp)
+        opp_moved = dest[jax.random.categorical(key, jnp.log(prob))]
+        robot_moved = jnp.asarray(NEIGHBORS)[robot, jnp.clip(a, 0, 3)]
+        is_tag = a == TAG
+        caught = is_tag & (robot == opp)
+        robot2 = jnp.where(is_tag, robot, robot_moved)
+        opp2 = jnp.where(caught, robot, jnp.where(is_tag, opp, opp_moved))
+        return TagState(jnp.where(tagged, robot, robot2), jnp.where(tagged, opp, opp2),
+                        tagged | caught)
+
+    def _expected_obs(self, next_state: TagState, action: jax.Array) -> jax.Array:
+        seen = ((jnp.asarray(action) != TAG) & ~jnp.asarray(next_state.tagged, bool)
+                & (next_state.robot == next_state.opponent))
+        return jnp.where(seen, SEEN, next_state.robot).astype(jnp.int32)
+
+    def observe(self, key: jax.Array, next_state: TagState, action: jax.Array) -> jax.Array:
+        """Deterministic (``key`` unused): SEEN (29) or the robot's cell."""
+        del key
+        return self._expected_obs(next_state, action)
+
+    def reward(self, state: TagState, action: jax.Array, next_state: TagState) -> jax.Array:
+        del next_state
+        check_action(action, self.num_actions)
+        a = jnp.asarray(action, jnp.int32)
+        r_tag = jnp.where(state.robot == state.opponent, self.tag_reward, -self.tag_penalty)
+        r = jnp.where(a == TAG, r_tag, -self.move_cost)
+        return jnp.where(state.tagged, 0.0, r).astype(jnp.float32)
+
+    def is_terminal(self, state: TagState) -> jax.Array:
+        return jnp.asarray(state.tagged, bool)
+
+    def step(self, key, state, action):
+        check_action(action, self.num_actions)
+        return super().step(key, state, action)
+
+    def obs_key(self, observation: jax.Array) -> jax.Array:
+        return jnp.asarray(observation, jnp.int32)
+
+    # ----- explicit interface --------------------------------------------------------
+    def init_log_prob(self, state: TagState) -> jax.Array:
+        return jnp.where(state.tagged, -jnp.inf, -2.0 * np.log(NUM_CELLS)).astype(jnp.float32)
+
+    def transition_log_prob(self, next_state: TagState, state: TagState, action: jax.Array) -> jax.Array:
+        a = jnp.asarray(action, jnp.int32)
+        robot, opp = state.robot, state.opponent
+        tagged2 = jnp.asarray(next_state.tagged, bool)
+        # tagged successor: the terminal state at the robot's cell (opponent ignored)
+        p_tagged = jnp.where(tagged2 & (next_state.robot == robot), 1.0, 0.0)
+        # failed tag: nothing moves
+        p_same = jnp.where(~tagged2 & (next_state.robot == robot) & (next_state.opponent == opp), 1.0, 0.0)
+        # move: deterministic robot, stochastic opponent
+        dest, prob = self.opponent_moves(robot, opp)
+        robot_moved = jnp.asarray(NEIGHBORS)[robot, jnp.clip(a, 0, 3)]
+        p_opp = jnp.sum(jnp.where(dest == next_state.opponent, prob, 0.0))
+        p_move = jnp.where(~tagged2 & (next_state.robot == robot_moved), p_opp, 0.0)
+        caught = (a == TAG) & (robot == opp)
+        p = jnp.where(state.tagged | caught, p_tagged, jnp.where(a == TAG, p_same, p_move))
+        return jnp.log(p).astype(jnp.float32)
+
+    def obs_log_prob(self, observation: jax.Array, next_state: TagState, action: jax.Array) -> jax.Array:
+        ok = jnp.asarray(observation, jnp.int32) == self._expected_obs(next_state, action)
+        return jnp.where(ok, 0.0, -jnp.inf).astype(jnp.float32)
+
+    def state_index(self, state: TagState) -> jax.Array:
+        """int32 file index ``robot * 30 + opponent`` (``+ 29`` when tagged)."""
+        return (state.robot * (NUM_CELLS + 1)
+                + jnp.where(state.tagged, NUM_CELLS, state.opponent)).astype(jnp.int32)
+
+    def enumerate_states(self) -> TagState:
+        """All 870 states, stacked, in the file's order (``state_index``)."""
+        idx = np.arange(self.num_states)
+        robot, j = idx // (NUM_CELLS + 1), idx % (NUM_CELLS + 1)
+        tagged = j == NUM_CELLS
+        opp = np.where(tagged, robot, j)
+        return TagState(jnp.asarray(robot, jnp.int32), jnp.asarray(opp, jnp.int32), jnp.asarray(tagged))
+
+    def as_tabular(self):
+        """The 870-state :class:`~pomdpjax.models.tabular.TabularPOMDP` (file numbering)."""
+        from pomdpjax.models.tabular import tabulate
+
+        return tabulate(self, num_obs=30)
+
+
+def make_tag(p_away: float = 0.8, discount: float = 0.95, move_cost: float = 1.0,
+             tag_reward: float = 10.0, tag_penalty: float = 10.0) -> Tag:
+    """Build Tag.
+
+    Args:
+      p_away: probability in [0, 1] that the opponent moves away (0.8).
+      discount: γ in (0, 1]. move_cost, tag_reward, tag_penalty: magnitudes.
+    """
+    if not 0.0 <= p_away <= 1.0:
+        raise ValueError(f"p_away must be a probability in [0, 1], got {p_away}")
+    if not 0.0 < float(discount) <= 1.0:
+        raise ValueError(f"discount must be in (0, 1], got {discount}")
+    f = lambda v: jnp.asarray(v, jnp.float32)
+    return Tag(f(p_away), f(move_cost), f(tag_reward), f(tag_penalty), discount=float(discount))
