@@ -33,3 +33,4 @@ def load_model(path: Any, renormalize: bool = False, **kwargs: Any):
 
 
 from pomdpjax.models.io.pomdpx import read_pomdpx  # noqa: E402
+from pomdpjax.models.io.policy import read_policy, write_policy  # noqa: E402

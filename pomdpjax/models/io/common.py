@@ -147,3 +147,75 @@ def read_text(path_or_file: Any) -> str:
     if isinstance(data, bytes):
         data = data.decode("utf-8", errors="replace")
     return data
+
+
+class XmlNode:
+    """A minimal XML element with its line number (xml.etree keeps none).
+
+    Attributes: ``tag``, ``attrib`` (dict), ``text`` (character data directly
+    inside, concatenated), ``children`` (list), ``line`` (1-based).
+    """
+
+    __slots__ = ("tag", "attrib", "text", "children", "line")
+
+    def __init__(self, tag: str, attrib: dict, line: int):
+        self.tag, self.attrib, self.text, self.children, self.line = tag, attrib, "", [], line
+
+    def __iter__(self):
+        return iter(self.children)
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return self.attrib.get(key, default)
+
+
+def parse_xml(data: str | bytes, path: Any) -> XmlNode:
+    """Parse XML into :class:`XmlNode` elements that know their line numbers.
+
+    Raises :class:`PomdpParseError` with the line of the first syntax error.
+    """
+    import xml.parsers.expat as expat
+
+    parser = expat.ParserCreate()
+    stack: list[XmlNode] = []
+    root: list[XmlNode] = []
+
+    def start(tag, attrib):
+        node = XmlNode(tag.rsplit(":", 1)[-1], attrib, parser.CurrentLineNumber)
+        if stack:
+            stack[-1].children.append(node)
+        else:
+            root.append(node)
+        stack.append(node)
+
+    def end(tag):
+        stack.pop()
+
+    def chars(text):
+        if stack:
+            stack[-1].text += text
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = end
+    parser.CharacterDataHandler = chars
+    if isinstance(data, str):
+        data = data.encode("utf-8")
+        # the text is already decoded: drop a declared encoding so expat reads UTF-8
+        head, sep, rest = data.partition(b"?>")
+        if sep and head.lstrip().startswith(b"<?xml"):
+            import re as _re
+            data = _re.sub(rb"encoding\s*=\s*(['\"])[^'\"]*\1", b"", head) + sep + rest
+    try:
+        parser.Parse(data, True)
+    except expat.ExpatError as e:
+        raise PomdpParseError(path, e.lineno, f"not well-formed XML: {expat.errors.messages[e.code]}") from None
+    if not root:
+        raise PomdpParseError(path, None, "no XML element found")
+    return root[0]
+
+
+def read_raw(path_or_file: Any) -> str | bytes:
+    """The content of a path (bytes) or an open file (as it reads)."""
+    if isinstance(path_or_file, (str, os.PathLike)):
+        with open(path_or_file, "rb") as f:
+            return f.read()
+    return path_or_file.read()

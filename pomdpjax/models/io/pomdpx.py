@@ -32,19 +32,19 @@ they are folded into their expectation as in the ``.pomdp`` reader.
 from __future__ import annotations
 
 import re
-import xml.etree.ElementTree as ET
 from typing import Any
 
 import numpy as np
 
+from pomdpjax.models.sparse import sparse_from_triples
 from pomdpjax.models.io.common import (DENSE_LIMIT, PomdpParseError, build_model, check_rows,
-                                       fold_expectation, path_name, read_text, use_sparse)
+                                       fold_expectation, parse_xml, path_name, read_raw, use_sparse)
 
 __all__ = ["read_pomdpx"]
 
 
 def _tag(el) -> str:
-    return el.tag.rsplit("}", 1)[-1]
+    return el.tag
 
 
 def _children(el, name):
@@ -77,32 +77,15 @@ class _Var:
 
 
 class _Reader:
-    def __init__(self, text: str, path: str, renormalize: bool):
+    def __init__(self, text: str | bytes, path: str, renormalize: bool):
         self.path = path
         self.renormalize = renormalize
-        self.text = text
-        try:
-            self.root = ET.fromstring(text)
-        except ET.ParseError as e:
-            line = e.position[0] if hasattr(e, "position") else None
-            raise PomdpParseError(path, line, f"not well-formed XML: {e}") from None
+        self.root = parse_xml(text, path)
         if _tag(self.root) != "pomdpx":
-            raise PomdpParseError(path, 1, f"expected a <pomdpx> root element, found <{_tag(self.root)}>")
+            raise PomdpParseError(path, self.root.line, f"expected a <pomdpx> root element, found <{_tag(self.root)}>")
 
     def err(self, el, msg: str) -> PomdpParseError:
-        return PomdpParseError(self.path, self._line_of(el), msg)
-
-    def _line_of(self, el) -> int | None:
-        """Best-effort line number: elements keep none, so find the element's text."""
-        if el is None:
-            return None
-        needle = (el.text or "").strip()
-        if not needle:
-            return None
-        hits = [m.start() for m in re.finditer(re.escape(needle), self.text)]
-        if len(hits) == 1:
-            return self.text.count("\n", 0, hits[0]) + 1
-        return None
+        return PomdpParseError(self.path, None if el is None else el.line, msg)
 
     # ----- variables ----------------------------------------------------------------
     def _values(self, el, name: str) -> list[str]:
@@ -345,20 +328,24 @@ class _Reader:
         P = np.ones((A, S, 1))
         for v, stride in zip(self.state_vars, self.strides):
             parents, F = trans[v.name]
-            cond = np.broadcast_to(self.gather(F, parents, a=ar[:, None], s=np.arange(S)[None, :]),
-                                   (A, S, v.n))
-            nz = cond > 0
+            # pack the non-zero entries of each row of the factor (over its own parent
+            # space, which is small) into Kj slots, then look the rows up per (a, s)
+            nz = F > 0
             Kj = max(int(nz.sum(-1).max()), 1)
-            order = np.argsort(~nz, axis=-1, kind="stable")[..., :Kj]
-            pj = np.take_along_axis(cond, order, axis=-1)
+            pos = np.nonzero(nz)
+            rank = np.cumsum(nz, axis=-1)[pos] - 1
+            f_order = np.zeros(F.shape[:-1] + (Kj,), np.int64)
+            f_order[pos[:-1] + (rank,)] = pos[-1]
+            f_p = np.take_along_axis(F, f_order, axis=-1) * (np.arange(Kj) < nz.sum(-1)[..., None])
+            grid = dict(a=ar[:, None], s=np.arange(S)[None, :])
+            order = np.broadcast_to(self.gather(f_order, parents, **grid), (A, S, Kj))
+            pj = np.broadcast_to(self.gather(f_p, parents, **grid), (A, S, Kj))
             ns = (ns[..., :, None] + order[..., None, :] * stride).reshape(A, S, -1)
             P = (P[..., :, None] * pj[..., None, :]).reshape(A, S, -1)
-        # drop slots that are zero in every row (products of padding)
-        live = np.any(P > 0, axis=(0, 1))
-        if not live.any():
-            live[0] = True
-        ns, P = ns[..., live], P[..., live]
-        ns = np.where(P > 0, ns, np.arange(S)[None, :, None])
+        # re-pack: the product of the per-variable lists can hold more slots than any
+        # row needs (padding times padding); this also orders successors by index
+        ia, is_, ik = np.nonzero(P > 0)
+        ns, P = sparse_from_triples(A, S, ia, is_, ns[ia, is_, ik], P[ia, is_, ik])
 
         # observations -------------------------------------------------------------------
         implied = self._implied(trans, b0)
@@ -501,5 +488,4 @@ def read_pomdpx(path_or_file: Any, renormalize: bool = False, *, sparse: bool | 
         can be found, the variable and what was expected.
     """
     name = path_name(path_or_file)
-    text = read_text(path_or_file)
-    return _Reader(text, name, renormalize).read(sparse, dense_limit, detect_terminal)
+    return _Reader(read_raw(path_or_file), name, renormalize).read(sparse, dense_limit, detect_terminal)
