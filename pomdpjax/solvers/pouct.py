@@ -1,0 +1,110 @@
+"""PO-UCT (Silver & Veness 2010, without the particle belief): UCT over histories
+from any belief, one root state drawn from the belief per simulation.
+
+The planner searches a fresh tree at every step (the fixed-capacity tree of
+:mod:`pomdpjax.solvers.tree`); the belief is updated by the belief's own
+``update``. Everything is jit-able and vmappable: ``jax.vmap(planner.plan, in_axes=(0,
+None, 0, None))`` plans for a batch of beliefs with one call.
+
+Example::
+
+    planner = pouct(num_sims=1000, max_depth=10, exploration_const=50.0)
+    action, _, info = planner.plan(key, model, Histogram.from_model(model), ())
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+
+from pomdpjax.policies import Planner, belief_update
+from pomdpjax.solvers.tree import (TreeSearchConfig, best_action, check_tree_model, init_tree,
+                                   root_info, run_simulations, search_key,
+                                   search_with_time_limit)
+
+__all__ = ["pouct", "pouct_from_config", "pouct_plan_for_time", "settings_to_config"]
+
+
+def _check_belief(belief: Any, name: str) -> None:
+    if not callable(getattr(belief, "sample", None)):
+        raise TypeError(f"{name} needs a belief with sample(key) -> state, got "
+                        f"{type(belief).__name__}")
+
+
+def pouct_from_config(cfg: TreeSearchConfig, name: str = "pouct") -> Planner:
+    """A PO-UCT :class:`Planner` from a :class:`TreeSearchConfig`.
+
+    ``plan(key, model, belief, state) -> (action, state, info)`` with the info of
+    :func:`pomdpjax.solvers.tree.root_info`; the planner state is ``()``.
+    """
+    if cfg.reservoir_size:
+        raise ValueError("PO-UCT keeps no reservoir: use pomcp() for reservoir_size > 0")
+
+    def init(key, model, belief):
+        check_tree_model(model, "PO-UCT")
+        _check_belief(belief, "PO-UCT")
+        return ()
+
+    def plan(key, model, belief, state):
+        check_tree_model(model, "PO-UCT")
+        _check_belief(belief, "PO-UCT")
+        k_init, k_sims = jax.random.split(search_key(key))
+        tree = init_tree(cfg, model, belief.sample(k_init))
+        tree = run_simulations(cfg, model, tree, k_sims, belief.sample, 0, cfg.num_sims)
+        return best_action(tree), state, root_info(tree)
+
+    return Planner(init, plan, belief_update, name)
+
+
+def pouct(num_sims: int = 1000, max_depth: int = 20, discount: float | None = None,
+          exploration_const: float = math.sqrt(2.0), num_visits_init: int = 0,
+          value_init: float = 0.0, rollout_policy=None, action_prior=None,
+          max_obs: int | None = None, max_nodes: int | None = None) -> Planner:
+    """PO-UCT planner (see :class:`pomdpjax.solvers.tree.TreeSearchConfig` for the
+    settings; ``discount=None`` uses the model's)."""
+    cfg = TreeSearchConfig(num_sims=num_sims, max_depth=max_depth, discount=discount,
+                           exploration_const=exploration_const, num_visits_init=num_visits_init,
+                           value_init=value_init, rollout_policy=rollout_policy,
+                           action_prior=action_prior, max_obs=max_obs, max_nodes=max_nodes)
+    return pouct_from_config(cfg)
+
+
+def pouct_plan_for_time(key: jax.Array, model: Any, belief: Any, time_limit_s: float,
+                        chunk_sims: int = 256, max_sims: int = 1_000_000, **settings) -> tuple:
+    """Plan one step by wall-clock budget (host side): chunks of ``chunk_sims``
+    simulations until ``time_limit_s`` passes or ``max_sims`` ran.
+
+    Returns ``(action, info)``; ``info["num_sims"]`` is the number that ran.
+    """
+    check_tree_model(model, "PO-UCT")
+    _check_belief(belief, "PO-UCT")
+    cfg = TreeSearchConfig(num_sims=max_sims, **settings)
+    return search_with_time_limit(cfg, key, model, belief, time_limit_s, chunk_sims)
+
+
+def settings_to_config(model: Any, settings: dict, **defaults) -> TreeSearchConfig:
+    """A :class:`TreeSearchConfig` from the command line's solver settings
+    (``sims``, ``max_depth``, ``exploration_const``; ``None`` → ``defaults`` or the
+    library defaults)."""
+    del model
+    kw = dict(num_sims=1000, max_depth=20, exploration_const=math.sqrt(2.0))
+    kw.update(defaults)
+    for src, dst in (("sims", "num_sims"), ("max_depth", "max_depth"),
+                     ("exploration_const", "exploration_const")):
+        if settings.get(src) is not None:
+            kw[dst] = settings[src]
+    return TreeSearchConfig(**kw)
+
+
+def _factory(model, settings):
+    return pouct_from_config(settings_to_config(model, settings))
+
+
+def _register() -> None:
+    from pomdpjax.solvers.registry import register_solver
+
+    register_solver("pouct", _factory)
+
+
+_register()

@@ -1,0 +1,605 @@
+"""The shared fixed-capacity search tree of PO-UCT, POMCP (and PO-rollout's rollouts).
+
+Layout (after mctx, with POMDP observation branching). A tree of capacity ``N``
+nodes over ``A`` actions with observation tables of width ``K`` is a pytree of
+fixed-size arrays::
+
+    node_visits    int32[N]        simulations that selected an action at the node
+    node_depth     int32[N]        0 at the root
+    parent         int32[N]        -1 at the root and for unused nodes
+    parent_action  int32[N]
+    parent_obs     int32[N]        obs_key that led to the node
+    legal          bool[N, A]      legal actions (from the state that created the node)
+    action_visits  int32[N, A]     per-(node, action) visit counts (prior counts included)
+    q_values       float32[N, A]   per-(node, action) running mean of the return
+    obs_keys       int32[N, A, K]  observation keys of the (node, action)'s children
+    children       int32[N, A, K]  child node indices, -1 = "no child"
+    num_nodes, num_sims, node_overflow, obs_overflow   int32 scalars
+    reservoir      pytree[A, K, R, ...]  POMCP's depth-one state reservoirs (or ())
+    reservoir_count int32[A, K]    states offered to each depth-one reservoir
+
+One simulation is one ``lax.while_loop`` of at most ``max_depth`` steps (no Python
+recursion): in the tree phase it picks actions by UCB1 and follows the child whose
+observation key matches; the first observation not yet in the table allocates one
+new node (at most one node per simulation, so capacity ``num_sims + 1`` never
+overflows) and the loop continues as a rollout with the rollout policy. Terminal
+states and ``max_depth`` end the loop. Rewards are recorded along a fixed-length
+path of ``max_depth`` steps; returns-to-go are one matrix-vector product, and the
+backup is a masked scatter over the recorded tree part of the path.
+
+Simulation ``i`` uses ``jax.random.fold_in(key, i)``: the tree depends only on the
+key and the number of simulations, not on how they were chunked (see
+:func:`search_with_time_limit`).
+
+When an observation table is full (more distinct observations than ``K``) or the
+node capacity is exhausted, the simulation treats the new observation as a leaf
+(continues by rollout, allocates nothing) and counts it in ``obs_overflow`` /
+``node_overflow``; :attr:`SearchTree.tree_full` reports either. Nothing overflows
+silently.
+
+Horizon convention: a simulation takes at most ``max_depth`` steps in total (tree
+plus rollout), so the root Q-values estimate the ``max_depth``-step finite-horizon
+values. (pomdp-py lets a fully grown tree take ``max_depth + 1`` steps while its
+rollouts take ``max_depth``; a single horizon makes the values comparable with exact
+finite-horizon solutions.)
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pomdpjax.policies import legal_uniform_action
+from pomdpjax.pytree import pytree_dataclass
+
+__all__ = ["SearchTree", "TreeSearchConfig", "init_tree", "simulate", "run_simulations",
+           "best_action", "root_info", "rollout", "check_tree_model", "obs_width",
+           "preferred_actions_prior", "search_with_time_limit", "search_key"]
+
+RolloutPolicy = Callable[[jax.Array, Any], jax.Array]
+
+
+@pytree_dataclass
+class SearchTree:
+    """A search tree of fixed capacity (see the module docstring for the fields)."""
+
+    node_visits: jax.Array
+    node_depth: jax.Array
+    parent: jax.Array
+    parent_action: jax.Array
+    parent_obs: jax.Array
+    legal: jax.Array
+    action_visits: jax.Array
+    q_values: jax.Array
+    obs_keys: jax.Array
+    children: jax.Array
+    num_nodes: jax.Array
+    num_sims: jax.Array
+    node_overflow: jax.Array
+    obs_overflow: jax.Array
+    reservoir: Any
+    reservoir_count: jax.Array
+
+    @property
+    def capacity(self) -> int:
+        return self.node_visits.shape[-1]
+
+    @property
+    def num_actions(self) -> int:
+        return self.q_values.shape[-1]
+
+    @property
+    def max_obs(self) -> int:
+        return self.obs_keys.shape[-1]
+
+    @property
+    def tree_full(self) -> jax.Array:
+        """bool: some simulation met a full observation table or a full tree."""
+        return (self.node_overflow + self.obs_overflow) > 0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TreeSearchConfig:
+    """Settings of a tree search (static: closed over by the planner's functions).
+
+    Attributes:
+      num_sims: simulations per ``plan`` call (> 0); also the node budget.
+      max_depth: steps per simulation, tree plus rollout (> 0).
+      discount: γ used by the search; ``None`` → the model's ``discount``.
+      exploration_const: UCB1 constant ``c`` in ``Q + c sqrt(log(N + 1) / n)``;
+        choose it on the scale of the returns.
+      num_visits_init: initial visit count of every (node, action).
+      value_init: initial Q-value of every (node, action).
+      rollout_policy: ``(key, state) -> int32 action``; ``None`` → uniform over
+        ``model.legal_actions(state)``.
+      action_prior: ``None``; or a function ``state -> (counts[A], values[A])``
+        giving the initial visit counts and Q-values of a new node's actions (they
+        replace ``num_visits_init`` / ``value_init``; see
+        :func:`preferred_actions_prior`); or a pair of arrays ``(counts[A],
+        values[A])`` used for every node.
+      max_obs: width ``K`` of the per-(node, action) observation tables; ``None``
+        → the model's ``num_obs`` when it is known and at most 64, else 16.
+      max_nodes: tree capacity; ``None`` → ``num_sims + 1`` (never overflows).
+      reservoir_size: POMCP's depth-one state reservoir size ``R`` (0: none).
+    """
+
+    num_sims: int
+    max_depth: int
+    discount: float | None = None
+    exploration_const: float = math.sqrt(2.0)
+    num_visits_init: int = 0
+    value_init: float = 0.0
+    rollout_policy: RolloutPolicy | None = None
+    action_prior: Any = None
+    max_obs: int | None = None
+    max_nodes: int | None = None
+    reservoir_size: int = 0
+
+    def __post_init__(self):
+        def pos_int(name, v):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+
+        pos_int("num_sims", self.num_sims)
+        pos_int("max_depth", self.max_depth)
+        if self.discount is not None and not (0.0 < float(self.discount) <= 1.0):
+            raise ValueError(f"discount must be in (0, 1], got {self.discount}")
+        if not math.isfinite(float(self.exploration_const)) or float(self.exploration_const) < 0:
+            raise ValueError(f"exploration_const must be a finite number >= 0, got {self.exploration_const}")
+        if int(self.num_visits_init) < 0:
+            raise ValueError(f"num_visits_init must be >= 0, got {self.num_visits_init}")
+        if not math.isfinite(float(self.value_init)):
+            raise ValueError(f"value_init must be finite, got {self.value_init}")
+        if self.max_obs is not None:
+            pos_int("max_obs", self.max_obs)
+        if self.max_nodes is not None:
+            pos_int("max_nodes", self.max_nodes)
+        if int(self.reservoir_size) < 0:
+            raise ValueError(f"reservoir_size must be >= 0, got {self.reservoir_size}")
+        if self.rollout_policy is not None and not callable(self.rollout_policy):
+            raise TypeError("rollout_policy must be a function (key, state) -> action")
+        p = self.action_prior
+        if p is not None and not callable(p):
+            if not (isinstance(p, (tuple, list)) and len(p) == 2):
+                raise TypeError("action_prior must be None, a function state -> (counts[A], "
+                                "values[A]), or a pair of arrays (counts[A], values[A])")
+
+    @property
+    def capacity(self) -> int:
+        return int(self.max_nodes) if self.max_nodes is not None else int(self.num_sims) + 1
+
+    def gamma(self, model: Any) -> float:
+        return float(model.discount if self.discount is None else self.discount)
+
+
+def preferred_actions_prior(preferred: Callable[[Any], jax.Array], num_visits: int,
+                            value: float, num_visits_init: int = 0,
+                            value_init: float = 0.0) -> Callable[[Any], tuple]:
+    """pomdp-py's ``ActionPrior`` as a function for :class:`TreeSearchConfig`.
+
+    Args:
+      preferred: ``state -> bool[A]``, the actions preferred in ``state``.
+      num_visits, value: initial count and Q-value of a preferred action.
+      num_visits_init, value_init: those of the other actions.
+
+    Returns:
+      ``state -> (int32[A] counts, float32[A] values)``.
+    """
+
+    def prior(state):
+        m = jnp.asarray(preferred(state), bool)
+        counts = jnp.where(m, int(num_visits), int(num_visits_init)).astype(jnp.int32)
+        values = jnp.where(m, float(value), float(value_init)).astype(jnp.float32)
+        return counts, values
+
+    return prior
+
+
+SEARCH_PRNG_IMPL = "philox4x32"
+
+
+def search_key(key: jax.Array) -> jax.Array:
+    """The key the search runs on: a Philox-4x32 key derived from ``key``.
+
+    Why: on CPU, JAX lowers Threefry as a rolled loop of five rounds, which inside
+    the search's inner loops costs about ten times the Philox lowering (measured
+    0.56 vs 0.07 µs per split + two draws). The user's key (any implementation, or
+    a raw ``uint32[2]``) is hashed once into a Philox key, so same key → same search.
+    """
+    bits = jax.random.bits(key, (2,), jnp.uint32)
+    return jax.random.wrap_key_data(bits, impl=SEARCH_PRNG_IMPL)
+
+
+# ----------------------------------------------------------------------------------
+# checks
+# ----------------------------------------------------------------------------------
+def check_tree_model(model: Any, planner: str) -> None:
+    """Raise a clear error unless ``model`` gives what tree search needs.
+
+    Needs ``num_actions`` (int > 0), ``discount`` and an ``obs_key(observation) ->
+    int32 scalar`` that traces on the model's observations. Runs at trace time
+    (shape evaluation only, no computation).
+    """
+    na = getattr(model, "num_actions", None)
+    if not isinstance(na, (int, np.integer)) or int(na) <= 0:
+        raise TypeError(f"{planner}: model.num_actions must be a positive static int, got {na!r}")
+    if not hasattr(model, "step") or not hasattr(model, "init_state"):
+        raise TypeError(f"{planner}: model must provide step(key, state, action) and init_state(key)")
+
+    def probe(key):
+        s = model.init_state(key)
+        out = model.step(key, s, jnp.zeros((), jnp.int32))
+        return model.obs_key(out.observation)
+
+    try:
+        k = jax.eval_shape(probe, jax.random.key(0))
+    except NotImplementedError as e:
+        raise ValueError(f"{planner} branches on observation keys, but the model has no usable "
+                         f"obs_key(observation) -> int32: {e}") from None
+    if k.shape != () or not jnp.issubdtype(k.dtype, jnp.integer):
+        raise ValueError(f"{planner}: model.obs_key(observation) must return an int32 scalar, "
+                         f"got dtype {k.dtype} shape {k.shape}")
+
+
+def obs_width(cfg: TreeSearchConfig, model: Any) -> int:
+    """Observation table width ``K`` (see :class:`TreeSearchConfig`)."""
+    if cfg.max_obs is not None:
+        return int(cfg.max_obs)
+    n = getattr(model, "num_obs", None)
+    if isinstance(n, (int, np.integer)) and 0 < int(n) <= 64:
+        return int(n)
+    return 16
+
+
+def _prior(cfg: TreeSearchConfig, state: Any, num_actions: int) -> tuple[jax.Array, jax.Array]:
+    p = cfg.action_prior
+    if p is None:
+        return (jnp.full((num_actions,), int(cfg.num_visits_init), jnp.int32),
+                jnp.full((num_actions,), float(cfg.value_init), jnp.float32))
+    counts, values = p(state) if callable(p) else p
+    counts = jnp.broadcast_to(jnp.asarray(counts, jnp.int32), (num_actions,))
+    values = jnp.broadcast_to(jnp.asarray(values, jnp.float32), (num_actions,))
+    return counts, values
+
+
+def _where_tree(c, x, y):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), x, y)
+
+
+# ----------------------------------------------------------------------------------
+# construction
+# ----------------------------------------------------------------------------------
+def init_tree(cfg: TreeSearchConfig, model: Any, root_state: Any,
+              reservoir_template: Any = None) -> SearchTree:
+    """An empty tree holding only the root (node 0).
+
+    Args:
+      cfg: the search settings.
+      model: the planning model.
+      root_state: a state drawn from the root belief; it gives the root's legal
+        actions and action prior.
+      reservoir_template: one state (structure and dtypes of the reservoir's
+        entries) when ``cfg.reservoir_size > 0``.
+    """
+    n, a, k = cfg.capacity, int(model.num_actions), obs_width(cfg, model)
+    counts0, values0 = _prior(cfg, root_state, a)
+    legal0 = jnp.asarray(model.legal_actions(root_state), bool).reshape((a,))
+    neg = jnp.full((n,), -1, jnp.int32)
+    r = int(cfg.reservoir_size)
+    if r > 0:
+        reservoir = jax.tree_util.tree_map(
+            lambda x: jnp.zeros((a, k, r) + jnp.shape(x), jnp.asarray(x).dtype), reservoir_template)
+    else:
+        reservoir = ()
+    z = jnp.zeros((), jnp.int32)
+    return SearchTree(
+        node_visits=jnp.zeros((n,), jnp.int32),
+        node_depth=jnp.zeros((n,), jnp.int32),
+        parent=neg, parent_action=neg, parent_obs=neg,
+        legal=jnp.zeros((n, a), bool).at[0].set(legal0),
+        action_visits=jnp.zeros((n, a), jnp.int32).at[0].set(counts0),
+        q_values=jnp.zeros((n, a), jnp.float32).at[0].set(values0),
+        obs_keys=jnp.zeros((n, a, k), jnp.int32),
+        children=jnp.full((n, a, k), -1, jnp.int32),
+        num_nodes=jnp.ones((), jnp.int32), num_sims=z, node_overflow=z, obs_overflow=z,
+        reservoir=reservoir, reservoir_count=jnp.zeros((a, k), jnp.int32),
+    )
+
+
+# ----------------------------------------------------------------------------------
+# one simulation
+# ----------------------------------------------------------------------------------
+def _default_rollout(model):
+    def policy(key, state):
+        return legal_uniform_action(key, jnp.asarray(model.legal_actions(state), bool))
+
+    return policy
+
+
+def _ucb_action(tree: SearchTree, node: jax.Array, c: float, key: jax.Array) -> jax.Array:
+    """UCB1 over the legal actions of ``node``; unvisited actions first; ties at random."""
+    n = tree.action_visits[node]
+    q = tree.q_values[node]
+    legal = tree.legal[node]
+    big_n = tree.node_visits[node].astype(jnp.float32)
+    bonus = c * jnp.sqrt(jnp.log(big_n + 1.0) / jnp.maximum(n, 1).astype(jnp.float32))
+    score = jnp.where(n > 0, q + bonus, jnp.inf)
+    score = jnp.where(legal, score, -jnp.inf)
+    cand = (score == score.max()) & legal
+    cand = jnp.where(cand.any(), cand, jnp.ones_like(cand))
+    noise = jax.random.uniform(key, cand.shape)
+    return jnp.argmax(jnp.where(cand, noise, -1.0)).astype(jnp.int32)
+
+
+def _returns_matrix(depth: int, gamma: float) -> np.ndarray:
+    d = np.arange(depth)
+    m = np.where(d[None, :] >= d[:, None], float(gamma) ** (d[None, :] - d[:, None]), 0.0)
+    return m.astype(np.float32)
+
+
+def simulate(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array,
+             root_state: Any) -> SearchTree:
+    """Run one simulation from ``root_state`` and return the updated tree.
+
+    Two loops: the descent (``lax.while_loop`` over tree steps, UCB1 and
+    observation-table lookups) stops at the first observation without a child, a
+    terminal state or ``max_depth``; the rollout (a separate, much cheaper
+    ``while_loop``) then finishes the horizon from the leaf.
+    """
+    n_cap, depth = tree.capacity, int(cfg.max_depth)
+    gamma = cfg.gamma(model)
+    c_explore = float(cfg.exploration_const)
+    k_loop, k_roll, k_res = jax.random.split(key, 3)
+    i32 = lambda v: jnp.asarray(v, jnp.int32)
+    false = jnp.asarray(False)
+    use_res = int(cfg.reservoir_size) > 0
+
+    carry0 = dict(
+        key=k_loop, state=root_state, node=i32(0), depth=i32(0), in_tree=jnp.asarray(True),
+        stop=jnp.asarray(model.is_terminal(root_state), bool),
+        path_node=jnp.full((depth,), n_cap, jnp.int32), path_action=jnp.zeros((depth,), jnp.int32),
+        path_reward=jnp.zeros((depth + 1,), jnp.float32),
+        alloc=false, alloc_slot=i32(0), alloc_key=i32(0),
+        obs_full=false, node_full=false,
+    )
+    if use_res:
+        carry0.update(d1=false, d1_action=i32(0), d1_slot=i32(0), d1_state=root_state)
+
+    def cond(c):
+        return c["in_tree"] & (~c["stop"]) & (c["depth"] < depth)
+
+    def body(c):
+        k, k_ucb, k_step = jax.random.split(c["key"], 3)
+        node, d = c["node"], c["depth"]
+        a = _ucb_action(tree, node, c_explore, k_ucb)
+        out = model.step(k_step, c["state"], a)
+        done = jnp.asarray(out.done, bool)
+        okey = jnp.asarray(model.obs_key(out.observation), jnp.int32)
+
+        kids = tree.children[node, a]
+        used = kids >= 0
+        match = used & (tree.obs_keys[node, a] == okey)
+        found = match.any()
+        free = ~used
+        has_free = free.any()
+        slot = jnp.where(found, jnp.argmax(match), jnp.argmax(free)).astype(jnp.int32)
+        room = tree.num_nodes < n_cap
+        branch = (~done) & (d + 1 < depth)
+        go_down = branch & found
+        new_leaf = branch & ~found
+        can_alloc = new_leaf & has_free & room
+        nc = dict(c)
+        nc.update(
+            key=k, state=out.next_state, depth=d + 1, stop=done,
+            node=jnp.where(go_down, kids[slot], node), in_tree=go_down,
+            path_node=c["path_node"].at[d].set(node),
+            path_action=c["path_action"].at[d].set(a),
+            path_reward=c["path_reward"].at[d].set(jnp.asarray(out.reward, jnp.float32)),
+            alloc=can_alloc, alloc_slot=slot, alloc_key=okey,
+            obs_full=new_leaf & ~has_free,
+            node_full=new_leaf & has_free & ~room,
+        )
+        if use_res:
+            at_d1 = (d == 0) & (found | can_alloc)
+            first = d == 0
+            nc.update(d1=c["d1"] | at_d1, d1_action=jnp.where(first, a, c["d1_action"]),
+                      d1_slot=jnp.where(first, slot, c["d1_slot"]),
+                      d1_state=_where_tree(first, out.next_state, c["d1_state"]))
+        return nc
+
+    c = jax.lax.while_loop(cond, body, carry0)
+    n_tree = c["depth"]                     # tree steps taken (each loop trip is one)
+    leaf_state = c["state"]
+    # the rollout finishes the horizon from the leaf (0 steps if it stopped for
+    # termination or depth; a terminal leaf returns 0 by itself)
+    steps_left = jnp.where(c["stop"], 0, depth - n_tree)
+    value = _rollout_n(k_roll, model, leaf_state, steps_left, gamma, cfg.rollout_policy)
+    path_reward = c["path_reward"].at[n_tree].add(value)
+    alloc_parent = c["path_node"][jnp.maximum(n_tree - 1, 0)]
+    alloc_action = c["path_action"][jnp.maximum(n_tree - 1, 0)]
+    alloc_depth = n_tree
+
+    # ---- backup along the recorded path -----------------------------------------
+    returns = jnp.asarray(_returns_matrix(depth + 1, gamma))[:depth] @ path_reward   # [D]
+    valid = jnp.arange(depth) < n_tree
+    idx = jnp.where(valid, c["path_node"], n_cap)
+    acts = c["path_action"]
+    safe = jnp.minimum(idx, n_cap - 1)
+    n_new = tree.action_visits[safe, acts] + 1
+    q_old = tree.q_values[safe, acts]
+    q_new = q_old + (returns - q_old) / n_new.astype(jnp.float32)
+    action_visits = tree.action_visits.at[idx, acts].set(n_new, mode="drop")
+    q_values = tree.q_values.at[idx, acts].set(q_new, mode="drop")
+    node_visits = tree.node_visits.at[idx].add(1, mode="drop")
+
+    # ---- allocation of the (at most one) new node -------------------------------
+    alloc = c["alloc"]
+    new = tree.num_nodes
+    nidx = jnp.where(alloc, new, n_cap)
+    pidx = jnp.where(alloc, alloc_parent, n_cap)
+    pa, ps = alloc_action, c["alloc_slot"]
+    counts0, values0 = _prior(cfg, leaf_state, tree.num_actions)
+    legal_new = jnp.asarray(model.legal_actions(leaf_state), bool).reshape((tree.num_actions,))
+    tree = dataclasses.replace(
+        tree,
+        node_visits=node_visits,
+        node_depth=tree.node_depth.at[nidx].set(alloc_depth, mode="drop"),
+        parent=tree.parent.at[nidx].set(alloc_parent, mode="drop"),
+        parent_action=tree.parent_action.at[nidx].set(pa, mode="drop"),
+        parent_obs=tree.parent_obs.at[nidx].set(c["alloc_key"], mode="drop"),
+        legal=tree.legal.at[nidx].set(legal_new, mode="drop"),
+        action_visits=action_visits.at[nidx].set(counts0, mode="drop"),
+        q_values=q_values.at[nidx].set(values0, mode="drop"),
+        obs_keys=tree.obs_keys.at[pidx, pa, ps].set(c["alloc_key"], mode="drop"),
+        children=tree.children.at[pidx, pa, ps].set(new, mode="drop"),
+        num_nodes=tree.num_nodes + alloc.astype(jnp.int32),
+        num_sims=tree.num_sims + 1,
+        node_overflow=tree.node_overflow + c["node_full"].astype(jnp.int32),
+        obs_overflow=tree.obs_overflow + c["obs_full"].astype(jnp.int32),
+    )
+
+    # ---- POMCP: offer the depth-one state to its node's reservoir ----------------
+    r = int(cfg.reservoir_size)
+    if use_res:
+        ra, rs = c["d1_action"], c["d1_slot"]
+        cnt = tree.reservoir_count[ra, rs]
+        j = jnp.where(cnt < r, cnt, jax.random.randint(k_res, (), 0, jnp.maximum(cnt + 1, 1)))
+        write = c["d1"] & (j < r)
+        ja = jnp.where(write, ra, tree.num_actions)
+        res = jax.tree_util.tree_map(
+            lambda buf, x: buf.at[ja, rs, j].set(x, mode="drop"), tree.reservoir, c["d1_state"])
+        tree = dataclasses.replace(
+            tree, reservoir=res,
+            reservoir_count=tree.reservoir_count.at[ra, rs].add(c["d1"].astype(jnp.int32)))
+    return tree
+
+
+def run_simulations(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array,
+                    sample_root: Callable[[jax.Array], Any], start: Any, count: int) -> SearchTree:
+    """Simulations ``start .. start+count-1`` (``lax.fori_loop``).
+
+    Simulation ``i`` draws its root state with ``sample_root(k_i)`` and runs with
+    ``k_i = fold_in(key, i)`` (split in two), so the result depends only on which
+    simulations ran, not on the chunking.
+    """
+
+    def body(i, t):
+        k = jax.random.fold_in(key, i)
+        k_root, k_sim = jax.random.split(k)
+        return simulate(cfg, model, t, k_sim, sample_root(k_root))
+
+    start = jnp.asarray(start, jnp.int32)
+    return jax.lax.fori_loop(start, start + int(count), body, tree)
+
+
+def best_action(tree: SearchTree) -> jax.Array:
+    """int32: the legal root action of highest Q among those with visits (> 0 counts,
+    priors included); any legal one when none has been visited."""
+    q, n, legal = tree.q_values[0], tree.action_visits[0], tree.legal[0]
+    ok = legal & (n > 0)
+    ok = jnp.where(ok.any(), ok, legal)
+    return jnp.argmax(jnp.where(ok, q, -jnp.inf)).astype(jnp.int32)
+
+
+def root_info(tree: SearchTree) -> dict:
+    """The info dict of a tree planner.
+
+    Scalars (recorded per step by the runner): ``num_sims`` (int32),
+    ``tree_full`` (bool), ``num_nodes`` (int32), ``obs_overflow`` and
+    ``node_overflow`` (int32 counts of simulations). Arrays: ``visit_counts``
+    (int32[A]), ``q_values`` (float32[A]) at the root, and the ``tree``.
+    """
+    return {
+        "num_sims": tree.num_sims,
+        "tree_full": tree.tree_full,
+        "num_nodes": tree.num_nodes,
+        "obs_overflow": tree.obs_overflow,
+        "node_overflow": tree.node_overflow,
+        "visit_counts": tree.action_visits[0],
+        "q_values": tree.q_values[0],
+        "tree": tree,
+    }
+
+
+# ----------------------------------------------------------------------------------
+# rollouts (PO-rollout, and the rollout part of simulations)
+# ----------------------------------------------------------------------------------
+def rollout(key: jax.Array, model: Any, state: Any, steps: int, gamma: float,
+            policy: RolloutPolicy | None = None) -> jax.Array:
+    """float32 discounted return of at most ``steps`` rollout steps from ``state``
+    (``steps`` may be traced); stops at a terminal state (a terminal ``state``
+    gives 0). ``policy(key, state) -> action`` defaults to uniform over the legal
+    actions."""
+    return _rollout_n(key, model, state, steps, gamma, policy)
+
+
+def _rollout_n(key, model, state, steps, gamma, policy):
+    policy = policy or _default_rollout(model)
+
+    def cond(c):
+        return (~c[2]) & (c[3] < steps)
+
+    def body(c):
+        k, s, _, t, g, ret = c
+        k, k_a, k_s = jax.random.split(k, 3)
+        a = jnp.asarray(policy(k_a, s), jnp.int32)
+        out = model.step(k_s, s, a)
+        return (k, out.next_state, jnp.asarray(out.done, bool), t + 1, g * gamma,
+                ret + g * jnp.asarray(out.reward, jnp.float32))
+
+    c0 = (key, state, jnp.asarray(model.is_terminal(state), bool), jnp.zeros((), jnp.int32),
+          jnp.ones((), jnp.float32), jnp.zeros((), jnp.float32))
+    return jax.lax.while_loop(cond, body, c0)[5]
+
+
+# ----------------------------------------------------------------------------------
+# planning by wall-clock budget (host side)
+# ----------------------------------------------------------------------------------
+def search_with_time_limit(cfg: TreeSearchConfig, key: jax.Array, model: Any, belief: Any,
+                           time_limit_s: float, chunk_sims: int = 256,
+                           reservoir: bool = False) -> tuple[jax.Array, dict]:
+    """Grow one tree until ``time_limit_s`` seconds pass or ``cfg.num_sims`` ran.
+
+    Runs jit-compiled chunks of ``chunk_sims`` simulations and checks the clock
+    between chunks (outside jit). Compilation happens before the clock starts.
+    The tree equals the one :func:`run_simulations` grows with the same key and the
+    same number of simulations (simulation ``i`` always uses ``fold_in(key, i)``).
+
+    Returns:
+      ``(action, info)`` with :func:`root_info`'s entries plus ``elapsed_s``;
+      ``info["num_sims"]`` says how many simulations ran (a multiple of
+      ``chunk_sims``, capped at ``cfg.num_sims``).
+    """
+    if not (time_limit_s > 0):
+        raise ValueError(f"time_limit_s must be positive, got {time_limit_s}")
+    if int(chunk_sims) <= 0:
+        raise ValueError(f"chunk_sims must be a positive integer, got {chunk_sims}")
+    chunk = min(int(chunk_sims), int(cfg.num_sims))
+    k_init, k_sims = jax.random.split(search_key(key))
+
+    def init(k):
+        s = belief.sample(k)
+        return init_tree(cfg, model, s, s if reservoir else None)
+
+    @jax.jit
+    def grow(tree, start):
+        return run_simulations(cfg, model, tree, k_sims, belief.sample, start, chunk)
+
+    tree = jax.jit(init)(k_init)
+    grow_c = grow.lower(tree, jnp.zeros((), jnp.int32)).compile()
+    t0 = time.perf_counter()
+    done = 0
+    while done + chunk <= int(cfg.num_sims):
+        tree = grow_c(tree, jnp.asarray(done, jnp.int32))
+        jax.block_until_ready(tree.num_sims)
+        done += chunk
+        if time.perf_counter() - t0 >= time_limit_s:
+            break
+    info = root_info(tree)
+    info["elapsed_s"] = time.perf_counter() - t0
+    return best_action(tree), info
