@@ -43,6 +43,7 @@ import re
 import socket
 import sys
 import time
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
@@ -53,7 +54,7 @@ __all__ = [
     "default_cache_dir", "init_distributed", "check_coordinator", "local_mesh",
     "make_sharded_runner", "chunk_plan", "default_chunk_size", "run_batch",
     "BatchResult", "ProgressBar", "RunDirError", "load_episodes", "write_summary",
-    "plot_returns",
+    "plot_returns", "clear_compiled",
 ]
 
 _DEVICE_FLAG = "--xla_force_host_platform_device_count"
@@ -226,17 +227,56 @@ def make_sharded_runner(env_model, agent_model, belief0, planner, max_steps, mes
     keys (``B`` must be a multiple of the mesh size ``D``). With one device this is
     the plain batch runner.
     """
+    import inspect
+
     import jax
     from jax.sharding import PartitionSpec as P
 
     from pomdpjax.simulate import make_batch_runner
 
+    devs = list(mesh.devices.flat)
+    if "devices" in inspect.signature(make_batch_runner).parameters:
+        # The runner shards over the devices it is given (and early-exits per shard).
+        return make_batch_runner(env_model, agent_model, belief0, planner, max_steps,
+                                 devices=devs)
     inner = make_batch_runner(env_model, agent_model, belief0, planner, max_steps)
     if mesh.size == 1:
         return inner
     spec = P("episodes")
     sharded = jax.shard_map(inner, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
     return jax.jit(sharded)
+
+
+_COMPILED: "OrderedDict[tuple, tuple]" = OrderedDict()
+_COMPILED_MAX = 8
+
+
+def _compiled_runner(env_model, agent_model, belief0, planner, max_steps, mesh, keys):
+    """The compiled sharded runner for this problem and batch, from a small
+    in-process cache (the last :data:`_COMPILED_MAX` problems).
+
+    The cache key is the identity of the models, belief and planner (the entry
+    holds them, so an identity cannot be reused while it is cached), the step cap,
+    the devices and the key batch's shape and dtype: calling :func:`run_batch`
+    again on the same problem (resuming, a notebook's second run) compiles nothing.
+    """
+    ck = (id(env_model), id(agent_model), id(belief0), id(planner), int(max_steps),
+          tuple(d.id for d in mesh.devices.flat), tuple(keys.shape), str(keys.dtype))
+    hit = _COMPILED.get(ck)
+    if hit is not None:
+        _COMPILED.move_to_end(ck)
+        return hit[1]
+    runner = make_sharded_runner(env_model, agent_model, belief0, planner, max_steps, mesh)
+    compiled = runner.lower(keys).compile()
+    _COMPILED[ck] = ((env_model, agent_model, belief0, planner), compiled)
+    while len(_COMPILED) > _COMPILED_MAX:
+        _COMPILED.popitem(last=False)
+    return compiled
+
+
+def clear_compiled() -> None:
+    """Empty the in-process cache of compiled runners."""
+    _COMPILED.clear()
 
 
 def default_chunk_size(num_episodes: int, num_workers: int = 1) -> int:
@@ -555,10 +595,10 @@ def run_batch(
     computed_sims = 0.0
     computed_ids: set[int] = set()
     if todo:
-        runner = make_sharded_runner(env_model, agent_model, belief0, planner, max_steps, mesh)
         t0 = time.perf_counter()
         keys0 = jax.device_put(episode_keys(key, todo[0][1], batch), sharding)
-        compiled = runner.lower(keys0).compile()
+        compiled = _compiled_runner(env_model, agent_model, belief0, planner, int(max_steps),
+                                    mesh, keys0)
         compile_s = time.perf_counter() - t0
         done = resumed
         if bar is not None:

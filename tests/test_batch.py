@@ -1,0 +1,295 @@
+"""Batch evaluation: chunk plans, sharding, resumability, summaries, helpers.
+
+The multi-device check runs in a subprocess, because the XLA host device count is
+fixed when JAX creates its backend (once per process)."""
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pomdpjax import batch, envs
+from pomdpjax.policies import Planner, belief_update, random_policy
+from pomdpjax.simulate import episode_keys, evaluate, run_episode
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiger():
+    """(model, belief0, planner): one set of objects for the whole module, so that
+    runs with the same step cap and chunk size reuse one compiled runner."""
+    model = envs.make("tiger")
+    return model, (lambda k: envs.make_belief("tiger", k, model)), random_policy(update_belief=True)
+
+
+def _info_planner() -> Planner:
+    """Random listen/open policy whose info is known by construction: ``num_sims``
+    is always 7; ``tree_full`` is 1 on the steps where the action is 2."""
+
+    def init(key, model, belief):
+        return ()
+
+    def plan(key, model, belief, state):
+        a = jax.random.randint(key, (), 0, model.num_actions).astype(jnp.int32)
+        return a, state, {"num_sims": jnp.int32(7), "tree_full": (a == 2),
+                          "not_scalar": jnp.zeros(3)}
+
+    return Planner(init, plan, belief_update, "info")
+
+
+# ----------------------------------------------------------------------------- plans
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 500), c=st.integers(1, 80), p=st.integers(1, 5))
+def test_chunk_plan_covers_every_episode_once(n, c, p):
+    seen = []
+    for pid in range(p):
+        for idx, start, count in batch.chunk_plan(n, c, pid, p):
+            assert idx % p == pid
+            assert start == idx * c and 0 < count <= c
+            seen.extend(range(start, start + count))
+    assert sorted(seen) == list(range(n))
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(1, 10**6), w=st.integers(1, 64))
+def test_default_chunk_size_bounds(n, w):
+    c = batch.default_chunk_size(n, w)
+    assert 1 <= c <= n
+    assert c <= max(1024, w)
+    assert c >= min(n, 64)
+
+
+def test_chunk_plan_rejects_non_positive():
+    with pytest.raises(ValueError, match="positive"):
+        batch.chunk_plan(0, 4)
+
+
+# ----------------------------------------------------------------------------- runs
+
+def test_matches_simulate_evaluate_with_padded_chunks(tiger):
+    model, b0, planner = tiger
+    key = jax.random.key(11)
+    ref = evaluate(key, model, model, b0, planner, 33, 8, devices=jax.local_devices()[:1])
+    r = batch.run_batch(key, model, model, b0, planner, 33, 8, chunk_size=10)  # 4 chunks, padded
+    np.testing.assert_array_equal(r.index, np.arange(33))
+    np.testing.assert_array_equal(r.discounted_returns, ref.discounted_returns)
+    np.testing.assert_array_equal(r.returns, ref.returns)
+    np.testing.assert_array_equal(r.steps, ref.steps)
+    assert r.summary["mean_discounted_return"] == pytest.approx(
+        ref.summary["mean_discounted_return"], rel=1e-6)
+    assert r.summary["episodes"] == 33 and r.summary["computed_episodes"] == 33
+    assert r.summary["chunk_size"] == 10 and r.summary["devices"] == 1
+
+
+def test_summary_reports_planner_info(tiger):
+    model, b0, _ = tiger
+    key = jax.random.key(5)
+    planner = _info_planner()
+    r = batch.run_batch(key, model, model, b0, planner, 40, 9, chunk_size=16)
+    # Independent reference: a plain vmap of run_episode.
+    ep = jax.jit(jax.vmap(lambda k: run_episode(k, model, model, b0, planner, 9)))(
+        episode_keys(key, 0, 40))
+    np.testing.assert_array_equal(r.discounted_returns, np.asarray(ep.discounted_return))
+    s = r.summary
+    total = int(np.asarray(ep.steps).sum())
+    assert s["total_steps"] == total
+    assert s["mean_num_sims"] == pytest.approx(7.0)
+    assert s["total_sims"] == pytest.approx(7.0 * total)
+    assert s["sims_per_s"] == pytest.approx(7.0 * total / s["run_s"], rel=1e-6)
+    # tree_full counted by hand from the actions of the reference run (active steps).
+    full = int(np.sum((np.asarray(ep.actions) == 2) & np.asarray(ep.active)))
+    assert s["tree_full_steps"] == full
+    assert "mean_not_scalar" not in s
+    assert s["plan_s_per_step"] == pytest.approx(s["run_s"] / total)
+
+
+def test_resume_after_interruption_gives_the_same_results(tiger, tmp_path):
+    model, b0, planner = tiger
+    key = jax.random.key(2)
+    kw = dict(chunk_size=10, meta={"env": "tiger"})
+    full = batch.run_batch(key, model, model, b0, planner, 55, 8, out_dir=tmp_path / "a", **kw)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_two(c, s, n):
+        if c == 1:
+            raise Stop
+
+    with pytest.raises(Stop):
+        batch.run_batch(key, model, model, b0, planner, 55, 8, out_dir=tmp_path / "b",
+                        on_chunk=stop_after_two, **kw)
+    kept = sorted(p.name for p in (tmp_path / "b" / "chunks").glob("chunk-*.jsonl"))
+    assert kept == ["chunk-000000.jsonl", "chunk-000001.jsonl"]
+    assert not (tmp_path / "b" / "episodes.jsonl").exists()
+    done = []
+    r = batch.run_batch(key, model, model, b0, planner, 55, 8, out_dir=tmp_path / "b",
+                        resume=True, on_chunk=lambda c, s, n: done.append(c), **kw)
+    assert done == [2, 3, 4, 5]
+    assert r.summary["resumed_episodes"] == 20 and r.summary["computed_episodes"] == 35
+    np.testing.assert_array_equal(r.discounted_returns, full.discounted_returns)
+    np.testing.assert_array_equal(r.steps, full.steps)
+    a = batch.load_episodes(tmp_path / "a" / "episodes.jsonl")
+    b = batch.load_episodes(tmp_path / "b" / "episodes.jsonl")
+    assert a == b and [x["episode"] for x in a] == list(range(55))
+    # A finished run resumes without computing anything.
+    again = batch.run_batch(key, model, model, b0, planner, 55, 8, out_dir=tmp_path / "b",
+                            resume=True, **kw)
+    assert again.summary["computed_episodes"] == 0 and again.summary["run_s"] == 0.0
+    np.testing.assert_array_equal(again.discounted_returns, full.discounted_returns)
+
+
+def test_partial_or_corrupt_chunk_is_recomputed(tiger, tmp_path):
+    model, b0, planner = tiger
+    key = jax.random.key(4)
+    full = batch.run_batch(key, model, model, b0, planner, 30, 8, chunk_size=10, out_dir=tmp_path)
+    chunk = tmp_path / "chunks" / "chunk-000001.jsonl"
+    chunk.write_text(chunk.read_text().splitlines()[0] + "\n")  # truncated by hand
+    r = batch.run_batch(key, model, model, b0, planner, 30, 8, chunk_size=10, out_dir=tmp_path,
+                        resume=True)
+    assert r.summary["computed_episodes"] == 10
+    np.testing.assert_array_equal(r.discounted_returns, full.discounted_returns)
+
+
+def test_out_dir_guards(tiger, tmp_path):
+    model, b0, planner = tiger
+    key = jax.random.key(0)
+    batch.run_batch(key, model, model, b0, planner, 12, 8, chunk_size=10, out_dir=tmp_path)
+    with pytest.raises(batch.RunDirError, match="--resume"):
+        batch.run_batch(key, model, model, b0, planner, 12, 8, chunk_size=10, out_dir=tmp_path)
+    with pytest.raises(batch.RunDirError, match="num_episodes was 12, now 13"):
+        batch.run_batch(key, model, model, b0, planner, 13, 8, chunk_size=10, out_dir=tmp_path,
+                        resume=True)
+    with pytest.raises(batch.RunDirError, match="key_data"):
+        batch.run_batch(jax.random.key(1), model, model, b0, planner, 12, 8, chunk_size=10,
+                        out_dir=tmp_path, resume=True)
+
+
+def test_rejects_bad_arguments(tiger):
+    model, b0, planner = tiger
+    key = jax.random.key(0)
+    with pytest.raises(ValueError, match="num_episodes"):
+        batch.run_batch(key, model, model, b0, planner, 0, 4)
+    with pytest.raises(ValueError, match="max_steps"):
+        batch.run_batch(key, model, model, b0, planner, 3, -1)
+    with pytest.raises(ValueError, match="chunk_size"):
+        batch.run_batch(key, model, model, b0, planner, 3, 4, chunk_size=0)
+    with pytest.raises(ValueError, match="devices must be in"):
+        batch.run_batch(key, model, model, b0, planner, 3, 4, devices=len(jax.local_devices()) + 1)
+    with pytest.raises(TypeError, match="key"):
+        batch.run_batch(0, model, model, b0, planner, 3, 4)
+
+
+_SHARDED_SCRIPT = textwrap.dedent("""
+    import sys
+    import numpy as np
+    from pomdpjax import batch
+    assert batch.configure_host_devices(2) == 2
+    import jax
+    from pomdpjax import envs
+    from pomdpjax.policies import random_policy
+    from pomdpjax.simulate import episode_keys, run_episode
+    assert len(jax.local_devices()) == 2, jax.local_devices()
+    m = envs.make("tiger")
+    b0 = lambda k: envs.make_belief("tiger", k, m)
+    pl = random_policy(update_belief=True)
+    key = jax.random.key(7)
+    # Unsharded reference: a plain vmap of run_episode on one device.
+    ref = jax.jit(jax.vmap(lambda k: run_episode(k, m, m, b0, pl, 12)))(episode_keys(key, 0, 101))
+    ref = jax.tree_util.tree_map(np.asarray, ref)
+    r2 = batch.run_batch(key, m, m, b0, pl, 101, 12, chunk_size=25, devices=2)
+    np.savez(sys.argv[1], ref_d=ref.discounted_return, ref_r=ref.undiscounted_return,
+             ref_s=ref.steps,
+             d2=r2.discounted_returns, r2=r2.returns, s2=r2.steps, dev2=r2.summary["devices"])
+""")
+
+
+def test_sharded_equals_unsharded_episode_by_episode(tmp_path):
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    out = tmp_path / "res.npz"
+    p = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT, str(out)], env=env,
+                       capture_output=True, text=True, timeout=180, cwd=REPO)
+    assert p.returncode == 0, p.stderr[-3000:]
+    z = np.load(out)
+    assert int(z["dev2"]) == 2
+    np.testing.assert_array_equal(z["d2"], z["ref_d"])
+    np.testing.assert_array_equal(z["r2"], z["ref_r"])
+    np.testing.assert_array_equal(z["s2"], z["ref_s"])
+    assert np.unique(z["ref_d"]).size > 10  # the episodes really differ from one another
+
+
+# ----------------------------------------------------------------------------- helpers
+
+def test_progress_bar_lines_without_a_terminal():
+    buf = io.StringIO()
+    bar = batch.ProgressBar(100, stream=buf)
+    bar.start(0)
+    for d in (10, 20, 25, 100):
+        bar.update(d)
+    lines = buf.getvalue().splitlines()
+    assert lines[0].startswith("[------------------------] 0/100 episodes")
+    assert len(lines) == 4  # 0, 10, 20 and 100: 25 is in the same tenth as 20
+    assert "100/100 episodes" in lines[-1] and "ep/s" in lines[-1] and "left" in lines[-1]
+    assert batch.ProgressBar(5, stream=io.StringIO(), enabled=False).update(3) is None
+
+
+def test_configure_host_devices_keeps_the_users_flag(monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=3 --foo")
+    assert batch.configure_host_devices() is None
+    assert os.environ["XLA_FLAGS"] == "--xla_force_host_platform_device_count=3 --foo"
+    with pytest.raises(ValueError, match="positive"):
+        batch.configure_host_devices(0)
+
+
+def test_default_cache_dir(monkeypatch, tmp_path):
+    monkeypatch.setenv("POMDPJAX_CACHE_DIR", str(tmp_path / "c"))
+    assert batch.default_cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("POMDPJAX_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "x"))
+    assert batch.default_cache_dir() == tmp_path / "x" / "pomdpjax" / "jax"
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_check_coordinator():
+    port = _free_port()
+    with pytest.raises(ConnectionError, match="unreachable after 0.5 s"):
+        batch.check_coordinator(f"127.0.0.1:{port}", 1, 0.5)
+    with pytest.raises(ValueError, match="HOST:PORT"):
+        batch.check_coordinator("localhost", 1, 0.5)
+    with pytest.raises(ValueError, match="HOST:PORT"):
+        batch.check_coordinator("localhost:99999", 1, 0.5)
+    with socket.socket() as s:
+        s.bind(("", 0))
+        s.listen(1)
+        busy = s.getsockname()[1]
+        batch.check_coordinator(f"127.0.0.1:{busy}", 1, 0.5)  # reachable: returns
+        with pytest.raises(ConnectionError, match="cannot be bound"):
+            batch.check_coordinator(f"127.0.0.1:{busy}", 0, 0.5)
+    batch.check_coordinator(f"127.0.0.1:{port}", 0, 0.5)  # free: process 0 can serve it
+
+
+def test_plot_returns(tmp_path):
+    pytest.importorskip("matplotlib")
+    x = np.random.default_rng(0).normal(size=200)
+    p = batch.plot_returns(tmp_path / "f" / "r.png", x, title="t")
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
