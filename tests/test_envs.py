@@ -1,0 +1,271 @@
+"""Conformance suite over every registered environment, and tabular exports checked
+against sampling frequencies of the generative functions."""
+from __future__ import annotations
+
+import re
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import stats
+
+import pomdpjax as pj
+from pomdpjax.envs import lightdark, loadunload, rocksample, tag
+from pomdpjax.models.agent import Environment
+from pomdpjax.policies import random_policy
+from pomdpjax.simulate import run_episode
+
+#: concrete instances of the registry's patterns (any other pattern gets 3 per field).
+CONCRETE = {"rocksample-{n}-{k}": "rocksample-7-8"}
+MAX_STEPS = 15
+BATCH = 8
+
+
+def concrete_names() -> list[str]:
+    out = []
+    for name in pj.list_envs():
+        if "{" in name:
+            out.append(CONCRETE.get(name, re.sub(r"\{\w+\}", "3", name)))
+        else:
+            out.append(name)
+    return out
+
+
+ENV_NAMES = concrete_names()
+
+
+def _shape_dtype(tree):
+    return jax.tree_util.tree_map(lambda x: (jnp.shape(x), jnp.result_type(x)), tree)
+
+
+class Compiled:
+    """One environment with its jitted single and batched random-policy episodes
+    (compiled once per module, reused by several tests)."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.model = pj.make(name)
+        self.belief = pj.make_belief(name, jax.random.key(1), self.model)
+        planner = random_policy(update_belief=True)
+        m, b = self.model, self.belief
+
+        def episode(k):
+            return run_episode(k, m, m, b, planner, MAX_STEPS)
+
+        self.single = jax.jit(episode)
+        self.batched = jax.jit(jax.vmap(episode))
+
+
+_CACHE: dict[str, Compiled] = {}
+
+
+@pytest.fixture(scope="module", params=ENV_NAMES)
+def env(request) -> Compiled:
+    if request.param not in _CACHE:
+        _CACHE[request.param] = Compiled(request.param)
+    return _CACHE[request.param]
+
+
+def test_registry_lists_every_domain():
+    names = pj.list_envs()
+    for want in ("tiger", "rocksample-{n}-{k}", "tag", "lightdark", "loadunload"):
+        assert want in names
+
+
+# ----- conformance -----------------------------------------------------------------
+def test_episode_single_equals_batched_and_is_deterministic(env):
+    keys = jax.random.split(jax.random.key(7), BATCH)
+    batch = env.batched(keys)
+    for i in (0, BATCH - 1):
+        one = env.single(keys[i])
+        again = env.single(keys[i])
+        chex.assert_trees_all_equal(one, again)
+        chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[i], batch), one,
+                                    atol=1e-5, rtol=1e-5)
+    assert batch.rewards.shape == (BATCH, MAX_STEPS) and batch.rewards.dtype == jnp.float32
+    assert batch.actions.dtype == jnp.int32
+    assert np.all((np.asarray(batch.actions) >= 0) & (np.asarray(batch.actions) < env.model.num_actions))
+    assert np.all(np.isfinite(np.asarray(batch.rewards)))
+
+
+def test_terminal_handling(env):
+    """Once an episode stops being active it stays inactive with zero rewards; an
+    episode ends early only when it reached a terminal state."""
+    ep = env.batched(jax.random.split(jax.random.key(3), BATCH))
+    active = np.asarray(ep.active)
+    rewards = np.asarray(ep.rewards)
+    assert np.all(np.diff(active.astype(int), axis=1) <= 0)
+    assert np.all(rewards[~active] == 0.0)
+    steps = np.asarray(ep.steps)
+    np.testing.assert_array_equal(steps, active.sum(1))
+    assert np.all(np.asarray(ep.terminated)[steps < MAX_STEPS])
+    s0 = env.model.init_state(jax.random.key(0))
+    assert not bool(env.model.is_terminal(s0))
+    assert jnp.shape(env.model.is_terminal(s0)) == () and jnp.result_type(env.model.is_terminal(s0)) == bool
+
+
+def test_step_compiles_once_and_keeps_its_types(env):
+    model = env.model
+    chex.clear_trace_counter()
+
+    @jax.jit
+    @chex.assert_max_traces(n=1)
+    def step(k, s, a):
+        return model.step(k, s, a)
+
+    s = model.init_state(jax.random.key(0))
+    spec0 = _shape_dtype(s)
+    for t in range(4):
+        k = jax.random.key(10 + t)
+        a = jnp.asarray(t % model.num_actions, jnp.int32)
+        out = step(k, s, a)
+        assert _shape_dtype(out.next_state) == spec0, "step changed the state's shapes/dtypes"
+        assert out.reward.shape == () and out.reward.dtype == jnp.float32
+        assert out.done.shape == () and out.done.dtype == jnp.bool_
+        key = model.obs_key(out.observation)
+        assert key.shape == () and key.dtype == jnp.int32
+        s = jax.tree_util.tree_map(lambda x: x, out.next_state)
+        if bool(out.done):
+            s = model.init_state(k)
+
+
+def test_legal_actions_mask(env):
+    model = env.model
+    s = model.init_state(jax.random.key(0))
+    mask = model.legal_actions(s)
+    assert mask.shape == (model.num_actions,) and mask.dtype == jnp.bool_
+    assert bool(jnp.any(mask))
+
+
+def test_out_of_range_action_raises(env):
+    model = env.model
+    s = model.init_state(jax.random.key(0))
+    bad = model.num_actions
+    with pytest.raises(ValueError, match=rf"action={bad} is out of range.*\[0, {bad}\)"):
+        Environment(model, s).step(jax.random.key(0), jnp.int32(bad))
+
+
+@pytest.mark.parametrize("name", ["rocksample-4-2", "tag", "lightdark", "loadunload"])
+def test_concrete_step_rejects_bad_action(name):
+    model = pj.make(name)
+    s = model.init_state(jax.random.key(0))
+    for bad in (-1, model.num_actions):
+        with pytest.raises(ValueError, match=rf"action={bad} is out of range"):
+            model.step(jax.random.key(0), s, jnp.int32(bad))
+
+
+def test_unknown_env_lists_valid_names():
+    with pytest.raises(ValueError, match=r"unknown environment 'nope'.*valid names:.*rocksample.*tag.*tiger"):
+        pj.make("nope")
+
+
+def test_vmap_over_models():
+    """Numeric parameters are leaves: a stacked batch of models vmaps."""
+    models = [rocksample.make_rocksample(4, 2, half_efficiency=h) for h in (1.0, 1000.0)]
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *models)
+    s = models[0].init_state(jax.random.key(0))
+    p = jax.vmap(lambda m: m.check_accuracy(s.position, 0))(stacked)
+    np.testing.assert_allclose(p, [m.check_accuracy(s.position, 0) for m in models], rtol=1e-6)
+    assert p[0] < p[1]
+    lds = [lightdark.make_lightdark(light_x=x) for x in (0.0, 5.0)]
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *lds)
+    var = jax.vmap(lambda m: m.obs_variance(jnp.float32(0.0)))(stacked)
+    np.testing.assert_allclose(var, [0.05 ** 2, 0.5 * 25 + 0.05 ** 2], rtol=1e-5)
+
+
+# ----- tabular export vs sampling ------------------------------------------------------
+def sampling_check(model, tab, state_index, n_draws: int, seed: int = 0, joint: bool = True):
+    """Draw ``n_draws`` steps from every non-terminal (s, a) and compare them with
+    the tabular export.
+
+    ``joint=True`` compares the joint frequencies of (s', o) with
+    ``T[a, s, s'] O[a, s', o]``; ``joint=False`` (for large S x O) compares the
+    frequencies of s' with ``T[a, s, s']`` and requires ``O[a, s', o] > 0`` for
+    every drawn pair (enough when observations are deterministic given s').
+
+    Checks: (1) outcomes of probability zero are never drawn; (2) every sampled
+    reward equals ``R[a, s, s']``; (3) a pooled chi-square test over all rows
+    (cells with expected count < 5 merged per row) has p-value > 1e-4 (fixed seed,
+    so the outcome is deterministic); (4) every frequency lies within 6 standard
+    errors of its probability.
+    """
+    states = model.enumerate_states()
+    S, A, nO = tab.num_states, tab.num_actions, tab.num_obs
+    T, O, R = (np.asarray(x, np.float64) for x in (tab.T, tab.O, tab.R))
+    rows = np.flatnonzero(~np.asarray(tab.terminal))
+    ncat = S * nO if joint else S
+
+    def draws(key, s_idx, a):
+        s = jax.tree_util.tree_map(lambda x: x[s_idx], states)
+        out = jax.vmap(model.step, in_axes=(0, None, None))(jax.random.split(key, n_draws), s, a)
+        j = jax.vmap(state_index)(out.next_state)
+        o = jax.vmap(model.obs_key)(out.observation)
+        cat = j * nO + o if joint else j
+        counts = jnp.zeros((ncat,), jnp.int32).at[cat].add(1)
+        return counts, j, o, out.reward
+
+    @jax.jit
+    def for_action(key, a):
+        keys = jax.random.split(key, len(rows))
+        return jax.lax.map(lambda ks: draws(ks[0], ks[1], a), (keys, jnp.asarray(rows)))
+
+    chi2, dof, worst = 0.0, 0, 0.0
+    for a in range(A):
+        counts, js, os_, rews = (np.asarray(x) for x in for_action(jax.random.key(seed + a), jnp.int32(a)))
+        if joint:
+            p = (T[a, rows][:, :, None] * O[a][None]).reshape(len(rows), -1)
+        else:
+            p = T[a, rows]
+            assert np.all(O[a, js, os_] > 0), f"a={a}: drew an observation of probability 0"
+        bad = np.argwhere((p <= 0) & (counts > 0))
+        assert bad.size == 0, f"a={a} s={rows[bad[0, 0]]}: drew an outcome of probability 0"
+        np.testing.assert_allclose(rews, R[a, rows[:, None], js], atol=1e-4,
+                                   err_msg=f"sampled rewards differ from R[a={a}]")
+        e = n_draws * p
+        big = e >= 5
+        e_rest, c_rest = np.where(big, 0, e).sum(1), np.where(big, 0, counts).sum(1)
+        chi2 += float(np.sum(np.where(big, (counts - e) ** 2 / np.where(big, e, 1), 0.0)))
+        chi2 += float(np.sum(np.where(e_rest > 0, (c_rest - e_rest) ** 2 / np.maximum(e_rest, 1e-300), 0.0)))
+        cells = big.sum(1) + (e_rest > 0)
+        dof += int(np.sum(np.maximum(cells - 1, 0)))
+        se = np.sqrt(p * (1 - p) / n_draws) + 1e-12
+        worst = max(worst, float(np.max(np.abs(counts / n_draws - p) / se)))
+    pval = stats.chi2.sf(chi2, dof) if dof > 0 else 1.0
+    assert pval > 1e-4, f"chi-square {chi2:.1f} on {dof} dof, p = {pval:.2e}"
+    assert worst < 6.0, f"a frequency is {worst:.1f} standard errors off"
+    return chi2, dof
+
+
+def test_tiger_tabular_matches_sampling():
+    model = pj.make("tiger")
+    tab = model.as_tabular()
+    np.testing.assert_allclose(tab.O[0], [[0.85, 0.15], [0.15, 0.85]], atol=1e-6)
+    _, dof = sampling_check(model, tab, lambda s: s, n_draws=20000)
+    assert dof > 0
+
+
+def test_small_rocksample_tabular_matches_sampling():
+    model = pj.make("rocksample-4-2")
+    tab = model.as_tabular()
+    assert tab.num_states == 4 * 4 * 4 + 1 and tab.num_actions == 7 and tab.num_obs == 3
+    # explicit rows were normalised before tabulate's renormalisation
+    st = model.enumerate_states()
+    rows = jax.vmap(lambda s: jax.vmap(lambda s2: jnp.exp(model.transition_log_prob(s2, s, 5)))(st))(st)
+    np.testing.assert_allclose(np.asarray(rows).sum(-1), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(tab.b0).sum(), 1.0, atol=1e-6)
+    _, dof = sampling_check(model, tab, model.state_index, n_draws=4000)
+    assert dof > 0
+
+
+def test_loadunload_tabular_matches_sampling():
+    model = pj.make("loadunload")
+    sampling_check(model, model.as_tabular(), model.state_index, n_draws=200)
+
+
+@pytest.mark.slow
+def test_tag_tabular_matches_sampling():
+    model = pj.make("tag")
+    _, dof = sampling_check(model, model.as_tabular(), model.state_index, n_draws=500, joint=False)
+    assert dof > 1000
