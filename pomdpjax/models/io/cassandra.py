@@ -149,7 +149,10 @@ class _Parser:
         while not self.at_statement_start(self.i):
             t = self.toks[self.i]
             if t == ":":
-                raise self.error("unexpected ':' in a list of names or numbers")
+                prev = self.toks[self.i - 1]
+                raise self.error(f"unexpected {prev!r} followed by ':': expected one of discount:, "
+                                 "values:, states:, actions:, observations:, start:, T:, O:, R:",
+                                 self.i - 1)
             out.append(t)
             self.i += 1
         return out
