@@ -356,13 +356,13 @@ def make_rocksample(
     bad = np.argwhere((rocks_arr < 0) | (rocks_arr >= n))
     if bad.size:
         i = int(bad[0, 0])
-        raise ValueError(f"rocks[{i}] = {tuple(rocks_arr[i])} is off the grid: expected 0 <= x, y < {n}")
+        raise ValueError(f"rocks[{i}] = {tuple(rocks_arr[i].tolist())} is off the grid: expected 0 <= x, y < {n}")
     for i in range(k):
         for j in range(i):
             if np.all(rocks_arr[i] == rocks_arr[j]):
-                raise ValueError(f"rocks[{i}] = {tuple(rocks_arr[i])} repeats rocks[{j}]: expected distinct cells")
+                raise ValueError(f"rocks[{i}] = {tuple(rocks_arr[i].tolist())} repeats rocks[{j}]: expected distinct cells")
     if start_arr.shape != (2,) or np.any((start_arr < 0) | (start_arr >= n)):
-        raise ValueError(f"start must be (x, y) with 0 <= x, y < {n}, got {tuple(np.ravel(start_arr))}")
+        raise ValueError(f"start must be (x, y) with 0 <= x, y < {n}, got {tuple(np.ravel(start_arr).tolist())}")
     if not half_efficiency > 0:
         raise ValueError(f"half_efficiency must be > 0, got {half_efficiency}")
     if not 0.0 < float(discount) <= 1.0:
