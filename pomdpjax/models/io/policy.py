@@ -131,8 +131,8 @@ def write_policy(path_or_file: Any, alphas: Any, actions: Any, obs_values: Any =
     if np.any(actions < 0):
         raise ValueError(f"actions[{int(np.argmax(actions < 0))}] is negative: expected an action index")
     if not np.all(np.isfinite(alphas)):
-        i = tuple(np.argwhere(~np.isfinite(alphas))[0])
-        raise ValueError(f"alphas{list(i)} is {alphas[i]}: expected finite values")
+        i = tuple(int(k) for k in np.argwhere(~np.isfinite(alphas))[0])
+        raise ValueError(f"alphas[{i[0]}, {i[1]}] is {alphas[i]}: expected finite values")
     ov = np.zeros(N, np.int64) if obs_values is None else np.asarray(obs_values)
     if ov.shape != (N,):
         raise ValueError(f"obs_values must have shape [N={N}], got {ov.shape}")
