@@ -365,3 +365,14 @@ def test_cli_eval_on_a_pomdp_file(capsys):
     # uniformly random play on Tiger: a step pays -1, -100 or 10 (mean -30.33, sd 49.5),
     # so 20 steps average -606.7 with a standard error of 49.5 * sqrt(20 / 100) = 22.1
     assert abs(out["mean_return"] - 20 * (-91 / 3)) < 5 * 22.1
+
+
+def test_the_grammar_example_in_the_docs_parses():
+    doc = Path(__file__).parents[1] / "docs" / "formats.md"
+    if not doc.exists():
+        pytest.skip("docs/formats.md is absent")
+    block = "discount: 0.95" + doc.read_text().split("```\ndiscount: 0.95", 1)[1].split("```", 1)[0]
+    m = read_pomdp(io.StringIO(block))
+    np.testing.assert_allclose(m.b0, [0.5, 0.0, 0.5])                 # start include: left right
+    np.testing.assert_allclose(m.T[1], [[0.2, 0.3, 0.5], [0.5, 0.0, 0.5], [0.5, 0.5, 0.0]], rtol=1e-6)
+    np.testing.assert_allclose(m.expected_reward(), [[-1, -1, -1], [-100, 0, 0]])
