@@ -17,7 +17,7 @@ needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"shared data folder {
 
 
 def factored(pos_init="0.2 0.3 0.5", go_table="0.2 0.8 0 0 0.2 0.8 0 0 1", door_table="0.9 0.1 0 1",
-             extra_entry="", param_type="TBL", pos_values="p0 p1 p2"):
+             extra_entry="", param_type="TBL", pos_values="p0 p1 p2", extra_func=""):
     """Two state variables (pos fully observable, door hidden), one sensor."""
     return f"""<?xml version="1.0" encoding="ISO-8859-1"?>
 <pomdpx version="1.0" id="toy">
@@ -71,7 +71,7 @@ def factored(pos_init="0.2 0.3 0.5", go_table="0.2 0.8 0 0 0.2 0.8 0 0 1", door_
     <Parameter type="TBL">
       <Entry><Instance>-</Instance><ValueTable>0 2</ValueTable></Entry>
     </Parameter>
-  </Func>
+  </Func>{extra_func}
 </RewardFunction>
 </pomdpx>
 """
@@ -120,6 +120,21 @@ def test_implied_fully_observable_variable_is_left_out_of_the_observation():
     assert m.num_obs == 2 and m.obs_names == ("quiet", "beep")
     _, O, _ = expected_flat(pos_observed=False)
     np.testing.assert_allclose(m.O, O, rtol=1e-6)
+
+
+def test_observation_dependent_reward_is_folded_in():
+    func = """
+  <Func><Var>r2</Var><Parent>act sensor</Parent>
+    <Parameter type="TBL"><Entry><Instance>go -</Instance><ValueTable>3 -7</ValueTable></Entry></Parameter>
+  </Func>"""
+    text = factored(extra_func=func)
+    T, O, R = expected_flat(pos_observed=True)
+    sensor_of_o = np.arange(6) // 3                                  # o = 3 * sensor + pos'
+    f3 = np.array([[0.0, 0.0], [3.0, -7.0]])[:, sensor_of_o]          # [act, o]
+    R = R + np.einsum("ato,ao->at", O, f3)[:, None, :]
+    for sparse in (False, True):
+        m = read_pomdpx(io.StringIO(text), sparse=sparse)
+        np.testing.assert_allclose(m.expected_reward(), (T * R).sum(-1), rtol=1e-6, atol=1e-6)
 
 
 def test_sparse_flattening_equals_dense():
