@@ -20,6 +20,7 @@ from typing import Any, Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend import core as jcore
 
 __all__ = ["Planner", "belief_update", "random_policy", "fixed_sequence_policy",
            "belief_policy", "legal_uniform_action"]
@@ -50,12 +51,55 @@ def _no_state(key, model, belief):
 
 
 def legal_uniform_action(key: jax.Array, mask: jax.Array) -> jax.Array:
-    """int32 draw, uniform over the ``True`` entries of ``mask`` (bool[A])."""
-    return jax.random.categorical(key, jnp.where(mask, 0.0, -jnp.inf)).astype(jnp.int32)
+    """int32 draw, uniform over the ``True`` entries of ``mask`` (bool[A]).
+
+    One uniform ``u ~ U[0, 1)`` picks the ``floor(u * count)``-th legal action
+    (counting from action 0). This spends one 32-bit random word per draw, where a
+    Gumbel ``categorical`` spends ``A``; the bias from float resolution is below
+    ``2^-23`` per action. With no legal action at all it returns 0 (as the previous
+    ``categorical`` over ``-inf`` logits did).
+    """
+    mask = jnp.asarray(mask, bool)
+    count = mask.sum()
+    u = jax.random.uniform(key)
+    k = jnp.minimum(jnp.floor(u * count).astype(jnp.int32), count - 1)
+    # the k-th True entry: the first index whose running count exceeds k
+    return jnp.argmax(jnp.cumsum(mask) > k).astype(jnp.int32)
+
+
+def _depends_on_state(fn: Callable[[Any], Any], state_example: Any) -> bool:
+    """Whether ``fn(state)``'s output may depend on ``state`` (conservative).
+
+    Traces ``fn`` to a jaxpr and propagates dependence forward from its inputs; an
+    equation with any state-dependent input taints all its outputs (nested
+    control flow included), so ``False`` is a proof of independence. Values the
+    function closes over (model parameters, even traced ones) are constants here.
+    Any failure to trace answers ``True``.
+    """
+    try:
+        closed = jax.make_jaxpr(fn)(state_example)
+    except Exception:  # noqa: BLE001 - conservative fallback: treat as dependent
+        return True
+    jaxpr = closed.jaxpr
+    tainted = {id(v) for v in jaxpr.invars}
+    for eqn in jaxpr.eqns:
+        if any(isinstance(v, jcore.Var) and id(v) in tainted for v in eqn.invars):
+            tainted.update(id(v) for v in eqn.outvars)
+    return any(isinstance(v, jcore.Var) and id(v) in tainted for v in jaxpr.outvars)
+
+
+def _zeros_like_shape(tree: Any) -> Any:
+    return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), tree)
 
 
 def random_policy(update_belief: bool = False) -> Planner:
     """Uniformly random over the legal actions of a state sampled from the belief.
+
+    When the model's ``legal_actions`` does not depend on the state (checked once,
+    at trace time, on its jaxpr: see :func:`_depends_on_state`) the belief is not
+    sampled at all and the mask is a constant: same action distribution, one
+    random word per step instead of a state draw plus a mask evaluation. Otherwise
+    a state is drawn from the belief and its mask is used.
 
     Args:
       update_belief: keep the belief up to date (costs an update per step); off by
@@ -63,8 +107,13 @@ def random_policy(update_belief: bool = False) -> Planner:
     """
 
     def plan(key, model, belief, state):
-        k_s, k_a = jax.random.split(key)
-        mask = model.legal_actions(belief.sample(k_s))
+        state_shape = jax.eval_shape(belief.sample, key)
+        if _depends_on_state(model.legal_actions, state_shape):
+            k_s, k_a = jax.random.split(key)
+            mask = model.legal_actions(belief.sample(k_s))
+        else:
+            k_a = key
+            mask = model.legal_actions(_zeros_like_shape(state_shape))
         return legal_uniform_action(k_a, mask), state, {}
 
     def update(key, model, belief, state, action, observation):
