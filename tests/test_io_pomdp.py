@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pomdpjax.models.io import PomdpParseError, load_model, read_pomdp, write_pomdp
-from pomdpjax.models.sparse import SparseTabularPOMDP, sparse_tabular_pomdp, to_sparse
+from pomdpjax.models.sparse import SparseTabularPOMDP, to_sparse
 from pomdpjax.models.tabular import TabularPOMDP, tabular_pomdp
 
 DATA = Path(__file__).parents[1] / ".." / "shared" / "data" / "pomdp"

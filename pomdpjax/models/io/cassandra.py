@@ -46,7 +46,6 @@ whatever follows, so nothing changes but the runner stopping there).
 """
 from __future__ import annotations
 
-import io as _io
 import os
 import re
 from typing import Any, Sequence

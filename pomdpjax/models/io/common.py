@@ -6,7 +6,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from pomdpjax.models.sparse import SparseTabularPOMDP, sparse_from_triples, sparse_tabular_pomdp
+from pomdpjax.models.sparse import SparseTabularPOMDP, sparse_tabular_pomdp
 from pomdpjax.models.tabular import TabularPOMDP, tabular_pomdp
 
 __all__ = ["PomdpParseError", "DENSE_LIMIT", "use_sparse", "check_rows", "absorbing_zero_reward",
