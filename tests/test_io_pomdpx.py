@@ -249,3 +249,14 @@ def test_rocksample_rewards_and_dynamics_follow_the_rules(rocksample):
         truth = obs["ogood" if good else "obad"]
         assert O[act[f"ac{i}"], s, truth] == pytest.approx(want, abs=2e-6), (i, pos)
         assert ns[act[f"ac{i}"], s] == s                           # checking does not move
+
+
+def test_joint_initial_belief_over_two_variables():
+    joint = """<CondProb><Var>pos_0 door_0</Var><Parent>null</Parent>
+    <Parameter type="TBL"><Entry><Instance>- -</Instance><ProbTable>0.1 0.2 0.3 0 0 0.4</ProbTable></Entry>
+    </Parameter></CondProb>"""
+    text = factored()
+    start = text.index("<InitialStateBelief>") + len("<InitialStateBelief>")
+    end = text.index("</InitialStateBelief>")
+    m = read_pomdpx(io.StringIO(text[:start] + joint + text[end:]))
+    np.testing.assert_allclose(m.b0, [0.1, 0.2, 0.3, 0, 0, 0.4], rtol=1e-6)
