@@ -141,7 +141,12 @@ class Tag(POMDP):
         opp = jnp.asarray(state.opponent, jnp.int32)
         tagged = jnp.asarray(state.tagged, bool)
         dest, prob = self.opponent_moves(robot, opp)
-        opp_moved = dest[jax.random.categorical(key, jnp.log(prob))]
+        # inverse-CDF draw: one uniform instead of five Gumbels (jax.random.categorical)
+        # (u < total, so a zero-probability move is never picked)
+        cdf = jnp.cumsum(prob)
+        u = jax.random.uniform(key) * cdf[-1]
+        pick = jnp.minimum(jnp.sum(u >= cdf[:-1]), 4)
+        opp_moved = dest[pick]
         robot_moved = jnp.asarray(NEIGHBORS)[robot, jnp.clip(a, 0, 3)]
         is_tag = a == TAG
         caught = is_tag & (robot == opp)
