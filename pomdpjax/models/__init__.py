@@ -4,9 +4,11 @@ from pomdpjax.models.base import (POMDP, BlackboxPOMDP, ComposedPOMDP, InitialSt
                                   ObservationModel, PolicyModel, RewardModel, Step,
                                   TransitionModel, check_action)
 from pomdpjax.models.gaussian import LinearGaussianPOMDP, mvn_log_prob
+from pomdpjax.models.sparse import SparseTabularPOMDP, sparse_tabular_pomdp, to_sparse
 from pomdpjax.models.tabular import TabularPOMDP, tabular_pomdp, tabulate
 
 __all__ = ["Agent", "Environment", "Problem", "POMDP", "BlackboxPOMDP", "ComposedPOMDP",
            "InitialStateModel", "ObservationModel", "PolicyModel", "RewardModel", "Step",
            "TransitionModel", "check_action", "LinearGaussianPOMDP", "mvn_log_prob",
-           "TabularPOMDP", "tabular_pomdp", "tabulate"]
+           "TabularPOMDP", "tabular_pomdp", "tabulate", "SparseTabularPOMDP",
+           "sparse_tabular_pomdp", "to_sparse"]
