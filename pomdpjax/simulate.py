@@ -124,7 +124,10 @@ def _episode_step(env_model, agent_model, planner, gamma, streams, carry, t, use
         st2, b2, ps2, d2, a, r, o, info = jax.lax.cond(done, idle, active, st, b, ps)
     else:
         st2, b2, ps2, d2, a, r, o, info = active(st, b, ps)
-        keep = lambda new, old: jax.tree_util.tree_map(lambda n, o_: jnp.where(done, o_, n), new, old)
+        # A leaf the step returned unchanged (the belief of a planner that does not
+        # update it) needs no select: skipping it keeps an unbatched belief unbatched.
+        keep = lambda new, old: jax.tree_util.tree_map(
+            lambda n, o_: n if n is o_ else jnp.where(done, o_, n), new, old)
         zero = lambda x: jax.tree_util.tree_map(lambda v: jnp.where(done, jnp.zeros_like(v), v), x)
         st2, b2, ps2 = keep(st2, st), keep(b2, b), keep(ps2, ps)
         a, r, o, info = zero(a), zero(r), zero(o), zero(info)
