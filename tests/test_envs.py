@@ -269,3 +269,49 @@ def test_tag_tabular_matches_sampling():
     model = pj.make("tag")
     _, dof = sampling_check(model, model.as_tabular(), model.state_index, n_draws=500, joint=False)
     assert dof > 1000
+
+
+# ----- invariants of the explicit interface (property tests) ------------------------------
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+_DISCRETE = ("rocksample-4-2", "tag", "loadunload", "tiger")
+_MODELS: dict[str, tuple] = {}
+
+
+def _explicit_checks(name):
+    """A jitted ``(key, s_idx, a) -> (row sum of T, log T(s'|s,a), Σ_o O, log O(o|s',a))``."""
+    if name not in _MODELS:
+        model = pj.make(name)
+        states = model.enumerate_states()
+        index = getattr(model, "state_index", lambda s: s)
+        n_obs = model.num_obs
+
+        @jax.jit
+        def f(key, i, a):
+            s = jax.tree_util.tree_map(lambda x: x[i], states)
+            row = jax.vmap(lambda s2: jnp.exp(model.transition_log_prob(s2, s, a)))(states)
+            out = model.step(key, s, a)
+            s2 = jax.tree_util.tree_map(lambda x: x[index(out.next_state)], states)
+            obs = jax.vmap(lambda o: jnp.exp(model.obs_log_prob(o, s2, a)))(jnp.arange(n_obs))
+            return (row.sum(), model.transition_log_prob(out.next_state, s, a), obs.sum(),
+                    model.obs_log_prob(out.observation, out.next_state, a))
+
+        _MODELS[name] = (model, f, int(jax.tree_util.tree_leaves(states)[0].shape[0]))
+    return _MODELS[name]
+
+
+@pytest.mark.parametrize("name", _DISCRETE)
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_explicit_interface_is_normalised_and_consistent(name, data):
+    """For any state and action: T(.|s,a) sums to 1 over the enumeration, O(.|s',a)
+    sums to 1 over the observations, and what ``step`` draws has positive probability."""
+    model, f, S = _explicit_checks(name)
+    i = data.draw(st.integers(0, S - 1), label="state")
+    a = data.draw(st.integers(0, model.num_actions - 1), label="action")
+    seed = data.draw(st.integers(0, 2**31 - 1), label="seed")
+    row, lt, obs, lo = f(jax.random.key(seed), jnp.int32(i), jnp.int32(a))
+    np.testing.assert_allclose(float(row), 1.0, atol=1e-5)
+    np.testing.assert_allclose(float(obs), 1.0, atol=1e-5)
+    assert np.isfinite(float(lt)) and np.isfinite(float(lo))
