@@ -4,9 +4,11 @@ resumable from disk.
 This module builds on :mod:`pomdpjax.simulate` (``make_batch_runner``,
 ``episode_keys``, ``summarize``) and adds what the main job needs:
 
-* **Sharding.** Every chunk of episodes is split over the local devices of a
-  :class:`jax.sharding.Mesh` with ``jax.shard_map``: each device runs the vmapped
-  episode runner on its slice of keys. On a CPU there is one device per core once
+* **Sharding.** Every chunk's keys are laid out over the local devices of a
+  :class:`jax.sharding.Mesh` (``NamedSharding``, axis ``"episodes"``) and each
+  device runs the batched episode runner on its own slice (one compiled program per
+  device, dispatched asynchronously; see :func:`compile_per_device` for why not a
+  single ``shard_map`` program). On a CPU there is one device per core once
   :func:`configure_host_devices` has set ``--xla_force_host_platform_device_count``
   (it must run before JAX creates its backend). Episode ``i`` always uses
   ``fold_in(key, i)``, so sharded and unsharded runs give the same episodes.
@@ -52,7 +54,7 @@ import numpy as np
 __all__ = [
     "configure_host_devices", "available_cores", "enable_compilation_cache",
     "default_cache_dir", "init_distributed", "check_coordinator", "local_mesh",
-    "make_sharded_runner", "chunk_plan", "default_chunk_size", "run_batch",
+    "compile_per_device", "chunk_plan", "default_chunk_size", "run_batch",
     "BatchResult", "ProgressBar", "RunDirError", "load_episodes", "write_summary",
     "plot_returns", "clear_compiled",
 ]
@@ -220,31 +222,51 @@ def local_mesh(devices: Sequence[Any] | int | None = None):
     return Mesh(np.asarray(devs), ("episodes",))
 
 
-def make_sharded_runner(env_model, agent_model, belief0, planner, max_steps, mesh) -> Callable:
-    """A jitted ``keys[B] -> Episode`` whose batch is split over ``mesh``.
+def compile_per_device(env_model, agent_model, belief0, planner, max_steps, mesh,
+                       keys: Any) -> list:
+    """One compiled single-device runner per device of ``mesh``.
 
-    Each device runs :func:`pomdpjax.simulate.make_batch_runner` on its ``B / D``
-    keys (``B`` must be a multiple of the mesh size ``D``). With one device this is
-    the plain batch runner.
+    ``keys`` is a key array laid out over ``mesh`` (``NamedSharding``, axis
+    ``"episodes"``); each device's program takes its own ``B / D`` keys. The
+    lowerings run in turn, the XLA compilations in parallel threads.
+
+    Why per-device programs rather than one ``shard_map`` (or GSPMD, or ``pmap``)
+    program: with jax 0.10.2 on CPU, XLA cannot lower the Philox PRNG's ``mulhi``
+    under any sharding annotation ("Unable to convert MHLO to StableHLO"), and the
+    tree-search planners draw from Philox keys. Separate programs, dispatched
+    asynchronously, keep every device busy, give each its own early exit, and
+    compute exactly the same per-episode function.
     """
-    import inspect
-
-    import jax
-    from jax.sharding import PartitionSpec as P
+    from concurrent.futures import ThreadPoolExecutor
 
     from pomdpjax.simulate import make_batch_runner
 
-    devs = list(mesh.devices.flat)
-    if "devices" in inspect.signature(make_batch_runner).parameters:
-        # The runner shards over the devices it is given (and early-exits per shard).
-        return make_batch_runner(env_model, agent_model, belief0, planner, max_steps,
-                                 devices=devs)
-    inner = make_batch_runner(env_model, agent_model, belief0, planner, max_steps)
-    if mesh.size == 1:
-        return inner
-    spec = P("episodes")
-    sharded = jax.shard_map(inner, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
-    return jax.jit(sharded)
+    import inspect
+
+    placed = "devices" in inspect.signature(make_batch_runner).parameters
+    shards = sorted(keys.addressable_shards, key=lambda sh: sh.index[0].start or 0)
+    lowered = []
+    for sh in shards:
+        extra = {"devices": [sh.device]} if placed else {}
+        runner = make_batch_runner(env_model, agent_model, belief0, planner, max_steps, **extra)
+        lowered.append(runner.lower(sh.data))
+    if len(lowered) == 1:
+        return [lowered[0].compile()]
+    with ThreadPoolExecutor(max_workers=len(lowered)) as pool:
+        return list(pool.map(lambda lo: lo.compile(), lowered))
+
+
+def _run_per_device(compiled: list, keys: Any) -> Any:
+    """Dispatch every device's program (asynchronously), then gather to numpy in
+    episode order."""
+    import jax
+
+    shards = sorted(keys.addressable_shards, key=lambda sh: sh.index[0].start or 0)
+    outs = [c(sh.data) for c, sh in zip(compiled, shards)]
+    outs = [jax.tree_util.tree_map(np.asarray, o) for o in outs]
+    if len(outs) == 1:
+        return outs[0]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *outs)
 
 
 _COMPILED: "OrderedDict[tuple, tuple]" = OrderedDict()
@@ -252,7 +274,7 @@ _COMPILED_MAX = 8
 
 
 def _compiled_runner(env_model, agent_model, belief0, planner, max_steps, mesh, keys):
-    """The compiled sharded runner for this problem and batch, from a small
+    """The per-device compiled runners for this problem and batch, from a small
     in-process cache (the last :data:`_COMPILED_MAX` problems).
 
     The cache key is the identity of the models, belief and planner (the entry
@@ -266,8 +288,7 @@ def _compiled_runner(env_model, agent_model, belief0, planner, max_steps, mesh, 
     if hit is not None:
         _COMPILED.move_to_end(ck)
         return hit[1]
-    runner = make_sharded_runner(env_model, agent_model, belief0, planner, max_steps, mesh)
-    compiled = runner.lower(keys).compile()
+    compiled = compile_per_device(env_model, agent_model, belief0, planner, max_steps, mesh, keys)
     _COMPILED[ck] = ((env_model, agent_model, belief0, planner), compiled)
     while len(_COMPILED) > _COMPILED_MAX:
         _COMPILED.popitem(last=False)
@@ -608,7 +629,7 @@ def run_batch(
         t0 = time.perf_counter()
         for c, s, cnt in todo:
             keys = jax.device_put(episode_keys(key, s, batch), sharding)
-            ep = jax.tree_util.tree_map(np.asarray, compiled(keys))
+            ep = _run_per_device(compiled, keys)
             r = _records(s, ep, cnt)
             if out is not None:
                 _write_atomic(_chunk_path(out, c), "".join(json.dumps(x) + "\n" for x in r))

@@ -315,6 +315,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
                               meta=meta, progress=not args.quiet)
     except batch.RunDirError as e:
         raise UsageError(f"--out: {e}")
+    except TypeError as e:  # raised while tracing: the solver cannot use this model/belief
+        raise UsageError(f"--solver {job['solver']} cannot run on --env {job['env']}: "
+                         f"{str(e).splitlines()[0]}")
     except ValueError as e:
         if "devices must be" in str(e):
             raise UsageError(f"--devices: {e} (set XLA_FLAGS={batch._DEVICE_FLAG}=N for more)")

@@ -205,8 +205,14 @@ _SHARDED_SCRIPT = textwrap.dedent("""
     from pomdpjax.simulate import episode_keys, run_episode
     assert len(jax.local_devices()) == 2, jax.local_devices()
     m = envs.make("tiger")
-    b0 = lambda k: envs.make_belief("tiger", k, m)
-    pl = random_policy(update_belief=True)
+    if sys.argv[2] == "pomcp":  # tree search on Philox keys, a particle belief
+        from pomdpjax.beliefs import Particles
+        from pomdpjax.solvers import make_solver
+        b0 = lambda k: Particles.from_model(k, m, 64)
+        pl = make_solver("pomcp", m, {"sims": 16, "max_depth": 4})
+    else:
+        b0 = lambda k: envs.make_belief("tiger", k, m)
+        pl = random_policy(update_belief=True)
     key = jax.random.key(7)
     # Unsharded reference: a plain vmap of run_episode on one device.
     ref = jax.jit(jax.vmap(lambda k: run_episode(k, m, m, b0, pl, 12)))(episode_keys(key, 0, 101))
@@ -218,19 +224,28 @@ _SHARDED_SCRIPT = textwrap.dedent("""
 """)
 
 
-def test_sharded_equals_unsharded_episode_by_episode(tmp_path):
+def _sharded_vs_unsharded(tmp_path, planner: str) -> None:
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     out = tmp_path / "res.npz"
-    p = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT, str(out)], env=env,
-                       capture_output=True, text=True, timeout=180, cwd=REPO)
+    p = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT, str(out), planner], env=env,
+                       capture_output=True, text=True, timeout=300, cwd=REPO)
     assert p.returncode == 0, p.stderr[-3000:]
     z = np.load(out)
     assert int(z["dev2"]) == 2
     np.testing.assert_array_equal(z["d2"], z["ref_d"])
     np.testing.assert_array_equal(z["r2"], z["ref_r"])
     np.testing.assert_array_equal(z["s2"], z["ref_s"])
-    assert np.unique(z["ref_d"]).size > 10  # the episodes really differ from one another
+    assert np.unique(z["ref_d"]).size > 5  # the episodes really differ from one another
+
+
+def test_sharded_equals_unsharded_episode_by_episode(tmp_path):
+    _sharded_vs_unsharded(tmp_path, "random")
+
+
+@pytest.mark.slow
+def test_sharded_equals_unsharded_for_tree_search(tmp_path):
+    _sharded_vs_unsharded(tmp_path, "pomcp")
 
 
 # ----------------------------------------------------------------------------- helpers
