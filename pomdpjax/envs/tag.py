@@ -75,6 +75,23 @@ def _neighbors() -> np.ndarray:
 NEIGHBORS = _neighbors()
 
 
+def _away_shares() -> np.ndarray:
+    """float32[29, 29, 4]: for (robot, opponent), the share of ``p_away / 2`` that
+    the opponent's N, S, E, W moves get: 1 for the direction away from the robot on
+    an axis, 1/2 for both directions of an axis the two share, 0 towards it."""
+    d = CELLS[None, :, :] - CELLS[:, None, :]            # opponent - robot, [r, o, (dx, dy)]
+    dx, dy = d[..., 0], d[..., 1]
+
+    def share(delta, positive):
+        return np.where(delta == 0, 0.5, np.where((delta > 0) == positive, 1.0, 0.0))
+
+    return np.stack([share(dy, True), share(dy, False), share(dx, True), share(dx, False)],
+                    axis=-1).astype(np.float32)
+
+
+_AWAY = _away_shares()
+
+
 @pytree_dataclass
 class TagState:
     """A Tag state.
@@ -114,18 +131,13 @@ class Tag(POMDP):
 
         Returns:
           (dest int32[5], prob float32[5]) over (stay, N, S, E, W); blocked moves
-          have ``dest == opponent``.
+          have ``dest == opponent``. The geometry is precomputed (``_AWAY``: the
+          share, 0, 1/2 or 1, of ``p_away / 2`` that each direction gets), so a
+          step is two table look-ups.
         """
-        cells = jnp.asarray(CELLS)
-        rc, oc = cells[robot], cells[opponent]
         half = 0.5 * self.p_away
-        dx, dy = oc[0] - rc[0], oc[1] - rc[1]
-
-        def away(delta, positive):
-            return jnp.where(delta == 0, 0.5 * half, jnp.where((delta > 0) == positive, half, 0.0))
-
-        prob = jnp.stack([1.0 - self.p_away, away(dy, True), away(dy, False),
-                          away(dx, True), away(dx, False)]).astype(jnp.float32)
+        share = jnp.asarray(_AWAY)[robot, opponent]
+        prob = jnp.concatenate([(1.0 - self.p_away)[None], half * share]).astype(jnp.float32)
         dest = jnp.concatenate([opponent[None], jnp.asarray(NEIGHBORS)[opponent]]).astype(jnp.int32)
         return dest, prob
 
