@@ -1,0 +1,103 @@
+"""Execute every notebook in ``notebooks/`` top to bottom and check its results.
+
+Each notebook asserts its own checks in its cells (a failing ``assert`` fails the
+test with the cell's traceback). A notebook may also print one line
+``RESULTS_JSON {...}``; the test parses it and, for the notebooks it knows,
+checks the values again against independent truth (hand Bayes, closed forms).
+
+The kernel runs the interpreter that runs the tests (``sys.executable``), through a
+kernel spec written to a temporary directory, so the notebook sees the same
+installed ``pomdpjax``.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("ipykernel")
+pytest.importorskip("matplotlib")
+
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+ALL = sorted(NOTEBOOKS.glob("*.ipynb"))
+KERNEL = "pomdpjax-tests"
+
+
+@pytest.fixture(scope="module")
+def kernel_env(tmp_path_factory):
+    """A kernel spec named :data:`KERNEL` that runs ``sys.executable``."""
+    root = tmp_path_factory.mktemp("jupyter")
+    spec_dir = root / "kernels" / KERNEL
+    spec_dir.mkdir(parents=True)
+    spec = {"argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+            "display_name": "pomdpjax tests", "language": "python"}
+    (spec_dir / "kernel.json").write_text(json.dumps(spec))
+    old = os.environ.get("JUPYTER_PATH")
+    os.environ["JUPYTER_PATH"] = str(root) + (os.pathsep + old if old else "")
+    yield
+    if old is None:
+        os.environ.pop("JUPYTER_PATH", None)
+    else:
+        os.environ["JUPYTER_PATH"] = old
+
+
+def execute(path: Path, timeout: int = 600) -> "nbformat.NotebookNode":
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=timeout, kernel_name=KERNEL,
+                                     resources={"metadata": {"path": str(path.parent)}})
+    client.execute()
+    return nb
+
+
+def stdout_of(nb) -> str:
+    return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code"
+                   for o in c.get("outputs", []) if o.get("output_type") == "stream")
+
+
+def results_of(nb) -> dict | None:
+    lines = [ln for ln in stdout_of(nb).splitlines() if ln.startswith("RESULTS_JSON ")]
+    return json.loads(lines[-1][len("RESULTS_JSON "):]) if lines else None
+
+
+def check_01_tiger(res: dict) -> None:
+    # Hand Bayes after two growls on the left, computed here independently.
+    want = 0.85**2 / (0.85**2 + 0.15**2)
+    assert res["hand_two_left_growls"] == pytest.approx(want, abs=1e-12)
+    assert res["histogram_two_left_growls"] == pytest.approx(want, abs=1e-6)
+    # Closed-form expectations over 30 steps, γ = 0.95 (see the notebook's section 3).
+    g = [0.95**t for t in range(30)]
+    exact_random = sum(gt * (-1 / 3 + 2 / 3 * (10 - 100) / 2) for gt in g)
+    exact_listen = sum(gt * (-6.5 if t % 3 == 2 else -1.0) for t, gt in enumerate(g))
+    assert res["random_exact"] == pytest.approx(exact_random, rel=1e-9)
+    assert res["listen_exact"] == pytest.approx(exact_listen, rel=1e-9)
+    assert res["episodes"] >= 1000
+    for name in ("random", "listen"):
+        assert res[f"{name}_stderr"] > 0
+        assert abs(res[f"{name}_mean"] - res[f"{name}_exact"]) < 4 * res[f"{name}_stderr"], name
+    assert res["listen_mean"] > res["random_mean"] + 200
+    assert Path(res["plot"]).stat().st_size > 1000
+
+
+CHECKS = {"01_tiger": check_01_tiger}
+
+
+def test_notebooks_exist():
+    assert (NOTEBOOKS / "01_tiger.ipynb") in ALL
+
+
+@pytest.mark.notebook
+@pytest.mark.parametrize("path", ALL, ids=[p.stem for p in ALL])
+def test_notebook_runs_top_to_bottom(path, kernel_env):
+    nb = execute(path)
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+              if o.get("output_type") == "error"]
+    assert not errors, errors
+    res = results_of(nb)
+    if path.stem in CHECKS:
+        assert res is not None, f"{path.name} printed no RESULTS_JSON line"
+        CHECKS[path.stem](res)
