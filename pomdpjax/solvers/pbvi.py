@@ -1,0 +1,439 @@
+"""Point-based value iteration (PBVI / Perseus-style backups) with bounds.
+
+The solver keeps a set ``B`` of reachable beliefs (``float32[M, S]``) and a set of
+alpha vectors ``Gamma`` (``float32[N, S]``), and alternates
+
+1. **backups**, vectorised over the whole belief set under one ``jit``: for every
+   belief ``b`` and action ``a``, the predicted belief ``p = predict(b, a)``, the
+   unnormalised successors ``p * O[a, :, o]`` for every observation, the vector of
+   ``Gamma`` that is best at each, and the backed-up vector::
+
+       alpha_{a,b} = R(a) + g expect_next(sum_o O[a, :, o] * alpha_{i*(b,a,o)}, a)
+
+   The best action's vector is kept for ``b`` when it improves on ``b``'s current
+   value, otherwise ``b``'s current best vector is kept (the Perseus rule), so the
+   value at every belief of ``B``, ``b0`` included, never decreases. ``Gamma``
+   becomes the distinct winners. Cost per sweep: ``O(A * M * N * O * S)`` dense
+   flops plus ``A * M`` calls of ``predict`` / ``expect_next``.
+2. **belief expansion** by forward simulation: a batch of trajectories from ``b0``
+   (one ``lax.scan``, all trajectories at once), each step choosing the lower
+   bound's greedy action, the upper bound's greedy action or a random one, and an
+   observation drawn from ``P(o | b, a)``; new distinct beliefs join ``B``.
+
+Bounds at ``b0``:
+
+- **lower**: ``max_{alpha in Gamma} alpha . b0``. ``Gamma`` starts from the
+  blind-policy vectors ("always do ``a``", iterated up from the constant
+  ``min(R) / (1 - g)``, so each is the value of a real policy or below it) and every
+  backed-up vector is the value of a conditional plan over vectors already in the
+  set, so every vector is a lower bound on ``V*`` and so is their maximum.
+- **upper**: the fast informed bound at ``b0`` (:mod:`pomdpjax.solvers.qmdp`),
+  tightened by a one-step lookahead at ``b0``
+  (``max_a R(b0,a) + g sum_o P(o|b0,a) FIB(b0^{a,o})``, never looser than FIB itself
+  because the FIB is a fixed point of a relaxation of the Bellman operator). It does
+  not improve with the belief set: no sawtooth interpolation (its cost,
+  ``O(M^2 A O S)`` per sweep, is beyond the budget for the larger files).
+
+Belief and vector arrays are padded to power-of-two capacities (padding rows are
+copies of ``b0`` and of an existing vector, harmless duplicates), so the compiled
+sweep is reused until a capacity doubles.
+"""
+from __future__ import annotations
+
+import math
+import time
+from functools import partial
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_discount,
+                                    check_time_limit, linear_model, masked_reward,
+                                    terminal_mask)
+from pomdpjax.solvers.qmdp import fast_informed_bound
+
+__all__ = ["pbvi", "blind_lower_bound", "point_backup", "default_max_beliefs"]
+
+
+# ----- the blind-policy lower bound ------------------------------------------------
+@partial(jax.jit, static_argnames=("max_iter",))
+def _blind(model, tol, max_iter: int):
+    r = masked_reward(model)                                          # [A, S]
+    term = terminal_mask(model)
+    rmin = jnp.min(r)
+    rmin = jnp.where(jnp.any(term), jnp.minimum(rmin, 0.0), rmin)
+    a0 = jnp.full(r.shape, rmin / (1.0 - model.discount), jnp.float32)
+    acts = jnp.arange(model.num_actions, dtype=jnp.int32)
+
+    def body(c):
+        al, _, k = c
+        fut = jax.vmap(lambda v, a: model.expect_next(v, a))(al, acts)
+        al2 = jnp.where(term[None], 0.0, r + model.discount * fut)
+        return al2, jnp.max(jnp.abs(al2 - al)), k + 1
+
+    def cond(c):
+        return (c[1] > tol) & (c[2] < max_iter)
+
+    al, _, k = jax.lax.while_loop(cond, body, (a0, jnp.asarray(jnp.inf, jnp.float32),
+                                               jnp.asarray(0, jnp.int32)))
+    return al, k
+
+
+def blind_lower_bound(model: Any, tol: float = 1e-4, max_iter: int = 10_000) -> AlphaVectorPolicy:
+    """The blind-policy vectors: ``alpha_a`` = value of "always do ``a``" (from below).
+
+    Returns an :class:`AlphaVectorPolicy` with ``A`` vectors (``actions = arange(A)``);
+    each vector is at most the value of its blind policy, so ``max_a alpha_a . b`` is
+    a lower bound on ``V*(b)`` at every belief.
+    """
+    model = linear_model(model)
+    check_discount(model, "blind lower bound")
+    al, _ = _blind(model, jnp.float32(tol), int(max_iter))
+    return AlphaVectorPolicy(al, jnp.arange(model.num_actions, dtype=jnp.int32))
+
+
+# ----- the point-based backup ------------------------------------------------------
+def _predict_all(model, beliefs, a):
+    return jax.vmap(lambda b: model.predict(b, a))(beliefs)
+
+
+def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax.Array):
+    """One point-based backup of ``alphas`` at every belief.
+
+    Args:
+      model: linear-algebra model.
+      beliefs: float32[M, S].
+      alphas: float32[N, S]; actions: int32[N].
+
+    Returns:
+      ``(new_alphas float32[M, S], new_actions int32[M], new_values float32[M],
+      old_best int32[M], old_values float32[M])``: the backed-up vector of the best
+      action at each belief, its value there, and the best current vector and its
+      value (for the keep-the-better rule).
+    """
+    O = jnp.asarray(model.O, jnp.float32)                             # [A, S', O]
+    R = masked_reward(model)                                          # [A, S]
+    term = terminal_mask(model)
+    gamma = model.discount
+    old_vals_all = beliefs @ alphas.T                                 # [M, N]
+    old_best = jnp.argmax(old_vals_all, axis=1).astype(jnp.int32)
+    old_vals = jnp.max(old_vals_all, axis=1)
+
+    def per_action(carry, a):
+        best_alpha, best_act, best_val = carry
+        pred = _predict_all(model, beliefs, a)                        # [M, S']
+        po = pred[:, None, :] * O[a].T[None]                          # [M, O, S']
+        scores = jnp.einsum("mos,ns->mon", po, alphas)               # [M, O, N]
+        pick = jnp.argmax(scores, axis=-1)                            # [M, O]
+        sel = alphas[pick]                                            # [M, O, S']
+        fut = jnp.einsum("mos,so->ms", sel, O[a])                    # [M, S']
+        alpha_a = R[a][None] + gamma * model.expect_next(fut, a)     # [M, S]
+        alpha_a = jnp.where(term[None], 0.0, alpha_a)
+        val = jnp.sum(alpha_a * beliefs, axis=1)                      # [M]
+        better = val > best_val
+        best_alpha = jnp.where(better[:, None], alpha_a, best_alpha)
+        best_act = jnp.where(better, a, best_act)
+        best_val = jnp.where(better, val, best_val)
+        return (best_alpha, best_act, best_val), None
+
+    M, S = beliefs.shape
+    init = (jnp.zeros((M, S), jnp.float32), jnp.zeros((M,), jnp.int32),
+            jnp.full((M,), -jnp.inf, jnp.float32))
+    (new_alpha, new_act, new_val), _ = jax.lax.scan(
+        per_action, init, jnp.arange(model.num_actions, dtype=jnp.int32))
+    return new_alpha, new_act, new_val, old_best, old_vals
+
+
+point_backup = jax.jit(_point_backup)
+
+
+@partial(jax.jit, static_argnames=("batch",))
+def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int):
+    """One Perseus sweep, entirely on device (one ``lax.while_loop``).
+
+    Repeatedly picks ``batch`` beliefs at random among those whose value has not
+    yet reached its value under ``alphas``, backs them up against ``alphas`` (the
+    old set), keeps the new vector when it is at least as good at its belief and the
+    old best vector otherwise, and marks every belief that the new vectors cover.
+
+    Args:
+      beliefs: float32[M, S]; valid: bool[M] (padding rows False).
+      alphas: float32[N, S]; actions: int32[N] (padding rows are copies).
+
+    Returns:
+      ``(new_alphas float32[M + batch, S], new_actions int32[M + batch], count)``:
+      the first ``count`` rows are the new set; every valid belief's value under
+      it is at least its value under ``alphas``.
+    """
+    M, S = beliefs.shape
+    v_old = jnp.max(beliefs @ alphas.T, axis=1)                       # [M]
+    cap = M + batch
+    buf_a = jnp.zeros((cap, S), jnp.float32)
+    buf_u = jnp.zeros((cap,), jnp.int32)
+    v_new = jnp.full((M,), -jnp.inf, jnp.float32)
+
+    def todo(v_new, done):
+        return valid & ~done & (v_new < v_old)
+
+    def cond(c):
+        _, _, n, v_new, done, _ = c
+        return jnp.any(todo(v_new, done)) & (n + batch <= cap)
+
+    def body(c):
+        buf_a, buf_u, n, v_new, done, key = c
+        key, k = jax.random.split(key)
+        pending = todo(v_new, done)
+        prio = jnp.where(pending, jax.random.uniform(k, (M,)), 2.0)
+        _, idx = jax.lax.top_k(-prio, batch)                          # [batch]
+        picked = pending[idx]
+        nb = beliefs[idx]
+        al, ac, val, ob, _ = _point_backup(model, nb, alphas, actions)
+        keep_new = val >= v_old[idx]
+        cand = jnp.where(keep_new[:, None], al, alphas[ob])
+        cand_u = jnp.where(keep_new, ac, actions[ob])
+        first = jnp.argmax(picked)                                    # a picked row
+        cand = jnp.where(picked[:, None], cand, cand[first])
+        cand_u = jnp.where(picked, cand_u, cand_u[first])
+        buf_a = jax.lax.dynamic_update_slice(buf_a, cand, (n, 0))
+        buf_u = jax.lax.dynamic_update_slice(buf_u, cand_u, (n,))
+        v_new = jnp.maximum(v_new, jnp.max(beliefs @ cand.T, axis=1))
+        # a picked belief is covered by its own candidate (up to round-off)
+        done = done.at[idx].set(done[idx] | picked)
+        return buf_a, buf_u, n + batch, v_new, done, key
+
+    buf_a, buf_u, n, _, _, _ = jax.lax.while_loop(
+        cond, body, (buf_a, buf_u, jnp.asarray(0, jnp.int32), v_new, jnp.zeros((M,), bool), key))
+    return buf_a, buf_u, n
+
+
+# ----- belief expansion by forward simulation --------------------------------------
+@partial(jax.jit, static_argnames=("num_traj", "depth"))
+def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
+                      num_traj: int, depth: int):
+    """float32[num_traj * depth, S] beliefs along forward-simulated trajectories,
+    and bool[num_traj * depth] "is a new, live belief" flags."""
+    O = jnp.asarray(model.O, jnp.float32)
+    term = terminal_mask(model)
+    A = model.num_actions
+
+    def step(carry, u):
+        b, alive = carry
+        # u: float32[3] uniforms (mode, random action, observation), drawn up front:
+        # random-bit generation inside the scan body compiles far slower on CPU
+        a_low = _lower_action(lower_set, b)
+        a_up = jnp.argmax(b @ q_upper.T)
+        a_rand = jnp.minimum((u[1] * A).astype(jnp.int32), A - 1)
+        a = jnp.where(u[0] < eps_random, a_rand,
+                      jnp.where(u[0] < eps_random + p_upper, a_up, a_low)).astype(jnp.int32)
+        pred = model.predict(b, a)                                    # [S']
+        po = pred[:, None] * O[a]                                     # [S', O]
+        p_obs = jnp.maximum(jnp.sum(po, axis=0), 0.0)                 # [O]
+        cdf = jnp.cumsum(p_obs)
+        o = jnp.minimum(jnp.sum(cdf < u[2] * cdf[-1]), p_obs.shape[0] - 1)
+        nb = po[:, o] / jnp.maximum(p_obs[o], 1e-30)
+        live_mass = jnp.sum(jnp.where(term, 0.0, nb))
+        alive2 = alive & (live_mass > 1e-6) & (p_obs[o] > 0)
+        nb = jnp.where(alive2, nb, b)
+        return (nb, alive2), (nb, alive2)
+
+    def traj(us):
+        _, (bs, ok) = jax.lax.scan(step, (b0, jnp.asarray(True)), us)
+        return bs, ok
+
+    us = jax.random.uniform(key, (num_traj, depth, 3), jnp.float32)
+    bs, ok = jax.vmap(traj)(us)
+    return bs.reshape(-1, b0.shape[0]), ok.reshape(-1)
+
+
+def _lower_action(alphas_and_actions, b):
+    alphas, actions = alphas_and_actions
+    return actions[jnp.argmax(alphas @ b)]
+
+
+def default_max_beliefs(model: Any, flops: float = 1.5e11) -> int:
+    """Belief-set cap so that one sweep costs about ``flops`` (``M^2 A O S``)."""
+    cost = model.num_actions * model.num_obs * model.num_states
+    return int(min(8192, max(64, math.sqrt(flops / cost))))
+
+
+def _capacity(n: int, minimum: int = 32) -> int:
+    return max(minimum, 1 << (int(n) - 1).bit_length())
+
+
+def _dedupe(alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    _, idx = np.unique(alphas, axis=0, return_index=True)
+    idx = np.sort(idx)
+    return alphas[idx], actions[idx]
+
+
+def _hash_rows(x: np.ndarray, decimals: int = 6) -> list[bytes]:
+    r = np.round(x.astype(np.float64), decimals) + 0.0   # +0.0 folds -0.0 into 0.0
+    return [row.tobytes() for row in r]
+
+
+def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
+         num_trajectories: int = 16, depth: int | None = None, sweeps_per_expansion: int = 2,
+         batch: int = 32,
+         eps_random: float = 0.2, p_upper: float = 0.3, target_lower: float | None = None,
+         tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
+    """Point-based value iteration within a time limit.
+
+    Args:
+      model: a tabular model (dense or sparse).
+      time_limit: wall-clock budget in seconds (> 0), compilation included; checked
+        between sweeps, so a run overshoots by at most one sweep.
+      seed: seeds the belief-expansion simulation (same seed, same belief set).
+      max_beliefs: cap on ``|B|`` (default :func:`default_max_beliefs`).
+      num_trajectories: trajectories per expansion; depth: their length (default
+        ``min(100, 2 / (1 - g))``).
+      sweeps_per_expansion: Perseus sweeps of the whole set between expansions.
+      batch: beliefs backed up at once inside a sweep (larger: fewer steps, more
+        redundant vectors).
+      eps_random, p_upper: probabilities of a random action and of the upper bound's
+        greedy action during expansion (otherwise the lower bound's).
+      target_lower: stop as soon as the lower bound at ``b0`` reaches this value.
+      tol: stop when ``upper - lower <= tol``, or when the belief set is full and a
+        sweep improves the lower bound by less than ``tol * (1 - g)``.
+      max_sweeps: cap on backups.
+
+    Returns:
+      :class:`OfflineResult` with the lower-bound vectors as the policy, ``lower``,
+      ``upper`` (FIB with one-step lookahead), ``history`` of ``(seconds, lower,
+      upper)`` after every sweep and ``info`` with ``beliefs``, ``vectors``,
+      ``time_to_target``.
+    """
+    tl = check_time_limit(time_limit, "time_limit")
+    if tl is None:
+        raise ValueError("time_limit must be a positive number of seconds, got None")
+    for name, v in (("num_trajectories", num_trajectories), ("sweeps_per_expansion", sweeps_per_expansion),
+                    ("batch", batch),
+                    ("max_sweeps", max_sweeps)):
+        if int(v) <= 0:
+            raise ValueError(f"{name} must be a positive integer, got {v}")
+    if max_beliefs is not None and int(max_beliefs) <= 0:
+        raise ValueError(f"max_beliefs must be a positive integer, got {max_beliefs}")
+    if not (0.0 <= eps_random <= 1.0 and 0.0 <= p_upper <= 1.0 and eps_random + p_upper <= 1.0):
+        raise ValueError(f"eps_random={eps_random} and p_upper={p_upper} must be probabilities "
+                         f"with sum at most 1")
+    t0 = time.perf_counter()
+    model = linear_model(model)
+    gamma = check_discount(model, "pbvi")
+    S = model.num_states
+    if depth is None:
+        depth = int(min(100, round(2.0 / (1.0 - gamma))))
+    if int(depth) <= 0:
+        raise ValueError(f"depth must be a positive integer, got {depth}")
+    max_b = int(max_beliefs) if max_beliefs is not None else default_max_beliefs(model)
+    b0 = np.asarray(model.b0, np.float32)
+    b0_j = jnp.asarray(b0)
+
+    # Upper bound: FIB, with a one-step lookahead at b0.
+    fib = fast_informed_bound(model)
+    q_up = fib.policy.alphas
+    upper = float(min(fib.upper, _lookahead_upper(model, b0_j, q_up)))
+
+    # smallest vector capacity: as large as keeps one batch's backup near 3e8 flops
+    per_vec = int(batch) * model.num_obs * S * model.num_actions
+    min_cap = int(min(512, max(64, 1 << int(math.log2(max(1.0, 3e8 / per_vec))))))
+
+    blind = blind_lower_bound(model)
+    alphas = np.asarray(blind.alphas)
+    actions = np.asarray(blind.actions)
+    beliefs = [b0]
+    seen = set(_hash_rows(b0[None]))
+    key = jax.random.key(seed)
+
+    def lower_at_b0(al):
+        return float(np.max(al.astype(np.float64) @ b0.astype(np.float64)))
+
+    lower = lower_at_b0(alphas)
+    hist = [(time.perf_counter() - t0, lower, upper)]
+    time_to_target = 0.0 if (target_lower is not None and lower >= target_lower) else None
+    sweeps = 0
+    full = False
+    stalls = 0
+    saturated = False
+    while True:
+        if time.perf_counter() - t0 >= tl or sweeps >= max_sweeps:
+            break
+        if time_to_target is not None and target_lower is not None:
+            break
+        if upper - lower <= tol:
+            break
+        # --- expansion
+        if not full and sweeps % sweeps_per_expansion == 0:
+            key, k = jax.random.split(key)
+            n_al = alphas.shape[0]
+            cap_a = _capacity(n_al, min_cap)
+            al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
+            ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
+            new_b, ok = _simulate_beliefs(model, k, (jnp.asarray(al_pad), jnp.asarray(ac_pad)),
+                                          q_up, b0_j, jnp.float32(eps_random), jnp.float32(p_upper),
+                                          num_traj=int(num_trajectories), depth=int(depth))
+            new_b = np.asarray(new_b)[np.asarray(ok)]
+            added = 0
+            for h, row in zip(_hash_rows(new_b), new_b):
+                if len(beliefs) >= max_b:
+                    full = True
+                    break
+                if h not in seen:
+                    seen.add(h)
+                    beliefs.append(row / row.sum())
+                    added += 1
+            saturated = added == 0
+        # --- backup
+        M = len(beliefs)
+        n_al = alphas.shape[0]
+        # The belief buffer has its final size from the start and the vector buffer
+        # doubles from min_cap: a handful of compilations per run (compilation, not
+        # arithmetic, dominates small problems on a CPU).
+        cap_m = max_b
+        cap_a = _capacity(n_al, min_cap)
+        B = np.stack(beliefs + [b0] * (cap_m - M)).astype(np.float32)
+        al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
+        ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
+        valid = np.arange(cap_m) < M
+        key, k = jax.random.split(key)
+        buf_a, buf_u, count = _perseus_sweep(model, k, jnp.asarray(B), jnp.asarray(valid),
+                                             jnp.asarray(al_pad), jnp.asarray(ac_pad),
+                                             batch=int(min(batch, cap_m)))
+        count = int(count)
+        alphas, actions = _dedupe(np.asarray(buf_a[:count]), np.asarray(buf_u[:count]))
+        if not np.all(np.isfinite(alphas)):
+            raise FloatingPointError("pbvi produced non-finite alpha vectors (check the model)")
+        sweeps += 1
+        new_lower = lower_at_b0(alphas)
+        improved = new_lower - lower
+        lower = new_lower
+        now = time.perf_counter() - t0
+        hist.append((now, lower, upper))
+        if verbose:
+            print(f"[pbvi] t={now:.2f}s sweep={sweeps} |B|={M} |Gamma|={alphas.shape[0]} "
+                  f"lower={lower:.4f} upper={upper:.4f}")
+        if target_lower is not None and lower >= target_lower and time_to_target is None:
+            time_to_target = now
+        stalls = stalls + 1 if ((full or saturated) and improved < tol * (1.0 - gamma)) else 0
+        if stalls >= 3:
+            break
+    policy = AlphaVectorPolicy(jnp.asarray(alphas, jnp.float32), jnp.asarray(actions, jnp.int32))
+    return OfflineResult(policy=policy, lower=lower, upper=upper, value=float(policy.value(b0_j)),
+                         wall_s=time.perf_counter() - t0, iterations=sweeps, history=tuple(hist),
+                         info={"solver": "pbvi", "beliefs": len(beliefs),
+                               "vectors": int(alphas.shape[0]), "time_to_target": time_to_target,
+                               "upper_kind": "fib+lookahead"})
+
+
+@jax.jit
+def _lookahead_upper(model, b0, q_up):
+    O = jnp.asarray(model.O, jnp.float32)
+    R = masked_reward(model)
+
+    def per_action(a):
+        pred = model.predict(b0, a)                                  # [S']
+        po = pred[:, None] * O[a]                                    # [S', O]
+        # sum_o P(o) max_a' q(a') . b^{a,o} = sum_o max_a' q(a') . (pred * O[:, o])
+        return R[a] @ b0 + model.discount * jnp.sum(jnp.max(q_up @ po, axis=0))
+
+    return jnp.max(jax.vmap(per_action)(jnp.arange(model.num_actions, dtype=jnp.int32)))
