@@ -281,11 +281,38 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     # Devices and processes must be set up before JAX creates its backend.
     batch.configure_host_devices(job["devices"])
+    saved_stdout = None
     if dist is not None:
+        # The collectives library (Gloo) logs on the stdout file descriptor: send
+        # fd 1 to stderr for the run, so that stdout holds only the result.
+        sys.stdout.flush()
+        saved_stdout = os.dup(1)
+        os.dup2(2, 1)
         try:
             batch.init_distributed(*dist, timeout_s=args.coordinator_timeout)
         except (ConnectionError, ValueError) as e:
+            _restore_stdout(saved_stdout)
             raise UsageError(f"--coordinator: {e}")
+    try:
+        text = _eval_job(args, job, t_start)
+    finally:
+        _restore_stdout(saved_stdout)
+    if text is not None:
+        print(text)
+    return 0
+
+
+def _restore_stdout(saved: int | None) -> None:
+    if saved is not None:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None:
+    """Run the job; returns the text for stdout (``None`` on processes other than 0)."""
+    from pomdpjax import batch
+
     if not args.no_cache:
         try:
             batch.enable_compilation_cache(args.cache_dir)
@@ -331,7 +358,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
               f"tree capacity or lower --sims)", file=sys.stderr)
     if pid != 0:
         print(f"process {pid}: done; results gathered by process 0", file=sys.stderr)
-        return 0
+        return None
     if job["out"]:
         batch.write_summary(job["out"], out)
     if args.plot is not None:
@@ -342,11 +369,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         except ImportError:
             raise UsageError("--plot needs matplotlib (pip install 'pomdpjax[notebooks]')")
         out["plot"] = str(path)
-    if args.json:
-        print(json.dumps(out))
-    else:
-        print(_table(out))
-    return 0
+    return json.dumps(out) if args.json else _table(out)
 
 
 def _table(out: dict) -> str:
