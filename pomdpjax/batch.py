@@ -301,11 +301,15 @@ def clear_compiled() -> None:
 
 
 def default_chunk_size(num_episodes: int, num_workers: int = 1) -> int:
-    """Episodes per chunk: about 20 chunks per run (for progress and resumability),
-    between 64 and 1024 episodes, and never more than the run."""
-    n = int(num_episodes)
-    c = max(64, min(1024, math.ceil(n / 20)))
-    c = max(c, int(num_workers))
+    """Episodes per chunk: about 20 chunks per run (for progress and resumability)
+    of a target between 64 and 1024 episodes, balanced so that the last chunk is not
+    mostly padding (200 episodes: 4 chunks of 50, not 64 + 64 + 64 + 8), rounded up
+    to a multiple of ``num_workers`` (the devices) and never more than the run."""
+    n, w = int(num_episodes), max(1, int(num_workers))
+    target = max(64, min(1024, math.ceil(n / 20)), w)
+    chunks = math.ceil(n / target)
+    c = math.ceil(n / chunks)
+    c = math.ceil(c / w) * w
     return min(n, c)
 
 

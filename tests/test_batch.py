@@ -69,8 +69,12 @@ def test_chunk_plan_covers_every_episode_once(n, c, p):
 def test_default_chunk_size_bounds(n, w):
     c = batch.default_chunk_size(n, w)
     assert 1 <= c <= n
-    assert c <= max(1024, w)
-    assert c >= min(n, 64)
+    assert c <= max(1024, w) + w
+    assert c >= min(n, 32)
+    assert c == n or c % w == 0
+    chunks = -(-n // c)
+    assert chunks * c - n < c  # the padding is less than one chunk
+    assert batch.default_chunk_size(200, 2) == 50
 
 
 def test_chunk_plan_rejects_non_positive():
