@@ -250,8 +250,19 @@ def test_kill_and_resume_gives_the_same_results(tmp_path, cache_dir):
         batch.load_episodes(clean / "episodes.jsonl")
     assert resumed["mean_discounted_return"] == json.loads(p.stdout)["mean_discounted_return"]
 
-    # Resuming with other settings is refused, and so is reusing the directory.
-    p = _run([*common[:-2], "--seed", "5", "--out", killed, "--resume"], cache_dir, timeout=60)
-    assert p.returncode == 2 and "cannot resume" in p.stderr and "Traceback" not in p.stderr
-    p = _run([*common, "--out", clean], cache_dir, timeout=60)
-    assert p.returncode == 2 and "already holds a run" in p.stderr
+
+
+def test_run_directory_guards(tmp_path, capsys, monkeypatch):
+    # In-process: both refusals happen before anything is compiled.
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    job = ["eval", "--env", "tiger", "--episodes", "12", "--max-steps", "3", "--quiet",
+           "--no-cache", "--out", str(tmp_path)]
+    assert cli.main(job) == 0
+    capsys.readouterr()
+    assert cli.main(job) == 2
+    err = capsys.readouterr().err
+    assert "already holds a run; pass --resume" in err and len(err.splitlines()) == 1
+    assert cli.main([*job, "--seed", "5", "--resume"]) == 2
+    assert "cannot resume" in capsys.readouterr().err
+    assert cli.main([*job, "--resume"]) == 0  # the same job: nothing to compute
+    assert "resumed episodes" in capsys.readouterr().out
