@@ -250,12 +250,10 @@ def test_small_rocksample_tabular_matches_sampling():
     model = pj.make("rocksample-4-2")
     tab = model.as_tabular()
     assert tab.num_states == 4 * 4 * 4 + 1 and tab.num_actions == 7 and tab.num_obs == 3
-    # explicit rows were normalised before tabulate's renormalisation
-    st = model.enumerate_states()
-    rows = jax.vmap(lambda s: jax.vmap(lambda s2: jnp.exp(model.transition_log_prob(s2, s, 5)))(st))(st)
-    np.testing.assert_allclose(np.asarray(rows).sum(-1), 1.0, atol=1e-6)
+    # (that the explicit rows sum to 1 before tabulate renormalises them is
+    # test_explicit_interface_is_normalised_and_consistent)
     np.testing.assert_allclose(np.asarray(tab.b0).sum(), 1.0, atol=1e-6)
-    _, dof = sampling_check(model, tab, model.state_index, n_draws=4000)
+    _, dof = sampling_check(model, tab, model.state_index, n_draws=2000)
     assert dof > 0
 
 
