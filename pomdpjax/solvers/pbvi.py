@@ -437,3 +437,25 @@ def _lookahead_upper(model, b0, q_up):
         return R[a] @ b0 + model.discount * jnp.sum(jnp.max(q_up @ po, axis=0))
 
     return jnp.max(jax.vmap(per_action)(jnp.arange(model.num_actions, dtype=jnp.int32)))
+
+
+# ----- registry: ``eval --solver pbvi`` -------------------------------------------
+DEFAULT_TIME_LIMIT = 10.0
+
+
+def _pbvi_factory(model, settings):
+    """PBVI for ``time_limit`` seconds (default 10); ``particles``, when given, caps
+    the belief set."""
+    tl = settings.get("time_limit")
+    res = pbvi(model, DEFAULT_TIME_LIMIT if tl is None else tl,
+               max_beliefs=settings.get("particles"))
+    return res.policy.as_planner("pbvi")
+
+
+def _register() -> None:
+    from pomdpjax.solvers.registry import register_solver
+
+    register_solver("pbvi", _pbvi_factory)
+
+
+_register()

@@ -13,8 +13,10 @@ backup builds, for every action ``a`` and every map ``sigma`` from observations 
   1997): the cross-sum over observations is pruned after each observation by
   pointwise dominance and then a linear-programming filter (Lark's algorithm through
   ``scipy.optimize.linprog``). It runs to convergence on small problems (Tiger) and
-  returns rigorous bounds: with ``eps = sup_b |V_h(b) - V_{h-1}(b)|`` (computed
-  exactly by linear programs), ``|V_h - V*| <= g eps / (1 - g)`` everywhere.
+  returns rigorous bounds: with ``d = sup_b |V_h(b) - V_{h-1}(b)|`` (computed
+  exactly by linear programs) and ``eta = 2 O eps`` the most that pruning with
+  tolerance ``eps`` can lose in one backup, ``|V_h - V*| <= (g d + eta) / (1 - g)``
+  everywhere.
 
 The projections ``g_{a,o}`` are computed for all vectors at once through the shared
 ``expect_next`` interface (dense or sparse models); Python loops run only over
@@ -24,7 +26,6 @@ Terminal states have value zero (the runner stops there).
 from __future__ import annotations
 
 import time
-from functools import partial
 from typing import Any
 
 import jax
@@ -229,7 +230,7 @@ def sup_norm_difference(a: np.ndarray, b: np.ndarray) -> float:
 
 def pruned_value_iteration(model: Any, horizon: int | None = None, tol: float = 1e-3,
                            time_limit: float | None = None, max_iter: int = 10_000,
-                           eps: float = 1e-9) -> OfflineResult:
+                           eps: float = 1e-9, init: AlphaVectorPolicy | None = None) -> OfflineResult:
     """Exact value iteration with incremental pruning.
 
     Args:
@@ -240,6 +241,9 @@ def pruned_value_iteration(model: Any, horizon: int | None = None, tol: float = 
       time_limit: stop after this many seconds (checked between backups).
       max_iter: cap on backups.
       eps: pruning tolerance.
+      init: start from these vectors instead of ``V_0 = 0`` (a warm start, e.g. a
+        point-based solution). The bounds stay rigorous for any start: they only use
+        the contraction of the exact backup.
 
     Returns:
       :class:`OfflineResult`; for the infinite horizon (``discount < 1``) ``lower``
@@ -256,8 +260,13 @@ def pruned_value_iteration(model: Any, horizon: int | None = None, tol: float = 
     gamma = float(model.discount)
     R = np.asarray(masked_reward(model), np.float64)
     b0 = np.asarray(model.b0, np.float64)
-    alphas = np.zeros((1, S))
-    actions = np.zeros((1,), np.int32)
+    if init is None:
+        alphas = np.zeros((1, S))
+        actions = np.zeros((1,), np.int32)
+    else:
+        if init.num_states != S:
+            raise ValueError(f"init has vectors over {init.num_states} states, the model has S={S}")
+        alphas, actions = prune(np.asarray(init.alphas, np.float64), np.asarray(init.actions), eps=eps)
     hist = []
     lower = upper = None
     width = np.inf
@@ -278,7 +287,10 @@ def pruned_value_iteration(model: Any, horizon: int | None = None, tol: float = 
         v = float(np.max(new_alphas @ b0))
         if horizon is None and gamma < 1.0:
             diff = sup_norm_difference(new_alphas, alphas)
-            width = gamma * diff / (1.0 - gamma)
+            # each prune loses at most eps at any belief; a backup prunes 2 * O times
+            # along any chain of the incremental cross-sum
+            eta = 2 * nO * eps
+            width = (gamma * diff + eta) / (1.0 - gamma)
             lower, upper = v - width, v + width
         alphas, actions = new_alphas, new_actions
         hist.append((time.perf_counter() - t0, np.nan if lower is None else lower,
@@ -292,3 +304,26 @@ def pruned_value_iteration(model: Any, horizon: int | None = None, tol: float = 
                          wall_s=time.perf_counter() - t0, iterations=k, history=tuple(hist),
                          info={"solver": "vi", "converged": bool(2 * width <= tol),
                                "bound_width": float(2 * width) if np.isfinite(width) else None})
+
+
+# ----- registry: ``eval --solver vi`` ---------------------------------------------
+DEFAULT_TIME_LIMIT = 60.0
+
+
+def _vi_factory(model, settings):
+    """Pruned value iteration to convergence or ``time_limit`` (default 60 s);
+    ``max_depth``, when given, is a finite horizon instead."""
+    tl = settings.get("time_limit")
+    horizon = settings.get("max_depth")
+    res = pruned_value_iteration(model, horizon=horizon,
+                                 time_limit=DEFAULT_TIME_LIMIT if tl is None else tl)
+    return res.policy.as_planner("vi")
+
+
+def _register() -> None:
+    from pomdpjax.solvers.registry import register_solver
+
+    register_solver("vi", _vi_factory)
+
+
+_register()

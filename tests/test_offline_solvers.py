@@ -1,0 +1,299 @@
+"""Offline solvers: exact / pruned value iteration, QMDP, FIB, PBVI, alpha policies.
+
+Truth comes from outside the code under test: hand-computed Tiger values, a
+brute-force belief-tree recursion, SARSOP's reference bounds (REFERENCE.md).
+"""
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import pomdpjax
+from pomdpjax.solvers import make_solver
+from pomdpjax.solvers.alpha import AlphaVectorPolicy, belief_probs, linear_model
+from pomdpjax.solvers.pbvi import blind_lower_bound, pbvi, point_backup
+from pomdpjax.solvers.qmdp import fast_informed_bound, qmdp
+from pomdpjax.solvers.vi import (exact_value_iteration, projections, prune,
+                                 pruned_value_iteration, sup_norm_difference)
+
+DATA = Path(__file__).parents[1] / ".." / "shared" / "data" / "pomdp"
+# SARSOP lower bounds after 60 s (REFERENCE.md); Tiger converged.
+SARSOP_LOWER = {"Tiger.pomdp": 19.3711, "Tiger.pomdpx": 19.3711, "Hallway.pomdp": 0.9937,
+                "Hallway2.pomdp": 0.3590, "TagAvoid.pomdp": -6.2007,
+                "RockSample_7_8.pomdpx": 21.1127}
+
+
+@pytest.fixture(scope="module")
+def tiger():
+    return pomdpjax.make("tiger").as_tabular()
+
+
+def _arrays(m):
+    return (np.asarray(m.T, np.float64), np.asarray(m.O, np.float64),
+            np.asarray(m.expected_reward(), np.float64), float(m.discount))
+
+
+def brute_force_value(m, b, h):
+    """V_h(b) by the belief-tree recursion over all action/observation sequences."""
+    T, O, R, g = _arrays(m)
+    if h == 0:
+        return 0.0
+    best = -np.inf
+    for a in range(T.shape[0]):
+        v = float(R[a] @ b)
+        pred = b @ T[a]
+        for o in range(O.shape[2]):
+            po = pred * O[a, :, o]
+            p = po.sum()
+            if p > 1e-12:
+                v += g * p * brute_force_value(m, po / p, h - 1)
+        best = max(best, v)
+    return best
+
+
+# ----- exact value iteration ------------------------------------------------------
+def test_vi_hand_values_tiger(tiger):
+    b0 = np.array([0.5, 0.5])
+    # horizon 1: listen (-1) beats opening (0.5 * -100 + 0.5 * 10 = -45)
+    assert exact_value_iteration(tiger, 1).value == pytest.approx(-1.0, abs=1e-5)
+    # horizon 2 at b0: listen twice = -1 - 0.95 = -1.95 (listen then open: -1 + 0.95 * -6.5)
+    assert exact_value_iteration(tiger, 2).value == pytest.approx(-1.95, abs=1e-5)
+    # horizon 1 at a confident belief: open-right pays 0.97 * 10 - 0.03 * 100 = 6.7
+    p1 = exact_value_iteration(tiger, 1).policy
+    assert float(p1.value(jnp.array([0.97, 0.03]))) == pytest.approx(6.7, abs=1e-4)
+    assert int(p1.action(jnp.array([0.97, 0.03]))) == 2
+    # horizon 2 at (0.85, 0.15): listen then open right after growl-left.
+    # P(growl-left) = 0.85 * 0.85 + 0.15 * 0.15 = 0.745, posterior 0.7225 / 0.745
+    pl = 0.7225 / 0.745
+    open_r = pl * 10 - (1 - pl) * 100
+    v2 = -1 + 0.95 * (0.745 * max(open_r, -1) + 0.255 * -1)
+    p2 = exact_value_iteration(tiger, 2).policy
+    assert float(p2.value(jnp.array([0.85, 0.15]))) == pytest.approx(max(v2, -6.5 - 0.95), abs=1e-4)
+    assert brute_force_value(tiger, b0, 2) == pytest.approx(-1.95, abs=1e-6)
+
+
+def test_vi_enumeration_and_pruning_agree_with_brute_force(tiger):
+    rng = np.random.default_rng(0)
+    beliefs = np.concatenate([np.eye(2), rng.dirichlet([1, 1], size=8)])
+    for h in (1, 2, 3):
+        full = exact_value_iteration(tiger, h).policy
+        pr = pruned_value_iteration(tiger, horizon=h).policy
+        assert pr.num_vectors <= full.num_vectors
+        for b in beliefs:
+            truth = brute_force_value(tiger, b, h)
+            assert float(full.value(jnp.asarray(b, jnp.float32))) == pytest.approx(truth, abs=1e-3)
+            assert float(pr.value(jnp.asarray(b, jnp.float32))) == pytest.approx(truth, abs=1e-3)
+
+
+def test_vi_refuses_explosion_and_bad_horizon(tiger):
+    with pytest.raises(ValueError, match="max_vectors"):
+        exact_value_iteration(tiger, 4, max_vectors=1000)
+    for bad in (0, -1, 1.5, "3"):
+        with pytest.raises(ValueError, match="horizon must be a positive integer"):
+            exact_value_iteration(tiger, bad)
+        with pytest.raises(ValueError, match="horizon must be a positive integer"):
+            pruned_value_iteration(tiger, horizon=bad)
+    with pytest.raises(ValueError, match="time_limit must be a positive"):
+        pruned_value_iteration(tiger, time_limit=0)
+
+
+def test_prune_keeps_exactly_the_useful_vectors():
+    # S = 2: a (1,0), b (0,1), c (0.6,0.6) useful in the middle, d (0.4,0.4) dominated
+    # by the envelope but by no single vector, e pointwise dominated by a.
+    al = np.array([[1.0, 0.0], [0.0, 1.0], [0.6, 0.6], [0.4, 0.4], [0.9, -0.1]])
+    kept, acts = prune(al, np.arange(5))
+    assert sorted(acts.tolist()) == [0, 1, 2]
+    # the sup-norm difference of two PWLC functions, by hand: removing c changes V
+    # most at b = (0.5, 0.5): 0.6 - 0.5
+    assert sup_norm_difference(al[:3], al[:2]) == pytest.approx(0.1, abs=1e-7)
+
+
+@pytest.mark.slow
+def test_tiger_converges_to_sarsop_value(tiger):
+    warm = pbvi(tiger, 60.0, tol=1e-3)
+    res = pruned_value_iteration(tiger, tol=0.01, init=warm.policy)
+    assert res.info["converged"]
+    assert res.lower <= 19.3711 + 1e-3 and res.upper >= 19.3711 - 1e-3
+    assert res.upper - res.lower <= 0.01
+    assert res.value == pytest.approx(19.37, abs=0.01)
+
+
+# ----- QMDP and FIB ------------------------------------------------------------------
+def test_qmdp_tiger_closed_form(tiger):
+    # Knowing the state, always open the free door: V_MDP = 10 / (1 - 0.95) = 200, so
+    # Q(listen) = -1 + 0.95 * 200 = 189 beats Q(open) = 0.5 * (-90) + 0.5 * 200 = 55 at b0.
+    r = qmdp(tiger)
+    assert r.upper == pytest.approx(189.0, abs=1e-3)
+    q = np.asarray(r.policy.alphas)
+    np.testing.assert_allclose(q[0], [189.0, 189.0], atol=1e-3)
+    np.testing.assert_allclose(q[1], [-100 + 190.0, 10 + 190.0], atol=1e-3)
+
+
+def test_fib_below_qmdp_above_optimum_tiger(tiger):
+    q = np.asarray(qmdp(tiger).policy.alphas)
+    f = fast_informed_bound(tiger)
+    assert np.all(np.asarray(f.policy.alphas) <= q + 1e-4)
+    assert f.upper >= 19.3721 - 1e-4   # SARSOP's upper bound on Tiger
+
+
+def _files():
+    if not DATA.is_dir():
+        return []
+    return [f for f in SARSOP_LOWER if (DATA / f).exists()]
+
+
+@pytest.fixture(scope="module")
+def file_models():
+    if not DATA.is_dir():
+        pytest.skip(f"shared data folder {DATA} is absent")
+    io = pytest.importorskip("pomdpjax.models.io")
+    return {f: io.load_model(DATA / f) for f in _files()}
+
+
+def test_qmdp_fib_bound_sarsop_lower_on_every_file(file_models):
+    assert file_models, "no reference files found"
+    for name, m in file_models.items():
+        q = qmdp(m)
+        f = fast_informed_bound(m)
+        assert np.all(np.asarray(f.policy.alphas) <= np.asarray(q.policy.alphas) + 1e-3), name
+        assert f.upper <= q.upper + 1e-4, name
+        assert f.upper >= SARSOP_LOWER[name], (name, f.upper)
+        assert q.upper >= SARSOP_LOWER[name], (name, q.upper)
+
+
+def test_sparse_and_dense_agree(tiger):
+    sparse = pytest.importorskip("pomdpjax.models.sparse")
+    sp = sparse.to_sparse(tiger)
+    np.testing.assert_allclose(qmdp(sp).policy.alphas, qmdp(tiger).policy.alphas, atol=1e-4)
+    np.testing.assert_allclose(fast_informed_bound(sp).policy.alphas,
+                               fast_informed_bound(tiger).policy.alphas, atol=1e-4)
+    al = jnp.asarray([[1.0, -2.0], [0.5, 3.0], [-1.0, 0.0]])
+    np.testing.assert_allclose(projections(sp, al), projections(tiger, al), atol=1e-5)
+    B = jnp.asarray([[0.5, 0.5], [0.9, 0.1], [0.2, 0.8]])
+    acts = jnp.arange(3, dtype=jnp.int32)
+    for x, y in zip(point_backup(sp, B, al, acts), point_backup(tiger, B, al, acts)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-4)
+
+
+def test_point_backup_matches_exact_backup_at_beliefs(tiger):
+    """A point-based backup at b equals the exact backup's value at b."""
+    al = exact_value_iteration(tiger, 2).policy
+    exact3 = exact_value_iteration(tiger, 3).policy
+    B = jnp.asarray(np.random.default_rng(1).dirichlet([1, 1], size=16), jnp.float32)
+    _, _, val, _, _ = point_backup(tiger, B, al.alphas, al.actions)
+    np.testing.assert_allclose(np.asarray(val), np.asarray(exact3.value(B)), atol=1e-3)
+
+
+# ----- PBVI ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def tiger_pbvi(tiger):
+    return pbvi(tiger, 60.0, tol=1e-3, seed=0)
+
+
+def test_pbvi_tiger_bounds_and_monotone(tiger_pbvi, tiger):
+    r = tiger_pbvi
+    hist = np.asarray(r.history)
+    assert np.all(np.diff(hist[:, 1]) >= -1e-4), "lower bound decreased"
+    assert np.all(hist[:, 1] <= hist[:, 2] + 1e-6)
+    assert r.lower <= r.upper
+    blind = float(blind_lower_bound(tiger).value(tiger.b0))
+    assert r.lower >= blind - 1e-6
+    # the optimum is 19.3711 (SARSOP's converged bounds); a valid lower bound
+    # cannot exceed its upper bound 19.3721 beyond float32 round-off
+    assert 19.36 <= r.lower <= 19.3721 + 1e-3
+
+
+def test_pbvi_simulated_return_agrees_with_bound(tiger_pbvi, tiger):
+    planner = tiger_pbvi.policy.as_planner()
+    res = pomdpjax.evaluate(jax.random.key(3), tiger, tiger, pomdpjax.Histogram.from_model(tiger),
+                            planner, num_episodes=2000, max_steps=200)
+    mean, se = res.summary["mean_discounted_return"], res.summary["stderr"]
+    assert abs(mean - tiger_pbvi.lower) <= 3 * se, (mean, se, tiger_pbvi.lower)
+
+
+def test_pbvi_bad_input(tiger):
+    for bad in (0, -1.0, float("nan"), None, "x"):
+        with pytest.raises(ValueError, match="time_limit must be a positive"):
+            pbvi(tiger, bad)
+    with pytest.raises(ValueError, match="max_beliefs"):
+        pbvi(tiger, 1.0, max_beliefs=0)
+    with pytest.raises(ValueError, match="discount"):
+        pbvi(pomdpjax.tabular_pomdp(np.ones((1, 1, 1)), np.ones((1, 1, 1)), np.zeros((1, 1)),
+                                    np.ones(1), 1.0), 1.0)
+
+
+def test_pbvi_hallway_short_run(file_models):
+    m = file_models.get("Hallway.pomdp")
+    if m is None:
+        pytest.skip("Hallway.pomdp absent")
+    r = pbvi(m, 8.0, seed=0)
+    hist = np.asarray(r.history)
+    assert np.all(np.diff(hist[:, 1]) >= -1e-5)
+    assert r.lower <= r.upper
+    assert r.upper >= SARSOP_LOWER["Hallway.pomdp"]
+    assert r.lower > float(blind_lower_bound(m).value(m.b0))
+
+
+# ----- alpha-vector policy --------------------------------------------------------
+def test_alpha_policy_value_action_by_hand():
+    p = AlphaVectorPolicy.create([[1.0, 0.0], [0.0, 1.0], [0.6, 0.6]], [2, 0, 1])
+    b = jnp.asarray([[1.0, 0.0], [0.5, 0.5], [0.1, 0.9]])
+    np.testing.assert_allclose(np.asarray(p.value(b)), [1.0, 0.6, 0.9], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(p.action(b)), [2, 1, 0])
+    assert float(jax.jit(p.value)(b[1])) == pytest.approx(0.6)
+
+
+def test_alpha_policy_create_errors():
+    with pytest.raises(ValueError, match=r"alphas\[0, 1\]"):
+        AlphaVectorPolicy.create([[0.0, np.nan]], [0])
+    with pytest.raises(ValueError, match=r"actions\[1\]=5 is out of range"):
+        AlphaVectorPolicy.create([[0.0], [1.0]], [0, 5], num_actions=3)
+    with pytest.raises(ValueError, match="shape"):
+        AlphaVectorPolicy.create([[0.0], [1.0]], [0])
+
+
+def test_policy_save_load_round_trip(tmp_path, tiger):
+    p = exact_value_iteration(tiger, 3).policy
+    p.save(tmp_path / "pol.npz")
+    q = AlphaVectorPolicy.load(tmp_path / "pol.npz", num_actions=3)
+    np.testing.assert_array_equal(np.asarray(p.alphas), np.asarray(q.alphas))
+    np.testing.assert_array_equal(np.asarray(p.actions), np.asarray(q.actions))
+    io = pytest.importorskip("pomdpjax.models.io")
+    if not hasattr(io, "write_policy"):
+        pytest.skip("no SARSOP .policy writer")
+    p.save(tmp_path / "pol.policy")
+    r = AlphaVectorPolicy.load(tmp_path / "pol.policy")
+    np.testing.assert_array_equal(np.asarray(p.alphas), np.asarray(r.alphas))
+    np.testing.assert_array_equal(np.asarray(p.actions), np.asarray(r.actions))
+    with pytest.raises(FileNotFoundError, match="policy file not found"):
+        AlphaVectorPolicy.load(tmp_path / "missing.npz")
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.lists(st.integers(0, 4), min_size=1, max_size=20))
+def test_belief_probs_of_particles_is_empirical_histogram(states):
+    class P:  # a particle set over integer states
+        pass
+
+    bel = P()
+    bel.states = jnp.asarray(states, jnp.int32)
+    probs = np.asarray(belief_probs(bel, 5))
+    np.testing.assert_allclose(probs, np.bincount(states, minlength=5) / len(states), atol=1e-6)
+
+
+def test_registry_and_linear_model(tiger):
+    composed = pomdpjax.make("tiger")
+    assert linear_model(composed).num_states == 2
+    planner = make_solver("qmdp", composed, {"time_limit": None})
+    a, _, info = planner.plan(jax.random.key(0), tiger, pomdpjax.Histogram.from_model(tiger), ())
+    assert int(a) == 0 and float(info["value"]) == pytest.approx(189.0, abs=1e-3)
+    with pytest.raises(ValueError, match="unknown solver"):
+        make_solver("not-a-solver", tiger, {})
+    with pytest.raises(TypeError, match="tabular model"):
+        linear_model(object())
