@@ -192,6 +192,7 @@ class POMDP:
     # ----- derived ------------------------------------------------------------
     def step(self, key: PRNGKey, state: State, action: Action) -> Step:
         """The blackbox G: ``(s', o, r, done) ~ G(s, a)`` from T, O and R."""
+        check_action(action, self.num_actions)
         k_t, k_o = jax.random.split(key)
         next_state = self.transition(k_t, state, action)
         obs = self.observe(k_o, next_state, action)
