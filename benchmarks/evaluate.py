@@ -6,7 +6,8 @@ summary line. Compile time is reported apart from run time: the batch runner tha
 :func:`pomdpjax.evaluate` uses is compiled once per (environment, seed count), then
 the whole evaluation (every chunk, results copied back to the host) is timed
 ``--repeats`` times; ``env_steps_per_s`` is steps taken / run seconds of the best
-repeat (``median_env_steps_per_s`` is reported too). A separate
+repeat (``median_env_steps_per_s`` is reported too; ``env_steps_per_cpu_s`` divides
+by the process's CPU time instead, the steadier figure on a shared machine). A separate
 ``pomdpjax.evaluate`` call at the largest seed count cross-checks the figure
 through the public function (``evaluate_env_steps_per_s``).
 
@@ -95,17 +96,19 @@ def main(argv=None) -> int:
                 return steps, np.concatenate(disc)
 
             run_all()  # warm-up (first-call allocations)
-            times = []
+            times, cpu = [], []
             for _ in range(args.repeats):
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 steps, disc = run_all()
                 times.append(time.perf_counter() - t0)
+                cpu.append(time.process_time() - c0)
             best, med = min(times), float(np.median(times))
             row = {"bench": "evaluate", "env": env, "belief": belief_name, "solver": "random",
                    "seeds": n, "max_steps": args.max_steps, "chunk_size": chunk,
                    "total_steps": steps, "compile_s": round(compile_s, 3),
                    "run_s_best": best, "run_s_median": med,
                    "env_steps_per_s": steps / best, "median_env_steps_per_s": steps / med,
+                   "env_steps_per_cpu_s": steps / min(cpu),
                    "mean_discounted_return": float(disc.mean()),
                    "devices": len(devices), "impl": args.impl or "threefry2x32"}
             rows.append(row)

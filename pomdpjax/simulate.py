@@ -326,7 +326,7 @@ def evaluate(
     Args:
       key: base key; episode ``i`` uses ``fold_in(key, i)``. Its implementation
         is kept: ``jax.random.key(seed, impl="rbg")`` and the like are an opt-in
-        (see ``docs/notebooks.md``; Threefry, the default, was the fastest on CPU).
+        (see ``docs/performance.md``; Threefry, the default, was as fast as any on CPU).
       env_model, agent_model, belief0, planner, max_steps: as in :func:`run_episode`.
       num_episodes: > 0.
       chunk_size: episodes per compiled batch. Default: balanced chunks of at most
