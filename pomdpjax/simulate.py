@@ -9,6 +9,12 @@ any more (state, belief and planner state are frozen, rewards are zero, ``active
 is ``False``). Episode ``i`` of an evaluation uses the key
 ``jax.random.fold_in(key, i)``, so results do not depend on chunking, batching or
 sharding: the same seeds give the same episodes, one by one or ten thousand at once.
+
+Evaluation departs from the sketch's "``vmap`` of the episode ``scan``": it runs one
+``lax.while_loop`` over time around a ``vmap``-ed step (the same step function), so
+a batch stops when its last episode terminates, and it carries running sums instead
+of per-step arrays. The results are the same, bit for bit; it is faster (see
+``docs/performance.md``).
 """
 from __future__ import annotations
 
