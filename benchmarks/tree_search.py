@@ -1,0 +1,197 @@
+"""Tree-search speed and quality, side by side with pomdp-py in the same invocation.
+
+    .venv/bin/python benchmarks/tree_search.py speed [--sims 1000] [--batch 1000]
+    .venv/bin/python benchmarks/tree_search.py quality --env rocksample-7-8 --sims 1000 --episodes 200
+
+``speed`` measures planning throughput (simulations per second) of PO-UCT on Tiger
+(depth 10) and POMCP on RockSample(7,8) (depth 30, 1000 particles) at batch 1
+(``plan`` called step after step on one belief) and at batch B (``vmap(plan)`` over
+B beliefs and keys), compile time apart, then runs
+``../shared/anchors/pomdp_py_bench.py`` (pomdp-py in its own virtual environment,
+``--pomdp-py-python``) on the same problems with the same simulations and depth,
+and prints ratios. Wall-clock and process-CPU rates are both reported (the
+machine is shared: the CPU rate is the less disturbed one).
+
+``quality`` evaluates a planner over many seeds with :func:`pomdpjax.evaluate` and
+prints the mean discounted return with its standard error.
+
+Every mode prints one JSON object on stdout.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import pomdpjax as pj
+from pomdpjax.solvers.pomcp import pomcp
+from pomdpjax.solvers.pouct import pouct
+
+ROOT = Path(__file__).resolve().parents[1]
+ANCHOR = ROOT / ".." / "shared" / "anchors" / "pomdp_py_bench.py"
+
+
+def _timed(fn, *args, repeats=3):
+    """(min wall s, min cpu s) over ``repeats`` calls of a compiled function."""
+    walls, cpus = [], []
+    for _ in range(repeats):
+        t, c = time.perf_counter(), time.process_time()
+        jax.block_until_ready(fn(*args))
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return min(walls), min(cpus)
+
+
+def _problem(name):
+    if name == "tiger":
+        model = pj.make("tiger")
+        belief = pj.Histogram.from_model(model)
+        planner = lambda sims: pouct(num_sims=sims, max_depth=10, exploration_const=50.0)
+        return model, belief, planner, "pouct", 10
+    model = pj.make("rocksample-7-8")
+    belief = pj.Particles.from_model(jax.random.key(0), model, 1000)
+    planner = lambda sims: pomcp(num_sims=sims, max_depth=30, exploration_const=5.0,
+                                 num_visits_init=1)
+    return model, belief, planner, "pomcp", 30
+
+
+def speed_one(name: str, sims: int, batch: int, steps: int) -> dict:
+    model, belief, make_planner, solver, depth = _problem(name)
+    planner = make_planner(sims)
+    state = planner.init(jax.random.key(0), model, belief)
+
+    # batch 1: `steps` plan calls in one jitted scan (as the episode runner does)
+    def many(keys, b, s):
+        def body(c, k):
+            a, _, info = planner.plan(k, model, b, s)
+            return c + info["num_sims"], a
+        return jax.lax.scan(body, jnp.zeros((), jnp.int32), keys)
+
+    keys1 = jax.random.split(jax.random.key(1), steps)
+    t0, c0 = time.perf_counter(), time.process_time()
+    f1 = jax.jit(many).lower(keys1, belief, state).compile()
+    compile1 = (time.perf_counter() - t0, time.process_time() - c0)
+    n1 = int(f1(keys1, belief, state)[0])
+    w1, cpu1 = _timed(f1, keys1, belief, state)
+
+    # batch B: one vmapped plan over B beliefs and keys
+    bb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), belief)
+    sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), state)
+    keysb = jax.random.split(jax.random.key(2), batch)
+    def one(k, b, s):      # the action depends on the whole search (nothing is elided)
+        a, _, info = planner.plan(k, model, b, s)
+        return a, info["num_sims"]
+
+    fb_ = jax.jit(jax.vmap(one))
+    t0, c0 = time.perf_counter(), time.process_time()
+    fb = fb_.lower(keysb, bb, sb).compile()
+    compileb = (time.perf_counter() - t0, time.process_time() - c0)
+    nb = int(np.asarray(fb(keysb, bb, sb)[1]).sum())
+    wb, cpub = _timed(fb, keysb, bb, sb, repeats=2)
+    return {"problem": name, "solver": solver, "sims_per_step": sims, "max_depth": depth,
+            "batch1": {"plan_calls": steps, "sims_per_s_wall": n1 / w1, "sims_per_s_cpu": n1 / cpu1,
+                       "compile_s_wall": compile1[0], "compile_s_cpu": compile1[1]},
+            f"batch{batch}": {"sims_per_s_wall": nb / wb, "sims_per_s_cpu": nb / cpub,
+                              "compile_s_wall": compileb[0], "compile_s_cpu": compileb[1]}}
+
+
+def pomdp_py(python: str, name: str, sims: int, episodes: int, steps: int | None) -> dict:
+    if not Path(python).exists() or not ANCHOR.exists():
+        return {"error": f"pomdp-py not run: {python} or {ANCHOR} missing"}
+    cmd = [python, str(ANCHOR), "tiger" if name == "tiger" else "rocksample", "--sims", str(sims),
+           "--episodes", str(episodes)]
+    if steps:
+        cmd += ["--steps", str(steps)]
+    t0, c0 = time.perf_counter(), os.times()
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    c1 = os.times()
+    if out.returncode != 0:
+        return {"error": out.stderr.strip().splitlines()[-1:] or "failed", "cmd": " ".join(cmd)}
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    res["cmd"] = " ".join(cmd)
+    res["wall_s"] = time.perf_counter() - t0
+    res["child_cpu_s"] = (c1.children_user + c1.children_system) - (c0.children_user + c0.children_system)
+    return res
+
+
+def cmd_speed(args) -> dict:
+    out = {"machine": f"{os.cpu_count()} CPUs, shared with other work", "jax": jax.__version__,
+           "results": []}
+    for name in args.problems.split(","):
+        mine = speed_one(name, args.sims, args.batch, args.steps)
+        peer = pomdp_py(args.pomdp_py_python, name, args.sims, args.peer_episodes,
+                        args.peer_steps if name == "rocksample" else None)
+        row = {"pomdpjax": mine, "pomdp_py": peer}
+        if "sims_per_s" in peer:
+            p = peer["sims_per_s"]
+            row["ratio_batch1_wall"] = mine["batch1"]["sims_per_s_wall"] / p
+            row["ratio_batch1_cpu"] = mine["batch1"]["sims_per_s_cpu"] / p
+            row[f"ratio_batch{args.batch}_wall"] = mine[f"batch{args.batch}"]["sims_per_s_wall"] / p
+            row[f"ratio_batch{args.batch}_cpu"] = mine[f"batch{args.batch}"]["sims_per_s_cpu"] / p
+        out["results"].append(row)
+        print(json.dumps(row), file=sys.stderr)
+    return out
+
+
+def cmd_quality(args) -> dict:
+    model = pj.make(args.env)
+    kw = dict(num_sims=args.sims, max_depth=args.max_depth, exploration_const=args.c,
+              num_visits_init=1)
+    planner = pomcp(**kw) if args.solver == "pomcp" else pouct(**kw)
+    n = args.particles
+
+    def belief0(k):
+        return pj.Particles.from_model(k, model, n)
+
+    t0 = time.perf_counter()
+    res = pj.evaluate(jax.random.key(args.seed), model, model, belief0, planner, args.episodes,
+                      args.max_steps, chunk_size=args.chunk_size)
+    s = res.summary
+    steps = s["total_steps"]
+    return {"env": args.env, "solver": args.solver, "sims": args.sims, "max_depth": args.max_depth,
+            "exploration_const": args.c, "particles": n, "episodes": s["episodes"],
+            "max_steps": args.max_steps, "mean_discounted_return": s["mean_discounted_return"],
+            "stderr": s["stderr"], "mean_steps": s["mean_steps"], "compile_s": s["compile_s"],
+            "run_s": s["run_s"], "plan_s_per_step": s["run_s"] / max(steps, 1),
+            "sims_per_s": steps * args.sims / max(s["run_s"], 1e-9),
+            "tree_full_steps": float(np.sum(res.info.get("tree_full", np.zeros(1)))),
+            "wall_s": time.perf_counter() - t0}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="mode", required=True)
+    s = sub.add_parser("speed")
+    s.add_argument("--problems", default="tiger,rocksample")
+    s.add_argument("--sims", type=int, default=1000)
+    s.add_argument("--batch", type=int, default=1000)
+    s.add_argument("--steps", type=int, default=10, help="plan calls timed at batch 1")
+    s.add_argument("--pomdp-py-python", default="/tmp/pomdp-py-venv/bin/python")
+    s.add_argument("--peer-episodes", type=int, default=2)
+    s.add_argument("--peer-steps", type=int, default=10)
+    q = sub.add_parser("quality")
+    q.add_argument("--env", default="rocksample-7-8")
+    q.add_argument("--solver", default="pomcp", choices=["pomcp", "pouct"])
+    q.add_argument("--sims", type=int, default=1000)
+    q.add_argument("--max-depth", type=int, default=30)
+    q.add_argument("--c", type=float, default=5.0)
+    q.add_argument("--particles", type=int, default=1000)
+    q.add_argument("--episodes", type=int, default=200)
+    q.add_argument("--max-steps", type=int, default=100)
+    q.add_argument("--chunk-size", type=int, default=None)
+    q.add_argument("--seed", type=int, default=0)
+    args = p.parse_args()
+    out = cmd_speed(args) if args.mode == "speed" else cmd_quality(args)
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()

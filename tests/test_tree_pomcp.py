@@ -1,0 +1,165 @@
+"""POMCP (reservoir beliefs), PO-rollout and the tree debugger."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pomdpjax as pj
+from pomdpjax.beliefs import Histogram, Particles
+from pomdpjax.envs.tiger import ACTIONS, LISTEN, OBSERVATIONS, OPEN_LEFT, OPEN_RIGHT, make_tiger
+from pomdpjax.models import BlackboxPOMDP
+from pomdpjax.solvers.debug import TreeDebugger
+from pomdpjax.solvers.pomcp import PomcpState, pomcp, reservoir_belief
+from pomdpjax.solvers.porollout import porollout
+
+
+@pytest.fixture(scope="module")
+def tiger():
+    return make_tiger()
+
+
+@pytest.fixture(scope="module")
+def searched(tiger):
+    """One POMCP search from a uniform particle belief (N = 200)."""
+    planner = pomcp(num_sims=1500, max_depth=3, exploration_const=100.0)
+    belief = Particles.from_model(jax.random.key(1), tiger, 200)
+    state0 = planner.init(jax.random.key(0), tiger, belief)
+    plan = jax.jit(lambda k, b, s: planner.plan(k, tiger, b, s))
+    a, state, info = plan(jax.random.key(2), belief, state0)
+    update = jax.jit(lambda k, b, s, a, o: planner.update(k, tiger, b, s, a, o))
+    return planner, belief, state0, a, state, info, plan, update
+
+
+def test_pomcp_plans_listen_and_keeps_state_shapes(searched):
+    planner, belief, state0, a, state, info, _, _ = searched
+    assert int(a) == LISTEN
+    assert jax.tree_util.tree_structure(state0) == jax.tree_util.tree_structure(state)
+    for x, y in zip(jax.tree_util.tree_leaves(state0), jax.tree_util.tree_leaves(state)):
+        assert x.shape == y.shape and x.dtype == y.dtype
+    assert int(info["num_sims"]) == 1500 and not bool(info["tree_full"])
+    # every simulation offers its depth-one state to one reservoir
+    assert int(state.count.sum()) == 1500
+
+
+def test_reservoir_states_match_their_observation(searched, tiger):
+    """The listen/growl-left reservoir holds posterior samples: from a uniform
+    prior, P(tiger-left | growl-left) = 0.85 (Bayes by hand)."""
+    _, belief, _, _, state, _, _, update = searched
+    nb, _ = update(jax.random.key(3), belief, state, jnp.int32(LISTEN), jnp.int32(0))
+    assert int(nb.num_invented) == 0        # > 200 simulations reached that node
+    frac_left = float(np.mean(np.asarray(nb.states) == 0))
+    assert abs(frac_left - 0.85) < 0.08, frac_left
+    nb, _ = update(jax.random.key(3), belief, state, jnp.int32(LISTEN), jnp.int32(1))
+    assert abs(float(np.mean(np.asarray(nb.states) == 1)) - 0.85) < 0.08
+
+
+def test_few_states_are_topped_up_and_counted(tiger):
+    planner = pomcp(num_sims=12, max_depth=2, exploration_const=100.0)
+    belief = Particles.from_model(jax.random.key(1), tiger, 50)
+    s0 = planner.init(jax.random.key(0), tiger, belief)
+    a, st, info = jax.jit(lambda k: planner.plan(k, tiger, belief, s0))(jax.random.key(5))
+    counts = np.asarray(st.count)
+    act, slot = np.unravel_index(np.argmax(counts), counts.shape)
+    okey = int(st.obs_keys[act, slot])
+    m = int(counts[act, slot])
+    assert 0 < m < 50
+    nb = reservoir_belief(jax.random.key(6), tiger, belief, st, jnp.int32(act), jnp.int32(okey))
+    assert int(nb.num_invented) == 50 - m
+    kept = np.asarray(st.reservoir[act, slot, :m])
+    np.testing.assert_array_equal(np.asarray(nb.states)[:m], kept)
+    # invented slots are copies of kept states (no reinvigoration function given)
+    assert set(np.asarray(nb.states)[m:].tolist()) <= set(kept.tolist())
+
+
+def test_unseen_observation_falls_back_to_rejection(tiger):
+    """With one observation slot per action only the first growl seen under
+    listen has a node; the other one falls back to Particles.update."""
+    planner = pomcp(num_sims=30, max_depth=2, exploration_const=100.0, max_obs=1)
+    belief = Particles.from_model(jax.random.key(1), tiger, 64)
+    s0 = planner.init(jax.random.key(0), tiger, belief)
+    _, st, info = jax.jit(lambda k: planner.plan(k, tiger, belief, s0))(jax.random.key(5))
+    assert bool(info["tree_full"])              # the table overflowed, and says so
+    seen = int(st.obs_keys[LISTEN, 0])
+    unseen = 1 - seen
+    key = jax.random.key(9)
+    nb = reservoir_belief(key, tiger, belief, st, jnp.int32(LISTEN), jnp.int32(unseen))
+    want = belief.update(jax.random.split(key, 3)[2], tiger, jnp.int32(LISTEN), jnp.int32(unseen))
+    np.testing.assert_array_equal(nb.states, want.states)
+    assert int(nb.num_invented) == int(want.num_invented)
+
+
+def test_pomcp_bad_input(tiger):
+    planner = pomcp(num_sims=8, max_depth=2)
+    with pytest.raises(TypeError, match="Particles"):
+        planner.init(jax.random.key(0), tiger, Histogram.from_model(tiger))
+    with pytest.raises(TypeError, match="Particles"):
+        planner.plan(jax.random.key(0), tiger, Histogram.from_model(tiger), ())
+
+    def step(params, key, s, a):
+        return s + 1.0, jnp.array([0.5, 0.5]), 0.0, False
+
+    no_key = BlackboxPOMDP(params=(), init_fn=lambda p, k: jnp.zeros(()), step_fn=step,
+                           num_actions=2, discount=0.9)
+    belief = Particles.from_states(jnp.zeros((3,)))
+    with pytest.raises(ValueError, match="obs_key"):
+        planner.init(jax.random.key(0), no_key, belief)
+    with pytest.raises(ValueError, match="num_sims"):
+        pomcp(num_sims=0)
+    with pytest.raises(ValueError, match="max_depth"):
+        pomcp(max_depth=-1)
+
+
+@pytest.mark.slow
+def test_pomcp_episodes_run_through_the_runner(tiger):
+    planner = pj.make_solver("pomcp", tiger, {"sims": 64, "max_depth": 3, "exploration_const": 100.0})
+    res = pj.evaluate(jax.random.key(0), tiger, tiger,
+                      lambda k: Particles.from_model(k, tiger, 64), planner, 4, 5)
+    assert res.summary["episodes"] == 4
+    np.testing.assert_array_equal(res.info["num_sims"], 64.0)
+
+
+# ----- PO-rollout -----------------------------------------------------------------
+def test_porollout_scores_each_action_by_its_own_rollouts(tiger):
+    planner = porollout(num_sims=3000, max_depth=1)
+    plan = jax.jit(lambda k, b: planner.plan(k, tiger, b, ()))
+    a, _, info = plan(jax.random.key(0), Histogram.create([0.97, 0.03]))
+    assert int(a) == OPEN_RIGHT
+    np.testing.assert_array_equal(info["visit_counts"], [1000, 1000, 1000])
+    assert int(info["num_sims"]) == 3000 and not bool(info["tree_full"])
+    # horizon 1: Q = expected immediate reward (-1, -96.7, 6.7), by hand
+    np.testing.assert_allclose(info["q_values"], [-1.0, -96.7, 6.7], atol=2.5)
+    a, _, info = plan(jax.random.key(1), Histogram.create([0.5, 0.5]))
+    assert int(a) == LISTEN
+    # independent rollouts: the two opening actions' estimates differ (shared
+    # root states would make Q(open-left) + Q(open-right) exactly -90)
+    assert abs(float(info["q_values"][1] + info["q_values"][2]) + 90.0) > 1e-3
+    with pytest.raises(ValueError, match="num_sims"):
+        porollout(num_sims=0)
+
+
+# ----- debugger ---------------------------------------------------------------------
+def test_tree_debugger(searched):
+    _, _, _, a, _, info, _, _ = searched
+    dbg = TreeDebugger(info["tree"], action_names=ACTIONS, obs_names=OBSERVATIONS)
+    per_depth = dbg.nodes_per_depth()
+    assert per_depth[0] == 1 and sum(per_depth) == dbg.num_nodes == int(info["num_nodes"])
+    assert per_depth[1] == 6 and len(per_depth) == 3    # max_depth 3: depths 0, 1, 2
+    rows = dbg.table(0)
+    assert [r["visits"] for r in rows] == np.asarray(info["visit_counts"]).tolist()
+    seq = dbg.best_sequence()
+    assert seq[0][0] == int(a) and len(seq) <= 3
+    text = dbg.render(depth=2)
+    assert "listen" in text and "growl-left" in text and "node 0" in text
+    # the path back from any node retraces the children tables
+    node = dbg.num_nodes - 1
+    path = dbg.path_to(node)
+    v = 0
+    for act, okey in path:
+        v = dict(dbg.children(v, act))[okey]
+    assert v == node
+    with pytest.raises(ValueError, match="index"):
+        batched = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), info["tree"])
+        TreeDebugger(batched)
+    assert TreeDebugger(batched, index=1).num_nodes == dbg.num_nodes
