@@ -15,7 +15,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 demo: $(VENV)/.installed
-	$(PY) -m pomdpjax eval --env tiger --solver random --episodes 10000 --max-steps 100
+	$(PY) -m pomdpjax eval --env rocksample-7-8 --solver pomcp --sims 100 --episodes 200 --max-steps 100
 
 test: $(VENV)/.installed
 	$(PY) -m pytest -q -n 2

@@ -266,3 +266,18 @@ def test_run_directory_guards(tmp_path, capsys, monkeypatch):
     assert "cannot resume" in capsys.readouterr().err
     assert cli.main([*job, "--resume"]) == 0  # the same job: nothing to compute
     assert "resumed episodes" in capsys.readouterr().out
+
+
+DATA = REPO / ".." / "shared" / "data" / "pomdp"
+
+
+def test_eval_on_a_model_file(cache_dir):
+    path = DATA / "Tiger.pomdp"
+    if not path.exists():
+        pytest.skip(f"shared model files not found at {DATA}")
+    p = _run(["eval", "--env", path, "--solver", "random", "--episodes", "16",
+              "--max-steps", "5", "--devices", "1", "--json", "--quiet"], cache_dir)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads(p.stdout)
+    assert res["episodes"] == 16 and res["mean_steps"] == 5.0
+    assert res["env"] == str(path)
