@@ -724,7 +724,7 @@ def plot_returns(path: str | os.PathLike, discounted_returns: np.ndarray, title:
     running mean with its 95% interval (normal approximation, s.e. with ddof=1).
 
     Raises:
-      ImportError: matplotlib is missing (``pip install pomdpjax[notebooks]``).
+      ImportError: matplotlib is missing (``pip install 'pomdpjax[plot]'``).
     """
     import matplotlib
 

@@ -367,7 +367,7 @@ def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None
             batch.plot_returns(path, res.discounted_returns,
                                title=f"{job['env']} / {job['solver']}: {res.summary['episodes']} episodes")
         except ImportError:
-            raise UsageError("--plot needs matplotlib (pip install 'pomdpjax[notebooks]')")
+            raise UsageError("--plot needs matplotlib (pip install 'pomdpjax[plot]')")
         out["plot"] = str(path)
     return json.dumps(out) if args.json else _table(out)
 
