@@ -56,7 +56,7 @@ def _problem(name):
         belief = pj.Histogram.from_model(model)
         planner = lambda sims: pouct(num_sims=sims, max_depth=10, exploration_const=50.0)
         return model, belief, planner, "pouct", 10
-    model = pj.make("rocksample-7-8")
+    model = pj.make("rocksample-7-8", legal_moves_only=True)   # pomdp-py's rules filter illegal moves
     belief = pj.Particles.from_model(jax.random.key(0), model, 1000)
     planner = lambda sims: pomcp(num_sims=sims, max_depth=30, exploration_const=5.0,
                                  num_visits_init=1)
@@ -142,7 +142,7 @@ def cmd_speed(args) -> dict:
 
 
 def cmd_quality(args) -> dict:
-    model = pj.make(args.env)
+    model = pj.make(args.env, **({"legal_moves_only": True} if args.legal_only else {}))
     kw = dict(num_sims=args.sims, max_depth=args.max_depth, exploration_const=args.c,
               num_visits_init=1)
     planner = pomcp(**kw) if args.solver == "pomcp" else pouct(**kw)
@@ -156,7 +156,7 @@ def cmd_quality(args) -> dict:
                       args.max_steps, chunk_size=args.chunk_size)
     s = res.summary
     steps = s["total_steps"]
-    return {"env": args.env, "solver": args.solver, "sims": args.sims, "max_depth": args.max_depth,
+    return {"env": args.env, "legal_moves_only": bool(args.legal_only), "solver": args.solver, "sims": args.sims, "max_depth": args.max_depth,
             "exploration_const": args.c, "particles": n, "episodes": s["episodes"],
             "max_steps": args.max_steps, "mean_discounted_return": s["mean_discounted_return"],
             "stderr": s["stderr"], "mean_steps": s["mean_steps"], "compile_s": s["compile_s"],
@@ -188,6 +188,8 @@ def main():
     q.add_argument("--max-steps", type=int, default=100)
     q.add_argument("--chunk-size", type=int, default=None)
     q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--legal-only", action="store_true",
+                   help="RockSample: the model masks off-grid moves and sampling off rocks")
     args = p.parse_args()
     out = cmd_speed(args) if args.mode == "speed" else cmd_quality(args)
     print(json.dumps(out))
