@@ -363,11 +363,12 @@ def _records(start: int, ep: Any, count: int) -> list[dict]:
 
 
 def _write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to a temporary file and rename it into place: a killed process
+    leaves either the whole file or none. (No ``fsync``: this guards against the
+    process dying, not the machine; it cost milliseconds per chunk.)"""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     with open(tmp, "w") as f:
         f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
