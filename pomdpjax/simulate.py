@@ -181,9 +181,19 @@ def run_episode(
                    active.sum().astype(jnp.int32), done)
 
 
+@functools.partial(jax.jit, static_argnums=2)
+def _episode_keys(key: jax.Array, start: jax.Array, count: int) -> jax.Array:
+    idx = start + jnp.arange(count, dtype=jnp.uint32)
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(idx)
+
+
 def episode_keys(key: jax.Array, start: int, count: int) -> jax.Array:
-    """Keys of episodes ``start .. start+count-1``: ``fold_in(key, i)``."""
-    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(start, start + count, dtype=jnp.uint32))
+    """Keys of episodes ``start .. start+count-1``: ``fold_in(key, i)``.
+
+    Compiled once per ``count`` (``start`` is an argument), so the chunk loop of
+    :func:`evaluate` does not pay an eager ``vmap`` per chunk.
+    """
+    return _episode_keys(key, jnp.asarray(start, jnp.uint32), int(count))
 
 
 class EvalResult(NamedTuple):
