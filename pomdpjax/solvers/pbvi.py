@@ -208,12 +208,47 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int):
     return buf_a, buf_u, n
 
 
+@jax.jit
+def _trajectory_backup(model, traj_b, traj_ok, alphas, actions):
+    """Back up trajectory beliefs from the last step to the first (HSVI-style).
+
+    Every step's new vectors join the set before the step before it is backed up,
+    so one pass carries value back along the whole trajectory (a Perseus sweep over
+    a fixed set moves it one step).
+
+    Args:
+      traj_b: float32[H, K, S] beliefs (step-major); traj_ok: bool[H, K].
+      alphas: float32[C, S]; actions: int32[C] (padding rows are copies of row 0).
+
+    Returns:
+      ``(float32[C + H K, S], int32[C + H K])``: the set followed by the new vectors
+      (rows that did not improve their belief are copies of row 0).
+    """
+    H, K, S = traj_b.shape
+    C = alphas.shape[0]
+    buf = jnp.concatenate([alphas, jnp.broadcast_to(alphas[:1], (H * K, S))])
+    bufu = jnp.concatenate([actions, jnp.broadcast_to(actions[:1], (H * K,))])
+
+    def body(i, c):
+        buf, bufu = c
+        d = H - 1 - i
+        al, ac, val, _, old_v = _point_backup(model, traj_b[d], buf, bufu)
+        use = traj_ok[d] & (val > old_v)
+        al = jnp.where(use[:, None], al, buf[0])
+        ac = jnp.where(use, ac, bufu[0])
+        buf = jax.lax.dynamic_update_slice(buf, al, (C + i * K, 0))
+        bufu = jax.lax.dynamic_update_slice(bufu, ac, (C + i * K,))
+        return buf, bufu
+
+    return jax.lax.fori_loop(0, H, body, (buf, bufu))
+
+
 # ----- belief expansion by forward simulation --------------------------------------
 @partial(jax.jit, static_argnames=("num_traj", "depth"))
 def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
                       num_traj: int, depth: int):
-    """float32[num_traj * depth, S] beliefs along forward-simulated trajectories,
-    and bool[num_traj * depth] "is a new, live belief" flags."""
+    """float32[num_traj, depth, S] beliefs along forward-simulated trajectories,
+    and bool[num_traj, depth] "is a live belief" flags."""
     O = jnp.asarray(model.O, jnp.float32)
     term = terminal_mask(model)
     A = model.num_actions
@@ -244,7 +279,7 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
 
     us = jax.random.uniform(key, (num_traj, depth, 3), jnp.float32)
     bs, ok = jax.vmap(traj)(us)
-    return bs.reshape(-1, b0.shape[0]), ok.reshape(-1)
+    return bs, ok
 
 
 def _lower_action(alphas_and_actions, b):
@@ -275,7 +310,7 @@ def _hash_rows(x: np.ndarray, decimals: int = 6) -> list[bytes]:
 
 def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
          num_trajectories: int = 16, depth: int | None = None, sweeps_per_expansion: int = 2,
-         batch: int = 32,
+         batch: int = 32, trajectory_backups: bool = True,
          eps_random: float = 0.2, p_upper: float = 0.3, target_lower: float | None = None,
          tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
     """Point-based value iteration within a time limit.
@@ -291,6 +326,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       sweeps_per_expansion: Perseus sweeps of the whole set between expansions.
       batch: beliefs backed up at once inside a sweep (larger: fewer steps, more
         redundant vectors).
+      trajectory_backups: after each expansion, back up the new trajectories'
+        beliefs from their last step to their first (carries value back along a
+        whole trajectory at once), before the Perseus sweep.
       eps_random, p_upper: probabilities of a random action and of the upper bound's
         greedy action during expansion (otherwise the lower bound's).
       target_lower: stop as soon as the lower bound at ``b0`` reaches this value.
@@ -372,7 +410,13 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             new_b, ok = _simulate_beliefs(model, k, (jnp.asarray(al_pad), jnp.asarray(ac_pad)),
                                           q_up, b0_j, jnp.float32(eps_random), jnp.float32(p_upper),
                                           num_traj=int(num_trajectories), depth=int(depth))
-            new_b = np.asarray(new_b)[np.asarray(ok)]
+            if trajectory_backups:
+                tb = jnp.swapaxes(new_b, 0, 1)                          # [depth, K, S]
+                tok = jnp.swapaxes(ok, 0, 1)
+                buf_a, buf_u = _trajectory_backup(model, tb, tok, jnp.asarray(al_pad),
+                                                  jnp.asarray(ac_pad))
+                alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
+            new_b = np.asarray(new_b).reshape(-1, S)[np.asarray(ok).reshape(-1)]
             added = 0
             for h, row in zip(_hash_rows(new_b), new_b):
                 if len(beliefs) >= max_b:

@@ -1,0 +1,107 @@
+"""Point-based value iteration against SARSOP's reference bounds (prints JSON).
+
+For every file of ``../shared/data/pomdp`` with reference values in REFERENCE.md,
+PBVI runs once *cold* (a fresh process state: compilation included, as a user
+running ``pomdpjax solve`` sees it) and once *warm* (same seed, so the same
+sequence of array shapes: every function is already compiled, so this is run time
+alone). For each of SARSOP's 1 s, 10 s and 60 s lower bounds it reports the first
+time PBVI's lower bound at ``b0`` reached it (``null``: not within the cap) and
+the ratio to SARSOP's time. Each run is capped (``--cap`` seconds) and stops early
+once the 60 s bound is reached. Then the final policy is simulated
+(``pomdpjax.simulate.evaluate`` with a Histogram belief) and its mean discounted
+return is compared with the bound.
+
+    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "pomdp"
+# SARSOP (REFERENCE.md): lower bounds after 1 s, 10 s, 60 s.
+SARSOP = {
+    "Tiger.pomdp": {1: 19.3711, 10: 19.3711, 60: 19.3711},
+    "Hallway.pomdp": {1: 0.8975, 10: 0.9709, 60: 0.9937},
+    "Hallway2.pomdp": {1: 0.2151, 10: 0.2794, 60: 0.3590},
+    "TagAvoid.pomdp": {1: -6.5329, 10: -6.3266, 60: -6.2007},
+    "RockSample_7_8.pomdpx": {1: 19.7916, 10: 20.9413, 60: 21.1127},
+}
+
+
+def first_time(history, target):
+    for t, lo, _ in history:
+        if lo >= target:
+            return float(t)
+    return None
+
+
+def one_run(model, cap, target, seed):
+    from pomdpjax.solvers.pbvi import pbvi
+
+    t0 = time.perf_counter()
+    res = pbvi(model, cap, seed=seed, target_lower=target)
+    wall = time.perf_counter() - t0
+    return res, wall
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cap", type=float, default=60.0, help="seconds per run (default 60)")
+    ap.add_argument("--files", nargs="*", default=list(SARSOP))
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--max-steps", type=int, default=200)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-warm", action="store_true", help="skip the warm (compiled) rerun")
+    args = ap.parse_args(argv)
+    if not DATA.is_dir():
+        print(json.dumps({"error": f"data folder {DATA} is absent"}))
+        return 1
+    import jax
+
+    from pomdpjax.beliefs import Histogram
+    from pomdpjax.models.io import load_model
+    from pomdpjax.simulate import evaluate
+
+    out = {"machine": {"cpus": os.cpu_count(), "jax": jax.__version__,
+                       "device": str(jax.devices()[0])},
+           "cap_s": args.cap, "results": []}
+    for name in args.files:
+        if name not in SARSOP or not (DATA / name).exists():
+            continue
+        model = load_model(DATA / name)
+        ref = SARSOP[name]
+        row = {"file": name, "states": model.num_states, "sarsop_lower": ref}
+        runs = [("cold", None)] + ([] if args.no_warm else [("warm", None)])
+        for label, _ in runs:
+            res, wall = one_run(model, args.cap, ref[60], args.seed)
+            times = {str(k): first_time(res.history, v) for k, v in ref.items()}
+            row[label] = {
+                "wall_s": wall, "lower": res.lower, "upper": res.upper,
+                "sweeps": res.iterations, "beliefs": res.info["beliefs"],
+                "vectors": res.info["vectors"], "time_to": times,
+                "ratio_vs_sarsop": {k: (None if t is None else t / float(k)) for k, t in times.items()},
+            }
+            last = res
+        planner = last.policy.as_planner("pbvi")
+        ev = evaluate(jax.random.key(args.seed + 1), model, model, Histogram.from_model(model),
+                      planner, args.episodes, args.max_steps)
+        s = ev.summary
+        row["simulated"] = {"episodes": args.episodes, "max_steps": args.max_steps,
+                            "mean_discounted_return": s["mean_discounted_return"],
+                            "stderr": s["stderr"], "bound": last.lower,
+                            "gap_in_se": (s["mean_discounted_return"] - last.lower) / s["stderr"]
+                            if s["stderr"] > 0 else None,
+                            "compile_s": s["compile_s"], "run_s": s["run_s"]}
+        out["results"].append(row)
+        print(json.dumps(row), file=sys.stderr, flush=True)
+    print(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
