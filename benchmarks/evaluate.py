@@ -18,7 +18,8 @@ Usage::
     python benchmarks/evaluate.py --impl unsafe_rbg     # another PRNG (opt-in)
 
 ``--devices`` sets ``XLA_FLAGS=--xla_force_host_platform_device_count`` before JAX
-starts (it has no effect on a GPU); the batch is then split over the devices.
+starts (it has no effect on a GPU); the batch is then split over the devices, as
+``evaluate`` does: no more than one device per ``MIN_EPISODES_PER_DEVICE`` (256) seeds.
 """
 from __future__ import annotations
 
@@ -61,7 +62,6 @@ def main(argv=None) -> int:
 
     key = jax.random.key(args.seed, impl=args.impl) if args.impl else jax.random.key(args.seed)
     planner = pj.random_policy()
-    devices = jax.local_devices()
     rows = []
     for env in [e for e in args.envs.split(",") if e]:
         model = pj.make(env)
@@ -72,6 +72,9 @@ def main(argv=None) -> int:
             belief0 = pj.Particles.from_model(jax.random.key(1), model, args.particles)
             belief_name = f"Particles({args.particles}), fixed"
         for n in [int(s) for s in args.seeds.split(",") if s]:
+            # evaluate's rule: at least MIN_EPISODES_PER_DEVICE episodes per device
+            devices = jax.local_devices()
+            devices = devices[:max(1, min(len(devices), n // simulate.MIN_EPISODES_PER_DEVICE))]
             if args.chunk_size:
                 chunk = simulate._chunking(n, args.chunk_size, len(devices))
             else:
@@ -124,7 +127,7 @@ def main(argv=None) -> int:
                           "mean_discounted_return": res.summary["mean_discounted_return"]}),
               flush=True)
     print(json.dumps({"bench": "evaluate_summary", "jax": jax.__version__,
-                      "backend": jax.default_backend(), "devices": len(devices),
+                      "backend": jax.default_backend(), "devices": len(jax.local_devices()),
                       "cpu_count": os.cpu_count(), "python": platform.python_version(),
                       "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
                       "argv": sys.argv[1:]}), flush=True)

@@ -31,12 +31,14 @@ from pomdpjax.models.base import check_key
 from pomdpjax.policies import Planner
 
 __all__ = ["Episode", "EvalResult", "run_episode", "evaluate", "episode_keys", "summarize",
-           "make_batch_runner", "DEFAULT_MAX_CHUNK", "CHUNK_BYTES"]
+           "make_batch_runner", "DEFAULT_MAX_CHUNK", "CHUNK_BYTES", "MIN_EPISODES_PER_DEVICE"]
 
 #: Largest default chunk (episodes per compiled batch) of :func:`evaluate`.
 DEFAULT_MAX_CHUNK = 16384
 #: Default budget of loop-carry bytes per chunk (states, beliefs, planner states).
 CHUNK_BYTES = 256 * 2**20
+#: :func:`evaluate` uses no more devices than ``num_episodes // MIN_EPISODES_PER_DEVICE``.
+MIN_EPISODES_PER_DEVICE = 256
 
 
 class Episode(NamedTuple):
@@ -350,8 +352,9 @@ def evaluate(
         carry. The last chunk is padded so that one compilation serves all chunks;
         the chunk is rounded up to a multiple of the number of devices.
       progress: optional ``callback(done, total)`` called after each chunk.
-      devices: devices to split each chunk over (default ``jax.local_devices()``);
-        see :func:`make_batch_runner`.
+      devices: devices to split each chunk over; default ``jax.local_devices()``,
+        but no more than one per :data:`MIN_EPISODES_PER_DEVICE` episodes (see
+        :func:`make_batch_runner`).
 
     Returns:
       :class:`EvalResult`; compile time is measured apart from run time. Results
@@ -362,7 +365,13 @@ def evaluate(
     _check_max_steps(max_steps)
     check_key(key)
     n = int(num_episodes)
-    devices = list(devices) if devices is not None else jax.local_devices()
+    if devices is None:
+        # Small evaluations stay on one device: below MIN_EPISODES_PER_DEVICE
+        # episodes per device, splitting costs more than it saves (1 seed on 2 CPU
+        # devices measured 4x slower than on one).
+        local = jax.local_devices()
+        devices = local[:max(1, min(len(local), n // MIN_EPISODES_PER_DEVICE))]
+    devices = list(devices)
     if chunk_size is None:
         per_episode = max(_episode_bytes(env_model, agent_model, belief0, planner), 1)
         cap = max(1, min(DEFAULT_MAX_CHUNK, CHUNK_BYTES // per_episode))

@@ -138,10 +138,12 @@ def test_evaluate_splits_over_devices_with_identical_results():
         import json, jax, numpy as np, pomdpjax as pj
         m = pj.make("tiger"); b0 = pj.Histogram.from_model(m); key = jax.random.key(5)
         assert len(jax.local_devices()) == 2
-        two = pj.evaluate(key, m, m, b0, pj.random_policy(), 9, 7)
+        two = pj.evaluate(key, m, m, b0, pj.random_policy(), 9, 7, devices=jax.local_devices())
         one = pj.evaluate(key, m, m, b0, pj.random_policy(), 9, 7, devices=jax.local_devices()[:1])
+        auto = pj.evaluate(key, m, m, b0, pj.random_policy(), 9, 7)  # too few to split
         print(json.dumps({"two": two.discounted_returns.tolist(), "one": one.discounted_returns.tolist(),
-                          "chunk": two.summary["chunk_size"]}))
+                          "chunk": two.summary["chunk_size"], "auto_chunk": auto.summary["chunk_size"],
+                          "auto": auto.discounted_returns.tolist()}))
     """)
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2",
                JAX_PLATFORMS="cpu")
@@ -151,6 +153,7 @@ def test_evaluate_splits_over_devices_with_identical_results():
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["two"] == res["one"] and len(res["two"]) == 9
     assert res["chunk"] == 10  # 9 rounded up to a multiple of 2 devices
+    assert res["auto"] == res["one"] and res["auto_chunk"] == 9  # one device: no padding
 
 
 # ----- the random policy's fast path ------------------------------------------------
