@@ -5,7 +5,6 @@ brute-force belief-tree recursion, SARSOP's reference bounds (REFERENCE.md).
 """
 from __future__ import annotations
 
-import itertools
 from pathlib import Path
 
 import jax

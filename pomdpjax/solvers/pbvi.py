@@ -310,7 +310,7 @@ def _hash_rows(x: np.ndarray, decimals: int = 6) -> list[bytes]:
 
 def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
          num_trajectories: int = 16, depth: int | None = None, sweeps_per_expansion: int = 2,
-         batch: int = 32, trajectory_backups: bool = True,
+         batch: int = 32, trajectory_backups: bool = True, keep_all_vectors: bool = False,
          eps_random: float = 0.2, p_upper: float = 0.3, target_lower: float | None = None,
          tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
     """Point-based value iteration within a time limit.
@@ -329,6 +329,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       trajectory_backups: after each expansion, back up the new trajectories'
         beliefs from their last step to their first (carries value back along a
         whole trajectory at once), before the Perseus sweep.
+      keep_all_vectors: keep every vector ever built instead of only the sweep's
+        winners. The value function is then uniformly improvable
+        (``V <= H V`` everywhere), which guarantees that the greedy policy earns at
+        least the lower bound from every belief, not only on the belief set; the set
+        grows with every sweep, so it is slower.
       eps_random, p_upper: probabilities of a random action and of the upper bound's
         greedy action during expansion (otherwise the lower bound's).
       target_lower: stop as soon as the lower bound at ``b0`` reaches this value.
@@ -444,7 +449,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                              jnp.asarray(al_pad), jnp.asarray(ac_pad),
                                              batch=int(min(batch, cap_m)))
         count = int(count)
-        alphas, actions = _dedupe(np.asarray(buf_a[:count]), np.asarray(buf_u[:count]))
+        new_a, new_u = np.asarray(buf_a[:count]), np.asarray(buf_u[:count])
+        if keep_all_vectors:
+            new_a = np.concatenate([new_a, alphas])
+            new_u = np.concatenate([new_u, actions])
+        alphas, actions = _dedupe(new_a, new_u)
         if not np.all(np.isfinite(alphas)):
             raise FloatingPointError("pbvi produced non-finite alpha vectors (check the model)")
         sweeps += 1
