@@ -665,7 +665,7 @@ def run_batch(
                            np.float32).reshape(len(flat), len(info_keys)),
     }
     scalars = {"compile_s": compile_s, "run_s": run_s, "steps": float(computed_steps),
-               "sims": computed_sims}
+               "sims": computed_sims, "devices": float(ndev)}
     if nproc > 1:
         local, per_proc = _gather(local, scalars, max_plan_len)
     else:
@@ -685,7 +685,7 @@ def run_batch(
         run_s=run_max,
         env_steps_per_s=steps_done / run_max if run_max > 0 else float("nan"),
         plan_s_per_step=run_max / steps_done if steps_done > 0 else float("nan"),
-        devices=ndev * nproc, processes=nproc, chunk_size=chunk,
+        devices=int(sum(p["devices"] for p in per_proc)), processes=nproc, chunk_size=chunk,
         computed_episodes=int(local["computed"].sum()),
         resumed_episodes=n - int(local["computed"].sum()),
     )
