@@ -296,3 +296,31 @@ def test_registry_and_linear_model(tiger):
         make_solver("not-a-solver", tiger, {})
     with pytest.raises(TypeError, match="tabular model"):
         linear_model(object())
+
+
+def test_support_restricted_backup_is_exact():
+    """Scoring on the predicted belief's support gives the dense backup exactly."""
+    from pomdpjax.solvers.pbvi import _max_pred_support, _point_backup, _support_bucket
+
+    rng = np.random.default_rng(2)
+    S, A, nO = 40, 3, 4
+    T = np.zeros((A, S, S))
+    for a in range(A):   # each state moves to itself or one of the next two
+        for s in range(S):
+            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
+                               rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
+    B = np.zeros((6, S), np.float32)
+    for i in range(6):
+        B[i, rng.choice(S, 3, replace=False)] = rng.dirichlet([1, 1, 1])
+    B = jnp.asarray(B)
+    k = int(_max_pred_support(m, B))
+    assert k <= 6
+    sup = _support_bucket(k, S)
+    assert sup == 16
+    al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, A, 9), jnp.int32)
+    dense = _point_backup(m, B, al, ac)
+    sparse = _point_backup(m, B, al, ac, sup)
+    for x, y in zip(dense, sparse):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)

@@ -13,8 +13,9 @@ alpha vectors ``Gamma`` (``float32[N, S]``), and alternates
    The best action's vector is kept for ``b`` when it improves on ``b``'s current
    value, otherwise ``b``'s current best vector is kept (the Perseus rule), so the
    value at every belief of ``B``, ``b0`` included, never decreases. ``Gamma``
-   becomes the distinct winners. Cost per sweep: ``O(A * M * N * O * S)`` dense
-   flops plus ``A * M`` calls of ``predict`` / ``expect_next``.
+   becomes the distinct winners. Cost per sweep: ``O(A * M * N * O * K)`` flops,
+   ``K`` the largest support of a predicted belief (``S`` when beliefs are
+   spread), plus ``A * M`` calls of ``predict`` / ``expect_next``.
 2. **belief expansion** by forward simulation: a batch of trajectories from ``b0``
    (one ``lax.scan``, all trajectories at once), each step choosing the lower
    bound's greedy action, the upper bound's greedy action or a random one, and an
@@ -99,7 +100,8 @@ def _predict_all(model, beliefs, a):
     return jax.vmap(lambda b: model.predict(b, a))(beliefs)
 
 
-def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax.Array):
+def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax.Array,
+                  support: int | None = None):
     """One point-based backup of ``alphas`` at every belief.
 
     Args:
@@ -125,7 +127,15 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         best_alpha, best_act, best_val = carry
         pred = _predict_all(model, beliefs, a)                        # [M, S']
         po = pred[:, None, :] * O[a].T[None]                          # [M, O, S']
-        scores = jnp.einsum("mos,ns->mon", po, alphas)               # [M, O, N]
+        if support is None:
+            scores = jnp.einsum("mos,ns->mon", po, alphas)           # [M, O, N]
+        else:
+            # Only the predicted belief's support matters: with ``support`` at least
+            # its size, top_k returns every non-zero entry (and some zeros), so the
+            # scores are exact at O(M O N support) instead of O(M O N S).
+            _, idx = jax.lax.top_k(pred, support)                     # [M, K]
+            po_c = jnp.take_along_axis(po, idx[:, None, :], axis=2)   # [M, O, K]
+            scores = jnp.einsum("mok,nmk->mon", po_c, alphas[:, idx])
         pick = jnp.argmax(scores, axis=-1)                            # [M, O]
         sel = alphas[pick]                                            # [M, O, S']
         fut = jnp.einsum("mos,so->ms", sel, O[a])                    # [M, S']
@@ -149,8 +159,8 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
 point_backup = jax.jit(_point_backup)
 
 
-@partial(jax.jit, static_argnames=("batch",))
-def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int):
+@partial(jax.jit, static_argnames=("batch", "support"))
+def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, support: int | None = None):
     """One Perseus sweep, entirely on device (one ``lax.while_loop``).
 
     Repeatedly picks ``batch`` beliefs at random among those whose value has not
@@ -189,7 +199,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int):
         _, idx = jax.lax.top_k(-prio, batch)                          # [batch]
         picked = pending[idx]
         nb = beliefs[idx]
-        al, ac, val, ob, _ = _point_backup(model, nb, alphas, actions)
+        al, ac, val, ob, _ = _point_backup(model, nb, alphas, actions, support)
         keep_new = val >= v_old[idx]
         cand = jnp.where(keep_new[:, None], al, alphas[ob])
         cand_u = jnp.where(keep_new, ac, actions[ob])
@@ -208,8 +218,8 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int):
     return buf_a, buf_u, n
 
 
-@jax.jit
-def _trajectory_backup(model, traj_b, traj_ok, alphas, actions):
+@partial(jax.jit, static_argnames=("support",))
+def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | None = None):
     """Back up trajectory beliefs from the last step to the first (HSVI-style).
 
     Every step's new vectors join the set before the step before it is backed up,
@@ -232,7 +242,7 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions):
     def body(i, c):
         buf, bufu = c
         d = H - 1 - i
-        al, ac, val, _, old_v = _point_backup(model, traj_b[d], buf, bufu)
+        al, ac, val, _, old_v = _point_backup(model, traj_b[d], buf, bufu, support)
         use = traj_ok[d] & (val > old_v)
         al = jnp.where(use[:, None], al, buf[0])
         ac = jnp.where(use, ac, bufu[0])
@@ -287,6 +297,22 @@ def _lower_action(alphas_and_actions, b):
     return actions[jnp.argmax(alphas @ b)]
 
 
+@jax.jit
+def _max_pred_support(model, beliefs):
+    """int32: the largest number of non-zero entries of ``predict(b, a)`` over rows
+    ``b`` of beliefs float32[M, S] and all actions."""
+    acts = jnp.arange(model.num_actions, dtype=jnp.int32)
+    pred = jax.vmap(lambda a: _predict_all(model, beliefs, a))(acts)   # [A, M, S]
+    return jnp.max(jnp.sum(pred > 0, axis=-1))
+
+
+def _support_bucket(k: int, S: int) -> int | None:
+    """A static support size >= k (power of two, >= 16), or None (dense) when it
+    would not save at least half of the state dimension."""
+    b = max(16, 1 << max(0, int(k) - 1).bit_length())
+    return None if 2 * b > S else b
+
+
 def default_max_beliefs(model: Any, flops: float = 1.5e11) -> int:
     """Belief-set cap so that one sweep costs about ``flops`` (``M^2 A O S``)."""
     cost = model.num_actions * model.num_obs * model.num_states
@@ -311,6 +337,7 @@ def _hash_rows(x: np.ndarray, decimals: int = 6) -> list[bytes]:
 def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
          num_trajectories: int = 16, depth: int | None = None, sweeps_per_expansion: int = 2,
          batch: int = 32, trajectory_backups: bool = True, keep_all_vectors: bool = False,
+         sparse_beliefs: bool = True,
          eps_random: float = 0.2, p_upper: float = 0.3, target_lower: float | None = None,
          tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
     """Point-based value iteration within a time limit.
@@ -329,6 +356,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       trajectory_backups: after each expansion, back up the new trajectories'
         beliefs from their last step to their first (carries value back along a
         whole trajectory at once), before the Perseus sweep.
+      sparse_beliefs: score vectors only on the predicted beliefs' support (the
+        largest support seen so far, rounded up to a power of two; exact, and
+        ``S / support`` times cheaper where beliefs are concentrated, as in
+        RockSample or Tag); dense scoring when the support exceeds ``S / 2``.
       keep_all_vectors: keep every vector ever built instead of only the sweep's
         winners. The value function is then uniformly improvable
         (``V <= H V`` everywhere), which guarantees that the greedy policy earns at
@@ -398,6 +429,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     full = False
     stalls = 0
     saturated = False
+    max_support = int(_max_pred_support(model, b0_j[None]))
+    support = _support_bucket(max_support, S) if sparse_beliefs else None
     while True:
         if time.perf_counter() - t0 >= tl or sweeps >= max_sweeps:
             break
@@ -415,11 +448,13 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             new_b, ok = _simulate_beliefs(model, k, (jnp.asarray(al_pad), jnp.asarray(ac_pad)),
                                           q_up, b0_j, jnp.float32(eps_random), jnp.float32(p_upper),
                                           num_traj=int(num_trajectories), depth=int(depth))
+            max_support = max(max_support, int(_max_pred_support(model, new_b.reshape(-1, S))))
+            support = _support_bucket(max_support, S) if sparse_beliefs else None
             if trajectory_backups:
                 tb = jnp.swapaxes(new_b, 0, 1)                          # [depth, K, S]
                 tok = jnp.swapaxes(ok, 0, 1)
                 buf_a, buf_u = _trajectory_backup(model, tb, tok, jnp.asarray(al_pad),
-                                                  jnp.asarray(ac_pad))
+                                                  jnp.asarray(ac_pad), support=support)
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
             new_b = np.asarray(new_b).reshape(-1, S)[np.asarray(ok).reshape(-1)]
             added = 0
@@ -447,7 +482,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         key, k = jax.random.split(key)
         buf_a, buf_u, count = _perseus_sweep(model, k, jnp.asarray(B), jnp.asarray(valid),
                                              jnp.asarray(al_pad), jnp.asarray(ac_pad),
-                                             batch=int(min(batch, cap_m)))
+                                             batch=int(min(batch, cap_m)), support=support)
         count = int(count)
         new_a, new_u = np.asarray(buf_a[:count]), np.asarray(buf_u[:count])
         if keep_all_vectors:
