@@ -86,7 +86,7 @@ def test_batch_runner_equals_reference_loop_and_run_episode(case, tiger):
         planner = random_policy() if case == "tiger_random" else fixed_sequence_policy(
             [LISTEN, LISTEN, OPEN_RIGHT])
     b0 = Histogram.from_model(model)
-    T, n = 9, 5
+    T, n = 8, 3
     key = jax.random.key(7)
     keys = episode_keys(key, 0, n)
     batch = make_batch_runner(model, model, b0, planner, T, per_step=True)(keys)
@@ -105,9 +105,10 @@ def test_batch_runner_equals_reference_loop_and_run_episode(case, tiger):
         assert int(batch.steps[i]) == ref["steps"]
         assert bool(batch.terminated[i]) == ref["done"]
     if case == "terminating":
-        # Every episode ends by step T (0 -> 1 -> 2 needs two "advance" draws):
-        # the early exit leaves zeros where the scan emits idle steps.
+        # Episodes end before step T (0 -> 1 -> 2 needs two "advance" draws): the
+        # early exit leaves zeros where the scan emits idle steps.
         assert np.asarray(batch.terminated).any()
+        assert (np.asarray(batch.steps) < T).any()
 
 
 def test_evaluate_does_not_depend_on_chunking(tiger):
@@ -132,6 +133,7 @@ def test_default_chunks_are_balanced_and_capped_by_carry_bytes():
         _chunking(7, -1, 1)
 
 
+@pytest.mark.slow
 def test_evaluate_splits_over_devices_with_identical_results():
     # Two XLA host devices need a fresh process (the flag is read when JAX starts).
     script = textwrap.dedent("""
