@@ -1,7 +1,8 @@
 """Tree-search speed and quality, side by side with pomdp-py in the same invocation.
 
     .venv/bin/python benchmarks/tree_search.py speed [--sims 1000] [--batch 1000]
-    .venv/bin/python benchmarks/tree_search.py quality --env rocksample-7-8 --sims 1000 --episodes 200
+    .venv/bin/python benchmarks/tree_search.py quality --env rocksample-7-8 --legal-only --sims 1000 --episodes 200
+    .venv/bin/python benchmarks/tree_search.py budget --time-limit 1.0
 
 ``speed`` measures planning throughput (simulations per second) of PO-UCT on Tiger
 (depth 10) and POMCP on RockSample(7,8) (depth 30, 1000 particles) at batch 1
@@ -13,7 +14,9 @@ and prints ratios. Wall-clock and process-CPU rates are both reported (the
 machine is shared: the CPU rate is the less disturbed one).
 
 ``quality`` evaluates a planner over many seeds with :func:`pomdpjax.evaluate` and
-prints the mean discounted return with its standard error.
+prints the mean discounted return with its standard error. ``budget`` grows POMCP
+trees on RockSample(7,8) by wall-clock budget (chunks between clock checks) and
+reports how many simulations fit.
 
 Every mode prints one JSON object on stdout.
 """
@@ -166,6 +169,24 @@ def cmd_quality(args) -> dict:
             "wall_s": time.perf_counter() - t0}
 
 
+def cmd_budget(args) -> dict:
+    """Simulations that fit a wall-clock budget per step (batch 1, host-side clock)."""
+    from pomdpjax.solvers.pomcp import pomcp_plan_for_time
+
+    model = pj.make("rocksample-7-8", legal_moves_only=True)
+    belief = pj.Particles.from_model(jax.random.key(0), model, 1000)
+    rows = []
+    for seed in range(args.repeats):
+        a, info = pomcp_plan_for_time(jax.random.key(seed), model, belief, args.time_limit,
+                                      chunk_sims=args.chunk, max_sims=args.max_sims, max_depth=30,
+                                      exploration_const=5.0, num_visits_init=1)
+        rows.append({"num_sims": int(info["num_sims"]), "elapsed_s": info["elapsed_s"],
+                     "action": int(a), "tree_full": bool(info["tree_full"])})
+    return {"problem": "rocksample(7,8)", "solver": "pomcp", "time_limit_s": args.time_limit,
+            "chunk_sims": args.chunk, "runs": rows,
+            "median_sims": float(np.median([r["num_sims"] for r in rows]))}
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="mode", required=True)
@@ -190,8 +211,13 @@ def main():
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--legal-only", action="store_true",
                    help="RockSample: the model masks off-grid moves and sampling off rocks")
+    bgt = sub.add_parser("budget")
+    bgt.add_argument("--time-limit", type=float, default=1.0)
+    bgt.add_argument("--chunk", type=int, default=1000)
+    bgt.add_argument("--max-sims", type=int, default=200_000)
+    bgt.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
-    out = cmd_speed(args) if args.mode == "speed" else cmd_quality(args)
+    out = {"speed": cmd_speed, "quality": cmd_quality, "budget": cmd_budget}[args.mode](args)
     print(json.dumps(out))
 
 

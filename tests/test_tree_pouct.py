@@ -296,3 +296,15 @@ def test_registry_and_runner_record_num_sims_and_tree_full():
     assert not np.any(np.asarray(ep.info["tree_full"]))
     with pytest.raises(ValueError, match="num_sims"):
         pj.make_solver("pouct", model, {"sims": 0})
+
+
+def test_uniform_legal_action_is_uniform_over_legal():
+    from pomdpjax.solvers.tree import uniform_legal_action
+
+    mask = jnp.array([False, True, True, False, True])
+    draws = np.asarray(jax.jit(jax.vmap(lambda k: uniform_legal_action(k, mask)))(keys(6000, 11)))
+    counts = np.bincount(draws, minlength=5)
+    assert counts[0] == counts[3] == 0
+    np.testing.assert_allclose(counts[[1, 2, 4]] / 6000, 1 / 3, atol=0.03)
+    one = jnp.array([False, False, True])
+    assert np.all(np.asarray(jax.vmap(lambda k: uniform_legal_action(k, one))(keys(50))) == 2)
