@@ -163,3 +163,18 @@ def test_tree_debugger(searched):
         batched = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), info["tree"])
         TreeDebugger(batched)
     assert TreeDebugger(batched, index=1).num_nodes == dbg.num_nodes
+
+
+def test_illegal_actions_get_no_prior_counts_and_are_never_chosen():
+    """RockSample with legal-move filtering: at the start (west edge, no rock) WEST
+    and SAMPLE are illegal; they get no initial counts and no visits."""
+    from pomdpjax.envs.rocksample import SAMPLE, WEST
+
+    rs = pj.make("rocksample-7-8", legal_moves_only=True)
+    belief = Particles.from_model(jax.random.key(0), rs, 32)
+    planner = pomcp(num_sims=60, max_depth=4, exploration_const=5.0, num_visits_init=1)
+    s0 = planner.init(jax.random.key(0), rs, belief)
+    a, _, info = jax.jit(lambda k: planner.plan(k, rs, belief, s0))(jax.random.key(1))
+    n = np.asarray(info["visit_counts"])
+    assert n[WEST] == 0 and n[SAMPLE] == 0 and int(a) not in (WEST, SAMPLE)
+    assert np.all(n[[i for i in range(rs.num_actions) if i not in (WEST, SAMPLE)]] >= 1)

@@ -256,15 +256,19 @@ def obs_width(cfg: TreeSearchConfig, model: Any) -> int:
     return 16
 
 
-def _prior(cfg: TreeSearchConfig, state: Any, num_actions: int) -> tuple[jax.Array, jax.Array]:
+def _prior(cfg: TreeSearchConfig, state: Any, num_actions: int,
+           legal: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Initial (counts int32[A], values float32[A]) of a new node; illegal actions
+    get 0 and 0 (they are not part of the node, as in pomdp-py)."""
     p = cfg.action_prior
     if p is None:
-        return (jnp.full((num_actions,), int(cfg.num_visits_init), jnp.int32),
-                jnp.full((num_actions,), float(cfg.value_init), jnp.float32))
-    counts, values = p(state) if callable(p) else p
-    counts = jnp.broadcast_to(jnp.asarray(counts, jnp.int32), (num_actions,))
-    values = jnp.broadcast_to(jnp.asarray(values, jnp.float32), (num_actions,))
-    return counts, values
+        counts = jnp.full((num_actions,), int(cfg.num_visits_init), jnp.int32)
+        values = jnp.full((num_actions,), float(cfg.value_init), jnp.float32)
+    else:
+        counts, values = p(state) if callable(p) else p
+        counts = jnp.broadcast_to(jnp.asarray(counts, jnp.int32), (num_actions,))
+        values = jnp.broadcast_to(jnp.asarray(values, jnp.float32), (num_actions,))
+    return jnp.where(legal, counts, 0), jnp.where(legal, values, 0.0)
 
 
 def _where_tree(c, x, y):
@@ -287,8 +291,8 @@ def init_tree(cfg: TreeSearchConfig, model: Any, root_state: Any,
         entries) when ``cfg.reservoir_size > 0``.
     """
     n, a, k = cfg.capacity, int(model.num_actions), obs_width(cfg, model)
-    counts0, values0 = _prior(cfg, root_state, a)
     legal0 = jnp.asarray(model.legal_actions(root_state), bool).reshape((a,))
+    counts0, values0 = _prior(cfg, root_state, a, legal0)
     neg = jnp.full((n,), -1, jnp.int32)
     r = int(cfg.reservoir_size)
     if r > 0:
@@ -453,8 +457,8 @@ def simulate(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array
     nidx = jnp.where(alloc, new, n_cap)
     pidx = jnp.where(alloc, alloc_parent, n_cap)
     pa, ps = alloc_action, c["alloc_slot"]
-    counts0, values0 = _prior(cfg, leaf_state, tree.num_actions)
     legal_new = jnp.asarray(model.legal_actions(leaf_state), bool).reshape((tree.num_actions,))
+    counts0, values0 = _prior(cfg, leaf_state, tree.num_actions, legal_new)
     tree = dataclasses.replace(
         tree,
         node_visits=node_visits,
