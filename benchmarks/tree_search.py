@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/tree_search.py speed [--sims 1000] [--batch 1000]
     .venv/bin/python benchmarks/tree_search.py quality --env rocksample-7-8 --legal-only --sims 1000 --episodes 200
+    .venv/bin/python benchmarks/tree_search.py quality --env rocksample-7-8 --legal-only --smart-rollout --num-visits-init 0 --sims 1000 --episodes 100
     .venv/bin/python benchmarks/tree_search.py budget --time-limit 1.0
 
 ``speed`` measures planning throughput (simulations per second) of PO-UCT on Tiger
@@ -147,19 +148,30 @@ def cmd_speed(args) -> dict:
 def cmd_quality(args) -> dict:
     model = pj.make(args.env, **({"legal_moves_only": True} if args.legal_only else {}))
     kw = dict(num_sims=args.sims, max_depth=args.max_depth, exploration_const=args.c,
-              num_visits_init=1)
+              num_visits_init=args.num_visits_init)
+    agent = model
+    if args.smart_rollout:
+        # Silver & Veness's preferred-action rollout: the agent model carries the
+        # history statistics it reads; the environment keeps the plain rules.
+        from pomdpjax.envs import rocksample as rs
+
+        if not isinstance(model, rs.RockSample):
+            raise SystemExit("--smart-rollout is for RockSample only")
+        agent = rs.with_knowledge(model)
+        kw["rollout_policy"] = rs.smart_rollout(agent)
     planner = pomcp(**kw) if args.solver == "pomcp" else pouct(**kw)
     n = args.particles
 
     def belief0(k):
-        return pj.Particles.from_model(k, model, n)
+        return pj.Particles.from_model(k, agent, n)
 
     t0 = time.perf_counter()
-    res = pj.evaluate(jax.random.key(args.seed), model, model, belief0, planner, args.episodes,
+    res = pj.evaluate(jax.random.key(args.seed), model, agent, belief0, planner, args.episodes,
                       args.max_steps, chunk_size=args.chunk_size)
     s = res.summary
     steps = s["total_steps"]
-    return {"env": args.env, "legal_moves_only": bool(args.legal_only), "solver": args.solver, "sims": args.sims, "max_depth": args.max_depth,
+    return {"env": args.env, "legal_moves_only": bool(args.legal_only), "solver": args.solver, "smart_rollout": bool(args.smart_rollout),
+            "num_visits_init": args.num_visits_init, "sims": args.sims, "max_depth": args.max_depth,
             "exploration_const": args.c, "particles": n, "episodes": s["episodes"],
             "max_steps": args.max_steps, "mean_discounted_return": s["mean_discounted_return"],
             "stderr": s["stderr"], "mean_steps": s["mean_steps"], "compile_s": s["compile_s"],
@@ -211,6 +223,10 @@ def main():
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--legal-only", action="store_true",
                    help="RockSample: the model masks off-grid moves and sampling off rocks")
+    q.add_argument("--num-visits-init", type=int, default=1)
+    q.add_argument("--smart-rollout", action="store_true",
+                   help="RockSample: Silver & Veness's preferred-action rollout "
+                        "(pomdpjax.envs.rocksample.smart_rollout)")
     bgt = sub.add_parser("budget")
     bgt.add_argument("--time-limit", type=float, default=1.0)
     bgt.add_argument("--chunk", type=int, default=1000)

@@ -47,7 +47,8 @@ from pomdpjax.pytree import pytree_dataclass, static_field
 __all__ = [
     "RockSample", "RockSampleState", "make_rocksample", "STANDARD_LAYOUTS", "random_layout",
     "NORTH", "SOUTH", "EAST", "WEST", "SAMPLE", "CHECK_0",
-    "OBS_NONE", "OBS_GOOD", "OBS_BAD", "MAX_TABULAR_STATES",
+    "OBS_NONE", "OBS_GOOD", "OBS_BAD", "MAX_TABULAR_STATES", "RockSampleKnowledge", "KnowledgeState", "with_knowledge",
+    "preferred_actions", "smart_rollout",
 ]
 
 NORTH, SOUTH, EAST, WEST, SAMPLE, CHECK_0 = 0, 1, 2, 3, 4, 5
@@ -374,3 +375,130 @@ def make_rocksample(
         bad_penalty=f(bad_penalty), off_grid_penalty=f(off_grid_penalty),
         no_rock_penalty=f(no_rock_penalty), size=n, num_rocks=k, discount=float(discount),
         legal_moves_only=bool(legal_moves_only))
+
+
+
+# ----------------------------------------------------------------------------------
+# domain knowledge for tree search (optional; Silver & Veness 2010's preferred actions)
+# ----------------------------------------------------------------------------------
+@pytree_dataclass
+class KnowledgeState:
+    """A RockSample state plus what the agent's own history says about each rock.
+
+    Attributes:
+      base: the :class:`RockSampleState`.
+      count: int32[k], good checks minus bad checks of each rock so far.
+      measured: int32[k], checks of each rock so far.
+      collected: bool[k], the rock was sampled.
+    """
+
+    base: RockSampleState
+    count: jax.Array
+    measured: jax.Array
+    collected: jax.Array
+
+
+@pytree_dataclass
+class RockSampleKnowledge(POMDP):
+    """RockSample whose state carries the history statistics of POMCP's C++
+    RockSample (Silver & Veness 2010): same dynamics, rewards and observations as
+    ``base``; the extra fields are functions of the actions and observations only
+    (never of the hidden rocks), so a planner may read them like the history.
+    Use it as the *agent* model (the environment stays the plain
+    :class:`RockSample`); see :func:`smart_rollout`.
+    """
+
+    base: RockSample
+    discount: float = static_field(default=0.95)
+
+    @property
+    def num_actions(self) -> int:
+        return self.base.num_actions
+
+    @property
+    def num_obs(self) -> int:
+        return 3
+
+    def init_state(self, key: jax.Array) -> KnowledgeState:
+        k = self.base.num_rocks
+        z = jnp.zeros((k,), jnp.int32)
+        return KnowledgeState(self.base.init_state(key), z, z, jnp.zeros((k,), bool))
+
+    def _know(self, state: KnowledgeState, action: jax.Array, obs: jax.Array) -> KnowledgeState:
+        a = jnp.asarray(action, jnp.int32)
+        k = self.base.num_rocks
+        onehot = jnp.arange(k) == (a - CHECK_0)
+        checked = onehot & (obs != OBS_NONE)
+        delta = jnp.where(obs == OBS_GOOD, 1, -1)
+        here = self.base._rock_here(state.base.position)
+        return state.count + jnp.where(checked, delta, 0), state.measured + checked, \
+            state.collected | (here & (a == SAMPLE) & ~state.base.terminal)
+
+    def transition(self, key, state, action):
+        raise NotImplementedError("RockSampleKnowledge is generative only: use step")
+
+    def step(self, key, state: KnowledgeState, action):
+        out = self.base.step(key, state.base, action)
+        count, measured, collected = self._know(state, action, out.observation)
+        return out._replace(next_state=KnowledgeState(out.next_state, count, measured, collected))
+
+    def reward(self, state, action, next_state):
+        return self.base.reward(state.base, action, next_state.base)
+
+    def is_terminal(self, state: KnowledgeState) -> jax.Array:
+        return self.base.is_terminal(state.base)
+
+    def legal_actions(self, state: KnowledgeState) -> jax.Array:
+        return self.base.legal_actions(state.base)
+
+    def obs_key(self, observation: jax.Array) -> jax.Array:
+        return jnp.asarray(observation, jnp.int32)
+
+
+def with_knowledge(model: RockSample) -> RockSampleKnowledge:
+    """The agent model of :class:`RockSampleKnowledge` over ``model``."""
+    return RockSampleKnowledge(model, discount=float(model.discount))
+
+
+def preferred_actions(model: RockSampleKnowledge, state: KnowledgeState) -> jax.Array:
+    """bool[A]: Silver & Veness's preferred actions (POMCP's ``GeneratePreferred``).
+
+    SAMPLE on an uncollected rock with more good than bad checks; else, if every
+    uncollected rock has more bad than good checks, EAST; else the moves towards
+    the uncollected rocks not rated bad (``count >= 0``), and CHECK_i for
+    uncollected rocks checked fewer than 5 times with ``|count| < 2``. Reads only
+    the history fields and the rover's position. Falls back to the legal actions
+    when none is preferred.
+    """
+    b = state.base
+    legal = jnp.asarray(model.legal_actions(state), bool)
+    here = model.base._rock_here(b.position)
+    sample = jnp.any(here & ~state.collected & (state.count > 0))
+    live = ~state.collected & (state.count >= 0)
+    rp = jnp.asarray(model.base.rock_positions, jnp.int32)
+    dx, dy = rp[:, 0] - b.position[0], rp[:, 1] - b.position[1]
+    all_bad = ~jnp.any(live)
+    moves = jnp.stack([jnp.any(live & (dy < 0)), jnp.any(live & (dy > 0)),
+                       jnp.any(live & (dx > 0)), jnp.any(live & (dx < 0))])
+    checks = ~state.collected & (state.measured < 5) & (jnp.abs(state.count) < 2)
+    a_n = model.num_actions
+    pref = jnp.concatenate([moves, jnp.zeros((1,), bool), checks])
+    only = lambda a: jnp.zeros((a_n,), bool).at[a].set(True)
+    pref = jnp.where(all_bad, only(EAST), pref)
+    pref = jnp.where(sample, only(SAMPLE), pref)
+    pref = pref & legal
+    return jnp.where(pref.any(), pref, legal)
+
+
+def smart_rollout(model: RockSampleKnowledge):
+    """``(key, state) -> int32``: uniform over :func:`preferred_actions` (POMCP's
+    "smart" RockSample rollout), for ``rollout_policy``."""
+
+    def policy(key, state):
+        m = preferred_actions(model, state)
+        cnt = m.sum()
+        j = jnp.minimum(jnp.floor(jax.random.uniform(key) * cnt), jnp.maximum(cnt - 1, 0))
+        return jnp.argmax(jnp.cumsum(m) > j).astype(jnp.int32)
+
+    return policy
+
