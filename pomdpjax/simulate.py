@@ -352,9 +352,11 @@ def evaluate(
         carry. The last chunk is padded so that one compilation serves all chunks;
         the chunk is rounded up to a multiple of the number of devices.
       progress: optional ``callback(done, total)`` called after each chunk.
-      devices: devices to split each chunk over; default ``jax.local_devices()``,
-        but no more than one per :data:`MIN_EPISODES_PER_DEVICE` episodes (see
-        :func:`make_batch_runner`).
+      devices: devices to split each chunk over (``shard_map``); default one
+        device (splitting pays from about :data:`MIN_EPISODES_PER_DEVICE` episodes
+        per device). Tree-search planners cannot be sharded this way on CPU with
+        jax 0.10.2; :func:`pomdpjax.batch.run_batch` uses every core for any
+        planner (see :func:`make_batch_runner`).
 
     Returns:
       :class:`EvalResult`; compile time is measured apart from run time. Results
@@ -366,11 +368,12 @@ def evaluate(
     check_key(key)
     n = int(num_episodes)
     if devices is None:
-        # Small evaluations stay on one device: below MIN_EPISODES_PER_DEVICE
-        # episodes per device, splitting costs more than it saves (1 seed on 2 CPU
-        # devices measured 4x slower than on one).
-        local = jax.local_devices()
-        devices = local[:max(1, min(len(local), n // MIN_EPISODES_PER_DEVICE))]
+        # One device unless asked: a shard_map program cannot be lowered on CPU
+        # with jax 0.10.2 when the planner draws from Philox keys (the tree
+        # searches do), so the default must work for every planner.
+        # pomdpjax.batch.run_batch (the command line's path) uses every core with
+        # one program per device instead.
+        devices = jax.local_devices()[:1]
     devices = list(devices)
     if chunk_size is None:
         per_episode = max(_episode_bytes(env_model, agent_model, belief0, planner), 1)
@@ -380,7 +383,16 @@ def evaluate(
         chunk = _chunking(n, chunk_size, len(devices))
     runner = make_batch_runner(env_model, agent_model, belief0, planner, max_steps, devices)
     t0 = time.perf_counter()
-    compiled = runner.lower(episode_keys(key, 0, chunk)).compile()
+    try:
+        compiled = runner.lower(episode_keys(key, 0, chunk)).compile()
+    except Exception as e:  # XLA's lowering error names no argument: say what to do
+        if len(devices) > 1 and "StableHLO" in str(e):
+            raise RuntimeError(
+                f"devices: this planner cannot be compiled as one program sharded over "
+                f"{len(devices)} devices (XLA cannot lower its Philox random draws under "
+                "a sharding); use pomdpjax.batch.run_batch, which runs one program per "
+                "device, or devices=None") from e
+        raise
     compile_s = time.perf_counter() - t0
 
     parts = []
