@@ -36,30 +36,28 @@ class UsageError(Exception):
     """A user error: reported in one line, exit status 2."""
 
 
-def _positive_int(name: str):
+def int_arg(name: str, minimum: int = 1):
+    """An argparse type: an integer >= ``minimum``, with a message naming ``name``."""
+
     def parse(text: str) -> int:
         try:
             v = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}")
-        if v <= 0:
-            raise argparse.ArgumentTypeError(f"{name} must be a positive integer, got {v}")
+        if v < minimum:
+            want = "a positive integer" if minimum == 1 else f">= {minimum}"
+            raise argparse.ArgumentTypeError(f"{name} must be {want}, got {v}")
         return v
 
     return parse
+
+
+def _positive_int(name: str):
+    return int_arg(name, 1)
 
 
 def _nonneg_int(name: str):
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}")
-        if v < 0:
-            raise argparse.ArgumentTypeError(f"{name} must be >= 0, got {v}")
-        return v
-
-    return parse
+    return int_arg(name, 0)
 
 
 def _is_file_env(name: str) -> bool:

@@ -40,16 +40,9 @@ def _positive_float(name: str):
 
 
 def _positive_int(name: str):
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer, got {text!r}")
-        if v <= 0:
-            raise argparse.ArgumentTypeError(f"{name} must be a positive integer, got {v}")
-        return v
+    from pomdpjax.cli import int_arg
 
-    return parse
+    return int_arg(name, 1)
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
