@@ -186,15 +186,22 @@ def cmd_budget(args) -> dict:
     from pomdpjax.solvers.pomcp import pomcp_plan_for_time
 
     model = pj.make("rocksample-7-8", legal_moves_only=True)
+    extra = dict(num_visits_init=1)
+    if args.smart_rollout:
+        from pomdpjax.envs import rocksample as rs
+
+        model = rs.with_knowledge(model)
+        extra = dict(num_visits_init=0, rollout_policy=rs.smart_rollout(model))
     belief = pj.Particles.from_model(jax.random.key(0), model, 1000)
     rows = []
     for seed in range(args.repeats):
         a, info = pomcp_plan_for_time(jax.random.key(seed), model, belief, args.time_limit,
                                       chunk_sims=args.chunk, max_sims=args.max_sims, max_depth=30,
-                                      exploration_const=5.0, num_visits_init=1)
+                                      exploration_const=5.0, **extra)
         rows.append({"num_sims": int(info["num_sims"]), "elapsed_s": info["elapsed_s"],
                      "action": int(a), "tree_full": bool(info["tree_full"])})
-    return {"problem": "rocksample(7,8)", "solver": "pomcp", "time_limit_s": args.time_limit,
+    return {"problem": "rocksample(7,8)", "solver": "pomcp", "smart_rollout": bool(args.smart_rollout),
+            "time_limit_s": args.time_limit,
             "chunk_sims": args.chunk, "runs": rows,
             "median_sims": float(np.median([r["num_sims"] for r in rows]))}
 
@@ -232,6 +239,7 @@ def main():
     bgt.add_argument("--chunk", type=int, default=1000)
     bgt.add_argument("--max-sims", type=int, default=200_000)
     bgt.add_argument("--repeats", type=int, default=3)
+    bgt.add_argument("--smart-rollout", action="store_true")
     args = p.parse_args()
     out = {"speed": cmd_speed, "quality": cmd_quality, "budget": cmd_budget}[args.mode](args)
     print(json.dumps(out))
