@@ -49,7 +49,7 @@ from pomdpjax.models.base import POMDP, check_action
 from pomdpjax.pytree import pytree_dataclass, static_field
 
 __all__ = ["Tag", "TagState", "make_tag", "CELLS", "NEIGHBORS", "NUM_CELLS", "SEEN",
-           "NORTH", "SOUTH", "EAST", "WEST", "TAG"]
+           "NORTH", "SOUTH", "EAST", "WEST", "TAG", "DISTANCES", "chase_rollout"]
 
 NORTH, SOUTH, EAST, WEST, TAG = 0, 1, 2, 3, 4
 ACTIONS = ("north", "south", "east", "west", "tag")
@@ -254,3 +254,57 @@ def make_tag(p_away: float = 0.8, discount: float = 0.95, move_cost: float = 1.0
         raise ValueError(f"discount must be in (0, 1], got {discount}")
     f = lambda v: jnp.asarray(v, jnp.float32)
     return Tag(f(p_away), f(move_cost), f(tag_reward), f(tag_penalty), discount=float(discount))
+
+
+
+# ----------------------------------------------------------------------------------
+# domain knowledge for tree search (optional)
+# ----------------------------------------------------------------------------------
+def _distances() -> np.ndarray:
+    """int32[29, 29] shortest-path lengths on the map (breadth-first search)."""
+    d = np.full((NUM_CELLS, NUM_CELLS), -1, np.int32)
+    for src in range(NUM_CELLS):
+        d[src, src] = 0
+        frontier = [src]
+        while frontier:
+            nxt = []
+            for c in frontier:
+                for n in NEIGHBORS[c]:
+                    if d[src, n] < 0:
+                        d[src, n] = d[src, c] + 1
+                        nxt.append(int(n))
+            frontier = nxt
+    return d
+
+
+#: int32[29, 29], moves between two cells on the map.
+DISTANCES = _distances()
+
+
+def chase_rollout(model: "Tag", p_random: float = 0.0):
+    """A rollout policy ``(key, state) -> int32`` for Tag: ``TAG`` when the robot is
+    on the opponent's cell of the simulated state, else a move that shortens the
+    path to it (uniform among such moves); with probability ``p_random`` a uniform
+    action instead.
+
+    It reads the opponent's cell of the *simulated* state (a hypothesis drawn from
+    the belief), as a QMDP-style heuristic value: rollouts estimate the value of a
+    state as if the opponent were seen, which is optimistic where the belief is
+    spread; the tree above the rollouts still acts on the belief only.
+    """
+    dist = jnp.asarray(DISTANCES)
+    nb = jnp.asarray(NEIGHBORS)
+    p = float(p_random)
+
+    def policy(key, state):
+        k_mix, k_a = jax.random.split(key)
+        r, o = state.robot, state.opponent
+        closer = dist[nb[r], o] < dist[r, o]                      # bool[4]
+        m = jnp.concatenate([closer, jnp.zeros((1,), bool)])
+        m = jnp.where(r == o, jnp.zeros((5,), bool).at[TAG].set(True), m)
+        m = jnp.where(jax.random.uniform(k_mix) < p, jnp.ones((5,), bool), m)
+        cnt = m.sum()
+        j = jnp.minimum(jnp.floor(jax.random.uniform(k_a) * cnt), jnp.maximum(cnt - 1, 0))
+        return jnp.argmax(jnp.cumsum(m) > j).astype(jnp.int32)
+
+    return policy
