@@ -159,6 +159,12 @@ def cmd_quality(args) -> dict:
             raise SystemExit("--smart-rollout is for RockSample only")
         agent = rs.with_knowledge(model)
         kw["rollout_policy"] = rs.smart_rollout(agent)
+    if args.chase_rollout:
+        from pomdpjax.envs import tag
+
+        if not isinstance(model, tag.Tag):
+            raise SystemExit("--chase-rollout is for Tag only")
+        kw["rollout_policy"] = tag.chase_rollout(model)
     planner = pomcp(**kw) if args.solver == "pomcp" else pouct(**kw)
     n = args.particles
 
@@ -171,7 +177,7 @@ def cmd_quality(args) -> dict:
     s = res.summary
     steps = s["total_steps"]
     return {"env": args.env, "legal_moves_only": bool(args.legal_only), "solver": args.solver, "smart_rollout": bool(args.smart_rollout),
-            "num_visits_init": args.num_visits_init, "sims": args.sims, "max_depth": args.max_depth,
+            "chase_rollout": bool(args.chase_rollout), "num_visits_init": args.num_visits_init, "sims": args.sims, "max_depth": args.max_depth,
             "exploration_const": args.c, "particles": n, "episodes": s["episodes"],
             "max_steps": args.max_steps, "mean_discounted_return": s["mean_discounted_return"],
             "stderr": s["stderr"], "mean_steps": s["mean_steps"], "compile_s": s["compile_s"],
@@ -234,6 +240,8 @@ def main():
     q.add_argument("--smart-rollout", action="store_true",
                    help="RockSample: Silver & Veness's preferred-action rollout "
                         "(pomdpjax.envs.rocksample.smart_rollout)")
+    q.add_argument("--chase-rollout", action="store_true",
+                   help="Tag: rollouts chase the simulated opponent (pomdpjax.envs.tag.chase_rollout)")
     bgt = sub.add_parser("budget")
     bgt.add_argument("--time-limit", type=float, default=1.0)
     bgt.add_argument("--chunk", type=int, default=1000)
