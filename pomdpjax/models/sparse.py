@@ -34,15 +34,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.models.base import POMDP, check_action
-from pomdpjax.models.tabular import TabularPOMDP, _fmt, tabular_pomdp, validate_distribution
+from pomdpjax.models.base import check_action
+from pomdpjax.models.tabular import (FiniteModel, TabularPOMDP, _fmt, tabular_pomdp,
+                                     validate_distribution)
 from pomdpjax.pytree import pytree_dataclass, static_field
 
 __all__ = ["SparseTabularPOMDP", "sparse_tabular_pomdp", "sparse_from_triples", "to_sparse"]
 
 
 @pytree_dataclass
-class SparseTabularPOMDP(POMDP):
+class SparseTabularPOMDP(FiniteModel):
     """A finite POMDP whose transitions are lists of at most ``K`` successors.
 
     Attributes:
@@ -74,25 +75,14 @@ class SparseTabularPOMDP(POMDP):
     def num_actions(self) -> int:
         return self.next_states.shape[0]
 
-    @property
-    def num_states(self) -> int:
-        return self.next_states.shape[1]
 
     @property
     def num_successors(self) -> int:
         """K, the length of every successor list."""
         return self.next_states.shape[2]
 
-    @property
-    def num_obs(self) -> int:
-        return self.O.shape[2]
 
     # ----- generative protocol -------------------------------------------------
-    def init_state(self, key):
-        return jax.random.categorical(key, jnp.log(self.b0)).astype(jnp.int32)
-
-    def init_log_prob(self, state):
-        return jnp.log(self.b0[state])
 
     def transition(self, key, state, action):
         check_action(action, self.num_actions)
@@ -103,12 +93,6 @@ class SparseTabularPOMDP(POMDP):
         hit = self.next_states[action, state] == next_state
         return jnp.log(jnp.sum(jnp.where(hit, self.next_probs[action, state], 0.0)))
 
-    def observe(self, key, next_state, action):
-        check_action(action, self.num_actions)
-        return jax.random.categorical(key, jnp.log(self.O[action, next_state])).astype(jnp.int32)
-
-    def obs_log_prob(self, observation, next_state, action):
-        return jnp.log(self.O[action, next_state, observation])
 
     def reward(self, state, action, next_state):
         """``R[a, s]``: the expected reward (``next_state`` is unused, see the module doc)."""
@@ -116,11 +100,6 @@ class SparseTabularPOMDP(POMDP):
         del next_state
         return self.R[action, state]
 
-    def is_terminal(self, state):
-        return self.terminal[state]
-
-    def enumerate_states(self):
-        return jnp.arange(self.num_states, dtype=jnp.int32)
 
     def as_tabular(self):
         """The model itself: it already offers the tabular linear-algebra interface.

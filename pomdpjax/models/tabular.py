@@ -16,7 +16,7 @@ import numpy as np
 from pomdpjax.models.base import POMDP, check_action
 from pomdpjax.pytree import pytree_dataclass, static_field
 
-__all__ = ["TabularPOMDP", "tabular_pomdp", "tabulate", "validate_distribution"]
+__all__ = ["FiniteModel", "TabularPOMDP", "tabular_pomdp", "tabulate", "validate_distribution"]
 
 
 def validate_distribution(
@@ -51,8 +51,52 @@ def _fmt(idx: tuple, axis_names: Sequence[str]) -> str:
     return "[" + ", ".join(f"{n}={int(i)}" for n, i in zip(axis_names, idx)) + "]"
 
 
+class FiniteModel(POMDP):
+    """What every enumerated model (dense :class:`TabularPOMDP`, sparse
+    :class:`~pomdpjax.models.sparse.SparseTabularPOMDP`) shares: integer states
+    ``0..S-1`` with an initial distribution ``b0[S]``, dense observation
+    probabilities ``O[A, S', O]`` and a terminal mask ``terminal[S]``. Subclasses
+    add their transition representation and the linear-algebra interface
+    (``expected_reward``, ``predict``, ``expect_next``)."""
+
+    b0: jax.Array
+    O: jax.Array
+    terminal: jax.Array
+
+    @property
+    def num_states(self) -> int:
+        return self.b0.shape[0]
+
+    @property
+    def num_obs(self) -> int:
+        return self.O.shape[2]
+
+    def init_state(self, key):
+        return jax.random.categorical(key, jnp.log(self.b0)).astype(jnp.int32)
+
+    def init_log_prob(self, state):
+        return jnp.log(self.b0[state])
+
+    def observe(self, key, next_state, action):
+        check_action(action, self.num_actions)
+        return jax.random.categorical(key, jnp.log(self.O[action, next_state])).astype(jnp.int32)
+
+    def obs_log_prob(self, observation, next_state, action):
+        return jnp.log(self.O[action, next_state, observation])
+
+    def is_terminal(self, state):
+        return self.terminal[state]
+
+    def enumerate_states(self):
+        return jnp.arange(self.num_states, dtype=jnp.int32)
+
+    def as_tabular(self):
+        """The model itself: it already offers the tabular interface."""
+        return self
+
+
 @pytree_dataclass
-class TabularPOMDP(POMDP):
+class TabularPOMDP(FiniteModel):
     """A finite POMDP given by arrays.
 
     Attributes:
@@ -79,20 +123,6 @@ class TabularPOMDP(POMDP):
     def num_actions(self) -> int:
         return self.T.shape[0]
 
-    @property
-    def num_states(self) -> int:
-        return self.T.shape[1]
-
-    @property
-    def num_obs(self) -> int:
-        return self.O.shape[2]
-
-    def init_state(self, key):
-        return jax.random.categorical(key, jnp.log(self.b0)).astype(jnp.int32)
-
-    def init_log_prob(self, state):
-        return jnp.log(self.b0[state])
-
     def transition(self, key, state, action):
         check_action(action, self.num_actions)
         return jax.random.categorical(key, jnp.log(self.T[action, state])).astype(jnp.int32)
@@ -100,25 +130,11 @@ class TabularPOMDP(POMDP):
     def transition_log_prob(self, next_state, state, action):
         return jnp.log(self.T[action, state, next_state])
 
-    def observe(self, key, next_state, action):
-        check_action(action, self.num_actions)
-        return jax.random.categorical(key, jnp.log(self.O[action, next_state])).astype(jnp.int32)
-
-    def obs_log_prob(self, observation, next_state, action):
-        return jnp.log(self.O[action, next_state, observation])
 
     def reward(self, state, action, next_state):
         check_action(action, self.num_actions)
         return self.R[action, state, next_state]
 
-    def is_terminal(self, state):
-        return self.terminal[state]
-
-    def enumerate_states(self):
-        return jnp.arange(self.num_states, dtype=jnp.int32)
-
-    def as_tabular(self):
-        return self
 
     # ----- the linear-algebra interface shared with SparseTabularPOMDP --------
     # Exact beliefs and offline solvers only use these three methods, so any
