@@ -26,9 +26,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
+
+from _machine import machine_info
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -126,11 +127,7 @@ def main(argv=None) -> int:
                           "run_s": res.summary["run_s"], "chunk_size": res.summary["chunk_size"],
                           "mean_discounted_return": res.summary["mean_discounted_return"]}),
               flush=True)
-    print(json.dumps({"bench": "evaluate_summary", "jax": jax.__version__,
-                      "backend": jax.default_backend(), "devices": len(jax.local_devices()),
-                      "cpu_count": os.cpu_count(), "python": platform.python_version(),
-                      "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-                      "argv": sys.argv[1:]}), flush=True)
+    print(json.dumps({"bench": "evaluate_summary", **machine_info()}), flush=True)
     return 0
 
 
