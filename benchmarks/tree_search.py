@@ -168,8 +168,16 @@ def cmd_quality(args) -> dict:
     planner = pomcp(**kw) if args.solver == "pomcp" else pouct(**kw)
     n = args.particles
 
+    reinv = None
+    if args.reinvigorate:
+        from pomdpjax.envs import tag
+
+        if not isinstance(model, tag.Tag):
+            raise SystemExit("--reinvigorate is for Tag only")
+        reinv = tag.reinvigorate
+
     def belief0(k):
-        return pj.Particles.from_model(k, agent, n)
+        return pj.Particles.from_model(k, agent, n, reinvigorate=reinv)
 
     t0 = time.perf_counter()
     res = pj.evaluate(jax.random.key(args.seed), model, agent, belief0, planner, args.episodes,
@@ -177,7 +185,8 @@ def cmd_quality(args) -> dict:
     s = res.summary
     steps = s["total_steps"]
     return {"env": args.env, "legal_moves_only": bool(args.legal_only), "solver": args.solver, "smart_rollout": bool(args.smart_rollout),
-            "chase_rollout": bool(args.chase_rollout), "num_visits_init": args.num_visits_init, "sims": args.sims, "max_depth": args.max_depth,
+            "chase_rollout": bool(args.chase_rollout), "reinvigorate": bool(args.reinvigorate),
+            "num_visits_init": args.num_visits_init, "sims": args.sims, "max_depth": args.max_depth,
             "exploration_const": args.c, "particles": n, "episodes": s["episodes"],
             "max_steps": args.max_steps, "mean_discounted_return": s["mean_discounted_return"],
             "stderr": s["stderr"], "mean_steps": s["mean_steps"], "compile_s": s["compile_s"],
@@ -242,6 +251,8 @@ def main():
                         "(pomdpjax.envs.rocksample.smart_rollout)")
     q.add_argument("--chase-rollout", action="store_true",
                    help="Tag: rollouts chase the simulated opponent (pomdpjax.envs.tag.chase_rollout)")
+    q.add_argument("--reinvigorate", action="store_true",
+                   help="Tag: particle reinvigoration (pomdpjax.envs.tag.reinvigorate)")
     bgt = sub.add_parser("budget")
     bgt.add_argument("--time-limit", type=float, default=1.0)
     bgt.add_argument("--chunk", type=int, default=1000)

@@ -26,7 +26,11 @@ from typing import Any, Sequence
 __all__ = ["main", "UsageError", "load_env", "build_parser", "load_config"]
 
 _OFFLINE_CLI = "pomdpjax.solvers.offline_cli"
-_SETTING_KEYS = ("sims", "max_depth", "exploration_const", "particles", "time_limit")
+_SETTING_KEYS = ("sims", "max_depth", "exploration_const", "num_visits_init", "particles",
+                 "time_limit", "rollout")
+_ROLLOUTS = ("random", "knowledge")
+# Solvers whose planner rolls out (and so reads --rollout).
+_ROLLOUT_SOLVERS = ("pouct", "pomcp", "porollout")
 _DEFAULTS = {"env": "tiger", "solver": "random", "episodes": 1000, "max_steps": 100, "seed": 0}
 _CONFIG_KEYS = {"env", "solver", "episodes", "max_steps", "seed", "chunk_size", "devices",
                 "settings", "out"}
@@ -189,6 +193,12 @@ def _add_eval(sub) -> None:
     s.add_argument("--sims", type=_positive_int("--sims"), default=None, help="simulations per step")
     s.add_argument("--max-depth", type=_positive_int("--max-depth"), default=None)
     s.add_argument("--exploration-const", type=float, default=None)
+    s.add_argument("--num-visits-init", type=_nonneg_int("--num-visits-init"), default=None,
+                   help="tree search: visit count of a new (node, action) (default 0)")
+    s.add_argument("--rollout", default=None, choices=_ROLLOUTS,
+                   help="tree search rollouts: uniform over legal actions (random, the "
+                        "default) or the environment's domain knowledge (knowledge: "
+                        "RockSample's preferred actions, Tag's chase)")
     s.add_argument("--particles", type=_positive_int("--particles"), default=None)
     s.add_argument("--time-limit", type=float, default=None, help="seconds (offline solvers)")
     r = p.add_argument_group("execution")
@@ -271,6 +281,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     job = _merge(args)
     _check_env_name(job["env"])
     _check_solver_name(job["solver"])
+    _check_rollout(job)
     dist = _distributed(args)
     if args.resume and not job["out"]:
         raise UsageError("--resume needs --out DIR (the run to continue)")
@@ -322,19 +333,20 @@ def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None
     from pomdpjax import solvers
 
     model, belief_factory = load_env(job["env"])
+    agent, solver_settings = _agent_model(job, model)
     try:
-        planner = solvers.make_solver(job["solver"], model, job["settings"])
+        planner = solvers.make_solver(job["solver"], agent, solver_settings)
     except ValueError as e:
         raise UsageError(f"--solver: {e}")
 
     def belief0(k):
-        return belief_factory(k, model)
+        return belief_factory(k, agent)
 
     settings = {k: v for k, v in job["settings"].items() if v is not None}
     meta = {"env": job["env"], "solver": job["solver"], "settings": settings}
     pid = jax.process_index()
     try:
-        res = batch.run_batch(jax.random.key(job["seed"]), model, model, belief0, planner,
+        res = batch.run_batch(jax.random.key(job["seed"]), model, agent, belief0, planner,
                               job["episodes"], job["max_steps"], chunk_size=job["chunk_size"],
                               devices=job["devices"], out_dir=job["out"], resume=args.resume,
                               meta=meta, progress=not args.quiet)
@@ -368,6 +380,43 @@ def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None
             raise UsageError("--plot needs matplotlib (pip install 'pomdpjax[plot]')")
         out["plot"] = str(path)
     return json.dumps(out) if args.json else _table(out)
+
+
+def _agent_model(job: dict, model: Any) -> tuple[Any, dict]:
+    """The agent's model and the solver settings: the environment's own model, or
+    with ``rollout = "knowledge"`` the agent model and rollout policy of the
+    environment's domain-knowledge hook (:func:`pomdpjax.envs.make_knowledge`)."""
+    settings = dict(job["settings"])
+    if not _check_rollout(job):
+        return model, settings
+    from pomdpjax import envs
+
+    agent, settings["rollout_policy"] = envs.make_knowledge(job["env"], model)
+    return agent, settings
+
+
+def _check_rollout(job: dict) -> bool:
+    """Validate the ``rollout`` setting (before any device is set up); ``True`` when
+    the job uses the environment's domain knowledge."""
+    rollout = job["settings"].get("rollout")
+    if rollout is None or rollout == "random":
+        return False
+    if rollout not in _ROLLOUTS:
+        raise UsageError(f"--rollout must be one of {', '.join(_ROLLOUTS)}, got {rollout!r}")
+    if str(job["solver"]).lower() not in _ROLLOUT_SOLVERS:
+        raise UsageError(f"--rollout applies to the tree-search solvers "
+                         f"({', '.join(_ROLLOUT_SOLVERS)}), not {job['solver']!r}")
+    from pomdpjax.envs import registry
+
+    with_hook = ", ".join(registry.list_knowledge_envs())
+    if _is_file_env(job["env"]):
+        raise UsageError(f"--rollout knowledge needs a registered environment with domain "
+                         f"knowledge ({with_hook}), not a model file")
+    spec, _ = registry._lookup(job["env"])
+    if spec.knowledge is None:
+        raise UsageError(f"--rollout: environment {job['env']!r} has no domain-knowledge "
+                         f"rollout; environments with one: {with_hook}")
+    return True
 
 
 def _table(out: dict) -> str:

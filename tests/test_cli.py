@@ -122,6 +122,11 @@ def test_list_and_solve_registration(capsys):
     (["--coordinator", "nohost", "--num-processes", "2", "--process-id", "0"], "HOST:PORT"),
     (["--coordinator", "127.0.0.1:5", "--num-processes", "2", "--process-id", "2"],
      "--process-id must be in [0, 2)"),
+    (["--env", "tiger", "--solver", "pomcp", "--rollout", "knowledge"],
+     "environment 'tiger' has no domain-knowledge rollout; environments with one: "
+     "rocksample-{n}-{k}, tag"),
+    (["--env", "tag", "--solver", "random", "--rollout", "knowledge"],
+     "--rollout applies to the tree-search solvers (pouct, pomcp, porollout), not 'random'"),
 ])
 def test_bad_input_is_one_line_and_status_2(argv, needle, capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
@@ -281,3 +286,30 @@ def test_eval_on_a_model_file(cache_dir):
     res = json.loads(p.stdout)
     assert res["episodes"] == 16 and res["mean_steps"] == 5.0
     assert res["env"] == str(path)
+
+
+def test_knowledge_rollout_plans_on_the_agent_model(tmp_path, cache_dir):
+    """``--rollout knowledge``: the agent plans on the environment's knowledge model
+    (RockSample: history statistics, legal moves only) and rolls out with its
+    preferred actions; the environment keeps the plain rules."""
+    import pomdpjax as pj
+    from pomdpjax.envs import rocksample as rs
+
+    model = pj.make("rocksample-4-2")
+    job = {"env": "rocksample-4-2", "solver": "pomcp", "settings": {"rollout": "knowledge"}}
+    agent, settings = cli._agent_model(job, model)
+    assert isinstance(agent, rs.RockSampleKnowledge)
+    assert agent.base.legal_moves_only and not model.legal_moves_only
+    assert callable(settings["rollout_policy"])
+    assert cli._agent_model({**job, "settings": {"rollout": "random"}}, model)[0] is model
+
+    out = tmp_path / "run"
+    p = _run(["eval", "--env", "rocksample-4-2", "--solver", "pomcp", "--sims", "16",
+              "--rollout", "knowledge", "--episodes", "4", "--max-steps", "8", "--devices", "1",
+              "--json", "--quiet", "--out", out], cache_dir)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads(p.stdout)
+    assert res["settings"]["rollout"] == "knowledge" and res["episodes"] == 4
+    # The agent's model rules out moves off the grid and samples off a rock, so the
+    # environment's -100 penalties for them never occur.
+    assert min(e["return"] for e in batch.load_episodes(out / "episodes.jsonl")) > -100

@@ -1,5 +1,6 @@
 """Classic POMDP domains and the environment registry."""
-from pomdpjax.envs.registry import list_envs, make, make_belief, register
+from pomdpjax.envs.registry import (list_envs, list_knowledge_envs, make, make_belief,
+                                    make_knowledge, register)
 from pomdpjax.envs.tiger import make_tiger
 
 
@@ -16,12 +17,15 @@ from pomdpjax.envs import lightdark, loadunload, rocksample, tag  # noqa: E402
 from pomdpjax.envs._beliefs import gaussian_lightdark, particles_1000  # noqa: E402
 
 register("rocksample-{n}-{k}", rocksample.make_rocksample, belief=particles_1000,
-         description="RockSample(n, k); standard layouts for 7-8 and 11-11, seeded otherwise")
-register("tag", tag.make_tag, belief=particles_1000,
-         description="Tag (Pineau et al. 2003), 870 states, numbered as TagAvoid.pomdp")
+         description="RockSample(n, k); standard layouts for 7-8 and 11-11, seeded otherwise",
+         knowledge=rocksample.knowledge)
+register("tag", tag.make_tag, belief=tag.particle_belief,
+         description="Tag (Pineau et al. 2003), 870 states, numbered as TagAvoid.pomdp",
+         knowledge=tag.knowledge)
 register("lightdark", lightdark.make_lightdark, belief=gaussian_lightdark,
          description="LightDark (Platt et al. 2010), continuous 2-D, discrete moves + stop")
 register("loadunload", loadunload.make_loadunload, belief=_hist,
          description="Load/Unload (Meuleau et al. 1999), corridor of n=5 cells")
 
-__all__ = ["list_envs", "make", "make_belief", "register", "make_tiger"]
+__all__ = ["list_envs", "list_knowledge_envs", "make", "make_belief", "make_knowledge",
+           "register", "make_tiger"]

@@ -1,8 +1,12 @@
 """The environment registry: ``pomdpjax.make("rocksample-7-8")``.
 
 A registered entry is a factory ``(**kwargs) -> model`` and, optionally, a default
-belief factory ``(key, model) -> belief`` that the command line uses. Names are
-case-insensitive. A name may be a pattern with integer fields (``rocksample-N-K``):
+belief factory ``(key, model) -> belief`` that the command line uses, and a
+domain-knowledge hook ``knowledge(model) -> (agent_model, rollout_policy)`` that
+``pomdpjax eval --rollout knowledge`` uses (the agent plans on ``agent_model``,
+which may carry extra history fields or rule out illegal actions, and its tree
+search rolls out with ``rollout_policy``; the environment keeps ``model``). Names
+are case-insensitive. A name may be a pattern with integer fields (``rocksample-N-K``):
 the factory receives the fields as positional arguments.
 """
 from __future__ import annotations
@@ -11,7 +15,8 @@ import dataclasses
 import re
 from typing import Any, Callable
 
-__all__ = ["register", "make", "make_belief", "list_envs", "EnvSpec"]
+__all__ = ["register", "make", "make_belief", "make_knowledge", "list_envs",
+           "list_knowledge_envs", "EnvSpec"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -21,21 +26,24 @@ class EnvSpec:
     belief: Callable[[Any, Any], Any] | None
     pattern: re.Pattern | None
     description: str
+    knowledge: Callable[[Any], tuple[Any, Any]] | None = None
 
 
 _ENVS: dict[str, EnvSpec] = {}
 
 
 def register(name: str, factory: Callable[..., Any], belief: Callable | None = None,
-             description: str = "") -> None:
+             description: str = "", knowledge: Callable[[Any], tuple[Any, Any]] | None = None
+             ) -> None:
     """Register ``factory`` under ``name``; ``N``/``K`` style fields in ``name``
-    written as ``{n}`` become integer arguments (``"rocksample-{n}-{k}"``)."""
+    written as ``{n}`` become integer arguments (``"rocksample-{n}-{k}"``).
+    ``belief`` and ``knowledge`` are the optional hooks described above."""
     key = name.lower()
     pattern = None
     if "{" in key:
         rx = re.sub(r"\\\{\w+\\\}", r"(\\d+)", re.escape(key))
         pattern = re.compile(rf"^{rx}$")
-    _ENVS[key] = EnvSpec(key, factory, belief, pattern, description)
+    _ENVS[key] = EnvSpec(key, factory, belief, pattern, description, knowledge)
 
 
 def _lookup(name: str) -> tuple[EnvSpec, tuple[int, ...]]:
@@ -68,6 +76,24 @@ def make_belief(name: str, key: Any, model: Any) -> Any:
 
         return Particles.from_model(key, model, 1000)
     return spec.belief(key, model)
+
+
+def make_knowledge(name: str, model: Any) -> tuple[Any, Any]:
+    """``(agent_model, rollout_policy)`` from the domain-knowledge hook of ``name``.
+
+    Raises:
+      ValueError: when ``name`` has no such hook, listing the names that have one.
+    """
+    spec, _ = _lookup(name)
+    if spec.knowledge is None:
+        raise ValueError(f"environment {name!r} has no domain-knowledge rollout; "
+                         f"environments with one: {', '.join(list_knowledge_envs())}")
+    return spec.knowledge(model)
+
+
+def list_knowledge_envs() -> list[str]:
+    """Sorted registered names that have a domain-knowledge hook."""
+    return sorted(k for k, v in _ENVS.items() if v.knowledge is not None)
 
 
 def list_envs() -> list[str]:

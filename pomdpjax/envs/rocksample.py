@@ -35,6 +35,7 @@ distinct cells other than the start).
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Sequence
 
 import jax
@@ -48,7 +49,7 @@ __all__ = [
     "RockSample", "RockSampleState", "make_rocksample", "STANDARD_LAYOUTS", "random_layout",
     "NORTH", "SOUTH", "EAST", "WEST", "SAMPLE", "CHECK_0",
     "OBS_NONE", "OBS_GOOD", "OBS_BAD", "MAX_TABULAR_STATES", "RockSampleKnowledge", "KnowledgeState", "with_knowledge",
-    "preferred_actions", "smart_rollout",
+    "preferred_actions", "smart_rollout", "knowledge",
 ]
 
 NORTH, SOUTH, EAST, WEST, SAMPLE, CHECK_0 = 0, 1, 2, 3, 4, 5
@@ -502,3 +503,18 @@ def smart_rollout(model: RockSampleKnowledge):
 
     return policy
 
+
+
+def knowledge(model: RockSample) -> tuple[RockSampleKnowledge, Any]:
+    """The registry's domain-knowledge hook (``pomdpjax eval --rollout knowledge``).
+
+    Returns ``(agent_model, rollout_policy)``: the agent plans on
+    :func:`with_knowledge` of ``model`` with ``legal_moves_only=True`` (its tree never
+    expands a move off the grid or a sample off a rock: rules the agent knows, so
+    the environment's penalties for them are never incurred) and rolls out with
+    :func:`smart_rollout`. The environment keeps ``model``.
+    """
+    if not isinstance(model, RockSample):
+        raise TypeError(f"model must be a RockSample, got {type(model).__name__}")
+    agent = with_knowledge(dataclasses.replace(model, legal_moves_only=True))
+    return agent, smart_rollout(agent)

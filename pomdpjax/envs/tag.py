@@ -49,7 +49,8 @@ from pomdpjax.models.base import POMDP, check_action
 from pomdpjax.pytree import pytree_dataclass, static_field
 
 __all__ = ["Tag", "TagState", "make_tag", "CELLS", "NEIGHBORS", "NUM_CELLS", "SEEN",
-           "NORTH", "SOUTH", "EAST", "WEST", "TAG", "DISTANCES", "chase_rollout"]
+           "NORTH", "SOUTH", "EAST", "WEST", "TAG", "DISTANCES", "chase_rollout", "knowledge", "reinvigorate",
+           "particle_belief"]
 
 NORTH, SOUTH, EAST, WEST, TAG = 0, 1, 2, 3, 4
 ACTIONS = ("north", "south", "east", "west", "tag")
@@ -308,3 +309,51 @@ def chase_rollout(model: "Tag", p_random: float = 0.0):
         return jnp.argmax(jnp.cumsum(m) > j).astype(jnp.int32)
 
     return policy
+
+
+def knowledge(model: "Tag"):
+    """The registry's domain-knowledge hook (``pomdpjax eval --rollout knowledge``):
+    ``(model, chase_rollout(model))`` (the agent plans on the environment's own
+    model and rolls out with :func:`chase_rollout`)."""
+    if not isinstance(model, Tag):
+        raise TypeError(f"model must be a Tag, got {type(model).__name__}")
+    return model, chase_rollout(model)
+
+
+def reinvigorate(key: jax.Array, state: TagState, action: jax.Array,
+                 observation: jax.Array) -> TagState:
+    """Particle reinvigoration for Tag (the ``reinvigorate`` of
+    :class:`~pomdpjax.beliefs.Particles`): a copied particle's opponent takes one
+    uniformly random step (stay or one of the four moves; a wall is a stay) to a
+    cell other than the robot's, unless the observation saw it (then it stays on
+    the robot's cell). The robot's cell, which the observation reveals, is kept.
+
+    Without it, the slots POMCP fills by copying reservoir states (``num_invented``)
+    are exact duplicates, and over an episode the opponent hypotheses collapse
+    onto a few cells; with it, every copy stays consistent with the observation
+    and the set keeps its spread.
+
+    Args:
+      key: PRNG key. state: the copied :class:`TagState`. action: int32 (unused).
+      observation: int32 in [0, 30).
+    Returns:
+      TagState.
+    """
+    del action
+    seen = jnp.asarray(observation, jnp.int32) == SEEN
+    opp = jnp.asarray(state.opponent, jnp.int32)
+    cand = jnp.concatenate([opp[None], jnp.asarray(NEIGHBORS)[opp]])      # int32[5]
+    ok = cand != state.robot
+    cnt = ok.sum()
+    j = jnp.minimum(jnp.floor(jax.random.uniform(key) * cnt), jnp.maximum(cnt - 1, 0))
+    moved = cand[jnp.argmax(jnp.cumsum(ok) > j)]
+    keep = seen | state.tagged | (cnt == 0)
+    return TagState(state.robot, jnp.where(keep, opp, moved).astype(jnp.int32), state.tagged)
+
+
+def particle_belief(key: jax.Array, model: "Tag", num_particles: int = 1000):
+    """Tag's default initial belief: :class:`~pomdpjax.beliefs.Particles` of
+    ``num_particles`` draws of the initial state, with :func:`reinvigorate`."""
+    from pomdpjax.beliefs import Particles
+
+    return Particles.from_model(key, model, num_particles, reinvigorate=reinvigorate)

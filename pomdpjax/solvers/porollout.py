@@ -81,6 +81,8 @@ def _factory(model, settings):
         kw["num_sims"] = settings["sims"]
     if settings.get("max_depth") is not None:
         kw["max_depth"] = settings["max_depth"]
+    if settings.get("rollout_policy") is not None:
+        kw["rollout_policy"] = settings["rollout_policy"]
     return porollout(**kw)
 
 
