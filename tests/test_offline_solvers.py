@@ -324,3 +324,32 @@ def test_support_restricted_backup_is_exact():
     sparse = _point_backup(m, B, al, ac, sup)
     for x, y in zip(dense, sparse):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
+
+
+def test_sparse_support_bound_and_dedupe():
+    """The sparse model's support bound is at least the exact predicted support (and
+    equal to it for deterministic transitions); _dedupe drops exact repeats only."""
+    from pomdpjax.models.sparse import to_sparse
+    from pomdpjax.solvers.pbvi import _dedupe, _dense_pred_support, _max_pred_support
+
+    rng = np.random.default_rng(5)
+    S, A, nO = 30, 3, 2
+    for det in (False, True):
+        T = np.zeros((A, S, S))
+        for a in range(A):
+            for s in range(S):
+                nxt = [(s + 1 + a) % S] if det else [s, (s + 1 + a) % S]
+                T[a, s, nxt] = rng.dirichlet(np.ones(len(nxt)))
+        m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
+                                   rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
+        B = np.zeros((5, S), np.float32)
+        for i in range(5):
+            B[i, rng.choice(S, 4, replace=False)] = rng.dirichlet(np.ones(4))
+        exact = int(_dense_pred_support(m, jnp.asarray(B)))
+        bound = int(_max_pred_support(to_sparse(m), jnp.asarray(B)))
+        assert bound >= exact and (bound == exact if det else bound == 8)
+    al = np.array([[1.0, 0.0], [1.0, -0.0], [2.0, 3.0], [1.0, 0.0]], np.float32)
+    ac = np.array([0, 1, 2, 3])
+    d_al, d_ac = _dedupe(al, ac)
+    np.testing.assert_array_equal(d_al, [[1.0, 0.0], [2.0, 3.0]])
+    np.testing.assert_array_equal(d_ac, [0, 2])

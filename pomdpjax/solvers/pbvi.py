@@ -239,7 +239,7 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
     buf = jnp.concatenate([alphas, jnp.broadcast_to(alphas[:1], (H * K, S))])
     bufu = jnp.concatenate([actions, jnp.broadcast_to(actions[:1], (H * K,))])
 
-    def body(i, c):
+    def backup(i, c):
         buf, bufu = c
         d = H - 1 - i
         al, ac, val, _, old_v = _point_backup(model, traj_b[d], buf, bufu, support)
@@ -249,6 +249,11 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         buf = jax.lax.dynamic_update_slice(buf, al, (C + i * K, 0))
         bufu = jax.lax.dynamic_update_slice(bufu, ac, (C + i * K,))
         return buf, bufu
+
+    def body(i, c):
+        # steps where every trajectory has ended (terminal or impossible) are
+        # skipped: their rows stay copies of row 0
+        return jax.lax.cond(jnp.any(traj_ok[H - 1 - i]), backup, lambda i, c: c, i, c)
 
     return jax.lax.fori_loop(0, H, body, (buf, bufu))
 
@@ -297,10 +302,26 @@ def _lower_action(alphas_and_actions, b):
     return actions[jnp.argmax(alphas @ b)]
 
 
-@jax.jit
 def _max_pred_support(model, beliefs):
-    """int32: the largest number of non-zero entries of ``predict(b, a)`` over rows
-    ``b`` of beliefs float32[M, S] and all actions."""
+    """int32: an upper bound on the number of non-zero entries of ``predict(b, a)``
+    over rows ``b`` of beliefs float32[M, S] and all actions.
+
+    Sparse models (``K`` successors per state): ``K`` times the largest support of
+    a belief, which is exact for deterministic transitions (``K = 1``, RockSample)
+    and costs one pass over the beliefs; predicting every belief under every action
+    instead took 15 s for 640 RockSample beliefs. Dense models: the exact count."""
+    if hasattr(model, "num_successors"):
+        return _sparse_support_bound(beliefs, int(model.num_successors))
+    return _dense_pred_support(model, beliefs)
+
+
+@partial(jax.jit, static_argnames=("k",))
+def _sparse_support_bound(beliefs, k: int):
+    return jnp.minimum(jnp.max(jnp.sum(beliefs > 0, axis=-1)) * k, beliefs.shape[-1])
+
+
+@jax.jit
+def _dense_pred_support(model, beliefs):
     acts = jnp.arange(model.num_actions, dtype=jnp.int32)
     pred = jax.vmap(lambda a: _predict_all(model, beliefs, a))(acts)   # [A, M, S]
     return jnp.max(jnp.sum(pred > 0, axis=-1))
@@ -324,8 +345,16 @@ def _capacity(n: int, minimum: int = 32) -> int:
 
 
 def _dedupe(alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    _, idx = np.unique(alphas, axis=0, return_index=True)
-    idx = np.sort(idx)
+    """The rows of ``alphas`` without exact repeats (first occurrences, in order).
+
+    Rows are compared by their bytes (``-0.0`` folded into ``0.0``) through a dict,
+    not by ``np.unique(axis=0)``, whose lexicographic row sort took 3 s on 768
+    RockSample vectors of 12,800 entries."""
+    a = np.ascontiguousarray(alphas) + 0.0
+    first: dict[bytes, int] = {}
+    for i, row in enumerate(a):
+        first.setdefault(row.tobytes(), i)
+    idx = np.fromiter(first.values(), dtype=np.int64, count=len(first))
     return alphas[idx], actions[idx]
 
 
