@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import pomdpjax as pj
+from _machine import machine_info
 from pomdpjax.solvers.pomcp import pomcp
 from pomdpjax.solvers.pouct import pouct
 
@@ -127,8 +128,7 @@ def pomdp_py(python: str, name: str, sims: int, episodes: int, steps: int | None
 
 
 def cmd_speed(args) -> dict:
-    out = {"machine": f"{os.cpu_count()} CPUs, shared with other work", "jax": jax.__version__,
-           "results": []}
+    out = {"machine": machine_info(), "results": []}
     for name in args.problems.split(","):
         mine = speed_one(name, args.sims, args.batch, args.steps)
         peer = pomdp_py(args.pomdp_py_python, name, args.sims, args.peer_episodes,
