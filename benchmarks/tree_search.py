@@ -164,7 +164,7 @@ def cmd_quality(args) -> dict:
 
         if not isinstance(model, tag.Tag):
             raise SystemExit("--chase-rollout is for Tag only")
-        kw["rollout_policy"] = tag.chase_rollout(model)
+        kw["rollout_policy"] = tag.chase_rollout(model, p_random=args.chase_p_random)
     planner = pomcp(**kw) if args.solver == "pomcp" else pouct(**kw)
     n = args.particles
 
@@ -186,6 +186,7 @@ def cmd_quality(args) -> dict:
     steps = s["total_steps"]
     return {"env": args.env, "legal_moves_only": bool(args.legal_only), "solver": args.solver, "smart_rollout": bool(args.smart_rollout),
             "chase_rollout": bool(args.chase_rollout), "reinvigorate": bool(args.reinvigorate),
+            "chase_p_random": args.chase_p_random,
             "num_visits_init": args.num_visits_init, "sims": args.sims, "max_depth": args.max_depth,
             "exploration_const": args.c, "particles": n, "episodes": s["episodes"],
             "max_steps": args.max_steps, "mean_discounted_return": s["mean_discounted_return"],
@@ -251,6 +252,8 @@ def main():
                         "(pomdpjax.envs.rocksample.smart_rollout)")
     q.add_argument("--chase-rollout", action="store_true",
                    help="Tag: rollouts chase the simulated opponent (pomdpjax.envs.tag.chase_rollout)")
+    q.add_argument("--chase-p-random", type=float, default=0.0,
+                   help="Tag: probability of a uniform action in the chase rollout")
     q.add_argument("--reinvigorate", action="store_true",
                    help="Tag: particle reinvigoration (pomdpjax.envs.tag.reinvigorate)")
     bgt = sub.add_parser("budget")
