@@ -334,8 +334,14 @@ def _support_bucket(k: int, S: int) -> int | None:
     return None if 2 * b > S else b
 
 
-def default_max_beliefs(model: Any, flops: float = 1.5e11) -> int:
-    """Belief-set cap so that one sweep costs about ``flops`` (``M^2 A O S``)."""
+def default_max_beliefs(model: Any, flops: float = 8e11) -> int:
+    """Belief-set cap so that one dense sweep would cost about ``flops``
+    (``M^2 A O S``; TagAvoid 2,475 beliefs, RockSample_7_8 1,550, Hallway and
+    Hallway2 8,192).
+
+    Measured on TagAvoid (60 s, 2 idle cores): the earlier budget of 1.5e11 (1,072
+    beliefs) filled the set and stalled at -6.488 after 49 s; 2,500 beliefs reached
+    -6.260 in 61 s."""
     cost = model.num_actions * model.num_obs * model.num_states
     return int(min(8192, max(64, math.sqrt(flops / cost))))
 
