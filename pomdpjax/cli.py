@@ -385,9 +385,10 @@ def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None
 def _agent_model(job: dict, model: Any) -> tuple[Any, dict]:
     """The agent's model and the solver settings: the environment's own model, or
     with ``rollout = "knowledge"`` the agent model and rollout policy of the
-    environment's domain-knowledge hook (:func:`pomdpjax.envs.make_knowledge`)."""
+    environment's domain-knowledge hook (:func:`pomdpjax.envs.make_knowledge`).
+    The setting was validated by :func:`_check_rollout` before any device was set up."""
     settings = dict(job["settings"])
-    if not _check_rollout(job):
+    if settings.get("rollout") != "knowledge":
         return model, settings
     from pomdpjax import envs
 

@@ -44,6 +44,7 @@ import numpy as np
 
 from pomdpjax.models.base import POMDP, check_action
 from pomdpjax.pytree import pytree_dataclass, static_field
+from pomdpjax.solvers.tree import uniform_legal_action
 
 __all__ = [
     "RockSample", "RockSampleState", "make_rocksample", "STANDARD_LAYOUTS", "random_layout",
@@ -496,13 +497,9 @@ def smart_rollout(model: RockSampleKnowledge):
     "smart" RockSample rollout), for ``rollout_policy``."""
 
     def policy(key, state):
-        m = preferred_actions(model, state)
-        cnt = m.sum()
-        j = jnp.minimum(jnp.floor(jax.random.uniform(key) * cnt), jnp.maximum(cnt - 1, 0))
-        return jnp.argmax(jnp.cumsum(m) > j).astype(jnp.int32)
+        return uniform_legal_action(key, preferred_actions(model, state))
 
     return policy
-
 
 
 def knowledge(model: RockSample) -> tuple[RockSampleKnowledge, Any]:

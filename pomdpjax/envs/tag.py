@@ -47,10 +47,11 @@ import numpy as np
 
 from pomdpjax.models.base import POMDP, check_action
 from pomdpjax.pytree import pytree_dataclass, static_field
+from pomdpjax.solvers.tree import uniform_legal_action
 
 __all__ = ["Tag", "TagState", "make_tag", "CELLS", "NEIGHBORS", "NUM_CELLS", "SEEN",
-           "NORTH", "SOUTH", "EAST", "WEST", "TAG", "DISTANCES", "chase_rollout", "knowledge", "reinvigorate",
-           "particle_belief"]
+           "NORTH", "SOUTH", "EAST", "WEST", "TAG", "DISTANCES", "chase_rollout", "knowledge",
+           "reinvigorate", "particle_belief"]
 
 NORTH, SOUTH, EAST, WEST, TAG = 0, 1, 2, 3, 4
 ACTIONS = ("north", "south", "east", "west", "tag")
@@ -304,9 +305,7 @@ def chase_rollout(model: "Tag", p_random: float = 0.0):
         m = jnp.concatenate([closer, jnp.zeros((1,), bool)])
         m = jnp.where(r == o, jnp.zeros((5,), bool).at[TAG].set(True), m)
         m = jnp.where(jax.random.uniform(k_mix) < p, jnp.ones((5,), bool), m)
-        cnt = m.sum()
-        j = jnp.minimum(jnp.floor(jax.random.uniform(k_a) * cnt), jnp.maximum(cnt - 1, 0))
-        return jnp.argmax(jnp.cumsum(m) > j).astype(jnp.int32)
+        return uniform_legal_action(k_a, m)
 
     return policy
 
@@ -343,11 +342,9 @@ def reinvigorate(key: jax.Array, state: TagState, action: jax.Array,
     seen = jnp.asarray(observation, jnp.int32) == SEEN
     opp = jnp.asarray(state.opponent, jnp.int32)
     cand = jnp.concatenate([opp[None], jnp.asarray(NEIGHBORS)[opp]])      # int32[5]
-    ok = cand != state.robot
-    cnt = ok.sum()
-    j = jnp.minimum(jnp.floor(jax.random.uniform(key) * cnt), jnp.maximum(cnt - 1, 0))
-    moved = cand[jnp.argmax(jnp.cumsum(ok) > j)]
-    keep = seen | state.tagged | (cnt == 0)
+    # uniform over the candidates off the robot's cell (none: index 0, the stay)
+    moved = cand[uniform_legal_action(key, cand != state.robot)]
+    keep = seen | state.tagged
     return TagState(state.robot, jnp.where(keep, opp, moved).astype(jnp.int32), state.tagged)
 
 
