@@ -35,7 +35,6 @@ distinct cells other than the start).
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, Sequence
 
 import jax
@@ -43,8 +42,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax.models.base import POMDP, check_action
-from pomdpjax.pytree import pytree_dataclass, static_field
-from pomdpjax.solvers.tree import uniform_legal_action
+from pomdpjax.pytree import pytree_dataclass, replace, static_field
+from pomdpjax.policies import legal_uniform_action
 
 __all__ = [
     "RockSample", "RockSampleState", "make_rocksample", "STANDARD_LAYOUTS", "random_layout",
@@ -497,7 +496,7 @@ def smart_rollout(model: RockSampleKnowledge):
     "smart" RockSample rollout), for ``rollout_policy``."""
 
     def policy(key, state):
-        return uniform_legal_action(key, preferred_actions(model, state))
+        return legal_uniform_action(key, preferred_actions(model, state))
 
     return policy
 
@@ -513,5 +512,5 @@ def knowledge(model: RockSample) -> tuple[RockSampleKnowledge, Any]:
     """
     if not isinstance(model, RockSample):
         raise TypeError(f"model must be a RockSample, got {type(model).__name__}")
-    agent = with_knowledge(dataclasses.replace(model, legal_moves_only=True))
+    agent = with_knowledge(replace(model, legal_moves_only=True))
     return agent, smart_rollout(agent)

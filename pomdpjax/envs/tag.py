@@ -47,7 +47,7 @@ import numpy as np
 
 from pomdpjax.models.base import POMDP, check_action
 from pomdpjax.pytree import pytree_dataclass, static_field
-from pomdpjax.solvers.tree import uniform_legal_action
+from pomdpjax.policies import legal_uniform_action
 
 __all__ = ["Tag", "TagState", "make_tag", "CELLS", "NEIGHBORS", "NUM_CELLS", "SEEN",
            "NORTH", "SOUTH", "EAST", "WEST", "TAG", "DISTANCES", "chase_rollout", "knowledge",
@@ -305,7 +305,7 @@ def chase_rollout(model: "Tag", p_random: float = 0.0):
         m = jnp.concatenate([closer, jnp.zeros((1,), bool)])
         m = jnp.where(r == o, jnp.zeros((5,), bool).at[TAG].set(True), m)
         m = jnp.where(jax.random.uniform(k_mix) < p, jnp.ones((5,), bool), m)
-        return uniform_legal_action(k_a, m)
+        return legal_uniform_action(k_a, m)
 
     return policy
 
@@ -343,7 +343,7 @@ def reinvigorate(key: jax.Array, state: TagState, action: jax.Array,
     opp = jnp.asarray(state.opponent, jnp.int32)
     cand = jnp.concatenate([opp[None], jnp.asarray(NEIGHBORS)[opp]])      # int32[5]
     # uniform over the candidates off the robot's cell (none: index 0, the stay)
-    moved = cand[uniform_legal_action(key, cand != state.robot)]
+    moved = cand[legal_uniform_action(key, cand != state.robot)]
     keep = seen | state.tagged
     return TagState(state.robot, jnp.where(keep, opp, moved).astype(jnp.int32), state.tagged)
 

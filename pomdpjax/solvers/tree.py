@@ -54,6 +54,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pomdpjax.policies import legal_uniform_action
 from pomdpjax.pytree import pytree_dataclass
 
 __all__ = ["SearchTree", "TreeSearchConfig", "init_tree", "simulate", "run_simulations",
@@ -318,19 +319,14 @@ def init_tree(cfg: TreeSearchConfig, model: Any, root_state: Any,
 # ----------------------------------------------------------------------------------
 # one simulation
 # ----------------------------------------------------------------------------------
-def uniform_legal_action(key: jax.Array, mask: jax.Array) -> jax.Array:
-    """int32 draw, uniform over the ``True`` entries of ``mask`` (bool[A]); one
-    uniform number (not A Gumbel draws: this runs at every rollout step). An
-    all-``False`` mask gives action 0."""
-    mask = jnp.asarray(mask, bool)
-    cnt = mask.sum()
-    j = jnp.minimum(jnp.floor(jax.random.uniform(key) * cnt), jnp.maximum(cnt - 1, 0))
-    return jnp.argmax(jnp.cumsum(mask) > j).astype(jnp.int32)
+#: The rollout's draw: :func:`pomdpjax.policies.legal_uniform_action` (one uniform
+#: number per draw, not A Gumbel draws), under the name tree-search code uses.
+uniform_legal_action = legal_uniform_action
 
 
 def _default_rollout(model):
     def policy(key, state):
-        return uniform_legal_action(key, model.legal_actions(state))
+        return legal_uniform_action(key, model.legal_actions(state))
 
     return policy
 
