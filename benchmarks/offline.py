@@ -4,7 +4,8 @@ For every file of ``../shared/data/pomdp`` with reference values in REFERENCE.md
 PBVI runs once *cold* (a fresh process state: compilation included, as a user
 running ``pomdpjax solve`` sees it) and once *warm* (same seed, so the same
 sequence of array shapes: every function is already compiled, so this is run time
-alone). For each of SARSOP's 1 s, 10 s and 60 s lower bounds it reports the first
+alone; when the cold run stopped at the cap, a warm-up run of 1.5 times the cap
+first compiles the shapes that the faster warm run reaches). For each of SARSOP's 1 s, 10 s and 60 s lower bounds it reports the first
 time PBVI's lower bound at ``b0`` reached it (``null``: not within the cap) and
 the ratio to SARSOP's time. Each run is capped (``--cap`` seconds) and stops early
 once the 60 s bound is reached. Then the final policy is simulated
@@ -78,6 +79,10 @@ def main(argv=None) -> int:
         row = {"file": name, "states": model.num_states, "sarsop_lower": ref}
         runs = [("cold", None)] + ([] if args.no_warm else [("warm", None)])
         for label, _ in runs:
+            if label == "warm" and row["cold"]["time_to"]["60"] is None:
+                # the cold run stopped at the cap, so the warm run (faster) would
+                # reach array shapes it never compiled: a longer warm-up run first
+                _, row["warmup_s"] = one_run(model, 1.5 * args.cap, ref[60], args.seed)
             res, wall = one_run(model, args.cap, ref[60], args.seed)
             times = {str(k): first_time(res.history, v) for k, v in ref.items()}
             row[label] = {

@@ -324,6 +324,35 @@ def test_support_restricted_backup_is_exact():
     sparse = _point_backup(m, B, al, ac, sup)
     for x, y in zip(dense, sparse):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
+    # the whole sweep and the trajectory backup, which hold the transposed set
+    # and the beliefs' supports, agree with their dense versions too
+    from pomdpjax.solvers.pbvi import _perseus_sweep, _trajectory_backup
+
+    valid = jnp.asarray([True] * 5 + [False])
+    key = jax.random.key(0)
+    d = _perseus_sweep(m, key, B, valid, al, ac, batch=2)
+    s_ = _perseus_sweep(m, key, B, valid, al, ac, batch=2, support=sup)
+    assert int(d[2]) == int(s_[2]) > 0
+    n = int(d[2])
+    np.testing.assert_allclose(np.asarray(d[0][:n]), np.asarray(s_[0][:n]), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(d[1][:n]), np.asarray(s_[1][:n]))
+    tb, tok = B.reshape(3, 2, S), jnp.asarray([[True, True], [True, False], [False, False]])
+    d = _trajectory_backup(m, tb, tok, al, ac)
+    s_ = _trajectory_backup(m, tb, tok, al, ac, support=sup)
+    np.testing.assert_allclose(np.asarray(d[0]), np.asarray(s_[0]), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(d[1]), np.asarray(s_[1]))
+
+
+def test_fast_argmax_matches_jnp_argmax():
+    """The solver's max-then-min-index argmax is jnp.argmax (first maximum on ties)."""
+    from pomdpjax.solvers.pbvi import _argmax
+
+    rng = np.random.default_rng(5)
+    for shape in [(7,), (4, 9), (3, 5, 16)]:
+        x = rng.integers(-3, 3, size=shape).astype(np.float32)   # many ties
+        np.testing.assert_array_equal(np.asarray(_argmax(jnp.asarray(x))), np.argmax(x, axis=-1))
+    x = np.full((2, 4), -np.inf, np.float32)
+    np.testing.assert_array_equal(np.asarray(_argmax(jnp.asarray(x))), [0, 0])
 
 
 def test_sparse_support_bound_and_dedupe():

@@ -19,7 +19,15 @@ alpha vectors ``Gamma`` (``float32[N, S]``), and alternates
 2. **belief expansion** by forward simulation: a batch of trajectories from ``b0``
    (one ``lax.scan``, all trajectories at once), each step choosing the lower
    bound's greedy action, the upper bound's greedy action or a random one, and an
-   observation drawn from ``P(o | b, a)``; new distinct beliefs join ``B``.
+   observation drawn from ``P(o | b, a)``; new distinct beliefs join ``B``, and the
+   trajectories are backed up from their last step to their first
+   (:func:`_trajectory_backup`).
+
+Where beliefs are concentrated (a support of at most ``S / 2`` states), vectors
+are scored on the supports only, through the transposed set ``float32[S, N]``:
+the kernels gather its rows, which XLA:CPU does about 8x faster than gathering
+columns of ``float32[N, S]`` (RockSample_7_8: a 16-belief backup against 1,152
+vectors 380 ms -> 130 ms).
 
 Bounds at ``b0``:
 
@@ -100,14 +108,42 @@ def _predict_all(model, beliefs, a):
     return jax.vmap(lambda b: model.predict(b, a))(beliefs)
 
 
+def _argmax(x: jax.Array) -> jax.Array:
+    """int32 ``argmax`` over the last axis (first maximum, like ``jnp.argmax``).
+
+    Written as a max and a min over indices: XLA:CPU lowers ``jnp.argmax`` to a
+    variadic reduction about 4x slower (0.56 ms vs 0.14 ms on ``[16, 21, 512]``,
+    and it is the largest cost of a Hallway backup). Rows with a NaN give the last
+    index (the solver rejects non-finite vectors anyway)."""
+    mx = jnp.max(x, axis=-1, keepdims=True)
+    io = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1)
+    n = x.shape[-1]
+    return jnp.minimum(jnp.min(jnp.where(x >= mx, io, n), axis=-1), n - 1)
+
+
+def _support_values(beliefs: jax.Array, alphas_t: jax.Array, support: int) -> jax.Array:
+    """float32[M, N] ``beliefs @ alphas_t`` from each belief's ``support`` largest
+    entries (exact when no belief has more non-zero entries than ``support``).
+
+    Args: beliefs float32[M, S]; alphas_t float32[S, N] (the transposed set)."""
+    bv, bi = jax.lax.top_k(beliefs, support)                          # [M, K]
+    return jnp.einsum("mk,mkn->mn", bv, alphas_t[bi])
+
+
 def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax.Array,
-                  support: int | None = None):
+                  support: int | None = None, alphas_t: jax.Array | None = None):
     """One point-based backup of ``alphas`` at every belief.
 
     Args:
       model: linear-algebra model.
       beliefs: float32[M, S].
       alphas: float32[N, S]; actions: int32[N].
+      support: ``None`` (dense scoring) or a static size at least the number of
+        non-zero entries of every belief and of every predicted belief
+        ``predict(b, a)``: scores then use those entries only (exact, and
+        ``S / support`` times cheaper).
+      alphas_t: ``alphas.T`` (float32[S, N]) when the caller already holds it
+        (sparse scoring gathers its rows); computed when ``None``.
 
     Returns:
       ``(new_alphas float32[M, S], new_actions int32[M], new_values float32[M],
@@ -119,8 +155,12 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
     R = masked_reward(model)                                          # [A, S]
     term = terminal_mask(model)
     gamma = model.discount
-    old_vals_all = beliefs @ alphas.T                                 # [M, N]
-    old_best = jnp.argmax(old_vals_all, axis=1).astype(jnp.int32)
+    if support is None:
+        old_vals_all = beliefs @ alphas.T                             # [M, N]
+    else:
+        alphas_t = alphas.T if alphas_t is None else alphas_t         # [S, N]
+        old_vals_all = _support_values(beliefs, alphas_t, support)
+    old_best = _argmax(old_vals_all)
     old_vals = jnp.max(old_vals_all, axis=1)
 
     def per_action(carry, a):
@@ -135,8 +175,10 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
             # scores are exact at O(M O N support) instead of O(M O N S).
             _, idx = jax.lax.top_k(pred, support)                     # [M, K]
             po_c = jnp.take_along_axis(po, idx[:, None, :], axis=2)   # [M, O, K]
-            scores = jnp.einsum("mok,nmk->mon", po_c, alphas[:, idx])
-        pick = jnp.argmax(scores, axis=-1)                            # [M, O]
+            # rows of the transposed set: a row gather is about 8x faster than
+            # the column gather ``alphas[:, idx]`` on XLA:CPU
+            scores = jnp.einsum("mok,mkn->mon", po_c, alphas_t[idx])
+        pick = _argmax(scores)                                        # [M, O]
         sel = alphas[pick]                                            # [M, O, S']
         fut = jnp.einsum("mos,so->ms", sel, O[a])                    # [M, S']
         alpha_a = R[a][None] + gamma * model.expect_next(fut, a)     # [M, S]
@@ -178,7 +220,22 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
       it is at least its value under ``alphas``.
     """
     M, S = beliefs.shape
-    v_old = jnp.max(beliefs @ alphas.T, axis=1)                       # [M]
+    if support is None:
+        alphas_t = None
+        v_old = jnp.max(beliefs @ alphas.T, axis=1)                   # [M]
+
+        def values_of(cand):                                          # [M, batch]
+            return beliefs @ cand.T
+    else:
+        # sparse beliefs: each one's support (at most ``support`` entries) once
+        # per sweep; values then cost O(M support N) instead of O(M S N)
+        alphas_t = alphas.T                                           # [S, N]
+        bv, bi = jax.lax.top_k(beliefs, support)                      # [M, K]
+        v_old = jax.lax.map(lambda vi: jnp.max(vi[0] @ alphas_t[vi[1]]), (bv, bi),
+                            batch_size=64)
+
+        def values_of(cand):
+            return jnp.einsum("mk,mkn->mn", bv, cand.T[bi])
     cap = M + batch
     buf_a = jnp.zeros((cap, S), jnp.float32)
     buf_u = jnp.zeros((cap,), jnp.int32)
@@ -199,7 +256,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         _, idx = jax.lax.top_k(-prio, batch)                          # [batch]
         picked = pending[idx]
         nb = beliefs[idx]
-        al, ac, val, ob, _ = _point_backup(model, nb, alphas, actions, support)
+        al, ac, val, ob, _ = _point_backup(model, nb, alphas, actions, support, alphas_t)
         keep_new = val >= v_old[idx]
         cand = jnp.where(keep_new[:, None], al, alphas[ob])
         cand_u = jnp.where(keep_new, ac, actions[ob])
@@ -208,7 +265,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         cand_u = jnp.where(picked, cand_u, cand_u[first])
         buf_a = jax.lax.dynamic_update_slice(buf_a, cand, (n, 0))
         buf_u = jax.lax.dynamic_update_slice(buf_u, cand_u, (n,))
-        v_new = jnp.maximum(v_new, jnp.max(beliefs @ cand.T, axis=1))
+        v_new = jnp.maximum(v_new, jnp.max(values_of(cand), axis=1))
         # a picked belief is covered by its own candidate (up to round-off)
         done = done.at[idx].set(done[idx] | picked)
         return buf_a, buf_u, n + batch, v_new, done, key
@@ -218,17 +275,23 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     return buf_a, buf_u, n
 
 
-@partial(jax.jit, static_argnames=("support",))
-def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | None = None):
+@partial(jax.jit, static_argnames=("support", "window"))
+def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | None = None,
+                       window: int = 4):
     """Back up trajectory beliefs from the last step to the first (HSVI-style).
 
-    Every step's new vectors join the set before the step before it is backed up,
-    so one pass carries value back along the whole trajectory (a Perseus sweep over
-    a fixed set moves it one step).
+    Each step is backed up against the set plus the vectors of the ``window``
+    steps backed up just before it (the steps after it along the trajectories),
+    so one pass carries value back along the whole trajectory (a Perseus sweep
+    over a fixed set moves it one step). Older new vectors are kept in the output
+    but no longer scored: a belief's best successors are nearly always the next
+    step's, and scoring all ``H K`` new rows at every step tripled the cost of
+    the pass on TagAvoid. Every vector is still a valid lower bound.
 
     Args:
       traj_b: float32[H, K, S] beliefs (step-major); traj_ok: bool[H, K].
       alphas: float32[C, S]; actions: int32[C] (padding rows are copies of row 0).
+      window: steps of new vectors scored along with the set (static, >= 1).
 
     Returns:
       ``(float32[C + H K, S], int32[C + H K])``: the set followed by the new vectors
@@ -236,26 +299,40 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
     """
     H, K, S = traj_b.shape
     C = alphas.shape[0]
-    buf = jnp.concatenate([alphas, jnp.broadcast_to(alphas[:1], (H * K, S))])
-    bufu = jnp.concatenate([actions, jnp.broadcast_to(actions[:1], (H * K,))])
+    W = max(1, min(int(window), H))
+    # working set: the set, then a ring of the last W steps' vectors
+    work = jnp.concatenate([alphas, jnp.broadcast_to(alphas[:1], (W * K, S))])
+    worku = jnp.concatenate([actions, jnp.broadcast_to(actions[:1], (W * K,))])
+    # sparse scoring gathers rows of the transposed set: keep both layouts rather
+    # than transposing the working set at every step (30 ms on RockSample)
+    workt = work.T if support is not None else jnp.zeros((0, 0), jnp.float32)
+    out = jnp.broadcast_to(alphas[:1], (H * K, S))
+    outu = jnp.broadcast_to(actions[:1], (H * K,))
 
     def backup(i, c):
-        buf, bufu = c
+        work, worku, workt, out, outu = c
         d = H - 1 - i
-        al, ac, val, _, old_v = _point_backup(model, traj_b[d], buf, bufu, support)
+        al, ac, val, _, old_v = _point_backup(model, traj_b[d], work, worku, support,
+                                              workt if support is not None else None)
         use = traj_ok[d] & (val > old_v)
-        al = jnp.where(use[:, None], al, buf[0])
-        ac = jnp.where(use, ac, bufu[0])
-        buf = jax.lax.dynamic_update_slice(buf, al, (C + i * K, 0))
-        bufu = jax.lax.dynamic_update_slice(bufu, ac, (C + i * K,))
-        return buf, bufu
+        al = jnp.where(use[:, None], al, alphas[0])
+        ac = jnp.where(use, ac, actions[0])
+        slot = C + (i % W) * K
+        work = jax.lax.dynamic_update_slice(work, al, (slot, 0))
+        worku = jax.lax.dynamic_update_slice(worku, ac, (slot,))
+        if support is not None:
+            workt = jax.lax.dynamic_update_slice(workt, al.T, (0, slot))
+        out = jax.lax.dynamic_update_slice(out, al, (i * K, 0))
+        outu = jax.lax.dynamic_update_slice(outu, ac, (i * K,))
+        return work, worku, workt, out, outu
 
     def body(i, c):
         # steps where every trajectory has ended (terminal or impossible) are
         # skipped: their rows stay copies of row 0
         return jax.lax.cond(jnp.any(traj_ok[H - 1 - i]), backup, lambda i, c: c, i, c)
 
-    return jax.lax.fori_loop(0, H, body, (buf, bufu))
+    _, _, _, out, outu = jax.lax.fori_loop(0, H, body, (work, worku, workt, out, outu))
+    return jnp.concatenate([alphas, out]), jnp.concatenate([actions, outu])
 
 
 # ----- belief expansion by forward simulation --------------------------------------
@@ -273,7 +350,7 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
         # u: float32[3] uniforms (mode, random action, observation), drawn up front:
         # random-bit generation inside the scan body compiles far slower on CPU
         a_low = _lower_action(lower_set, b)
-        a_up = jnp.argmax(b @ q_upper.T)
+        a_up = _argmax(b @ q_upper.T)
         a_rand = jnp.minimum((u[1] * A).astype(jnp.int32), A - 1)
         a = jnp.where(u[0] < eps_random, a_rand,
                       jnp.where(u[0] < eps_random + p_upper, a_up, a_low)).astype(jnp.int32)
@@ -299,7 +376,7 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
 
 def _lower_action(alphas_and_actions, b):
     alphas, actions = alphas_and_actions
-    return actions[jnp.argmax(alphas @ b)]
+    return actions[_argmax(alphas @ b)]
 
 
 def _max_pred_support(model, beliefs):
@@ -370,7 +447,8 @@ def _hash_rows(x: np.ndarray, decimals: int = 6) -> list[bytes]:
 
 
 def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
-         num_trajectories: int = 16, depth: int | None = None, sweeps_per_expansion: int = 2,
+         num_trajectories: int = 16, depth: int | None = None,
+         sweeps_per_expansion: int | None = None,
          batch: int = 32, trajectory_backups: bool = True, keep_all_vectors: bool = False,
          sparse_beliefs: bool = True,
          eps_random: float = 0.2, p_upper: float = 0.3, target_lower: float | None = None,
@@ -385,7 +463,13 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       max_beliefs: cap on ``|B|`` (default :func:`default_max_beliefs`).
       num_trajectories: trajectories per expansion; depth: their length (default
         ``min(100, 2 / (1 - g))``).
-      sweeps_per_expansion: Perseus sweeps of the whole set between expansions.
+      sweeps_per_expansion: Perseus sweeps of the whole set per expansion (an
+        expansion is followed by one sweep; the others sweep the set alone).
+        ``None`` (default): 2, dropping to 1 for the rest of the run after the
+        first sweep alone that leaves the lower bound at ``b0`` unchanged
+        (within ``tol (1 - g)``). Measured, 60 s on one core: sweeps alone move
+        TagAvoid's bound (SARSOP's 1 s bound after 18.6 s with 2, 46.4 s with 1)
+        and never RockSample_7_8's (its 1 s bound after 32 s with 1, 51 s with 2).
       batch: beliefs backed up at once inside a sweep (larger: fewer steps, more
         redundant vectors).
       trajectory_backups: after each expansion, back up the new trajectories'
@@ -416,7 +500,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     tl = check_time_limit(time_limit, "time_limit")
     if tl is None:
         raise ValueError("time_limit must be a positive number of seconds, got None")
-    for name, v in (("num_trajectories", num_trajectories), ("sweeps_per_expansion", sweeps_per_expansion),
+    for name, v in (("num_trajectories", num_trajectories),
+                    ("sweeps_per_expansion", 1 if sweeps_per_expansion is None else sweeps_per_expansion),
                     ("batch", batch),
                     ("max_sweeps", max_sweeps)):
         if int(v) <= 0:
@@ -464,6 +549,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     full = False
     stalls = 0
     saturated = False
+    spe = 2 if sweeps_per_expansion is None else int(sweeps_per_expansion)
+    since_expansion = spe          # sweeps since the last expansion
     max_support = int(_max_pred_support(model, b0_j[None]))
     support = _support_bucket(max_support, S) if sparse_beliefs else None
     while True:
@@ -474,7 +561,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         if upper - lower <= tol:
             break
         # --- expansion
-        if not full and sweeps % sweeps_per_expansion == 0:
+        expand = not full and since_expansion >= spe
+        if expand:
+            since_expansion = 0
             key, k = jax.random.split(key)
             n_al = alphas.shape[0]
             cap_a = _capacity(n_al, min_cap)
@@ -537,6 +626,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                   f"lower={lower:.4f} upper={upper:.4f}")
         if target_lower is not None and lower >= target_lower and time_to_target is None:
             time_to_target = now
+        since_expansion += 1
+        if sweeps_per_expansion is None and not expand and improved < tol * (1.0 - gamma):
+            spe = 1                # a sweep alone did not move the bound at b0
         stalls = stalls + 1 if ((full or saturated) and improved < tol * (1.0 - gamma)) else 0
         if stalls >= 3:
             break
@@ -545,6 +637,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                          wall_s=time.perf_counter() - t0, iterations=sweeps, history=tuple(hist),
                          info={"solver": "pbvi", "beliefs": len(beliefs),
                                "vectors": int(alphas.shape[0]), "time_to_target": time_to_target,
+                               "sweeps_per_expansion": spe,
                                "upper_kind": "fib+lookahead"})
 
 
