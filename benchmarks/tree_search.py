@@ -159,6 +159,13 @@ def cmd_quality(args) -> dict:
             raise SystemExit("--smart-rollout is for RockSample only")
         agent = rs.with_knowledge(model)
         kw["rollout_policy"] = rs.smart_rollout(agent)
+        if args.prior_visits > 0:
+            from pomdpjax.solvers.tree import preferred_actions_prior
+
+            kw["action_prior"] = preferred_actions_prior(
+                lambda st: rs.preferred_actions(agent, st), args.prior_visits, args.prior_value)
+    elif args.prior_visits > 0:
+        raise SystemExit("--prior-visits needs --smart-rollout (RockSample's preferred actions)")
     if args.chase_rollout:
         from pomdpjax.envs import tag
 
@@ -179,6 +186,11 @@ def cmd_quality(args) -> dict:
     def belief0(k):
         return pj.Particles.from_model(k, agent, n, reinvigorate=reinv)
 
+    if args.exact_belief:
+        if args.solver != "pouct" or reinv is not None:
+            raise SystemExit("--exact-belief needs --solver pouct and no --reinvigorate")
+        belief0 = pj.Histogram.from_model(agent)
+
     t0 = time.perf_counter()
     res = pj.evaluate(jax.random.key(args.seed), model, agent, belief0, planner, args.episodes,
                       args.max_steps, chunk_size=args.chunk_size)
@@ -186,7 +198,8 @@ def cmd_quality(args) -> dict:
     steps = s["total_steps"]
     return {"env": args.env, "legal_moves_only": bool(args.legal_only), "solver": args.solver, "smart_rollout": bool(args.smart_rollout),
             "chase_rollout": bool(args.chase_rollout), "reinvigorate": bool(args.reinvigorate),
-            "chase_p_random": args.chase_p_random,
+            "chase_p_random": args.chase_p_random, "exact_belief": bool(args.exact_belief),
+            "prior_visits": args.prior_visits, "prior_value": args.prior_value,
             "num_visits_init": args.num_visits_init, "sims": args.sims, "max_depth": args.max_depth,
             "exploration_const": args.c, "particles": n, "episodes": s["episodes"],
             "max_steps": args.max_steps, "mean_discounted_return": s["mean_discounted_return"],
@@ -254,6 +267,12 @@ def main():
                    help="Tag: rollouts chase the simulated opponent (pomdpjax.envs.tag.chase_rollout)")
     q.add_argument("--chase-p-random", type=float, default=0.0,
                    help="Tag: probability of a uniform action in the chase rollout")
+    q.add_argument("--exact-belief", action="store_true",
+                   help="plan from an exact Histogram belief (PO-UCT; enumerable models such as Tag)")
+    q.add_argument("--prior-visits", type=int, default=0,
+                   help="with --smart-rollout: tree prior, visits of each preferred action")
+    q.add_argument("--prior-value", type=float, default=0.0,
+                   help="with --prior-visits: initial Q-value of each preferred action")
     q.add_argument("--reinvigorate", action="store_true",
                    help="Tag: particle reinvigoration (pomdpjax.envs.tag.reinvigorate)")
     bgt = sub.add_parser("budget")
