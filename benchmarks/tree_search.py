@@ -148,7 +148,7 @@ def cmd_speed(args) -> dict:
 def cmd_quality(args) -> dict:
     model = pj.make(args.env, **({"legal_moves_only": True} if args.legal_only else {}))
     kw = dict(num_sims=args.sims, max_depth=args.max_depth, exploration_const=args.c,
-              num_visits_init=args.num_visits_init)
+              num_visits_init=args.num_visits_init, reuse_tree=args.reuse_tree)
     agent = model
     if args.smart_rollout:
         # Silver & Veness's preferred-action rollout: the agent model carries the
@@ -199,6 +199,7 @@ def cmd_quality(args) -> dict:
     return {"env": args.env, "legal_moves_only": bool(args.legal_only), "solver": args.solver, "smart_rollout": bool(args.smart_rollout),
             "chase_rollout": bool(args.chase_rollout), "reinvigorate": bool(args.reinvigorate),
             "chase_p_random": args.chase_p_random, "exact_belief": bool(args.exact_belief),
+            "reuse_tree": bool(args.reuse_tree),
             "prior_visits": args.prior_visits, "prior_value": args.prior_value,
             "num_visits_init": args.num_visits_init, "sims": args.sims, "max_depth": args.max_depth,
             "exploration_const": args.c, "particles": n, "episodes": s["episodes"],
@@ -267,6 +268,8 @@ def main():
                    help="Tag: rollouts chase the simulated opponent (pomdpjax.envs.tag.chase_rollout)")
     q.add_argument("--chase-p-random", type=float, default=0.0,
                    help="Tag: probability of a uniform action in the chase rollout")
+    q.add_argument("--reuse-tree", action="store_true",
+                   help="keep the subtree under the real action and observation between steps")
     q.add_argument("--exact-belief", action="store_true",
                    help="plan from an exact Histogram belief (PO-UCT; enumerable models such as Tag)")
     q.add_argument("--prior-visits", type=int, default=0,

@@ -27,7 +27,7 @@ __all__ = ["main", "UsageError", "load_env", "build_parser", "load_config"]
 
 _OFFLINE_CLI = "pomdpjax.solvers.offline_cli"
 _SETTING_KEYS = ("sims", "max_depth", "exploration_const", "num_visits_init", "particles",
-                 "time_limit", "rollout")
+                 "time_limit", "rollout", "reuse_tree")
 _ROLLOUTS = ("random", "knowledge")
 # Solvers whose planner rolls out (and so reads --rollout).
 _ROLLOUT_SOLVERS = ("pouct", "pomcp", "porollout")
@@ -199,6 +199,9 @@ def _add_eval(sub) -> None:
                    help="tree search rollouts: uniform over legal actions (random, the "
                         "default) or the environment's domain knowledge (knowledge: "
                         "RockSample's preferred actions, Tag's chase)")
+    s.add_argument("--reuse-tree", action="store_true", default=None,
+                   help="pouct / pomcp: keep the subtree under the real action and "
+                        "observation for the next step (default: a fresh tree per step)")
     s.add_argument("--particles", type=_positive_int("--particles"), default=None)
     s.add_argument("--time-limit", type=float, default=None, help="seconds (offline solvers)")
     r = p.add_argument_group("execution")
@@ -397,8 +400,10 @@ def _agent_model(job: dict, model: Any) -> tuple[Any, dict]:
 
 
 def _check_rollout(job: dict) -> bool:
-    """Validate the ``rollout`` setting (before any device is set up); ``True`` when
-    the job uses the environment's domain knowledge."""
+    """Validate the ``rollout`` and ``reuse_tree`` settings (before any device is set
+    up); ``True`` when the job uses the environment's domain knowledge."""
+    if job["settings"].get("reuse_tree") and str(job["solver"]).lower() not in ("pouct", "pomcp"):
+        raise UsageError(f"--reuse-tree applies to pouct and pomcp, not {job['solver']!r}")
     rollout = job["settings"].get("rollout")
     if rollout is None or rollout == "random":
         return False

@@ -127,6 +127,8 @@ def test_list_and_solve_registration(capsys):
      "rocksample-{n}-{k}, tag"),
     (["--env", "tag", "--solver", "random", "--rollout", "knowledge"],
      "--rollout applies to the tree-search solvers (pouct, pomcp, porollout), not 'random'"),
+    (["--env", "tiger", "--solver", "porollout", "--reuse-tree"],
+     "--reuse-tree applies to pouct and pomcp, not 'porollout'"),
 ])
 def test_bad_input_is_one_line_and_status_2(argv, needle, capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
@@ -305,11 +307,12 @@ def test_knowledge_rollout_plans_on_the_agent_model(tmp_path, cache_dir):
 
     out = tmp_path / "run"
     p = _run(["eval", "--env", "rocksample-4-2", "--solver", "pomcp", "--sims", "16",
-              "--rollout", "knowledge", "--episodes", "4", "--max-steps", "8", "--devices", "1",
-              "--json", "--quiet", "--out", out], cache_dir)
+              "--rollout", "knowledge", "--reuse-tree", "--episodes", "4", "--max-steps", "8",
+              "--devices", "1", "--json", "--quiet", "--out", out], cache_dir)
     assert p.returncode == 0, p.stderr[-2000:]
     res = json.loads(p.stdout)
     assert res["settings"]["rollout"] == "knowledge" and res["episodes"] == 4
+    assert res["settings"]["reuse_tree"] is True
     # The agent's model rules out moves off the grid and samples off a rock, so the
     # environment's -100 penalties for them never occur.
     assert min(e["return"] for e in batch.load_episodes(out / "episodes.jsonl")) > -100

@@ -178,3 +178,31 @@ def test_illegal_actions_get_no_prior_counts_and_are_never_chosen():
     n = np.asarray(info["visit_counts"])
     assert n[WEST] == 0 and n[SAMPLE] == 0 and int(a) not in (WEST, SAMPLE)
     assert np.all(n[[i for i in range(rs.num_actions) if i not in (WEST, SAMPLE)]] >= 1)
+
+
+def test_pomcp_reuse_tree_keeps_subtree_and_same_belief(tiger):
+    """POMCP with reuse_tree: the first step's search and next belief equal the
+    fresh-tree planner's (same key); the next search starts from the kept subtree."""
+    b0 = Particles.from_model(jax.random.key(0), tiger, 200)
+    fresh = pomcp(num_sims=150, max_depth=5, exploration_const=50.0)
+    reuse = pomcp(num_sims=150, max_depth=5, exploration_const=50.0, reuse_tree=True)
+    out = []
+    for p in (fresh, reuse):
+        st = p.init(jax.random.key(1), tiger, b0)
+        a, st, info = p.plan(jax.random.key(2), tiger, b0, st)
+        t = info["tree"]
+        kids = np.asarray(t.children[0, LISTEN])
+        slot = int(np.argmax(kids >= 0))          # an observation the search saw
+        o = int(t.obs_keys[0, LISTEN, slot])
+        b1, st = p.update(jax.random.key(3), tiger, b0, st, LISTEN, jnp.int32(o))
+        out.append((a, info, b1, st))
+    (a_f, i_f, b_f, _), (a_r, i_r, b_r, st_r) = out
+    assert int(a_f) == int(a_r)
+    np.testing.assert_array_equal(np.asarray(i_f["visit_counts"]), np.asarray(i_r["visit_counts"]))
+    np.testing.assert_array_equal(np.asarray(b_f.states), np.asarray(b_r.states))
+    t = i_r["tree"]
+    child = int(np.asarray(t.children[0, LISTEN])[slot])
+    assert bool(st_r.kept.valid)
+    assert int(st_r.kept.tree.node_visits[0]) == int(t.node_visits[child])
+    _, _, info2 = reuse.plan(jax.random.key(4), tiger, b_r, st_r)
+    assert int(info2["tree"].node_visits[0]) == int(t.node_visits[child]) + 150

@@ -308,3 +308,83 @@ def test_uniform_legal_action_is_uniform_over_legal():
     np.testing.assert_allclose(counts[[1, 2, 4]] / 6000, 1 / 3, atol=0.03)
     one = jnp.array([False, False, True])
     assert np.all(np.asarray(jax.vmap(lambda k: uniform_legal_action(k, one))(keys(50))) == 2)
+
+
+# ----- subtree reuse ----------------------------------------------------------------
+def _subtree(tree, node):
+    """Nested dict of one node's statistics and its children keyed by
+    (action, observation key), read by walking ``children`` in Python."""
+    t = jax.tree_util.tree_map(np.asarray, tree)
+    kids = {}
+    for a in range(t.children.shape[1]):
+        for k in range(t.children.shape[2]):
+            c = int(t.children[node, a, k])
+            if c >= 0:
+                kids[(a, int(t.obs_keys[node, a, k]))] = _subtree(tree, c)
+    return {"visits": int(t.node_visits[node]), "n": t.action_visits[node].tolist(),
+            "q": t.q_values[node].tolist(), "legal": t.legal[node].tolist(), "kids": kids}
+
+
+def _count(sub):
+    return 1 + sum(_count(k) for k in sub["kids"].values())
+
+
+def test_reroot_keeps_exactly_the_subtree():
+    """The re-rooted tree is the old child's subtree, node for node (checked by a
+    Python walk of both), compacted to the front with parents before children."""
+    from pomdpjax.solvers.tree import init_tree, reroot, run_simulations
+
+    model = make_tiger()
+    b = Histogram.from_model(model)
+    cfg = TreeSearchConfig(num_sims=300, max_depth=6, exploration_const=50.0, reuse_tree=True)
+    assert cfg.capacity == 601
+    tree = init_tree(cfg, model, b.sample(jax.random.key(0)))
+    tree = run_simulations(cfg, model, tree, jax.random.key(1), b.sample, 0, cfg.num_sims)
+    old = _subtree(tree, 0)
+    for (a, o), sub in old["kids"].items():
+        new, found = jax.jit(reroot)(tree, a, o)
+        assert bool(found)
+        assert _subtree(new, 0) == sub
+        m = int(new.num_nodes)
+        assert m == _count(sub)
+        assert int(new.num_sims) == 0 and int(new.node_overflow) == 0
+        par = np.asarray(new.parent)
+        assert par[0] == -1 and np.all(par[1:m] < np.arange(1, m)) and np.all(par[1:m] >= 0)
+        assert np.all(np.asarray(new.children)[m:] == -1)
+        d = np.asarray(new.node_depth)
+        np.testing.assert_array_equal(d[1:m], d[par[1:m]] + 1)
+        # at most max_keep nodes: an index-order prefix, still a consistent tree
+        small, _ = reroot(tree, a, o, max_keep=5)
+        k = int(small.num_nodes)
+        assert k == min(5, m)
+        ch = np.asarray(small.children)
+        assert np.all(ch[:k] < k) and np.all(ch[k:] == -1)
+        np.testing.assert_array_equal(np.asarray(small.node_visits)[:k], np.asarray(new.node_visits)[:k])
+    _, found = reroot(tree, OPEN_LEFT, 7)          # an observation key never seen
+    assert not bool(found)
+
+
+def test_reuse_tree_plans_on_the_kept_subtree():
+    """With reuse_tree, the next plan starts from the kept subtree (its root visits
+    are the child's plus this step's simulations), episodes are deterministic, and
+    after an unseen observation a fresh tree is searched."""
+    model = make_tiger()
+    b0 = Histogram.from_model(model)
+    planner = pouct(num_sims=200, max_depth=6, exploration_const=50.0, reuse_tree=True)
+    st = planner.init(jax.random.key(0), model, b0)
+    assert not bool(st.valid)
+    a, st, info = jax.jit(planner.plan)(jax.random.key(1), model, b0, st)
+    assert int(info["num_sims"]) == 200
+    tree = info["tree"]
+    o = 0
+    kid = _subtree(tree, 0)["kids"][(int(a), o)]
+    b1, st1 = planner.update(jax.random.key(2), model, b0, st, a, jnp.int32(o))
+    assert bool(st1.valid) and int(st1.tree.node_visits[0]) == kid["visits"]
+    _, _, info1 = planner.plan(jax.random.key(3), model, b1, st1)
+    assert int(info1["tree"].node_visits[0]) == kid["visits"] + 200
+    assert int(info1["num_sims"]) == 200
+    # same key, same episode; the runner carries the kept tree
+    run = jax.jit(lambda k: pj.run_episode(k, model, model, b0, planner, 5))
+    e1, e2 = run(jax.random.key(4)), run(jax.random.key(4))
+    np.testing.assert_array_equal(np.asarray(e1.actions), np.asarray(e2.actions))
+    np.testing.assert_array_equal(np.asarray(e1.rewards), np.asarray(e2.rewards))

@@ -16,11 +16,13 @@ states). ``update(key, model, belief, state, action, observation)``:
   belief's own rejection update (``Particles.update``) is used instead, with its
   own ``num_invented``.
 
-Why a fresh tree per step (not the pomdp-py subtree reuse): the tree is a set of
-fixed-capacity arrays; re-rooting it would need a compaction pass over every node.
-The statistic that matters across steps, the belief, is carried by the reservoir.
-The planner state holds the root's observation table and the reservoirs (fixed
-shapes), which is what ``update`` needs.
+By default each step searches a fresh tree: the statistic that matters most
+across steps, the belief, is carried by the reservoir. ``reuse_tree=True`` keeps
+the subtree under the real action and observation as well (Silver & Veness's and
+pomdp-py's behaviour): :func:`pomdpjax.solvers.tree.reroot` compacts it to the
+front of the fixed-capacity arrays, and the next ``plan`` adds ``num_sims``
+simulations to it. The planner state holds the root's observation table and the
+reservoirs (fixed shapes), which is what ``update`` needs, and the kept tree.
 """
 from __future__ import annotations
 
@@ -32,9 +34,11 @@ import jax.numpy as jnp
 
 from pomdpjax.beliefs.particles import Particles
 from pomdpjax.policies import Planner
+from pomdpjax import pytree
 from pomdpjax.pytree import pytree_dataclass
+from pomdpjax.solvers.pouct import KeptTree
 from pomdpjax.solvers.tree import (TreeSearchConfig, best_action, check_tree_model, init_tree,
-                                   obs_width, root_info, run_simulations, search_key,
+                                   obs_width, reroot, root_info, run_simulations, search_key,
                                    search_with_time_limit)
 
 __all__ = ["pomcp", "pomcp_from_config", "PomcpState", "reservoir_belief", "pomcp_plan_for_time"]
@@ -49,12 +53,15 @@ class PomcpState:
       used: bool[A, K], which of those slots hold a child.
       reservoir: pytree of states with leading axes ``[A, K, N]``.
       count: int32[A, K], states offered to each reservoir (kept: ``min(count, N)``).
+      kept: ``()``; with ``reuse_tree``, the :class:`~pomdpjax.solvers.pouct.KeptTree`
+        for the next step.
     """
 
     obs_keys: jax.Array
     used: jax.Array
     reservoir: Any
     count: jax.Array
+    kept: Any = ()
 
 
 def _check_belief(belief: Any) -> None:
@@ -111,8 +118,12 @@ def pomcp_from_config(cfg: TreeSearchConfig, name: str = "pomcp") -> Planner:
         n = belief.num_particles
         res = jax.tree_util.tree_map(lambda x: jnp.zeros((a, k) + x.shape, x.dtype), belief.states)
         del n
+        kept = ()
+        if cfg.reuse_tree:
+            s0 = belief.sample(key)
+            kept = KeptTree(init_tree(_config(cfg, belief), model, s0, s0), jnp.asarray(False))
         return PomcpState(jnp.zeros((a, k), jnp.int32), jnp.zeros((a, k), bool), res,
-                          jnp.zeros((a, k), jnp.int32))
+                          jnp.zeros((a, k), jnp.int32), kept)
 
     def plan(key, model, belief, state):
         check_tree_model(model, "POMCP")
@@ -121,14 +132,23 @@ def pomcp_from_config(cfg: TreeSearchConfig, name: str = "pomcp") -> Planner:
         k_init, k_sims = jax.random.split(search_key(key))
         s0 = belief.sample(k_init)
         tree = init_tree(c, model, s0, s0)
+        if cfg.reuse_tree:
+            tree = jax.tree_util.tree_map(lambda kept, new: jnp.where(state.kept.valid, kept, new),
+                                          state.kept.tree, tree)
         tree = run_simulations(c, model, tree, k_sims, belief.sample, 0, c.num_sims)
+        kept = KeptTree(tree, jnp.asarray(True)) if cfg.reuse_tree else ()
         new_state = PomcpState(tree.obs_keys[0], tree.children[0] >= 0, tree.reservoir,
-                               tree.reservoir_count)
+                               tree.reservoir_count, kept)
         return best_action(tree), new_state, root_info(tree)
 
     def update(key, model, belief, state, action, observation):
         _check_belief(belief)
-        return reservoir_belief(key, model, belief, state, action, observation), state
+        new_belief = reservoir_belief(key, model, belief, state, action, observation)
+        if cfg.reuse_tree:
+            state = pytree.replace(state, kept=KeptTree(
+                *reroot(state.kept.tree, action, model.obs_key(observation),
+                        cfg.capacity - cfg.num_sims)))
+        return new_belief, state
 
     return Planner(init, plan, update, name)
 
@@ -136,12 +156,14 @@ def pomcp_from_config(cfg: TreeSearchConfig, name: str = "pomcp") -> Planner:
 def pomcp(num_sims: int = 1000, max_depth: int = 20, discount: float | None = None,
           exploration_const: float = math.sqrt(2.0), num_visits_init: int = 0,
           value_init: float = 0.0, rollout_policy=None, action_prior=None,
-          max_obs: int | None = None, max_nodes: int | None = None) -> Planner:
+          max_obs: int | None = None, max_nodes: int | None = None,
+          reuse_tree: bool = False) -> Planner:
     """POMCP planner (settings as :class:`pomdpjax.solvers.tree.TreeSearchConfig`)."""
     cfg = TreeSearchConfig(num_sims=num_sims, max_depth=max_depth, discount=discount,
                            exploration_const=exploration_const, num_visits_init=num_visits_init,
                            value_init=value_init, rollout_policy=rollout_policy,
-                           action_prior=action_prior, max_obs=max_obs, max_nodes=max_nodes)
+                           action_prior=action_prior, max_obs=max_obs, max_nodes=max_nodes,
+                           reuse_tree=reuse_tree)
     return pomcp_from_config(cfg)
 
 

@@ -2,7 +2,9 @@
 from any belief, one root state drawn from the belief per simulation.
 
 The planner searches a fresh tree at every step (the fixed-capacity tree of
-:mod:`pomdpjax.solvers.tree`); the belief is updated by the belief's own
+:mod:`pomdpjax.solvers.tree`), or with ``reuse_tree=True`` keeps the subtree under
+the real action and observation (:func:`~pomdpjax.solvers.tree.reroot`) and adds
+``num_sims`` simulations to it; the belief is updated by the belief's own
 ``update``. Everything is jit-able and vmappable: ``jax.vmap(planner.plan, in_axes=(0,
 None, 0, None))`` plans for a batch of beliefs with one call.
 
@@ -17,13 +19,25 @@ import math
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 
 from pomdpjax.policies import Planner, belief_update
-from pomdpjax.solvers.tree import (TreeSearchConfig, best_action, check_tree_model, init_tree,
-                                   root_info, run_simulations, search_key,
+from pomdpjax.pytree import pytree_dataclass
+from pomdpjax.solvers.tree import (SearchTree, TreeSearchConfig, best_action, check_tree_model,
+                                   init_tree, reroot, root_info, run_simulations, search_key,
                                    search_with_time_limit)
 
-__all__ = ["pouct", "pouct_from_config", "pouct_plan_for_time", "settings_to_config"]
+__all__ = ["pouct", "pouct_from_config", "pouct_plan_for_time", "settings_to_config", "KeptTree"]
+
+
+@pytree_dataclass
+class KeptTree:
+    """The planner state of a tree search with ``reuse_tree``: the subtree kept for
+    the next step and whether there is one (False at the start and after an
+    observation the tree never saw; ``plan`` then starts a fresh tree)."""
+
+    tree: SearchTree
+    valid: jax.Array
 
 
 def _check_belief(belief: Any, name: str) -> None:
@@ -44,29 +58,44 @@ def pouct_from_config(cfg: TreeSearchConfig, name: str = "pouct") -> Planner:
     def init(key, model, belief):
         check_tree_model(model, "PO-UCT")
         _check_belief(belief, "PO-UCT")
-        return ()
+        if not cfg.reuse_tree:
+            return ()
+        return KeptTree(init_tree(cfg, model, belief.sample(key)), jnp.asarray(False))
 
     def plan(key, model, belief, state):
         check_tree_model(model, "PO-UCT")
         _check_belief(belief, "PO-UCT")
         k_init, k_sims = jax.random.split(search_key(key))
         tree = init_tree(cfg, model, belief.sample(k_init))
+        if cfg.reuse_tree:
+            tree = jax.tree_util.tree_map(lambda kept, new: jnp.where(state.valid, kept, new),
+                                          state.tree, tree)
         tree = run_simulations(cfg, model, tree, k_sims, belief.sample, 0, cfg.num_sims)
-        return best_action(tree), state, root_info(tree)
+        new_state = KeptTree(tree, jnp.asarray(True)) if cfg.reuse_tree else state
+        return best_action(tree), new_state, root_info(tree)
 
-    return Planner(init, plan, belief_update, name)
+    def update(key, model, belief, state, action, observation):
+        belief, state = belief_update(key, model, belief, state, action, observation)
+        if cfg.reuse_tree:
+            state = KeptTree(*reroot(state.tree, action, model.obs_key(observation),
+                                               cfg.capacity - cfg.num_sims))
+        return belief, state
+
+    return Planner(init, plan, update, name)
 
 
 def pouct(num_sims: int = 1000, max_depth: int = 20, discount: float | None = None,
           exploration_const: float = math.sqrt(2.0), num_visits_init: int = 0,
           value_init: float = 0.0, rollout_policy=None, action_prior=None,
-          max_obs: int | None = None, max_nodes: int | None = None) -> Planner:
+          max_obs: int | None = None, max_nodes: int | None = None,
+          reuse_tree: bool = False) -> Planner:
     """PO-UCT planner (see :class:`pomdpjax.solvers.tree.TreeSearchConfig` for the
     settings; ``discount=None`` uses the model's)."""
     cfg = TreeSearchConfig(num_sims=num_sims, max_depth=max_depth, discount=discount,
                            exploration_const=exploration_const, num_visits_init=num_visits_init,
                            value_init=value_init, rollout_policy=rollout_policy,
-                           action_prior=action_prior, max_obs=max_obs, max_nodes=max_nodes)
+                           action_prior=action_prior, max_obs=max_obs, max_nodes=max_nodes,
+                           reuse_tree=reuse_tree)
     return pouct_from_config(cfg)
 
 
@@ -93,7 +122,8 @@ def settings_to_config(model: Any, settings: dict, **defaults) -> TreeSearchConf
     kw.update(defaults)
     for src, dst in (("sims", "num_sims"), ("max_depth", "max_depth"),
                      ("exploration_const", "exploration_const"),
-                     ("num_visits_init", "num_visits_init"), ("rollout_policy", "rollout_policy")):
+                     ("num_visits_init", "num_visits_init"), ("rollout_policy", "rollout_policy"),
+                     ("reuse_tree", "reuse_tree")):
         if settings.get(src) is not None:
             kw[dst] = settings[src]
     return TreeSearchConfig(**kw)

@@ -27,6 +27,9 @@ states and ``max_depth`` end the loop. Rewards are recorded along a fixed-length
 path of ``max_depth`` steps; returns-to-go are one matrix-vector product, and the
 backup is a masked scatter over the recorded tree part of the path.
 
+With ``reuse_tree``, :func:`reroot` turns the subtree under the real action and
+observation into the next step's tree (compacted to the front, same capacity).
+
 Simulation ``i`` uses ``jax.random.fold_in(key, i)``: the tree depends only on the
 key and the number of simulations, not on how they were chunked (see
 :func:`search_with_time_limit`).
@@ -60,7 +63,7 @@ from pomdpjax.pytree import pytree_dataclass
 __all__ = ["SearchTree", "TreeSearchConfig", "init_tree", "simulate", "run_simulations",
            "best_action", "root_info", "rollout", "check_tree_model", "obs_width",
            "preferred_actions_prior", "search_with_time_limit", "search_key",
-           "uniform_legal_action"]
+           "uniform_legal_action", "reroot"]
 
 RolloutPolicy = Callable[[jax.Array, Any], jax.Array]
 
@@ -127,6 +130,10 @@ class TreeSearchConfig:
         → the model's ``num_obs`` when it is known and at most 64, else 16.
       max_nodes: tree capacity; ``None`` → ``num_sims + 1`` (never overflows).
       reservoir_size: POMCP's depth-one state reservoir size ``R`` (0: none).
+      reuse_tree: keep the subtree under the real action and observation for the
+        next step (Silver & Veness's and pomdp-py's behaviour; :func:`reroot`)
+        instead of searching a fresh tree; ``plan`` then adds ``num_sims``
+        simulations to it. The planner state carries the tree.
     """
 
     num_sims: int
@@ -140,6 +147,7 @@ class TreeSearchConfig:
     max_obs: int | None = None
     max_nodes: int | None = None
     reservoir_size: int = 0
+    reuse_tree: bool = False
 
     def __post_init__(self):
         def pos_int(name, v):
@@ -172,7 +180,13 @@ class TreeSearchConfig:
 
     @property
     def capacity(self) -> int:
-        return int(self.max_nodes) if self.max_nodes is not None else int(self.num_sims) + 1
+        """Nodes the tree holds: ``max_nodes``, else ``num_sims + 1`` (a fresh tree
+        never overflows), or ``2 num_sims + 1`` with ``reuse_tree`` (a kept
+        subtree of up to ``capacity - num_sims`` nodes plus one new node per
+        simulation)."""
+        if self.max_nodes is not None:
+            return int(self.max_nodes)
+        return (2 if self.reuse_tree else 1) * int(self.num_sims) + 1
 
     def gamma(self, model: Any) -> float:
         return float(model.discount if self.discount is None else self.discount)
@@ -314,6 +328,85 @@ def init_tree(cfg: TreeSearchConfig, model: Any, root_state: Any,
         num_nodes=jnp.ones((), jnp.int32), num_sims=z, node_overflow=z, obs_overflow=z,
         reservoir=reservoir, reservoir_count=jnp.zeros((a, k), jnp.int32),
     )
+
+
+def reroot(tree: SearchTree, action: jax.Array, obs_key: jax.Array,
+           max_keep: int | None = None) -> tuple[SearchTree, jax.Array]:
+    """The subtree under the root's child for ``(action, obs_key)``, as a tree of
+    the same capacity with that child as its root (node 0).
+
+    Nodes are allocated after their parents, so a node's index is above its
+    parent's; the pass keeps that order. Each node's ancestor at depth one is
+    found by pointer jumping along ``parent`` (one vectorised step per level), the
+    descendants of the new root are compacted to the front in index order, and
+    every index in ``parent`` and ``children`` is renumbered. Visit counts, Q-values,
+    observation tables and legal actions are kept; depths drop by one;
+    ``num_sims``, the overflow counts and the reservoirs (which belong to the old
+    root's depth-one nodes) start again at zero.
+
+    Args:
+      tree: a searched tree. action: int32 root action. obs_key: int32 key of the
+        observation (``model.obs_key(observation)``).
+      max_keep: keep at most this many nodes (static): the first ones in index
+        order, which is a subtree because parents come first; the planners pass
+        ``capacity - num_sims`` so that every step has room for a node per
+        simulation. ``None``: all.
+
+    Returns:
+      ``(tree, found)``: ``found`` (bool) is False when the root had no child for
+      ``(action, obs_key)``; the tree is then empty (no nodes) and must not be used.
+    """
+    n_cap = tree.capacity
+    a = jnp.asarray(action, jnp.int32)
+    kids = tree.children[0, a]
+    match = (kids >= 0) & (tree.obs_keys[0, a] == jnp.asarray(obs_key, jnp.int32))
+    found = match.any()
+    new_root = jnp.where(found, kids[jnp.argmax(match)], -1)
+    idx = jnp.arange(n_cap, dtype=jnp.int32)
+    valid = idx < tree.num_nodes
+    depth = tree.node_depth
+
+    def deeper(anc):
+        return valid & (depth[anc] > 1)
+
+    anc = jax.lax.while_loop(lambda anc: jnp.any(deeper(anc)),
+                             lambda anc: jnp.where(deeper(anc), tree.parent[anc], anc), idx)
+    keep = valid & found & (anc == new_root)
+    new_idx = jnp.cumsum(keep.astype(jnp.int32)) - 1                  # [N]
+    if max_keep is not None:
+        keep = keep & (new_idx < max(1, int(max_keep)))
+    m = jnp.sum(keep.astype(jnp.int32))
+    old = jnp.nonzero(keep, size=n_cap, fill_value=0)[0]              # slot j <- node old[j]
+    ok = idx < m
+    child_ok = ok & (idx > 0)
+
+    def renum(x):
+        # dropped nodes (beyond max_keep) become "no child"
+        j = jnp.maximum(x, 0)
+        return jnp.where((x >= 0) & keep[j], new_idx[j], -1)
+
+    def take(x, fill, mask=ok):
+        v = x[old]
+        return jnp.where(mask.reshape((n_cap,) + (1,) * (v.ndim - 1)), v, fill)
+
+    z = jnp.zeros((), jnp.int32)
+    new = dataclasses.replace(
+        tree,
+        node_visits=take(tree.node_visits, 0),
+        node_depth=take(depth - 1, 0),
+        parent=jnp.where(child_ok, renum(tree.parent[old]), -1),
+        parent_action=take(tree.parent_action, -1, child_ok),
+        parent_obs=take(tree.parent_obs, -1, child_ok),
+        legal=take(tree.legal, False),
+        action_visits=take(tree.action_visits, 0),
+        q_values=take(tree.q_values, 0.0),
+        obs_keys=take(tree.obs_keys, 0),
+        children=jnp.where(ok[:, None, None], renum(tree.children[old]), -1),
+        num_nodes=m.astype(jnp.int32), num_sims=z, node_overflow=z, obs_overflow=z,
+        reservoir=jax.tree_util.tree_map(jnp.zeros_like, tree.reservoir),
+        reservoir_count=jnp.zeros_like(tree.reservoir_count),
+    )
+    return new, found
 
 
 # ----------------------------------------------------------------------------------
