@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/tree_search.py quality --env rocksample-7-8 --legal-only --sims 1000 --episodes 200
     .venv/bin/python benchmarks/tree_search.py quality --env rocksample-7-8 --legal-only --smart-rollout --num-visits-init 0 --sims 1000 --episodes 100
     .venv/bin/python benchmarks/tree_search.py budget --time-limit 1.0
+    .venv/bin/python benchmarks/tree_search.py steptime --env tag --sims 3000 --steps 20
 
 ``speed`` measures planning throughput (simulations per second) of PO-UCT on Tiger
 (depth 10) and POMCP on RockSample(7,8) (depth 30, 1000 particles) at batch 1
@@ -17,7 +18,9 @@ machine is shared: the CPU rate is the less disturbed one).
 ``quality`` evaluates a planner over many seeds with :func:`pomdpjax.evaluate` and
 prints the mean discounted return with its standard error. ``budget`` grows POMCP
 trees on RockSample(7,8) by wall-clock budget (chunks between clock checks) and
-reports how many simulations fit.
+reports how many simulations fit. ``steptime`` times whole steps at batch 1 (plan
+and update inside one jitted episode) with a fresh tree per step and with
+``reuse_tree``, for the domain-knowledge POMCP settings of RockSample and Tag.
 
 Every mode prints one JSON object on stdout.
 """
@@ -236,6 +239,43 @@ def cmd_budget(args) -> dict:
             "median_sims": float(np.median([r["num_sims"] for r in rows]))}
 
 
+def cmd_steptime(args) -> dict:
+    """Batch-1 wall time per step of POMCP with domain knowledge (RockSample's
+    preferred-action rollout on the knowledge model, or Tag's chase), a fresh tree
+    per step against ``reuse_tree``: one jitted ``run_episode`` of ``--steps`` steps
+    per seed, compiled apart, time divided by the steps the episode took."""
+    model = pj.make(args.env, **({"legal_moves_only": True} if args.env.startswith("rocksample") else {}))
+    if args.env.startswith("rocksample"):
+        from pomdpjax.envs import rocksample as rs
+
+        agent = rs.with_knowledge(model)
+        kw = dict(exploration_const=5.0, num_visits_init=0, rollout_policy=rs.smart_rollout(agent))
+    elif args.env == "tag":
+        from pomdpjax.envs import tag
+
+        agent = model
+        kw = dict(exploration_const=10.0, num_visits_init=1, rollout_policy=tag.chase_rollout(model))
+    else:
+        raise SystemExit("steptime: --env rocksample-N-K or tag")
+    out = {"machine": machine_info(), "env": args.env, "sims": args.sims, "steps": args.steps}
+    for reuse in (False, True):
+        planner = pomcp(num_sims=args.sims, max_depth=30, reuse_tree=reuse, **kw)
+        b0 = pj.Particles.from_model(jax.random.key(0), agent, 1000)
+        run = jax.jit(lambda k: pj.run_episode(k, model, agent, b0, planner, args.steps))
+        t0 = time.perf_counter()
+        run = run.lower(jax.random.key(0)).compile()
+        compile_s = time.perf_counter() - t0
+        per_step = []
+        for seed in range(args.repeats):
+            t0 = time.perf_counter()
+            ep = run(jax.random.key(seed))
+            jax.block_until_ready(ep.rewards)
+            per_step.append((time.perf_counter() - t0) / max(int(ep.active.sum()), 1))
+        out["reuse" if reuse else "fresh"] = {"compile_s": compile_s, "s_per_step": per_step,
+                                              "median_s_per_step": float(np.median(per_step))}
+    return out
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="mode", required=True)
@@ -284,8 +324,14 @@ def main():
     bgt.add_argument("--max-sims", type=int, default=200_000)
     bgt.add_argument("--repeats", type=int, default=3)
     bgt.add_argument("--smart-rollout", action="store_true")
+    st = sub.add_parser("steptime")
+    st.add_argument("--env", default="rocksample-7-8")
+    st.add_argument("--sims", type=int, default=1000)
+    st.add_argument("--steps", type=int, default=20)
+    st.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
-    out = {"speed": cmd_speed, "quality": cmd_quality, "budget": cmd_budget}[args.mode](args)
+    out = {"speed": cmd_speed, "quality": cmd_quality, "budget": cmd_budget,
+           "steptime": cmd_steptime}[args.mode](args)
     print(json.dumps(out))
 
 
