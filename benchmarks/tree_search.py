@@ -244,19 +244,14 @@ def cmd_steptime(args) -> dict:
     preferred-action rollout on the knowledge model, or Tag's chase), a fresh tree
     per step against ``reuse_tree``: one jitted ``run_episode`` of ``--steps`` steps
     per seed, compiled apart, time divided by the steps the episode took."""
-    model = pj.make(args.env, **({"legal_moves_only": True} if args.env.startswith("rocksample") else {}))
-    if args.env.startswith("rocksample"):
-        from pomdpjax.envs import rocksample as rs
-
-        agent = rs.with_knowledge(model)
-        kw = dict(exploration_const=5.0, num_visits_init=0, rollout_policy=rs.smart_rollout(agent))
-    elif args.env == "tag":
-        from pomdpjax.envs import tag
-
-        agent = model
-        kw = dict(exploration_const=10.0, num_visits_init=1, rollout_policy=tag.chase_rollout(model))
-    else:
+    rocksample = args.env.startswith("rocksample")
+    if not (rocksample or args.env == "tag"):
         raise SystemExit("steptime: --env rocksample-N-K or tag")
+    model = pj.make(args.env, **({"legal_moves_only": True} if rocksample else {}))
+    # the registered domain-knowledge hook, as `eval --rollout knowledge` uses it
+    agent, rollout = pj.envs.make_knowledge(args.env, model)
+    kw = dict(exploration_const=5.0 if rocksample else 10.0,
+              num_visits_init=0 if rocksample else 1, rollout_policy=rollout)
     out = {"machine": machine_info(), "env": args.env, "sims": args.sims, "steps": args.steps}
     for reuse in (False, True):
         planner = pomcp(num_sims=args.sims, max_depth=30, reuse_tree=reuse, **kw)

@@ -284,7 +284,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     job = _merge(args)
     _check_env_name(job["env"])
     _check_solver_name(job["solver"])
-    _check_rollout(job)
+    _check_search_settings(job)
     dist = _distributed(args)
     if args.resume and not job["out"]:
         raise UsageError("--resume needs --out DIR (the run to continue)")
@@ -389,7 +389,7 @@ def _agent_model(job: dict, model: Any) -> tuple[Any, dict]:
     """The agent's model and the solver settings: the environment's own model, or
     with ``rollout = "knowledge"`` the agent model and rollout policy of the
     environment's domain-knowledge hook (:func:`pomdpjax.envs.make_knowledge`).
-    The setting was validated by :func:`_check_rollout` before any device was set up."""
+    The setting was validated by :func:`_check_search_settings` before any device was set up."""
     settings = dict(job["settings"])
     if settings.get("rollout") != "knowledge":
         return model, settings
@@ -399,7 +399,7 @@ def _agent_model(job: dict, model: Any) -> tuple[Any, dict]:
     return agent, settings
 
 
-def _check_rollout(job: dict) -> bool:
+def _check_search_settings(job: dict) -> bool:
     """Validate the ``rollout`` and ``reuse_tree`` settings (before any device is set
     up); ``True`` when the job uses the environment's domain knowledge."""
     if job["settings"].get("reuse_tree") and str(job["solver"]).lower() not in ("pouct", "pomcp"):

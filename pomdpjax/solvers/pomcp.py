@@ -36,9 +36,8 @@ from pomdpjax.beliefs.particles import Particles
 from pomdpjax.policies import Planner
 from pomdpjax import pytree
 from pomdpjax.pytree import pytree_dataclass
-from pomdpjax.solvers.pouct import KeptTree
-from pomdpjax.solvers.tree import (TreeSearchConfig, best_action, check_tree_model, init_tree,
-                                   obs_width, reroot, root_info, run_simulations, search_key,
+from pomdpjax.solvers.tree import (KeptTree, TreeSearchConfig, best_action, check_tree_model,
+                                   init_tree, obs_width, root_info, run_simulations, search_key,
                                    search_with_time_limit)
 
 __all__ = ["pomcp", "pomcp_from_config", "PomcpState", "reservoir_belief", "pomcp_plan_for_time"]
@@ -53,7 +52,7 @@ class PomcpState:
       used: bool[A, K], which of those slots hold a child.
       reservoir: pytree of states with leading axes ``[A, K, N]``.
       count: int32[A, K], states offered to each reservoir (kept: ``min(count, N)``).
-      kept: ``()``; with ``reuse_tree``, the :class:`~pomdpjax.solvers.pouct.KeptTree`
+      kept: ``()``; with ``reuse_tree``, the :class:`~pomdpjax.solvers.tree.KeptTree`
         for the next step.
     """
 
@@ -121,7 +120,7 @@ def pomcp_from_config(cfg: TreeSearchConfig, name: str = "pomcp") -> Planner:
         kept = ()
         if cfg.reuse_tree:
             s0 = belief.sample(key)
-            kept = KeptTree(init_tree(_config(cfg, belief), model, s0, s0), jnp.asarray(False))
+            kept = KeptTree.of(init_tree(_config(cfg, belief), model, s0, s0), False)
         return PomcpState(jnp.zeros((a, k), jnp.int32), jnp.zeros((a, k), bool), res,
                           jnp.zeros((a, k), jnp.int32), kept)
 
@@ -133,10 +132,9 @@ def pomcp_from_config(cfg: TreeSearchConfig, name: str = "pomcp") -> Planner:
         s0 = belief.sample(k_init)
         tree = init_tree(c, model, s0, s0)
         if cfg.reuse_tree:
-            tree = jax.tree_util.tree_map(lambda kept, new: jnp.where(state.kept.valid, kept, new),
-                                          state.kept.tree, tree)
+            tree = state.kept.resume(tree)
         tree = run_simulations(c, model, tree, k_sims, belief.sample, 0, c.num_sims)
-        kept = KeptTree(tree, jnp.asarray(True)) if cfg.reuse_tree else ()
+        kept = KeptTree.of(tree) if cfg.reuse_tree else ()
         new_state = PomcpState(tree.obs_keys[0], tree.children[0] >= 0, tree.reservoir,
                                tree.reservoir_count, kept)
         return best_action(tree), new_state, root_info(tree)
@@ -145,9 +143,8 @@ def pomcp_from_config(cfg: TreeSearchConfig, name: str = "pomcp") -> Planner:
         _check_belief(belief)
         new_belief = reservoir_belief(key, model, belief, state, action, observation)
         if cfg.reuse_tree:
-            state = pytree.replace(state, kept=KeptTree(
-                *reroot(state.kept.tree, action, model.obs_key(observation),
-                        cfg.capacity - cfg.num_sims)))
+            state = pytree.replace(state, kept=KeptTree.subtree(
+                cfg, state.kept.tree, action, model.obs_key(observation)))
         return new_belief, state
 
     return Planner(init, plan, update, name)

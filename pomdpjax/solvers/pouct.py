@@ -19,25 +19,13 @@ import math
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 
 from pomdpjax.policies import Planner, belief_update
-from pomdpjax.pytree import pytree_dataclass
-from pomdpjax.solvers.tree import (SearchTree, TreeSearchConfig, best_action, check_tree_model,
-                                   init_tree, reroot, root_info, run_simulations, search_key,
+from pomdpjax.solvers.tree import (KeptTree, TreeSearchConfig, best_action, check_tree_model,
+                                   init_tree, root_info, run_simulations, search_key,
                                    search_with_time_limit)
 
 __all__ = ["pouct", "pouct_from_config", "pouct_plan_for_time", "settings_to_config", "KeptTree"]
-
-
-@pytree_dataclass
-class KeptTree:
-    """The planner state of a tree search with ``reuse_tree``: the subtree kept for
-    the next step and whether there is one (False at the start and after an
-    observation the tree never saw; ``plan`` then starts a fresh tree)."""
-
-    tree: SearchTree
-    valid: jax.Array
 
 
 def _check_belief(belief: Any, name: str) -> None:
@@ -60,7 +48,7 @@ def pouct_from_config(cfg: TreeSearchConfig, name: str = "pouct") -> Planner:
         _check_belief(belief, "PO-UCT")
         if not cfg.reuse_tree:
             return ()
-        return KeptTree(init_tree(cfg, model, belief.sample(key)), jnp.asarray(False))
+        return KeptTree.of(init_tree(cfg, model, belief.sample(key)), False)
 
     def plan(key, model, belief, state):
         check_tree_model(model, "PO-UCT")
@@ -68,17 +56,15 @@ def pouct_from_config(cfg: TreeSearchConfig, name: str = "pouct") -> Planner:
         k_init, k_sims = jax.random.split(search_key(key))
         tree = init_tree(cfg, model, belief.sample(k_init))
         if cfg.reuse_tree:
-            tree = jax.tree_util.tree_map(lambda kept, new: jnp.where(state.valid, kept, new),
-                                          state.tree, tree)
+            tree = state.resume(tree)
         tree = run_simulations(cfg, model, tree, k_sims, belief.sample, 0, cfg.num_sims)
-        new_state = KeptTree(tree, jnp.asarray(True)) if cfg.reuse_tree else state
+        new_state = KeptTree.of(tree) if cfg.reuse_tree else state
         return best_action(tree), new_state, root_info(tree)
 
     def update(key, model, belief, state, action, observation):
         belief, state = belief_update(key, model, belief, state, action, observation)
         if cfg.reuse_tree:
-            state = KeptTree(*reroot(state.tree, action, model.obs_key(observation),
-                                               cfg.capacity - cfg.num_sims))
+            state = KeptTree.subtree(cfg, state.tree, action, model.obs_key(observation))
         return belief, state
 
     return Planner(init, plan, update, name)

@@ -63,7 +63,7 @@ from pomdpjax.pytree import pytree_dataclass
 __all__ = ["SearchTree", "TreeSearchConfig", "init_tree", "simulate", "run_simulations",
            "best_action", "root_info", "rollout", "check_tree_model", "obs_width",
            "preferred_actions_prior", "search_with_time_limit", "search_key",
-           "uniform_legal_action", "reroot"]
+           "uniform_legal_action", "reroot", "KeptTree"]
 
 RolloutPolicy = Callable[[jax.Array, Any], jax.Array]
 
@@ -407,6 +407,42 @@ def reroot(tree: SearchTree, action: jax.Array, obs_key: jax.Array,
         reservoir_count=jnp.zeros_like(tree.reservoir_count),
     )
     return new, found
+
+
+@pytree_dataclass
+class KeptTree:
+    """The planner state of a tree search with ``reuse_tree``: the subtree kept for
+    the next step and whether there is one (False at the start and after an
+    observation the tree never saw; the next search then starts a fresh tree).
+
+    The kept tree holds no reservoir (``reservoir=()``): :func:`reroot` empties
+    it anyway, and POMCP's planner state already carries the last search's
+    reservoirs, so storing them here would only be a second copy.
+    """
+
+    tree: SearchTree
+    valid: jax.Array
+
+    @classmethod
+    def of(cls, tree: SearchTree, valid: Any = True) -> "KeptTree":
+        """``tree`` (without its reservoir) as the state to continue from."""
+        return cls(dataclasses.replace(tree, reservoir=()), jnp.asarray(valid, bool))
+
+    @classmethod
+    def subtree(cls, cfg: TreeSearchConfig, tree: SearchTree, action: jax.Array,
+                obs_key: jax.Array) -> "KeptTree":
+        """The subtree under ``(action, obs_key)`` (:func:`reroot`), at most
+        ``capacity - num_sims`` nodes, so the next search has room for a node per
+        simulation."""
+        new, found = reroot(tree, action, obs_key, cfg.capacity - cfg.num_sims)
+        return cls.of(new, found)
+
+    def resume(self, fresh: SearchTree) -> SearchTree:
+        """The tree the next search grows: the kept one (with ``fresh``'s empty
+        reservoirs) when valid, else ``fresh``."""
+        kept = dataclasses.replace(self.tree, reservoir=fresh.reservoir,
+                                   reservoir_count=fresh.reservoir_count)
+        return jax.tree_util.tree_map(lambda k, f: jnp.where(self.valid, k, f), kept, fresh)
 
 
 # ----------------------------------------------------------------------------------
