@@ -343,6 +343,73 @@ def test_support_restricted_backup_is_exact():
     np.testing.assert_array_equal(np.asarray(d[1]), np.asarray(s_[1]))
 
 
+def test_observation_restricted_backup_is_exact():
+    """Scoring only the observations of non-zero probability gives the dense
+    backup: on a batch of narrow beliefs (the restricted branch) and on a batch
+    with a belief of wide observation support (the dense branch)."""
+    from pomdpjax.solvers.pbvi import (_obs_bucket, _perseus_sweep, _point_backup,
+                                       _trajectory_backup)
+
+    rng = np.random.default_rng(4)
+    S, A, nO = 30, 3, 12
+    T = np.zeros((A, S, S))
+    for a in range(A):
+        for s in range(S):
+            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    O = np.zeros((A, S, nO))
+    for a in range(A):   # each state emits one of two observations
+        for s in range(S):
+            O[a, s, [s % nO, (s + 5) % nO]] = rng.dirichlet([1, 1])
+    m = pomdpjax.tabular_pomdp(T, O, rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
+    narrow = np.zeros((4, S), np.float32)
+    narrow[np.arange(4), rng.choice(S, 4, replace=False)] = 1.0   # point beliefs: <= 4 obs
+    wide = np.vstack([narrow, np.full((1, S), 1.0 / S, np.float32)])
+    al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, A, 9), jnp.int32)
+    assert _obs_bucket(np.array([2, 3, 4, 4]), nO) == 4
+    assert _obs_bucket(np.array([7, 8]), nO) is None          # 8 > 12 / 2: dense
+    for B in (narrow, wide):
+        B = jnp.asarray(B)
+        dense = _point_backup(m, B, al, ac)
+        few = _point_backup(m, B, al, ac, obs_support=4)
+        for x, y in zip(dense, few):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
+    B = jnp.asarray(wide)
+    valid = jnp.ones(5, bool)
+    d = _perseus_sweep(m, jax.random.key(1), B, valid, al, ac, batch=2)
+    f = _perseus_sweep(m, jax.random.key(1), B, valid, al, ac, batch=2, obs_support=4)
+    assert int(d[2]) == int(f[2]) > 0
+    np.testing.assert_allclose(np.asarray(d[0][:int(d[2])]), np.asarray(f[0][:int(d[2])]), atol=1e-5)
+    tb, tok = B[:4].reshape(2, 2, S), jnp.ones((2, 2), bool)
+    d = _trajectory_backup(m, tb, tok, al, ac)
+    f = _trajectory_backup(m, tb, tok, al, ac, obs_support=4)
+    np.testing.assert_allclose(np.asarray(d[0]), np.asarray(f[0]), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(d[1]), np.asarray(f[1]))
+
+
+def test_dense_model_with_few_successors_is_solved_as_successor_lists():
+    """pbvi converts a large dense model with sparse rows of T, and only that."""
+    from pomdpjax.solvers.pbvi import _with_successor_lists
+
+    rng = np.random.default_rng(6)
+    S, A = 256, 2
+    T = np.zeros((A, S, S))
+    for a in range(A):
+        for s in range(S):
+            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    m = pomdpjax.tabular_pomdp(T, np.full((A, S, 2), 0.5), rng.normal(size=(A, S)),
+                               np.full(S, 1.0 / S), 0.9)
+    sp = _with_successor_lists(m)
+    assert sp.num_successors == 2
+    np.testing.assert_allclose(np.asarray(sp.to_dense().T), T, atol=1e-6)
+    b = jnp.asarray(rng.dirichlet(np.ones(S)), jnp.float32)
+    np.testing.assert_allclose(np.asarray(sp.predict(b, 1)), np.asarray(m.predict(b, 1)), atol=1e-6)
+    assert _with_successor_lists(sp) is sp                      # already sparse
+    dense_rows = pomdpjax.tabular_pomdp(np.full((A, S, S), 1.0 / S), np.full((A, S, 2), 0.5),
+                                        np.zeros((A, S)), np.full(S, 1.0 / S), 0.9)
+    assert _with_successor_lists(dense_rows) is dense_rows      # rows not sparse
+
+
 def test_fast_argmax_matches_jnp_argmax():
     """The solver's max-then-min-index argmax is jnp.argmax (first maximum on ties)."""
     from pomdpjax.solvers.pbvi import _argmax

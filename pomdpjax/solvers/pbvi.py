@@ -43,6 +43,13 @@ Bounds at ``b0``:
   not improve with the belief set: no sawtooth interpolation (its cost,
   ``O(M^2 A O S)`` per sweep, is beyond the budget for the larger files).
 
+Two more exact reductions, both measured on TagAvoid (870 states, 30
+observations): a backup scores only the observations of non-zero probability
+(at most 3 per belief and action there; ``obs_support`` in
+:func:`_point_backup`: the trajectory backup of 640 beliefs 1.8 s -> 0.6 s), and a
+dense model whose rows of ``T`` have few successors is solved as successor lists
+(:func:`_with_successor_lists`: an expansion and its sweep 2.5 s -> 1.2 s).
+
 Belief and vector arrays are padded to power-of-two capacities (padding rows are
 copies of ``b0`` and of an existing vector, harmless duplicates), so the compiled
 sweep is reused until a capacity doubles.
@@ -58,6 +65,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pomdpjax.models.sparse import to_sparse
 from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_discount,
                                     check_time_limit, linear_model, masked_reward,
                                     terminal_mask)
@@ -131,7 +139,8 @@ def _support_values(beliefs: jax.Array, alphas_t: jax.Array, support: int) -> ja
 
 
 def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax.Array,
-                  support: int | None = None, alphas_t: jax.Array | None = None):
+                  support: int | None = None, alphas_t: jax.Array | None = None,
+                  obs_support: int | None = None):
     """One point-based backup of ``alphas`` at every belief.
 
     Args:
@@ -144,6 +153,13 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         ``S / support`` times cheaper).
       alphas_t: ``alphas.T`` (float32[S, N]) when the caller already holds it
         (sparse scoring gathers its rows); computed when ``None``.
+      obs_support: ``None``, or a static number ``k`` of observations: for each
+        action whose every belief has at most ``k`` observations of non-zero
+        probability, only those are scored (``O / k`` times cheaper; TagAvoid's
+        beliefs have at most 3 of its 30). Exact either way: an observation of
+        probability zero scores 0 against every vector, so the dense backup picks
+        row 0 for it, and so does this one; a batch with a wider belief takes the
+        dense branch (``lax.cond``).
 
     Returns:
       ``(new_alphas float32[M, S], new_actions int32[M], new_values float32[M],
@@ -152,6 +168,7 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
       value (for the keep-the-better rule).
     """
     O = jnp.asarray(model.O, jnp.float32)                             # [A, S', O]
+    O_rows = jnp.sum(O, axis=2)                                       # [A, S']
     R = masked_reward(model)                                          # [A, S]
     term = terminal_mask(model)
     gamma = model.discount
@@ -167,20 +184,40 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         best_alpha, best_act, best_val = carry
         pred = _predict_all(model, beliefs, a)                        # [M, S']
         po = pred[:, None, :] * O[a].T[None]                          # [M, O, S']
-        if support is None:
-            scores = jnp.einsum("mos,ns->mon", po, alphas)           # [M, O, N]
-        else:
+        if support is not None:
             # Only the predicted belief's support matters: with ``support`` at least
             # its size, top_k returns every non-zero entry (and some zeros), so the
             # scores are exact at O(M O N support) instead of O(M O N S).
             _, idx = jax.lax.top_k(pred, support)                     # [M, K]
-            po_c = jnp.take_along_axis(po, idx[:, None, :], axis=2)   # [M, O, K]
+            rows = alphas_t[idx]                                      # [M, K, N]
+
+        def pick_of(po_k):                                            # [M, k, S'] -> [M, k]
+            if support is None:
+                return _argmax(jnp.einsum("mos,ns->mon", po_k, alphas))
+            po_c = jnp.take_along_axis(po_k, idx[:, None, :], axis=2) # [M, k, K]
             # rows of the transposed set: a row gather is about 8x faster than
             # the column gather ``alphas[:, idx]`` on XLA:CPU
-            scores = jnp.einsum("mok,mkn->mon", po_c, alphas_t[idx])
-        pick = _argmax(scores)                                        # [M, O]
-        sel = alphas[pick]                                            # [M, O, S']
-        fut = jnp.einsum("mos,so->ms", sel, O[a])                    # [M, S']
+            return _argmax(jnp.einsum("mok,mkn->mon", po_c, rows))
+
+        def fut_all(po, p_obs):
+            sel = alphas[pick_of(po)]                                 # [M, O, S']
+            return jnp.einsum("mos,so->ms", sel, O[a])                # [M, S']
+
+        def fut_few(po, p_obs):
+            _, oi = jax.lax.top_k(p_obs, obs_support)                 # [M, k]
+            sel = alphas[pick_of(jnp.take_along_axis(po, oi[:, :, None], axis=1))]
+            o_k = O[a].T[oi]                                          # [M, k, S']
+            # the other observations (probability zero at b) take row 0, as in
+            # the dense backup
+            rest = O_rows[a][None] - jnp.sum(o_k, axis=1)             # [M, S']
+            return jnp.sum(sel * o_k, axis=1) + rest * alphas[0][None]
+
+        if obs_support is None:
+            fut = fut_all(po, None)
+        else:
+            p_obs = jnp.sum(po, axis=2)                               # [M, O]
+            few = jnp.all(jnp.sum(p_obs > 0, axis=1) <= obs_support)
+            fut = jax.lax.cond(few, fut_few, fut_all, po, p_obs)
         alpha_a = R[a][None] + gamma * model.expect_next(fut, a)     # [M, S]
         alpha_a = jnp.where(term[None], 0.0, alpha_a)
         val = jnp.sum(alpha_a * beliefs, axis=1)                      # [M]
@@ -198,11 +235,12 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
     return new_alpha, new_act, new_val, old_best, old_vals
 
 
-point_backup = jax.jit(_point_backup)
+point_backup = jax.jit(_point_backup, static_argnames=("support", "obs_support"))
 
 
-@partial(jax.jit, static_argnames=("batch", "support"))
-def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, support: int | None = None):
+@partial(jax.jit, static_argnames=("batch", "support", "obs_support"))
+def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, support: int | None = None,
+                   obs_support: int | None = None):
     """One Perseus sweep, entirely on device (one ``lax.while_loop``).
 
     Repeatedly picks ``batch`` beliefs at random among those whose value has not
@@ -213,6 +251,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     Args:
       beliefs: float32[M, S]; valid: bool[M] (padding rows False).
       alphas: float32[N, S]; actions: int32[N] (padding rows are copies).
+      support, obs_support: as in :func:`_point_backup`.
 
     Returns:
       ``(new_alphas float32[M + batch, S], new_actions int32[M + batch], count)``:
@@ -256,7 +295,8 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         _, idx = jax.lax.top_k(-prio, batch)                          # [batch]
         picked = pending[idx]
         nb = beliefs[idx]
-        al, ac, val, ob, _ = _point_backup(model, nb, alphas, actions, support, alphas_t)
+        al, ac, val, ob, _ = _point_backup(model, nb, alphas, actions, support, alphas_t,
+                                           obs_support)
         keep_new = val >= v_old[idx]
         cand = jnp.where(keep_new[:, None], al, alphas[ob])
         cand_u = jnp.where(keep_new, ac, actions[ob])
@@ -275,9 +315,9 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     return buf_a, buf_u, n
 
 
-@partial(jax.jit, static_argnames=("support", "window"))
+@partial(jax.jit, static_argnames=("support", "window", "obs_support"))
 def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | None = None,
-                       window: int = 4):
+                       window: int = 4, obs_support: int | None = None):
     """Back up trajectory beliefs from the last step to the first (HSVI-style).
 
     Each step is backed up against the set plus the vectors of the ``window``
@@ -292,6 +332,7 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
       traj_b: float32[H, K, S] beliefs (step-major); traj_ok: bool[H, K].
       alphas: float32[C, S]; actions: int32[C] (padding rows are copies of row 0).
       window: steps of new vectors scored along with the set (static, >= 1).
+      support, obs_support: as in :func:`_point_backup`.
 
     Returns:
       ``(float32[C + H K, S], int32[C + H K])``: the set followed by the new vectors
@@ -313,7 +354,8 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         work, worku, workt, out, outu = c
         d = H - 1 - i
         al, ac, val, _, old_v = _point_backup(model, traj_b[d], work, worku, support,
-                                              workt if support is not None else None)
+                                              workt if support is not None else None,
+                                              obs_support)
         use = traj_ok[d] & (val > old_v)
         al = jnp.where(use[:, None], al, alphas[0])
         ac = jnp.where(use, ac, actions[0])
@@ -340,43 +382,53 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
 def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
                       num_traj: int, depth: int):
     """float32[num_traj, depth, S] beliefs along forward-simulated trajectories,
-    and bool[num_traj, depth] "is a live belief" flags."""
+    bool[num_traj, depth] "is a live belief" flags, and int32[num_traj, depth]
+    the number of observations of non-zero probability after each step's action
+    (it sizes the backups' ``obs_support``)."""
     O = jnp.asarray(model.O, jnp.float32)
     term = terminal_mask(model)
     A = model.num_actions
 
-    def step(carry, u):
-        b, alive = carry
-        # u: float32[3] uniforms (mode, random action, observation), drawn up front:
-        # random-bit generation inside the scan body compiles far slower on CPU
-        a_low = _lower_action(lower_set, b)
-        a_up = _argmax(b @ q_upper.T)
-        a_rand = jnp.minimum((u[1] * A).astype(jnp.int32), A - 1)
-        a = jnp.where(u[0] < eps_random, a_rand,
-                      jnp.where(u[0] < eps_random + p_upper, a_up, a_low)).astype(jnp.int32)
-        pred = model.predict(b, a)                                    # [S']
-        po = pred[:, None] * O[a]                                     # [S', O]
-        p_obs = jnp.maximum(jnp.sum(po, axis=0), 0.0)                 # [O]
-        cdf = jnp.cumsum(p_obs)
-        o = jnp.minimum(jnp.sum(cdf < u[2] * cdf[-1]), p_obs.shape[0] - 1)
-        nb = po[:, o] / jnp.maximum(p_obs[o], 1e-30)
-        live_mass = jnp.sum(jnp.where(term, 0.0, nb))
-        alive2 = alive & (live_mass > 1e-6) & (p_obs[o] > 0)
-        nb = jnp.where(alive2, nb, b)
-        return (nb, alive2), (nb, alive2)
+    alphas, actions = lower_set
 
-    def traj(us):
-        _, (bs, ok) = jax.lax.scan(step, (b0, jnp.asarray(True)), us)
-        return bs, ok
+    def step(carry, u):
+        # all trajectories at once: b float32[K, S], alive bool[K], u float32[K, 3]
+        # uniforms (mode, random action, observation), drawn up front: random-bit
+        # generation inside the scan body compiles far slower on CPU
+        b, alive = carry
+        a_low = actions[_argmax(b @ alphas.T)]
+        a_up = _argmax(b @ q_upper.T)
+        a_rand = jnp.minimum((u[:, 1] * A).astype(jnp.int32), A - 1)
+        a = jnp.where(u[:, 0] < eps_random, a_rand,
+                      jnp.where(u[:, 0] < eps_random + p_upper, a_up, a_low)).astype(jnp.int32)
+        if hasattr(model, "num_successors"):
+            # sparse transitions: each trajectory's own action (a cheap gather)
+            pred = jax.vmap(model.predict)(b, a)                      # [K, S']
+        else:
+            # dense: every action's prediction, then a select; predicting with
+            # each trajectory's own action gathered a copy of T[a] per trajectory
+            # (TagAvoid: 48 MB per step, 0.75 s -> 0.29 s per expansion)
+            preds = jax.vmap(lambda ai: _predict_all(model, b, ai), out_axes=1)(
+                jnp.arange(A, dtype=jnp.int32))                       # [K, A, S']
+            pred = jnp.take_along_axis(preds, a[:, None, None], axis=1)[:, 0]
+        po = pred[:, :, None] * O[a]                                  # [K, S', O]
+        p_obs = jnp.maximum(jnp.sum(po, axis=1), 0.0)                 # [K, O]
+        cdf = jnp.cumsum(p_obs, axis=1)
+        o = jnp.minimum(jnp.sum(cdf < u[:, 2:3] * cdf[:, -1:], axis=1), p_obs.shape[1] - 1)
+        p_o = jnp.take_along_axis(p_obs, o[:, None], axis=1)[:, 0]    # [K]
+        nb = jnp.take_along_axis(po, o[:, None, None], axis=2)[:, :, 0] / jnp.maximum(
+            p_o, 1e-30)[:, None]
+        live_mass = jnp.sum(jnp.where(term[None], 0.0, nb), axis=1)
+        alive2 = alive & (live_mass > 1e-6) & (p_o > 0)
+        nb = jnp.where(alive2[:, None], nb, b)
+        n_obs = jnp.sum(p_obs > 0, axis=1).astype(jnp.int32)
+        return (nb, alive2), (nb, alive2, n_obs)
 
     us = jax.random.uniform(key, (num_traj, depth, 3), jnp.float32)
-    bs, ok = jax.vmap(traj)(us)
-    return bs, ok
-
-
-def _lower_action(alphas_and_actions, b):
-    alphas, actions = alphas_and_actions
-    return actions[_argmax(alphas @ b)]
+    b_init = jnp.broadcast_to(b0, (num_traj, b0.shape[0]))
+    _, (bs, ok, n_obs) = jax.lax.scan(step, (b_init, jnp.ones((num_traj,), bool)),
+                                      jnp.swapaxes(us, 0, 1))
+    return jnp.swapaxes(bs, 0, 1), jnp.swapaxes(ok, 0, 1), jnp.swapaxes(n_obs, 0, 1)
 
 
 def _max_pred_support(model, beliefs):
@@ -411,15 +463,43 @@ def _support_bucket(k: int, S: int) -> int | None:
     return None if 2 * b > S else b
 
 
-def default_max_beliefs(model: Any, flops: float = 8e11) -> int:
+def _with_successor_lists(model: Any, min_states: int = 256, ratio: int = 16) -> Any:
+    """``model`` as a :class:`~pomdpjax.models.SparseTabularPOMDP` when it is a
+    dense model of at least ``min_states`` states whose rows of ``T`` have at most
+    ``S / ratio`` non-zero entries; otherwise ``model`` itself."""
+    if hasattr(model, "num_successors") or not hasattr(model, "T"):
+        return model
+    S = model.num_states
+    if S < min_states:
+        return model
+    k = int(np.max(np.sum(np.asarray(model.T) > 0, axis=-1)))
+    if k * ratio > S:
+        return model
+    return to_sparse(model, K=k)
+
+
+def _obs_bucket(counts: np.ndarray, num_obs: int, q: float = 0.9) -> int | None:
+    """A static ``obs_support`` (power of two, >= 2) covering the ``q`` quantile of
+    the observation counts seen, or None (dense) when it would not save at least
+    half of the observations. Only speed depends on it: a batch with a wider
+    belief takes the dense branch."""
+    if counts.size == 0:
+        return None
+    k = int(np.ceil(np.quantile(counts, q)))
+    b = max(2, 1 << max(0, k - 1).bit_length())
+    return None if 2 * b > num_obs else b
+
+
+def default_max_beliefs(model: Any, flops: float = 8e11, num_obs: int | None = None) -> int:
     """Belief-set cap so that one dense sweep would cost about ``flops``
     (``M^2 A O S``; TagAvoid 2,475 beliefs, RockSample_7_8 1,550, Hallway and
-    Hallway2 8,192).
+    Hallway2 8,192). ``num_obs``: the observations a backup scores, when fewer
+    than the model's (``obs_support``; TagAvoid with 2: 8,192).
 
     Measured on TagAvoid (60 s, 2 idle cores): the earlier budget of 1.5e11 (1,072
     beliefs) filled the set and stalled at -6.488 after 49 s; 2,500 beliefs reached
     -6.260 in 61 s."""
-    cost = model.num_actions * model.num_obs * model.num_states
+    cost = model.num_actions * (num_obs or model.num_obs) * model.num_states
     return int(min(8192, max(64, math.sqrt(flops / cost))))
 
 
@@ -450,8 +530,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
          num_trajectories: int = 16, depth: int | None = None,
          sweeps_per_expansion: int | None = None,
          batch: int = 32, trajectory_backups: bool = True, keep_all_vectors: bool = False,
-         sparse_beliefs: bool = True,
-         eps_random: float = 0.2, p_upper: float = 0.3, target_lower: float | None = None,
+         sparse_beliefs: bool = True, sparse_observations: bool = True,
+         sparse_transitions: bool = True,
+         eps_random: float = 0.05, p_upper: float = 0.3, target_lower: float | None = None,
          tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
     """Point-based value iteration within a time limit.
 
@@ -479,13 +560,28 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         largest support seen so far, rounded up to a power of two; exact, and
         ``S / support`` times cheaper where beliefs are concentrated, as in
         RockSample or Tag); dense scoring when the support exceeds ``S / 2``.
+      sparse_observations: score, for each belief and action, only the
+        observations of non-zero probability when every belief of a batch has at
+        most ``k`` of them (``k`` the 90th percentile of the counts seen along the
+        expansion trajectories, rounded up to a power of two; exact, and
+        ``O / k`` times cheaper where observations are nearly deterministic, as
+        in TagAvoid); off when ``k`` would exceed ``O / 2``.
+      sparse_transitions: solve a dense model whose rows of ``T`` have few
+        non-zero entries (at most ``S / 16``, and ``S >= 256``) as successor lists
+        (:func:`~pomdpjax.models.to_sparse`; TagAvoid: 5 of 870): the same
+        vectors up to round-off, and prediction and expectation cost ``O(S K)``
+        instead of ``O(S^2)`` (TagAvoid: an expansion and its sweep 2.5 s -> 1.2 s).
       keep_all_vectors: keep every vector ever built instead of only the sweep's
         winners. The value function is then uniformly improvable
         (``V <= H V`` everywhere), which guarantees that the greedy policy earns at
         least the lower bound from every belief, not only on the belief set; the set
         grows with every sweep, so it is slower.
       eps_random, p_upper: probabilities of a random action and of the upper bound's
-        greedy action during expansion (otherwise the lower bound's).
+        greedy action during expansion (otherwise the lower bound's). Measured on
+        one core (seed 0, time to SARSOP's 1 s lower bound): ``eps_random`` 0.2 ->
+        0.05 took TagAvoid 12.3 s -> 9.4 s, Hallway 1.14 s -> 0.81 s, RockSample_7_8
+        over 60 s -> 24 s, Hallway2 0.26 s -> 0.43 s; with 0 RockSample_7_8 stalled
+        at 19.03.
       target_lower: stop as soon as the lower bound at ``b0`` reaches this value.
       tol: stop when ``upper - lower <= tol``, or when the belief set is full and a
         sweep improves the lower bound by less than ``tol * (1 - g)``.
@@ -513,6 +609,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                          f"with sum at most 1")
     t0 = time.perf_counter()
     model = linear_model(model)
+    if sparse_transitions:
+        model = _with_successor_lists(model)
     gamma = check_discount(model, "pbvi")
     S = model.num_states
     if depth is None:
@@ -553,6 +651,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     since_expansion = spe          # sweeps since the last expansion
     max_support = int(_max_pred_support(model, b0_j[None]))
     support = _support_bucket(max_support, S) if sparse_beliefs else None
+    obs_support = None             # set from the first expansion's observation counts
+    obs_dense = not sparse_observations
     while True:
         if time.perf_counter() - t0 >= tl or sweeps >= max_sweeps:
             break
@@ -569,16 +669,29 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             cap_a = _capacity(n_al, min_cap)
             al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
             ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
-            new_b, ok = _simulate_beliefs(model, k, (jnp.asarray(al_pad), jnp.asarray(ac_pad)),
-                                          q_up, b0_j, jnp.float32(eps_random), jnp.float32(p_upper),
-                                          num_traj=int(num_trajectories), depth=int(depth))
+            new_b, ok, n_obs = _simulate_beliefs(
+                model, k, (jnp.asarray(al_pad), jnp.asarray(ac_pad)), q_up, b0_j,
+                jnp.float32(eps_random), jnp.float32(p_upper),
+                num_traj=int(num_trajectories), depth=int(depth))
             max_support = max(max_support, int(_max_pred_support(model, new_b.reshape(-1, S))))
             support = _support_bucket(max_support, S) if sparse_beliefs else None
+            if not obs_dense:
+                kb = _obs_bucket(np.asarray(n_obs)[np.asarray(ok)], model.num_obs)
+                if kb is None:
+                    obs_dense, obs_support = True, None
+                else:        # only grows: each new size is a new compilation
+                    first = obs_support is None
+                    obs_support = max(obs_support or 0, kb)
+                    if first and max_beliefs is None:
+                        # cheaper backups afford a larger belief set (sized once,
+                        # so the belief buffer keeps one shape)
+                        max_b = default_max_beliefs(model, num_obs=obs_support)
             if trajectory_backups:
                 tb = jnp.swapaxes(new_b, 0, 1)                          # [depth, K, S]
                 tok = jnp.swapaxes(ok, 0, 1)
                 buf_a, buf_u = _trajectory_backup(model, tb, tok, jnp.asarray(al_pad),
-                                                  jnp.asarray(ac_pad), support=support)
+                                                  jnp.asarray(ac_pad), support=support,
+                                                  obs_support=obs_support)
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
             new_b = np.asarray(new_b).reshape(-1, S)[np.asarray(ok).reshape(-1)]
             added = 0
@@ -606,7 +719,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         key, k = jax.random.split(key)
         buf_a, buf_u, count = _perseus_sweep(model, k, jnp.asarray(B), jnp.asarray(valid),
                                              jnp.asarray(al_pad), jnp.asarray(ac_pad),
-                                             batch=int(min(batch, cap_m)), support=support)
+                                             batch=int(min(batch, cap_m)), support=support,
+                                             obs_support=obs_support)
         count = int(count)
         new_a, new_u = np.asarray(buf_a[:count]), np.asarray(buf_u[:count])
         if keep_all_vectors:
@@ -637,7 +751,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                          wall_s=time.perf_counter() - t0, iterations=sweeps, history=tuple(hist),
                          info={"solver": "pbvi", "beliefs": len(beliefs),
                                "vectors": int(alphas.shape[0]), "time_to_target": time_to_target,
-                               "sweeps_per_expansion": spe,
+                               "sweeps_per_expansion": spe, "support": support,
+                               "obs_support": obs_support,
                                "upper_kind": "fib+lookahead"})
 
 
