@@ -95,3 +95,24 @@ def test_eval_offline_solver_through_registry(capsys):
     assert d["solver"] == "qmdp" and d["episodes"] == 50
     # the planner records V_QMDP(b) >= Q(listen) = 189 at every belief
     assert d["mean_value"] >= 189.0 - 1e-2
+
+
+def test_solve_uses_the_compilation_cache(tmp_path):
+    """``solve`` writes compiled programs to ``--cache-dir`` (a second solve of the
+    same file loads them instead of compiling); ``--no-cache`` writes nothing."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    base = [sys.executable, "-m", "pomdpjax", "solve", "tiger", "--solver", "qmdp", "--json"]
+    used, unused = tmp_path / "cache", tmp_path / "none"
+    p = subprocess.run(base + ["--cache-dir", str(used)], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["upper"] >= 19.37
+    assert any(used.iterdir())
+    p = subprocess.run(base + ["--cache-dir", str(unused), "--no-cache"], capture_output=True,
+                       text=True, env=env, timeout=300)
+    assert p.returncode == 0, p.stderr
+    assert not unused.exists()

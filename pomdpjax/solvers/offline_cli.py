@@ -63,6 +63,11 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="rescale rows of the file that do not sum to 1")
     p.add_argument("--out", default=None, help="save the policy (.npz or .policy)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--no-cache", action="store_true",
+                   help="do not use the persistent compilation cache")
+    p.add_argument("--cache-dir", default=None,
+                   help="compilation cache directory (default $POMDPJAX_CACHE_DIR or "
+                        "~/.cache/pomdpjax/jax)")
     p.set_defaults(func=run)
     return p
 
@@ -129,6 +134,16 @@ def run(args: argparse.Namespace) -> int:
                              f"{', '.join(SOLVERS)}")
         if args.time_limit is not None and not (math.isfinite(args.time_limit) and args.time_limit > 0):
             raise UsageError(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
+        if not getattr(args, "no_cache", True):
+            # the time limit includes compilation: a second solve of the same
+            # file loads the compiled programs and spends the time on backups
+            from pomdpjax import batch
+
+            try:
+                batch.enable_compilation_cache(getattr(args, "cache_dir", None))
+            except OSError as e:
+                raise UsageError(f"--cache-dir: cannot use "
+                                 f"{args.cache_dir or batch.default_cache_dir()}: {e}")
         model = _load(args.file, bool(getattr(args, "renormalize", False)))
         t0 = time.perf_counter()
         try:
