@@ -381,10 +381,10 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
 @partial(jax.jit, static_argnames=("num_traj", "depth"))
 def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
                       num_traj: int, depth: int):
-    """float32[num_traj, depth, S] beliefs along forward-simulated trajectories,
-    bool[num_traj, depth] "is a live belief" flags, and int32[num_traj, depth]
-    the number of observations of non-zero probability after each step's action
-    (it sizes the backups' ``obs_support``)."""
+    """Step-major: float32[depth, num_traj, S] beliefs along forward-simulated
+    trajectories, bool[depth, num_traj] "is a live belief" flags, and
+    int32[depth, num_traj] the number of observations of non-zero probability
+    after each step's action (it sizes the backups' ``obs_support``)."""
     O = jnp.asarray(model.O, jnp.float32)
     term = terminal_mask(model)
     A = model.num_actions
@@ -428,7 +428,7 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
     b_init = jnp.broadcast_to(b0, (num_traj, b0.shape[0]))
     _, (bs, ok, n_obs) = jax.lax.scan(step, (b_init, jnp.ones((num_traj,), bool)),
                                       jnp.swapaxes(us, 0, 1))
-    return jnp.swapaxes(bs, 0, 1), jnp.swapaxes(ok, 0, 1), jnp.swapaxes(n_obs, 0, 1)
+    return bs, ok, n_obs
 
 
 def _max_pred_support(model, beliefs):
@@ -591,7 +591,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       :class:`OfflineResult` with the lower-bound vectors as the policy, ``lower``,
       ``upper`` (FIB with one-step lookahead), ``history`` of ``(seconds, lower,
       upper)`` after every sweep and ``info`` with ``beliefs``, ``vectors``,
-      ``time_to_target``.
+      ``time_to_target``, ``sweeps_per_expansion`` (the last used), ``support`` and
+      ``obs_support`` (the static sizes of the last backups, ``None``: dense).
     """
     tl = check_time_limit(time_limit, "time_limit")
     if tl is None:
@@ -627,8 +628,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     upper = float(min(fib.upper, _lookahead_upper(model, b0_j, q_up)))
 
     # smallest vector capacity: as large as keeps one batch's backup near 3e8 flops
-    per_vec = int(batch) * model.num_obs * S * model.num_actions
-    min_cap = int(min(512, max(64, 1 << int(math.log2(max(1.0, 3e8 / per_vec))))))
+    # (fewer capacities, fewer compilations)
+    def min_capacity(num_obs):
+        per_vec = int(batch) * num_obs * S * model.num_actions
+        return int(min(512, max(64, 1 << int(math.log2(max(1.0, 3e8 / per_vec))))))
+
+    min_cap = min_capacity(model.num_obs)
 
     blind = blind_lower_bound(model)
     alphas = np.asarray(blind.alphas)
@@ -682,18 +687,23 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 else:        # only grows: each new size is a new compilation
                     first = obs_support is None
                     obs_support = max(obs_support or 0, kb)
-                    if first and max_beliefs is None:
+                    if first:
                         # cheaper backups afford a larger belief set (sized once,
-                        # so the belief buffer keeps one shape)
-                        max_b = default_max_beliefs(model, num_obs=obs_support)
+                        # so the belief buffer keeps one shape) and a larger
+                        # smallest vector capacity (TagAvoid 64 -> 512: three
+                        # compilations of each kernel fewer)
+                        min_cap = min_capacity(obs_support)
+                        if max_beliefs is None:
+                            max_b = default_max_beliefs(model, num_obs=obs_support)
             if trajectory_backups:
-                tb = jnp.swapaxes(new_b, 0, 1)                          # [depth, K, S]
-                tok = jnp.swapaxes(ok, 0, 1)
+                tb, tok = new_b, ok                                     # [depth, K, ...]
                 buf_a, buf_u = _trajectory_backup(model, tb, tok, jnp.asarray(al_pad),
                                                   jnp.asarray(ac_pad), support=support,
                                                   obs_support=obs_support)
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
-            new_b = np.asarray(new_b).reshape(-1, S)[np.asarray(ok).reshape(-1)]
+            # trajectory by trajectory (host-side transposes: no compilation)
+            new_b = np.asarray(new_b).swapaxes(0, 1).reshape(-1, S)[
+                np.asarray(ok).swapaxes(0, 1).reshape(-1)]
             added = 0
             for h, row in zip(_hash_rows(new_b), new_b):
                 if len(beliefs) >= max_b:
@@ -722,7 +732,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                              batch=int(min(batch, cap_m)), support=support,
                                              obs_support=obs_support)
         count = int(count)
-        new_a, new_u = np.asarray(buf_a[:count]), np.asarray(buf_u[:count])
+        # slice on the host: slicing the device array compiles a program per count
+        new_a, new_u = np.asarray(buf_a)[:count], np.asarray(buf_u)[:count]
         if keep_all_vectors:
             new_a = np.concatenate([new_a, alphas])
             new_u = np.concatenate([new_u, actions])
