@@ -50,12 +50,17 @@ def test_linear_algebra_matches_numpy(seed, A, S, Ob):
     probs = rng.random(S)
     probs /= probs.sum()
     values = rng.normal(size=(4, S))
+    many = rng.normal(size=(2, 40, S))         # >= 64 leading rows: the row-gather path
     np.testing.assert_allclose(sp.expected_reward(), (T * R).sum(-1), rtol=1e-5, atol=1e-5)
     for a in range(A):
         np.testing.assert_allclose(sp.predict(jnp.asarray(probs, jnp.float32), a), probs @ T[a],
                                    rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(sp.expect_next(jnp.asarray(values, jnp.float32), a), values @ T[a].T,
                                    rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(sp.expect_next(jnp.asarray(many, jnp.float32), a), many @ T[a].T,
+                                   rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(sp.expect_next(jnp.asarray(values[0], jnp.float32), a),
+                                   values[0] @ T[a].T, rtol=1e-5, atol=1e-5)
     assert sp.num_states == S and sp.num_actions == A and sp.num_obs == Ob
     assert sp.num_successors == int((T > 0).sum(-1).max())
     np.testing.assert_array_equal(np.asarray(sp.to_dense().T), np.asarray(dense.T))
