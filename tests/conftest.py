@@ -1,7 +1,12 @@
 """Test-session setup: commands run in-process (``cli.main([...])``) switch on the
-persistent compilation cache; point it at a temporary folder instead of the
-user's ``~/.cache/pomdpjax/jax``."""
+persistent compilation cache; point it at a temporary folder, removed at exit,
+instead of the user's ``~/.cache/pomdpjax/jax``."""
+import atexit
 import os
+import shutil
 import tempfile
 
-os.environ.setdefault("POMDPJAX_CACHE_DIR", tempfile.mkdtemp(prefix="pomdpjax-test-cache-"))
+if "POMDPJAX_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="pomdpjax-test-cache-")
+    os.environ["POMDPJAX_CACHE_DIR"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
