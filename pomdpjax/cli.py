@@ -23,7 +23,7 @@ import sys
 import time
 from typing import Any, Sequence
 
-__all__ = ["main", "UsageError", "load_env", "build_parser", "load_config"]
+__all__ = ["main", "UsageError", "load_env", "build_parser", "load_config", "use_compilation_cache"]
 
 _OFFLINE_CLI = "pomdpjax.solvers.offline_cli"
 _SETTING_KEYS = ("sims", "max_depth", "exploration_const", "num_visits_init", "particles",
@@ -321,15 +321,24 @@ def _restore_stdout(saved: int | None) -> None:
         os.close(saved)
 
 
+def use_compilation_cache(cache_dir: str | None) -> None:
+    """Switch on the persistent compilation cache for a command (``eval``,
+    ``solve``); a directory that cannot be used is a :class:`UsageError` naming
+    ``--cache-dir``."""
+    from pomdpjax import batch
+
+    try:
+        batch.enable_compilation_cache(cache_dir)
+    except OSError as e:
+        raise UsageError(f"--cache-dir: cannot use {cache_dir or batch.default_cache_dir()}: {e}")
+
+
 def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None:
     """Run the job; returns the text for stdout (``None`` on processes other than 0)."""
     from pomdpjax import batch
 
     if not args.no_cache:
-        try:
-            batch.enable_compilation_cache(args.cache_dir)
-        except OSError as e:
-            raise UsageError(f"--cache-dir: cannot use {args.cache_dir or batch.default_cache_dir()}: {e}")
+        use_compilation_cache(args.cache_dir)
 
     import jax
 

@@ -125,7 +125,7 @@ def _fmt(v: Any) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Execute ``solve``; returns the exit status (2 with one line on stderr for bad input)."""
-    from pomdpjax.cli import UsageError
+    from pomdpjax.cli import UsageError, use_compilation_cache
 
     try:
         solver = str(args.solver).lower()
@@ -137,13 +137,7 @@ def run(args: argparse.Namespace) -> int:
         if not getattr(args, "no_cache", True):
             # the time limit includes compilation: a second solve of the same
             # file loads the compiled programs and spends the time on backups
-            from pomdpjax import batch
-
-            try:
-                batch.enable_compilation_cache(getattr(args, "cache_dir", None))
-            except OSError as e:
-                raise UsageError(f"--cache-dir: cannot use "
-                                 f"{args.cache_dir or batch.default_cache_dir()}: {e}")
+            use_compilation_cache(getattr(args, "cache_dir", None))
         model = _load(args.file, bool(getattr(args, "renormalize", False)))
         t0 = time.perf_counter()
         try:

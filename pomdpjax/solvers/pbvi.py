@@ -456,11 +456,16 @@ def _dense_pred_support(model, beliefs):
     return jnp.max(jnp.sum(pred > 0, axis=-1))
 
 
+def _pow2_bucket(k: int, n: int, minimum: int) -> int | None:
+    """A static size >= k (power of two, >= minimum), or None (dense) when it
+    would not save at least half of the ``n`` entries."""
+    b = max(minimum, 1 << max(0, int(k) - 1).bit_length())
+    return None if 2 * b > n else b
+
+
 def _support_bucket(k: int, S: int) -> int | None:
-    """A static support size >= k (power of two, >= 16), or None (dense) when it
-    would not save at least half of the state dimension."""
-    b = max(16, 1 << max(0, int(k) - 1).bit_length())
-    return None if 2 * b > S else b
+    """A static belief-support size for ``k`` non-zero states (>= 16), or None."""
+    return _pow2_bucket(k, S, 16)
 
 
 def _with_successor_lists(model: Any, min_states: int = 256, ratio: int = 16) -> Any:
@@ -485,9 +490,7 @@ def _obs_bucket(counts: np.ndarray, num_obs: int, q: float = 0.9) -> int | None:
     belief takes the dense branch."""
     if counts.size == 0:
         return None
-    k = int(np.ceil(np.quantile(counts, q)))
-    b = max(2, 1 << max(0, k - 1).bit_length())
-    return None if 2 * b > num_obs else b
+    return _pow2_bucket(int(np.ceil(np.quantile(counts, q))), num_obs, 2)
 
 
 def default_max_beliefs(model: Any, flops: float = 8e11, num_obs: int | None = None) -> int:
@@ -696,8 +699,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                         if max_beliefs is None:
                             max_b = default_max_beliefs(model, num_obs=obs_support)
             if trajectory_backups:
-                tb, tok = new_b, ok                                     # [depth, K, ...]
-                buf_a, buf_u = _trajectory_backup(model, tb, tok, jnp.asarray(al_pad),
+                buf_a, buf_u = _trajectory_backup(model, new_b, ok, jnp.asarray(al_pad),
                                                   jnp.asarray(ac_pad), support=support,
                                                   obs_support=obs_support)
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
