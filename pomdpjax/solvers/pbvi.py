@@ -180,8 +180,8 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
     old_best = _argmax(old_vals_all)
     old_vals = jnp.max(old_vals_all, axis=1)
 
-    def per_action(carry, a):
-        best_alpha, best_act, best_val = carry
+    def backup_action(a):
+        """(alpha_a float32[M, S], its value at each belief float32[M])."""
         pred = _predict_all(model, beliefs, a)                        # [M, S']
         po = pred[:, None, :] * O[a].T[None]                          # [M, O, S']
         if support is not None:
@@ -220,19 +220,45 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
             fut = jax.lax.cond(few, fut_few, fut_all, po, p_obs)
         alpha_a = R[a][None] + gamma * model.expect_next(fut, a)     # [M, S]
         alpha_a = jnp.where(term[None], 0.0, alpha_a)
-        val = jnp.sum(alpha_a * beliefs, axis=1)                      # [M]
+        return alpha_a, jnp.sum(alpha_a * beliefs, axis=1)
+
+    M, S = beliefs.shape
+    A = model.num_actions
+    acts = jnp.arange(A, dtype=jnp.int32)
+    if obs_support is None and _vectorise_actions(model, M, alphas.shape[0], support):
+        # small problems: all actions as one batch (a few large ops instead of a
+        # loop of many small ones; the loop's per-op overhead dominated Hallway)
+        al_all, val_all = jax.vmap(backup_action)(acts)               # [A, M, S], [A, M]
+        new_act = _argmax(val_all.T)                                  # first best, as below
+        new_val = jnp.max(val_all, axis=0)
+        new_alpha = jnp.take_along_axis(al_all, new_act[None, :, None], axis=0)[0]
+        return new_alpha, new_act, new_val, old_best, old_vals
+
+    def per_action(carry, a):
+        best_alpha, best_act, best_val = carry
+        alpha_a, val = backup_action(a)
         better = val > best_val
         best_alpha = jnp.where(better[:, None], alpha_a, best_alpha)
         best_act = jnp.where(better, a, best_act)
         best_val = jnp.where(better, val, best_val)
         return (best_alpha, best_act, best_val), None
 
-    M, S = beliefs.shape
     init = (jnp.zeros((M, S), jnp.float32), jnp.zeros((M,), jnp.int32),
             jnp.full((M,), -jnp.inf, jnp.float32))
-    (new_alpha, new_act, new_val), _ = jax.lax.scan(
-        per_action, init, jnp.arange(model.num_actions, dtype=jnp.int32))
+    (new_alpha, new_act, new_val), _ = jax.lax.scan(per_action, init, acts)
     return new_alpha, new_act, new_val, old_best, old_vals
+
+
+def _vectorise_actions(model: Any, M: int, N: int, support: int | None,
+                       max_elements: int = 1 << 24) -> bool:
+    """Whether :func:`_point_backup` runs all actions as one batch: when its
+    largest intermediate (the ``[A, M, O, N]`` scores or the ``[A, M, O, S]``
+    successor beliefs) stays under ``max_elements`` (64 MB of float32). Never
+    with ``obs_support``: under ``vmap`` its ``lax.cond`` would run both
+    branches."""
+    A, O, S = model.num_actions, model.num_obs, model.num_states
+    K = S if support is None else support
+    return A * M * O * max(N, S) <= max_elements and A * M * K * N <= max_elements
 
 
 point_backup = jax.jit(_point_backup, static_argnames=("support", "obs_support"))
