@@ -70,6 +70,8 @@ from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_disc
                                     check_time_limit, linear_model, masked_reward,
                                     terminal_mask)
 from pomdpjax.solvers.qmdp import fast_informed_bound
+from pomdpjax.solvers.sawtooth import (Sawtooth, UpperPoints, point_update, sawtooth_values,
+                                       trajectory_update, upper_q)
 
 __all__ = ["pbvi", "blind_lower_bound", "point_backup", "default_max_beliefs"]
 
@@ -404,16 +406,30 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
 
 
 # ----- belief expansion by forward simulation --------------------------------------
-@partial(jax.jit, static_argnames=("num_traj", "depth"))
+@partial(jax.jit, static_argnames=("num_traj", "depth", "num_guided", "support", "k", "sequential"))
 def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
-                      num_traj: int, depth: int):
+                      num_traj: int, depth: int, bound: Sawtooth | None = None,
+                      num_guided: int = 0, support: int | None = None, k: int | None = None,
+                      sequential: bool = False):
     """Step-major: float32[depth, num_traj, S] beliefs along forward-simulated
     trajectories, bool[depth, num_traj] "is a live belief" flags, and
     int32[depth, num_traj] the number of observations of non-zero probability
-    after each step's action (it sizes the backups' ``obs_support``)."""
+    after each step's action (it sizes the backups' ``obs_support``).
+
+    Each step takes a random action (probability ``eps_random``), the upper
+    bound's greedy action (``p_upper``; the FIB's, ``q_upper``) or the lower
+    bound's, and draws the observation from ``P(o | b, a)``. With a sawtooth
+    ``bound``, the first ``num_guided`` trajectories follow HSVI's rule instead
+    (the action of the largest upper Q-value, except for ``eps_random`` random
+    ones; the observation drawn in proportion to its weighted gap
+    ``P(o) (V_up - V_lo)(b^{a,o})``, sampled rather than maximised so that the
+    guided trajectories differ), so the upper backups along them tighten the
+    bound where it matters at ``b0`` (``support``, ``k``, ``sequential``: as in
+    :func:`~pomdpjax.solvers.sawtooth.upper_q`)."""
     O = jnp.asarray(model.O, jnp.float32)
     term = terminal_mask(model)
     A = model.num_actions
+    G = num_guided if bound is not None else 0
 
     alphas, actions = lower_set
 
@@ -424,6 +440,10 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
         b, alive = carry
         a_low = actions[_argmax(b @ alphas.T)]
         a_up = _argmax(b @ q_upper.T)
+        if G:
+            a_hsvi = _argmax(upper_q(model, bound, b[:G], support, sequential, k))
+            a_low = a_low.at[:G].set(a_hsvi)
+            a_up = a_up.at[:G].set(a_hsvi)
         a_rand = jnp.minimum((u[:, 1] * A).astype(jnp.int32), A - 1)
         a = jnp.where(u[:, 0] < eps_random, a_rand,
                       jnp.where(u[:, 0] < eps_random + p_upper, a_up, a_low)).astype(jnp.int32)
@@ -439,7 +459,21 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
             pred = jnp.take_along_axis(preds, a[:, None, None], axis=1)[:, 0]
         po = pred[:, :, None] * O[a]                                  # [K, S', O]
         p_obs = jnp.maximum(jnp.sum(po, axis=1), 0.0)                 # [K, O]
-        cdf = jnp.cumsum(p_obs, axis=1)
+        w = p_obs
+        if G:
+            pot = jnp.swapaxes(po[:G], 1, 2)                          # [G, O, S']
+            if support is None:
+                lo = jnp.max(jnp.einsum("gos,ns->gon", pot, alphas), axis=-1)
+                up = sawtooth_values(bound, pot, None, k)
+            else:
+                idx = jax.lax.top_k(pred[:G], support)[1]             # [G, K]
+                lo = jnp.max(jnp.einsum("gok,gkn->gon", jnp.take_along_axis(
+                    pot, idx[:, None, :], axis=2), alphas.T[idx]), axis=-1)
+                up = sawtooth_values(bound, pot, idx)
+            gap = jnp.where(p_obs[:G] > 0, jnp.maximum(up - lo, 0.0), 0.0)   # [G, O]
+            gap = jnp.where(jnp.sum(gap, axis=1, keepdims=True) > 0, gap, p_obs[:G])
+            w = w.at[:G].set(gap)
+        cdf = jnp.cumsum(w, axis=1)
         o = jnp.minimum(jnp.sum(cdf < u[:, 2:3] * cdf[:, -1:], axis=1), p_obs.shape[1] - 1)
         p_o = jnp.take_along_axis(p_obs, o[:, None], axis=1)[:, 0]    # [K]
         nb = jnp.take_along_axis(po, o[:, None, None], axis=2)[:, :, 0] / jnp.maximum(
@@ -561,7 +595,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
          batch: int = 32, trajectory_backups: bool = True, keep_all_vectors: bool = False,
          sparse_beliefs: bool = True, sparse_observations: bool = True,
          sparse_transitions: bool = True,
-         eps_random: float = 0.05, p_upper: float = 0.3, target_lower: float | None = None,
+         eps_random: float = 0.05, p_upper: float = 0.3, upper_bound: str = "auto",
+         upper_share: float = 0.2, upper_trajectories: int = 4,
+         target_lower: float | None = None,
          tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
     """Point-based value iteration within a time limit.
 
@@ -634,6 +670,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             raise ValueError(f"{name} must be a positive integer, got {v}")
     if max_beliefs is not None and int(max_beliefs) <= 0:
         raise ValueError(f"max_beliefs must be a positive integer, got {max_beliefs}")
+    if not 0.0 <= upper_share <= 1.0:
+        raise ValueError(f"upper_share must be in [0, 1], got {upper_share}")
+    if int(upper_trajectories) <= 0:
+        raise ValueError(f"upper_trajectories must be a positive integer, got {upper_trajectories}")
+    if upper_bound not in ("auto", "sawtooth", "fib"):
+        raise ValueError(f"upper_bound must be 'auto', 'sawtooth' or 'fib', got {upper_bound!r}")
     if not (0.0 <= eps_random <= 1.0 and 0.0 <= p_upper <= 1.0 and eps_random + p_upper <= 1.0):
         raise ValueError(f"eps_random={eps_random} and p_upper={p_upper} must be probabilities "
                          f"with sum at most 1")
@@ -655,6 +697,18 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     fib = fast_informed_bound(model)
     q_up = fib.policy.alphas
     upper = float(min(fib.upper, _lookahead_upper(model, b0_j, q_up)))
+    max_support = int(_max_pred_support(model, b0_j[None]))
+    support = _support_bucket(max_support, S) if sparse_beliefs else None
+    if upper_bound == "auto":
+        # the sawtooth's ratios cost O(U S) per successor on spread beliefs over
+        # many states: TagAvoid's first round took 25 s (its FIB stays)
+        upper_bound = "sawtooth" if (support is not None or S <= _UPPER_K) else "fib"
+    saw = UpperPoints(q_up) if upper_bound == "sawtooth" else None
+    upper_s = 0.0                  # seconds spent on sawtooth backups
+    eye = None
+    if saw is not None and S <= _MAX_CORNER_STATES:
+        eye = jnp.eye(S, dtype=jnp.float32)
+        corner_support = _support_bucket(int(_max_pred_support(model, eye)), S)
 
     # smallest vector capacity: as large as keeps one batch's backup near 3e8 flops
     # (fewer capacities, fewer compilations)
@@ -683,8 +737,6 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     saturated = False
     spe = 2 if sweeps_per_expansion is None else int(sweeps_per_expansion)
     since_expansion = spe          # sweeps since the last expansion
-    max_support = int(_max_pred_support(model, b0_j[None]))
-    support = _support_bucket(max_support, S) if sparse_beliefs else None
     obs_support = None             # set from the first expansion's observation counts
     obs_dense = not sparse_observations
     while True:
@@ -694,6 +746,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             break
         if upper - lower <= tol:
             break
+        upper_before = upper
+        tighten = False
         # --- expansion
         expand = not full and since_expansion >= spe
         if expand:
@@ -703,10 +757,23 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             cap_a = _capacity(n_al, min_cap)
             al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
             ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
+            # upper backups (and the trajectories that guide them) take at most
+            # ``upper_share`` of the time so far
+            tighten = saw is not None and upper_s <= upper_share * (time.perf_counter() - t0)
+            n_up = min(int(upper_trajectories), int(num_trajectories))
+            tu = time.perf_counter()
+            bound = saw.bound() if tighten else None
+            kk = _UPPER_K if support is None and S > _UPPER_K else None
             new_b, ok, n_obs = _simulate_beliefs(
                 model, k, (jnp.asarray(al_pad), jnp.asarray(ac_pad)), q_up, b0_j,
                 jnp.float32(eps_random), jnp.float32(p_upper),
-                num_traj=int(num_trajectories), depth=int(depth))
+                num_traj=int(num_trajectories), depth=int(depth), bound=bound,
+                num_guided=n_up if tighten else 0, support=support, k=kk,
+                sequential=tighten and _sequential_upper(model, n_up, bound.num_points,
+                                                         support or kk))
+            if tighten:
+                jax.block_until_ready(new_b)
+                upper_s += time.perf_counter() - tu
             max_support = max(max_support, int(_max_pred_support(model, new_b.reshape(-1, S))))
             support = _support_bucket(max_support, S) if sparse_beliefs else None
             if not obs_dense:
@@ -729,6 +796,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                                   jnp.asarray(ac_pad), support=support,
                                                   obs_support=obs_support)
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
+            if tighten:
+                tu = time.perf_counter()
+                upper = min(upper, _tighten_upper(model, saw, new_b[:, :n_up], ok[:, :n_up], b0_j,
+                                                  support, eye,
+                                                  corner_support if eye is not None else None))
+                upper_s += time.perf_counter() - tu
             # trajectory by trajectory (host-side transposes: no compilation)
             new_b = np.asarray(new_b).swapaxes(0, 1).reshape(-1, S)[
                 np.asarray(ok).swapaxes(0, 1).reshape(-1)]
@@ -782,7 +855,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         since_expansion += 1
         if sweeps_per_expansion is None and not expand and improved < tol * (1.0 - gamma):
             spe = 1                # a sweep alone did not move the bound at b0
-        stalls = stalls + 1 if ((full or saturated) and improved < tol * (1.0 - gamma)) else 0
+        # a stall: the set is full or adds nothing new, and neither bound moves
+        moved = max(improved, upper_before - upper) >= tol * (1.0 - gamma)
+        if moved or not (full or saturated):
+            stalls = 0
+        elif saw is None or full or (expand and tighten):
+            stalls += 1            # (a round without upper backups is not a stall)
         if stalls >= 3:
             break
     policy = AlphaVectorPolicy(jnp.asarray(alphas, jnp.float32), jnp.asarray(actions, jnp.int32))
@@ -792,7 +870,54 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                "vectors": int(alphas.shape[0]), "time_to_target": time_to_target,
                                "sweeps_per_expansion": spe, "support": support,
                                "obs_support": obs_support,
-                               "upper_kind": "fib+lookahead"})
+                               "upper_points": 0 if saw is None else len(saw),
+                               "upper_s": upper_s,
+                               "upper_kind": "fib+lookahead" if saw is None else "sawtooth"})
+
+
+# ----- the sawtooth upper bound (pomdpjax.solvers.sawtooth) -------------------------
+_MAX_CORNER_STATES = 1024      # upper backups at every point mass up to this many states
+_upper_trajectory = jax.jit(trajectory_update,
+                            static_argnames=("support", "window", "sequential", "k"))
+_upper_points = jax.jit(point_update, static_argnames=("support", "sequential", "k"))
+_UPPER_K = 256                 # dense beliefs: sawtooth ratios on each successor's 256 largest entries (exact below 256 states)
+
+
+def _sequential_upper(model: Any, M: int, U: int, support: int | None,
+                      max_elements: int = 1 << 24) -> bool:
+    """Whether upper Q-values at ``M`` beliefs loop over the actions rather than
+    batch them (their ``[A, M, K, U]`` gathered rows or ``[A, M, O, S]``
+    successors would exceed ``max_elements``)."""
+    A, O, S = model.num_actions, model.num_obs, model.num_states
+    K = S if support is None else support
+    return A * M * max(K * U, O * S) > max_elements
+
+
+def _tighten_upper(model: Any, saw: UpperPoints, traj_b: jax.Array, traj_ok: jax.Array,
+                   b0: jax.Array, support: int | None, eye: jax.Array | None,
+                   corner_support: int | None) -> float:
+    """Upper backups along new trajectories (last step first), then at every point
+    mass (when ``eye`` is given) and at ``b0``; returns the bound at ``b0``."""
+    H, K, S = traj_b.shape
+    bound = saw.bound()
+    k = _UPPER_K if support is None and S > _UPPER_K else None
+    vals, imp = _upper_trajectory(model, bound, traj_b, traj_ok, support=support, k=k,
+                                  sequential=_sequential_upper(model, K, bound.num_points, support or k))
+    imp = np.asarray(imp).reshape(-1)
+    saw.add(np.asarray(traj_b).reshape(-1, S)[imp], np.asarray(vals).reshape(-1)[imp])
+    bound = saw.bound()
+    if eye is not None:
+        kc = k if corner_support is None else None
+        v, _ = _upper_points(model, bound, eye, support=corner_support, k=kc,
+                             sequential=_sequential_upper(model, S, bound.num_points,
+                                                          corner_support or kc))
+        saw.lower_corners(np.asarray(v))
+        bound = saw.bound()
+    v0, cur0 = _upper_points(model, bound, b0[None], support=support, k=k)
+    v0, cur0 = float(v0[0]), float(cur0[0])
+    if v0 < cur0:
+        saw.add(np.asarray(b0)[None], np.asarray([v0]))
+    return min(v0, cur0)
 
 
 @jax.jit
