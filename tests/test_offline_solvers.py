@@ -206,6 +206,12 @@ def test_pbvi_tiger_bounds_and_monotone(tiger_pbvi, tiger):
     # the optimum is 19.3711 (SARSOP's converged bounds); a valid lower bound
     # cannot exceed its upper bound 19.3721 beyond float32 round-off
     assert 19.36 <= r.lower <= 19.3721 + 1e-3
+    # the sawtooth upper bound meets it: the run stops on the gap (tol = 1e-3),
+    # and the upper bound never rises
+    assert r.info["upper_kind"] == "sawtooth"
+    assert r.upper - r.lower <= 1e-3 + 1e-6
+    assert 19.3711 - 1e-3 <= r.upper <= 19.3721 + 1e-3
+    assert np.all(np.diff(hist[:, 2]) <= 1e-6), "upper bound increased"
 
 
 def test_pbvi_simulated_return_agrees_with_bound(tiger_pbvi, tiger):

@@ -65,11 +65,12 @@ def test_upper_backups_converge_above_the_optimum_on_tiger(tiger):
     B = np.stack([p, 1 - p], 1).astype(np.float32)
     store = UpperPoints(q, min_capacity=32)
     eye = jnp.eye(2, dtype=jnp.float32)
+    update = jax.jit(point_update)
     for _ in range(250):
         bd = store.bound()
-        v, cur = point_update(tiger, bd, jnp.asarray(B))
+        v, cur = update(tiger, bd, jnp.asarray(B))
         store.add(B, np.minimum(np.asarray(v), np.asarray(cur)))
-        store.lower_corners(np.asarray(point_update(tiger, bd, eye)[0]))
+        store.lower_corners(np.asarray(update(tiger, bd, eye)[0]))
     up = np.asarray(sawtooth_values(store.bound(), jnp.asarray(B)[:, None, :]))[:, 0]
     lower = pbvi_mod.pbvi(pomdpjax.make("tiger").as_tabular(), 30.0, tol=1e-3,
                           upper_bound="fib").policy
@@ -96,15 +97,6 @@ def test_trajectory_update_carries_value_back(tiger):
     assert np.all(vals <= single + 1e-4)
     assert vals[3] < single[3] - 1.0                  # k = 2, through the point at k = 1
     assert bool(imp[3, 0])                            # it becomes a new point
-
-
-def test_pbvi_certifies_tiger_with_the_sawtooth(tiger):
-    r = pbvi_mod.pbvi(pomdpjax.make("tiger").as_tabular(), 60.0, tol=1e-3)
-    assert r.info["upper_kind"] == "sawtooth"
-    assert r.upper - r.lower <= 1e-3 + 1e-6
-    assert 19.3711 - 1e-3 <= r.lower <= r.upper <= 19.3721 + 1e-3
-    hist = np.asarray(r.history)
-    assert np.all(np.diff(hist[:, 2]) <= 1e-6), "upper bound increased"
 
 
 def test_pbvi_upper_bound_arguments(tiger):

@@ -39,9 +39,12 @@ Bounds at ``b0``:
 - **upper**: the fast informed bound at ``b0`` (:mod:`pomdpjax.solvers.qmdp`),
   tightened by a one-step lookahead at ``b0``
   (``max_a R(b0,a) + g sum_o P(o|b0,a) FIB(b0^{a,o})``, never looser than FIB itself
-  because the FIB is a fixed point of a relaxation of the Bellman operator). It does
-  not improve with the belief set: no sawtooth interpolation (its cost,
-  ``O(M^2 A O S)`` per sweep, is beyond the budget for the larger files).
+  because the FIB is a fixed point of a relaxation of the Bellman operator), and
+  where affordable by a sawtooth bound (:mod:`pomdpjax.solvers.sawtooth`) whose
+  points are made by upper backups along a few HSVI-guided trajectories per
+  expansion (upper-greedy action, observation drawn by weighted gap), at the
+  point masses and at ``b0``; these rounds get at most ``upper_share`` of the
+  time, after the first second.
 
 Two more exact reductions, both measured on TagAvoid (870 states, 30
 observations): a backup scores only the observations of non-zero probability
@@ -70,8 +73,8 @@ from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_disc
                                     check_time_limit, linear_model, masked_reward,
                                     terminal_mask)
 from pomdpjax.solvers.qmdp import fast_informed_bound
-from pomdpjax.solvers.sawtooth import (Sawtooth, UpperPoints, point_update, sawtooth_values,
-                                       trajectory_update, upper_q)
+from pomdpjax.solvers.sawtooth import (Sawtooth, UpperPoints, sawtooth_values, trajectory_update,
+                                       upper_q)
 
 __all__ = ["pbvi", "blind_lower_bound", "point_backup", "default_max_beliefs"]
 
@@ -647,6 +650,19 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         0.05 took TagAvoid 12.3 s -> 9.4 s, Hallway 1.14 s -> 0.81 s, RockSample_7_8
         over 60 s -> 24 s, Hallway2 0.26 s -> 0.43 s; with 0 RockSample_7_8 stalled
         at 19.03.
+      upper_bound: ``"sawtooth"`` (the FIB and a sawtooth bound that tightens
+        as the solver runs), ``"fib"`` (the FIB with a lookahead at ``b0`` only)
+        or ``"auto"`` (default: the sawtooth where beliefs are concentrated, a
+        predicted support of at most ``S / 2``, or ``S <= 256``; TagAvoid's spread
+        beliefs over 870 states keep the FIB, where the sawtooth's first round
+        took 25 s).
+      upper_share: the largest share of the wall time (counted from the end of
+        the first second) spent on the sawtooth's rounds: its guided trajectories,
+        upper backups along them, at the point masses and at ``b0``.
+      upper_trajectories: trajectories per expansion that follow HSVI's rule
+        (upper-greedy action, observation drawn in proportion to its weighted
+        gap) and along which the upper bound is backed up; the others stay as
+        above.
       target_lower: stop as soon as the lower bound at ``b0`` reaches this value.
       tol: stop when ``upper - lower <= tol``, or when the belief set is full and a
         sweep improves the lower bound by less than ``tol * (1 - g)``.
@@ -654,10 +670,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
 
     Returns:
       :class:`OfflineResult` with the lower-bound vectors as the policy, ``lower``,
-      ``upper`` (FIB with one-step lookahead), ``history`` of ``(seconds, lower,
-      upper)`` after every sweep and ``info`` with ``beliefs``, ``vectors``,
-      ``time_to_target``, ``sweeps_per_expansion`` (the last used), ``support`` and
-      ``obs_support`` (the static sizes of the last backups, ``None``: dense).
+      ``upper`` (the smallest upper bound at ``b0`` found), ``history`` of
+      ``(seconds, lower, upper)`` after every sweep and ``info`` with ``beliefs``,
+      ``vectors``, ``time_to_target``, ``sweeps_per_expansion`` (the last used),
+      ``support`` and ``obs_support`` (the static sizes of the last backups,
+      ``None``: dense), ``upper_kind`` (``"sawtooth"`` or ``"fib+lookahead"``),
+      ``upper_points`` and ``upper_s`` (the sawtooth's points and seconds).
     """
     tl = check_time_limit(time_limit, "time_limit")
     if tl is None:
@@ -734,6 +752,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     sweeps = 0
     full = False
     stalls = 0
+    upper_stalls = 0
     saturated = False
     spe = 2 if sweeps_per_expansion is None else int(sweeps_per_expansion)
     since_expansion = spe          # sweeps since the last expansion
@@ -759,7 +778,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
             # upper backups (and the trajectories that guide them) take at most
             # ``upper_share`` of the time so far
-            tighten = saw is not None and upper_s <= upper_share * (time.perf_counter() - t0)
+            tighten = saw is not None and upper_s <= upper_share * (
+                time.perf_counter() - t0 - _UPPER_START_S)
             n_up = min(int(upper_trajectories), int(num_trajectories))
             tu = time.perf_counter()
             bound = saw.bound() if tighten else None
@@ -856,12 +876,14 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         if sweeps_per_expansion is None and not expand and improved < tol * (1.0 - gamma):
             spe = 1                # a sweep alone did not move the bound at b0
         # a stall: the set is full or adds nothing new, and neither bound moves
-        moved = max(improved, upper_before - upper) >= tol * (1.0 - gamma)
-        if moved or not (full or saturated):
-            stalls = 0
-        elif saw is None or full or (expand and tighten):
-            stalls += 1            # (a round without upper backups is not a stall)
-        if stalls >= 3:
+        # a stall: the set is full or adds nothing new and the lower bound does
+        # not move; with the sawtooth, its last two rounds must not have moved
+        # the upper bound either
+        thr = tol * (1.0 - gamma)
+        stalls = stalls + 1 if ((full or saturated) and improved < thr) else 0
+        if tighten:
+            upper_stalls = upper_stalls + 1 if upper_before - upper < thr else 0
+        if stalls >= 3 and (saw is None or full or upper_stalls >= 2):
             break
     policy = AlphaVectorPolicy(jnp.asarray(alphas, jnp.float32), jnp.asarray(actions, jnp.int32))
     return OfflineResult(policy=policy, lower=lower, upper=upper, value=float(policy.value(b0_j)),
@@ -877,9 +899,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
 
 # ----- the sawtooth upper bound (pomdpjax.solvers.sawtooth) -------------------------
 _MAX_CORNER_STATES = 1024      # upper backups at every point mass up to this many states
-_upper_trajectory = jax.jit(trajectory_update,
-                            static_argnames=("support", "window", "sequential", "k"))
-_upper_points = jax.jit(point_update, static_argnames=("support", "sequential", "k"))
+# The first second is the lower bound's alone (the sawtooth's first round, with its
+# compilation, delayed Hallway2's 1 s bound from 0.35 s to 1.4 s).
+_UPPER_START_S = 1.0
+_upper_trajectory = jax.jit(trajectory_update, static_argnames=(
+    "support", "window", "sequential", "k", "tail_support", "tail_k"))
 _UPPER_K = 256                 # dense beliefs: sawtooth ratios on each successor's 256 largest entries (exact below 256 states)
 
 
@@ -896,25 +920,29 @@ def _sequential_upper(model: Any, M: int, U: int, support: int | None,
 def _tighten_upper(model: Any, saw: UpperPoints, traj_b: jax.Array, traj_ok: jax.Array,
                    b0: jax.Array, support: int | None, eye: jax.Array | None,
                    corner_support: int | None) -> float:
-    """Upper backups along new trajectories (last step first), then at every point
-    mass (when ``eye`` is given) and at ``b0``; returns the bound at ``b0``."""
+    """Upper backups along new trajectories (last step first), then at ``b0`` and
+    at every point mass (when ``eye`` is given), in one program; returns the
+    bound at ``b0``."""
     H, K, S = traj_b.shape
     bound = saw.bound()
     k = _UPPER_K if support is None and S > _UPPER_K else None
-    vals, imp = _upper_trajectory(model, bound, traj_b, traj_ok, support=support, k=k,
-                                  sequential=_sequential_upper(model, K, bound.num_points, support or k))
+    if eye is None:
+        tail, t_sup, t_k = b0[None], support, k
+    else:
+        tail = jnp.concatenate([b0[None], eye])
+        t_sup = None if (support is None or corner_support is None) else max(support,
+                                                                              corner_support)
+        t_k = _UPPER_K if t_sup is None and S > _UPPER_K else None
+    vals, imp, tv, tc = _upper_trajectory(
+        model, bound, traj_b, traj_ok, support=support, k=k, tail=tail, tail_support=t_sup,
+        tail_k=t_k, sequential=_sequential_upper(model, max(K, tail.shape[0]),
+                                                 bound.num_points + 4 * K, t_sup or t_k or S))
     imp = np.asarray(imp).reshape(-1)
     saw.add(np.asarray(traj_b).reshape(-1, S)[imp], np.asarray(vals).reshape(-1)[imp])
-    bound = saw.bound()
+    tv, tc = np.asarray(tv), np.asarray(tc)
     if eye is not None:
-        kc = k if corner_support is None else None
-        v, _ = _upper_points(model, bound, eye, support=corner_support, k=kc,
-                             sequential=_sequential_upper(model, S, bound.num_points,
-                                                          corner_support or kc))
-        saw.lower_corners(np.asarray(v))
-        bound = saw.bound()
-    v0, cur0 = _upper_points(model, bound, b0[None], support=support, k=k)
-    v0, cur0 = float(v0[0]), float(cur0[0])
+        saw.lower_corners(tv[1:])
+    v0, cur0 = float(tv[0]), float(tc[0])
     if v0 < cur0:
         saw.add(np.asarray(b0)[None], np.asarray([v0]))
     return min(v0, cur0)

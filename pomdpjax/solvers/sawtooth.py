@@ -187,7 +187,9 @@ def point_update(model: Any, bound: Sawtooth, beliefs: jax.Array, support: int |
 
 def trajectory_update(model: Any, bound: Sawtooth, traj_b: jax.Array, traj_ok: jax.Array,
                       support: int | None = None, window: int = 4,
-                      sequential: bool = False, k: int | None = None) -> tuple[jax.Array, jax.Array]:
+                      sequential: bool = False, k: int | None = None,
+                      tail: jax.Array | None = None, tail_support: int | None = None,
+                      tail_k: int | None = None):
     """Upper backups along trajectories, from the last step to the first.
 
     Each step is backed up against the bound plus the points made at the
@@ -199,9 +201,17 @@ def trajectory_update(model: Any, bound: Sawtooth, traj_b: jax.Array, traj_ok: j
       traj_b: float32[H, K, S] normalised beliefs (step-major); traj_ok: bool[H, K].
       support, sequential: as in :func:`point_update`.
 
+      tail: optional float32[T, S] beliefs (``b0``, the point masses) backed up
+        after the pass, against the bound and the points of the pass's last
+        ``window`` steps (the trajectories' first steps, which are ``b0``'s
+        successors); ``tail_support``, ``tail_k``: their ``support`` and ``k``.
+        One program for the whole round: each compilation costs about a second.
+
     Returns:
       ``(values float32[H, K], improved bool[H, K])``: the backed-up value at each
-      belief and whether it lowers the bound there (new points for the caller).
+      belief and whether it lowers the bound there (new points for the caller);
+      with ``tail``, also ``(tail_values float32[T], tail_current float32[T])``
+      as :func:`point_update` returns them.
     """
     H, K, S = traj_b.shape
     U = bound.num_points
@@ -234,8 +244,11 @@ def trajectory_update(model: Any, bound: Sawtooth, traj_b: jax.Array, traj_ok: j
         return jax.lax.cond(jnp.any(traj_ok[H - 1 - i]), step, lambda i, c: c, i, c)
 
     init = (work, jnp.zeros((H, K), jnp.float32), jnp.zeros((H, K), bool))
-    _, vals, imp = jax.lax.fori_loop(0, H, body, init)
-    return vals, imp
+    work, vals, imp = jax.lax.fori_loop(0, H, body, init)
+    if tail is None:
+        return vals, imp
+    tv, tc = point_update(model, work, tail, tail_support, sequential, tail_k)
+    return vals, imp, tv, tc
 
 
 class UpperPoints:
