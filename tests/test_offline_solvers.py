@@ -455,3 +455,23 @@ def test_sparse_support_bound_and_dedupe():
     d_al, d_ac = _dedupe(al, ac)
     np.testing.assert_array_equal(d_al, [[1.0, 0.0], [2.0, 3.0]])
     np.testing.assert_array_equal(d_ac, [0, 2])
+
+
+def test_batched_sparse_prediction_matches_one_belief_at_a_time():
+    """PBVI's row scatter (16 or more beliefs) gives each belief's own prediction."""
+    from pomdpjax.models.sparse import to_sparse
+    from pomdpjax.solvers.pbvi import _predict_all
+
+    rng = np.random.default_rng(4)
+    S, A = 30, 2
+    T = np.zeros((A, S, S))
+    for a in range(A):   # two successors each, shared between neighbours
+        for s in range(S):
+            T[a, s, [s // 2, (s + 3) % S]] = rng.dirichlet([1, 1])
+    m = to_sparse(pomdpjax.tabular_pomdp(T, np.full((A, S, 2), 0.5), rng.normal(size=(A, S)),
+                                         np.full(S, 1.0 / S), 0.9))
+    B = jnp.asarray(rng.dirichlet(np.ones(S), size=20), jnp.float32)
+    for a in range(A):
+        one = jax.vmap(lambda b: m.predict(b, a))(B)
+        np.testing.assert_allclose(np.asarray(_predict_all(m, B, a)), np.asarray(one), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(one), np.asarray(B) @ T[a], atol=1e-5)

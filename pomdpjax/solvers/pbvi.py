@@ -118,6 +118,18 @@ def blind_lower_bound(model: Any, tol: float = 1e-4, max_iter: int = 10_000) -> 
 
 # ----- the point-based backup ------------------------------------------------------
 def _predict_all(model, beliefs, a):
+    """float32[M, S']: ``predict(b, a)`` for every row of beliefs float32[M, S].
+
+    Successor lists with at least 16 beliefs scatter rows of ``beliefs.T``
+    (``[S', M]``) rather than one belief at a time: XLA:CPU scatters contiguous
+    rows about 1.5x faster (RockSample_7_8, 32 beliefs: 2.7 ms -> 1.8 ms)."""
+    if hasattr(model, "num_successors") and beliefs.shape[0] >= 16:
+        ns, p = model.next_states[a], model.next_probs[a]            # [S, K]
+        M = beliefs.shape[0]
+        mass = beliefs.T[:, None, :] * p[:, :, None]                  # [S, K, M]
+        out = jnp.zeros((ns.shape[0], M), mass.dtype).at[ns.reshape(-1)].add(
+            mass.reshape(-1, M))
+        return out.T
     return jax.vmap(lambda b: model.predict(b, a))(beliefs)
 
 
