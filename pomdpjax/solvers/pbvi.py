@@ -122,7 +122,8 @@ def _predict_all(model, beliefs, a):
 
     Successor lists with at least 16 beliefs scatter rows of ``beliefs.T``
     (``[S', M]``) rather than one belief at a time: XLA:CPU scatters contiguous
-    rows about 1.5x faster (RockSample_7_8, 32 beliefs: 2.7 ms -> 1.8 ms)."""
+    rows faster (32 beliefs: RockSample_7_8 1.95 -> 1.00 ms, TagAvoid 0.77 ->
+    0.23 ms)."""
     if hasattr(model, "num_successors") and beliefs.shape[0] >= 16:
         ns, p = model.next_states[a], model.next_probs[a]            # [S, K]
         M = beliefs.shape[0]
