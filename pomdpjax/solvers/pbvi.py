@@ -854,7 +854,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         # The belief buffer has its final size from the start and the vector buffer
         # doubles from min_cap: a handful of compilations per run (compilation, not
         # arithmetic, dominates small problems on a CPU).
-        cap_m = max_b
+        # a multiple of 64 rows: with 1,550 (RockSample_7_8's cap) a sweep over 83
+        # beliefs took 1.9-3.0 s, with 1,536 or 1,600 rows 0.34-0.37 s
+        cap_m = -(-max_b // 64) * 64
         cap_a = _capacity(n_al, min_cap)
         B = np.stack(beliefs + [b0] * (cap_m - M)).astype(np.float32)
         al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
