@@ -116,3 +116,16 @@ def test_solve_uses_the_compilation_cache(tmp_path):
                        text=True, env=env, timeout=300)
     assert p.returncode == 0, p.stderr
     assert not unused.exists()
+
+
+def test_solve_upper_bound_flag(capsys):
+    rc, out, _ = _run(["solve", "tiger", "--solver", "pbvi", "--time-limit", "20",
+                       "--upper-bound", "fib", "--json"], capsys)
+    assert rc == 0
+    d = json.loads(out)
+    assert d["upper_kind"] == "fib+lookahead" and d["upper_points"] == 0
+    assert d["lower"] <= 19.3721 + 1e-3 <= d["upper"]
+    with pytest.raises(SystemExit) as e:
+        offline_cli.main(["solve", "tiger", "--upper-bound", "hull"])
+    assert e.value.code == 2
+    assert "--upper-bound" in capsys.readouterr().err

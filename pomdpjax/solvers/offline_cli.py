@@ -59,6 +59,10 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--max-beliefs", type=_positive_int("--max-beliefs"), default=None,
                    help="pbvi: cap on the belief set")
     p.add_argument("--seed", type=int, default=0, help="pbvi: belief-expansion seed")
+    p.add_argument("--upper-bound", choices=("auto", "sawtooth", "fib"), default="auto",
+                   help="pbvi: sawtooth upper bound that tightens as it runs, the fast "
+                        "informed bound alone, or auto (default: sawtooth where beliefs "
+                        "are concentrated or there are at most 256 states)")
     p.add_argument("--renormalize", action="store_true",
                    help="rescale rows of the file that do not sum to 1")
     p.add_argument("--out", default=None, help="save the policy (.npz or .policy)")
@@ -73,7 +77,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def solve(model: Any, solver: str, time_limit: float | None = None, horizon: int | None = None,
-          max_beliefs: int | None = None, seed: int = 0):
+          max_beliefs: int | None = None, seed: int = 0, upper_bound: str = "auto"):
     """Run offline solver ``solver`` on ``model``; returns its ``OfflineResult``.
 
     Raises:
@@ -96,7 +100,7 @@ def solve(model: Any, solver: str, time_limit: float | None = None, horizon: int
         return vi_mod.pruned_value_iteration(
             model, time_limit=vi_mod.DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
     return pbvi_mod.pbvi(model, pbvi_mod.DEFAULT_TIME_LIMIT if time_limit is None else time_limit,
-                         max_beliefs=max_beliefs, seed=seed)
+                         max_beliefs=max_beliefs, seed=seed, upper_bound=upper_bound)
 
 
 def _load(name: str, renormalize: bool):
@@ -142,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         try:
             res = solve(model, solver, args.time_limit, getattr(args, "horizon", None),
-                        getattr(args, "max_beliefs", None), getattr(args, "seed", 0))
+                        getattr(args, "max_beliefs", None), getattr(args, "seed", 0),
+                        getattr(args, "upper_bound", "auto"))
         except (ValueError, TypeError) as e:
             raise UsageError(str(e))
         wall = time.perf_counter() - t0
@@ -164,7 +169,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(out))
     else:
         rows = [("file", args.file), ("solver", solver), ("lower bound at b0", _fmt(res.lower)),
-                ("upper bound at b0", _fmt(res.upper)), ("policy value at b0", _fmt(res.value)),
+                ("upper bound at b0", _fmt(res.upper)
+                 + (f" ({res.info['upper_kind']})" if "upper_kind" in res.info else "")),
+                ("policy value at b0", _fmt(res.value)),
                 ("alpha vectors", res.policy.num_vectors), ("iterations", res.iterations),
                 ("wall s", f"{wall:.2f}")]
         w = max(len(r[0]) for r in rows)

@@ -736,6 +736,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         upper_bound = "sawtooth" if (support is not None or S <= _UPPER_K) else "fib"
     saw = UpperPoints(q_up) if upper_bound == "sawtooth" else None
     upper_s = 0.0                  # seconds spent on sawtooth backups
+    upper_from = None              # they are budgeted from the first sweep's end (>= 1 s)
     eye = None
     if saw is not None and S <= _MAX_CORNER_STATES:
         eye = jnp.eye(S, dtype=jnp.float32)
@@ -791,8 +792,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
             # upper backups (and the trajectories that guide them) take at most
             # ``upper_share`` of the time so far
-            tighten = saw is not None and upper_s <= upper_share * (
-                time.perf_counter() - t0 - _UPPER_START_S)
+            tighten = (saw is not None and upper_from is not None
+                       and upper_s <= upper_share * (time.perf_counter() - upper_from))
             n_up = min(int(upper_trajectories), int(num_trajectories))
             tu = time.perf_counter()
             bound = saw.bound() if tighten else None
@@ -877,6 +878,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         if not np.all(np.isfinite(alphas)):
             raise FloatingPointError("pbvi produced non-finite alpha vectors (check the model)")
         sweeps += 1
+        if upper_from is None:
+            upper_from = max(time.perf_counter(), t0 + _UPPER_START_S)
         new_lower = lower_at_b0(alphas)
         improved = new_lower - lower
         lower = new_lower
@@ -914,8 +917,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
 
 # ----- the sawtooth upper bound (pomdpjax.solvers.sawtooth) -------------------------
 _MAX_CORNER_STATES = 1024      # upper backups at every point mass up to this many states
-# The first second is the lower bound's alone (the sawtooth's first round, with its
-# compilation, delayed Hallway2's 1 s bound from 0.35 s to 1.4 s).
+# The first sweep, and at least the first second, are the lower bound's alone: the
+# sawtooth's first round, with its compilation, delayed Hallway2's 1 s bound from
+# 0.35 s to 1.4 s. Waiting a further second after the first sweep delayed
+# RockSample_7_8's guided trajectories by one expansion (60 s bound 15.4 s -> 23.7 s).
 _UPPER_START_S = 1.0
 _upper_trajectory = jax.jit(trajectory_update, static_argnames=(
     "support", "window", "sequential", "k", "tail_support", "tail_k"))
