@@ -42,7 +42,7 @@ import numpy as np
 from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.solvers.alpha import masked_reward, terminal_mask
 
-__all__ = ["Sawtooth", "UpperPoints", "point_update", "sawtooth_init", "sawtooth_values",
+__all__ = ["Sawtooth", "UpperPoints", "point_update", "sawtooth_values",
            "trajectory_update", "upper_q", "with_points"]
 
 
@@ -70,15 +70,6 @@ class Sawtooth:
     @property
     def num_points(self) -> int:
         return self.delta.shape[0]
-
-
-def sawtooth_init(q: jax.Array, capacity: int = 1) -> Sawtooth:
-    """The bound with no points yet (``capacity`` padding rows): ``min(FIB, corner . b)``.
-
-    Args: q float32[A, S] fast-informed-bound vectors."""
-    q = jnp.asarray(q, jnp.float32)
-    S = q.shape[1]
-    return with_points(q, np.zeros((0, S), np.float32), np.zeros((0,), np.float32), capacity)
 
 
 def with_points(q: Any, points: np.ndarray, values: np.ndarray, capacity: int,
