@@ -737,7 +737,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     saw = UpperPoints(q_up) if upper_bound == "sawtooth" else None
     upper_s = 0.0                  # seconds spent on sawtooth backups
     upper_from = None              # they are budgeted from the first sweep's end (>= 1 s)
-    eye = None
+    eye, corner_support = None, None
     if saw is not None and S <= _MAX_CORNER_STATES:
         eye = jnp.eye(S, dtype=jnp.float32)
         corner_support = _support_bucket(int(_max_pred_support(model, eye)), S)
@@ -797,7 +797,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             n_up = min(int(upper_trajectories), int(num_trajectories))
             tu = time.perf_counter()
             bound = saw.bound() if tighten else None
-            kk = _UPPER_K if support is None and S > _UPPER_K else None
+            kk = _upper_k(support, S)
             new_b, ok, n_obs = _simulate_beliefs(
                 model, k, (jnp.asarray(al_pad), jnp.asarray(ac_pad)), q_up, b0_j,
                 jnp.float32(eps_random), jnp.float32(p_upper),
@@ -832,9 +832,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
             if tighten:
                 tu = time.perf_counter()
-                upper = min(upper, _tighten_upper(model, saw, new_b[:, :n_up], ok[:, :n_up], b0_j,
-                                                  support, eye,
-                                                  corner_support if eye is not None else None))
+                upper = min(upper, _tighten_upper(model, saw, bound, new_b[:, :n_up],
+                                                  ok[:, :n_up], b0_j, support, eye,
+                                                  corner_support))
                 upper_s += time.perf_counter() - tu
             # trajectory by trajectory (host-side transposes: no compilation)
             new_b = np.asarray(new_b).swapaxes(0, 1).reshape(-1, S)[
@@ -925,6 +925,12 @@ _UPPER_START_S = 1.0
 _upper_trajectory = jax.jit(trajectory_update, static_argnames=(
     "support", "window", "sequential", "k", "tail_support", "tail_k"))
 _UPPER_K = 256                 # dense beliefs: sawtooth ratios on each successor's 256 largest entries (exact below 256 states)
+_UPPER_WINDOW = 4              # steps of new points scored along with the bound in a pass
+
+
+def _upper_k(support: int | None, S: int) -> int | None:
+    """The sawtooth's ``k`` for beliefs without a static support (``None``: dense)."""
+    return _UPPER_K if support is None and S > _UPPER_K else None
 
 
 def _sequential_upper(model: Any, M: int, U: int, support: int | None,
@@ -937,26 +943,27 @@ def _sequential_upper(model: Any, M: int, U: int, support: int | None,
     return A * M * max(K * U, O * S) > max_elements
 
 
-def _tighten_upper(model: Any, saw: UpperPoints, traj_b: jax.Array, traj_ok: jax.Array,
-                   b0: jax.Array, support: int | None, eye: jax.Array | None,
-                   corner_support: int | None) -> float:
+def _tighten_upper(model: Any, saw: UpperPoints, bound: Sawtooth, traj_b: jax.Array,
+                   traj_ok: jax.Array, b0: jax.Array, support: int | None,
+                   eye: jax.Array | None, corner_support: int | None) -> float:
     """Upper backups along new trajectories (last step first), then at ``b0`` and
-    at every point mass (when ``eye`` is given), in one program; returns the
-    bound at ``b0``."""
+    at every point mass (when ``eye`` is given), in one program, against
+    ``bound`` (``saw.bound()``, already packed for the guided expansion); adds
+    the new points to ``saw`` and returns the bound at ``b0``."""
     H, K, S = traj_b.shape
-    bound = saw.bound()
-    k = _UPPER_K if support is None and S > _UPPER_K else None
+    k = _upper_k(support, S)
     if eye is None:
         tail, t_sup, t_k = b0[None], support, k
     else:
         tail = jnp.concatenate([b0[None], eye])
         t_sup = None if (support is None or corner_support is None) else max(support,
                                                                               corner_support)
-        t_k = _UPPER_K if t_sup is None and S > _UPPER_K else None
+        t_k = _upper_k(t_sup, S)
     vals, imp, tv, tc = _upper_trajectory(
-        model, bound, traj_b, traj_ok, support=support, k=k, tail=tail, tail_support=t_sup,
-        tail_k=t_k, sequential=_sequential_upper(model, max(K, tail.shape[0]),
-                                                 bound.num_points + 4 * K, t_sup or t_k or S))
+        model, bound, traj_b, traj_ok, support=support, k=k, window=_UPPER_WINDOW, tail=tail,
+        tail_support=t_sup, tail_k=t_k,
+        sequential=_sequential_upper(model, max(K, tail.shape[0]),
+                                     bound.num_points + _UPPER_WINDOW * K, t_sup or t_k))
     imp = np.asarray(imp).reshape(-1)
     saw.add(np.asarray(traj_b).reshape(-1, S)[imp], np.asarray(vals).reshape(-1)[imp])
     tv, tc = np.asarray(tv), np.asarray(tc)

@@ -53,16 +53,15 @@ class Sawtooth:
     Attributes:
       corner: float32[S] upper values at the point masses.
       q: float32[A, S] vectors whose maximum is also an upper bound (FIB).
-      inv: float32[U, S] ``1 / b_i(s)`` on each point's support, 0 elsewhere
-        (padding rows: any finite row, with ``delta`` 0).
-      inv_t: float32[S, U] ``inv.T`` (gathered by rows in sparse scoring).
+      inv_t: float32[S, U] ``1 / b_i(s)`` on each point's support, 0 elsewhere,
+        one column per point (padding columns: any finite values, with ``delta``
+        0); transposed so that sparse scoring gathers its rows.
       delta: float32[U] ``v_i - corner . b_i`` (<= 0; 0 on padding rows).
       nnz: int32[U] the number of non-zero entries of each ``b_i``.
     """
 
     corner: jax.Array
     q: jax.Array
-    inv: jax.Array
     inv_t: jax.Array
     delta: jax.Array
     nnz: jax.Array
@@ -94,8 +93,8 @@ def with_points(q: Any, points: np.ndarray, values: np.ndarray, capacity: int,
     nnz = np.zeros((capacity,), np.int32)
     nnz[:n] = pos.sum(axis=1)
     nnz[n:] = S
-    return Sawtooth(jnp.asarray(corner), jnp.asarray(q), jnp.asarray(inv), jnp.asarray(inv.T),
-                    jnp.asarray(delta), jnp.asarray(nnz))
+    return Sawtooth(jnp.asarray(corner), jnp.asarray(q), jnp.asarray(inv.T), jnp.asarray(delta),
+                    jnp.asarray(nnz))
 
 
 def sawtooth_values(bound: Sawtooth, p: jax.Array, idx: jax.Array | None = None,
@@ -118,7 +117,7 @@ def sawtooth_values(bound: Sawtooth, p: jax.Array, idx: jax.Array | None = None,
     fib = jnp.max(jnp.einsum("mjs,as->mja", p, bound.q), axis=-1)    # [M, J]
     lin = p @ bound.corner                                            # [M, J]
     if idx is None and k is None:
-        inv = bound.inv                                               # [U, S]
+        inv = bound.inv_t.T                                           # [U, S]
         r = jnp.min(jnp.where(inv[None, None] > 0, p[:, :, None, :] * inv[None, None],
                               jnp.inf), axis=-1)                      # [M, J, U]
         # a padding row has delta 0; its finite ratio then contributes 0
@@ -208,7 +207,7 @@ def trajectory_update(model: Any, bound: Sawtooth, traj_b: jax.Array, traj_ok: j
     U = bound.num_points
     W = max(1, min(int(window), H))
     pad = lambda x, v: jnp.concatenate([x, jnp.full((W * K,) + x.shape[1:], v, x.dtype)])
-    work = Sawtooth(bound.corner, bound.q, pad(bound.inv, 1.0),
+    work = Sawtooth(bound.corner, bound.q,
                     jnp.concatenate([bound.inv_t, jnp.ones((S, W * K), jnp.float32)], axis=1),
                     pad(bound.delta, 0.0), pad(bound.nnz, S))
 
@@ -225,7 +224,6 @@ def trajectory_update(model: Any, bound: Sawtooth, traj_b: jax.Array, traj_ok: j
         nnz = jnp.where(use, jnp.sum(pos, axis=1, dtype=jnp.int32), S)
         slot = U + (i % W) * K
         work = Sawtooth(work.corner, work.q,
-                        jax.lax.dynamic_update_slice(work.inv, inv, (slot, 0)),
                         jax.lax.dynamic_update_slice(work.inv_t, inv.T, (0, slot)),
                         jax.lax.dynamic_update_slice(work.delta, delta, (slot,)),
                         jax.lax.dynamic_update_slice(work.nnz, nnz, (slot,)))
