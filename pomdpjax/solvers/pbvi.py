@@ -791,9 +791,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
             ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
             # upper backups (and the trajectories that guide them) take at most
-            # ``upper_share`` of the time so far
+            # ``upper_share`` of the time so far, unless the lower bound has
+            # stalled (then the time would go to sweeps that change nothing)
             tighten = (saw is not None and upper_from is not None
-                       and upper_s <= upper_share * (time.perf_counter() - upper_from))
+                       and (stalls > 0
+                            or upper_s <= upper_share * (time.perf_counter() - upper_from)))
             n_up = min(int(upper_trajectories), int(num_trajectories))
             tu = time.perf_counter()
             bound = saw.bound() if tighten else None
