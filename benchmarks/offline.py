@@ -12,7 +12,7 @@ once the 60 s bound is reached. Then the final policy is simulated
 (``pomdpjax.simulate.evaluate`` with a Histogram belief) and its mean discounted
 return is compared with the bound.
 
-    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000]
+    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000] [--cores 1]
 """
 from __future__ import annotations
 
@@ -58,17 +58,24 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-warm", action="store_true", help="skip the warm (compiled) rerun")
+    ap.add_argument("--cores", type=int, default=None,
+                    help="run on this many cores (pomdpjax.batch.use_cores; default: all)")
     args = ap.parse_args(argv)
     if not DATA.is_dir():
         print(json.dumps({"error": f"data folder {DATA} is absent"}))
         return 1
+    if args.cores is not None:
+        from pomdpjax.batch import use_cores
+
+        use_cores(args.cores)            # before JAX creates its backend
     import jax
 
     from pomdpjax.beliefs import Histogram
     from pomdpjax.models.io import load_model
     from pomdpjax.simulate import evaluate
 
-    out = {"machine": {"cpus": os.cpu_count(), "jax": jax.__version__,
+    out = {"machine": {"cpus": os.cpu_count(), "cores_used": len(os.sched_getaffinity(0)),
+                       "jax": jax.__version__,
                        "device": str(jax.devices()[0])},
            "cap_s": args.cap, "results": []}
     for name in args.files:

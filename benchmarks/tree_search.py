@@ -8,8 +8,10 @@
 
 ``speed`` measures planning throughput (simulations per second) of PO-UCT on Tiger
 (depth 10) and POMCP on RockSample(7,8) (depth 30, 1000 particles) at batch 1
-(``plan`` called step after step on one belief) and at batch B (``vmap(plan)`` over
-B beliefs and keys), compile time apart, then runs
+(``plan`` called step after step on one belief, in a process on one core) and at
+batch B (``vmap(plan)`` over B beliefs and keys, one program per core, as the main
+job runs), each in its own child process (``speed-part``: cores and devices are
+fixed when JAX starts), compile time apart, then runs
 ``../shared/anchors/pomdp_py_bench.py`` (pomdp-py in its own virtual environment,
 ``--pomdp-py-python``) on the same problems with the same simulations and depth,
 and prints ratios. Wall-clock and process-CPU rates are both reported (the
@@ -39,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import pomdpjax as pj
+from pomdpjax import batch as pj_batch
 from _machine import machine_info
 from pomdpjax.solvers.pomcp import pomcp
 from pomdpjax.solvers.pouct import pouct
@@ -71,12 +74,13 @@ def _problem(name):
     return model, belief, planner, "pomcp", 30
 
 
-def speed_one(name: str, sims: int, batch: int, steps: int) -> dict:
+def _batch1(name: str, sims: int, steps: int) -> dict:
+    """Batch 1: ``steps`` successive ``plan`` calls inside one jitted scan (as the
+    episode runner does), on this process's cores."""
     model, belief, make_planner, solver, depth = _problem(name)
     planner = make_planner(sims)
     state = planner.init(jax.random.key(0), model, belief)
 
-    # batch 1: `steps` plan calls in one jitted scan (as the episode runner does)
     def many(keys, b, s):
         def body(c, k):
             a, _, info = planner.plan(k, model, b, s)
@@ -89,26 +93,81 @@ def speed_one(name: str, sims: int, batch: int, steps: int) -> dict:
     compile1 = (time.perf_counter() - t0, time.process_time() - c0)
     n1 = int(f1(keys1, belief, state)[0])
     w1, cpu1 = _timed(f1, keys1, belief, state)
+    return {"problem": name, "solver": solver, "sims_per_step": sims, "max_depth": depth,
+            "plan_calls": steps, "sims_per_s_wall": n1 / w1, "sims_per_s_cpu": n1 / cpu1,
+            "compile_s_wall": compile1[0], "compile_s_cpu": compile1[1]}
 
-    # batch B: one vmapped plan over B beliefs and keys
-    bb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), belief)
-    sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), state)
-    keysb = jax.random.split(jax.random.key(2), batch)
+
+def _batched(name: str, sims: int, batch: int, per_device: bool) -> dict:
+    """Batch B: ``vmap(plan)`` over B beliefs and keys. ``per_device``: one
+    program per local device on its B / D beliefs, dispatched together (the main
+    job's layout, :func:`pomdpjax.batch.compile_per_device`); else one program
+    on the default device."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    model, belief, make_planner, solver, depth = _problem(name)
+    planner = make_planner(sims)
+    state = planner.init(jax.random.key(0), model, belief)
+    devices = jax.local_devices() if per_device else [jax.local_devices()[0]]
+    if batch % len(devices):
+        raise SystemExit(f"--batch {batch} must be a multiple of the {len(devices)} devices")
+    per = batch // len(devices)
+
     def one(k, b, s):      # the action depends on the whole search (nothing is elided)
         a, _, info = planner.plan(k, model, b, s)
         return a, info["num_sims"]
 
-    fb_ = jax.jit(jax.vmap(one))
+    keys = jax.random.split(jax.random.key(2), batch)
+    args = []
+    for i, d in enumerate(devices):
+        bb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (per,) + x.shape), belief)
+        sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (per,) + x.shape), state)
+        args.append(jax.device_put((keys[i * per:(i + 1) * per], bb, sb), d))
     t0, c0 = time.perf_counter(), time.process_time()
-    fb = fb_.lower(keysb, bb, sb).compile()
+    lowered = [jax.jit(jax.vmap(one)).lower(*a) for a in args]
+    with ThreadPoolExecutor(max_workers=len(lowered)) as pool:
+        compiled = list(pool.map(lambda lo: lo.compile(), lowered))
     compileb = (time.perf_counter() - t0, time.process_time() - c0)
-    nb = int(np.asarray(fb(keysb, bb, sb)[1]).sum())
-    wb, cpub = _timed(fb, keysb, bb, sb, repeats=2)
+
+    def run():
+        return [f(*a) for f, a in zip(compiled, args)]      # asynchronous dispatch
+
+    nb = int(sum(np.asarray(o[1]).sum() for o in run()))
+    wb, cpub = _timed(run, repeats=2)
     return {"problem": name, "solver": solver, "sims_per_step": sims, "max_depth": depth,
-            "batch1": {"plan_calls": steps, "sims_per_s_wall": n1 / w1, "sims_per_s_cpu": n1 / cpu1,
-                       "compile_s_wall": compile1[0], "compile_s_cpu": compile1[1]},
-            f"batch{batch}": {"sims_per_s_wall": nb / wb, "sims_per_s_cpu": nb / cpub,
-                              "compile_s_wall": compileb[0], "compile_s_cpu": compileb[1]}}
+            "batch": batch, "devices": len(devices), "sims_per_s_wall": nb / wb,
+            "sims_per_s_cpu": nb / cpub, "compile_s_wall": compileb[0],
+            "compile_s_cpu": compileb[1]}
+
+
+def cmd_speed_part(args) -> dict:
+    """One measurement in its own process (cores and devices are fixed when JAX
+    starts): ``batch1`` on ``--cores`` cores, or ``batch`` with one device per core
+    (``--per-device``) or one device."""
+    if args.part == "batch1":
+        return _batch1(args.problem, args.sims, args.steps)
+    return _batched(args.problem, args.sims, args.batch, args.per_device)
+
+
+def _part(name: str, args, part: str, cores: int | None, per_device: bool = False) -> dict:
+    """Run one :func:`cmd_speed_part` in a child process and return its JSON."""
+    cmd = [sys.executable, str(Path(__file__).resolve()), "speed-part", "--part", part,
+           "--problem", name, "--sims", str(args.sims), "--batch", str(args.batch),
+           "--steps", str(args.steps)]
+    if cores is not None:
+        cmd += ["--cores", str(cores)]
+    if per_device:
+        cmd += ["--per-device"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    if out.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-3000:]}")
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    res["cores"] = cores or _machine_cores()
+    return res
+
+
+def _machine_cores() -> int:
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
 def pomdp_py(python: str, name: str, sims: int, episodes: int, steps: int | None) -> dict:
@@ -131,18 +190,24 @@ def pomdp_py(python: str, name: str, sims: int, episodes: int, steps: int | None
 
 
 def cmd_speed(args) -> dict:
+    """Batch 1 on one core and batch B with one device per core (the layouts that
+    run fastest: see :func:`pomdpjax.batch.use_cores`), each in its own process;
+    ``--compare-layouts`` adds batch 1 on all cores and batch B on one device over
+    all cores. Then pomdp-py on the same problems, and the ratios."""
     out = {"machine": machine_info(), "results": []}
     for name in args.problems.split(","):
-        mine = speed_one(name, args.sims, args.batch, args.steps)
+        mine = {"batch1": _part(name, args, "batch1", cores=1),
+                f"batch{args.batch}": _part(name, args, "batch", cores=None, per_device=True)}
+        if args.compare_layouts:
+            mine["batch1_all_cores"] = _part(name, args, "batch1", cores=None)
+            mine[f"batch{args.batch}_one_device"] = _part(name, args, "batch", cores=None)
         peer = pomdp_py(args.pomdp_py_python, name, args.sims, args.peer_episodes,
                         args.peer_steps if name == "rocksample" else None)
         row = {"pomdpjax": mine, "pomdp_py": peer}
         if "sims_per_s" in peer:
             p = peer["sims_per_s"]
-            row["ratio_batch1_wall"] = mine["batch1"]["sims_per_s_wall"] / p
-            row["ratio_batch1_cpu"] = mine["batch1"]["sims_per_s_cpu"] / p
-            row[f"ratio_batch{args.batch}_wall"] = mine[f"batch{args.batch}"]["sims_per_s_wall"] / p
-            row[f"ratio_batch{args.batch}_cpu"] = mine[f"batch{args.batch}"]["sims_per_s_cpu"] / p
+            for k, v in mine.items():
+                row[f"ratio_{k}_wall"] = v["sims_per_s_wall"] / p
         out["results"].append(row)
         print(json.dumps(row), file=sys.stderr)
     return out
@@ -282,6 +347,16 @@ def main():
     s.add_argument("--pomdp-py-python", default="/tmp/pomdp-py-venv/bin/python")
     s.add_argument("--peer-episodes", type=int, default=2)
     s.add_argument("--peer-steps", type=int, default=10)
+    s.add_argument("--compare-layouts", action="store_true",
+                   help="also batch 1 on all cores and batch B on one device")
+    sp = sub.add_parser("speed-part", help="(internal) one speed measurement")
+    sp.add_argument("--part", choices=["batch1", "batch"], required=True)
+    sp.add_argument("--problem", required=True)
+    sp.add_argument("--sims", type=int, default=1000)
+    sp.add_argument("--batch", type=int, default=1000)
+    sp.add_argument("--steps", type=int, default=10)
+    sp.add_argument("--cores", type=int, default=None)
+    sp.add_argument("--per-device", action="store_true")
     q = sub.add_parser("quality")
     q.add_argument("--env", default="rocksample-7-8")
     q.add_argument("--solver", default="pomcp", choices=["pomcp", "pouct"])
@@ -325,7 +400,13 @@ def main():
     st.add_argument("--steps", type=int, default=20)
     st.add_argument("--repeats", type=int, default=3)
     args = p.parse_args()
-    out = {"speed": cmd_speed, "quality": cmd_quality, "budget": cmd_budget,
+    if args.mode == "speed-part":
+        # before JAX creates its backend: the cores, then one device per core
+        if args.cores is not None:
+            pj_batch.use_cores(args.cores)
+        if args.per_device:
+            pj_batch.configure_host_devices()
+    out = {"speed": cmd_speed, "speed-part": cmd_speed_part, "quality": cmd_quality, "budget": cmd_budget,
            "steptime": cmd_steptime}[args.mode](args)
     print(json.dumps(out))
 

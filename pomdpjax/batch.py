@@ -52,7 +52,7 @@ from typing import Any, Callable, NamedTuple, Sequence
 import numpy as np
 
 __all__ = [
-    "configure_host_devices", "available_cores", "enable_compilation_cache",
+    "configure_host_devices", "available_cores", "use_cores", "enable_compilation_cache",
     "default_cache_dir", "init_distributed", "check_coordinator", "local_mesh",
     "compile_per_device", "chunk_plan", "default_chunk_size", "run_batch",
     "BatchResult", "ProgressBar", "RunDirError", "load_episodes", "write_summary",
@@ -85,6 +85,46 @@ def _backends_initialized() -> bool:
         return bool(xla_bridge.backends_are_initialized())
     except Exception:  # pragma: no cover - private API moved: assume the worst
         return False
+
+
+def use_cores(count: int) -> list[int] | None:
+    """Run this process (and every thread it starts later) on ``count`` of the
+    cores it may use now: the first ``count`` of its affinity set.
+
+    Why: XLA's CPU runtime hands independent operations of one program to a
+    thread pool sized by the cores it sees. Tree search and PBVI run long chains of
+    small operations (a simulation's descent is ~30 fused loops over a few hundred
+    bytes), and there the hand-offs cost more than the second core gives: measured
+    on this project's 2-core machine, PO-UCT on Tiger at batch 1 ran 38k
+    simulations/s on two cores and 80k on one, POMCP on RockSample(7,8) at batch
+    1,000 ran 111k on one device over two cores and 179k on one core, and PBVI on
+    RockSample_7_8 reached its final bound after 12.7 s on two cores and 9.1 s on
+    one (BENCHMARKS.md). To use every core, give each its own device
+    (:func:`configure_host_devices`) and its own episodes, as ``run_batch`` does.
+
+    Like :func:`configure_host_devices`, this must run before JAX creates its CPU
+    backend (the thread pool is sized then); it also works later, but the pool's
+    existing threads keep their cores, so a warning is issued.
+
+    Args:
+      count: cores wanted (> 0); more than :func:`available_cores` keeps them all.
+
+    Returns:
+      The cores now in use, or ``None`` where the platform cannot set affinity.
+    """
+    if isinstance(count, bool) or not isinstance(count, (int, np.integer)) or int(count) <= 0:
+        raise ValueError(f"count must be a positive integer, got {count!r}")
+    if not hasattr(os, "sched_setaffinity"):  # pragma: no cover - non-Linux
+        return None
+    if _backends_initialized():
+        import warnings
+
+        warnings.warn("use_cores: JAX's CPU backend already exists; its thread pool keeps "
+                      "the cores it started with. Call use_cores before the first "
+                      "computation.", RuntimeWarning, stacklevel=2)
+    cores = sorted(os.sched_getaffinity(0))[:int(count)]
+    os.sched_setaffinity(0, cores)
+    return cores
 
 
 def configure_host_devices(count: int | None = None) -> int | None:

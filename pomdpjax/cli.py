@@ -33,7 +33,7 @@ _ROLLOUTS = ("random", "knowledge")
 _ROLLOUT_SOLVERS = ("pouct", "pomcp", "porollout")
 _DEFAULTS = {"env": "tiger", "solver": "random", "episodes": 1000, "max_steps": 100, "seed": 0}
 _CONFIG_KEYS = {"env", "solver", "episodes", "max_steps", "seed", "chunk_size", "devices",
-                "settings", "out"}
+                "cores", "settings", "out"}
 
 
 class UsageError(Exception):
@@ -127,7 +127,7 @@ def load_config(path: str) -> dict:
     """Read an ``eval`` configuration file (TOML).
 
     Keys (all optional): ``env``, ``episodes``, ``max_steps``, ``seed``,
-    ``chunk_size``, ``devices``, ``out``; ``solver`` either a name or a table with
+    ``chunk_size``, ``devices``, ``cores``, ``out``; ``solver`` either a name or a table with
     ``name`` and the solver's settings; ``settings`` a table of solver settings::
 
         env = "rocksample-7-8"
@@ -162,7 +162,7 @@ def load_config(path: str) -> dict:
             raise UsageError(f"--config: the [solver] table in {path} needs a name")
         cfg["solver"] = solver.pop("name")
         settings.update(solver)
-    for k in ("episodes", "max_steps", "chunk_size", "devices"):
+    for k in ("episodes", "max_steps", "chunk_size", "devices", "cores"):
         if k in cfg and (not isinstance(cfg[k], int) or isinstance(cfg[k], bool) or cfg[k] <= 0):
             raise UsageError(f"--config: {k} must be a positive integer, got {cfg[k]!r} in {path}")
     if "seed" in cfg and (not isinstance(cfg["seed"], int) or isinstance(cfg["seed"], bool)):
@@ -209,6 +209,9 @@ def _add_eval(sub) -> None:
                    help="episodes per chunk: the unit compiled, written and resumed")
     r.add_argument("--devices", type=_positive_int("--devices"), default=None,
                    help="local devices to shard over (default: one per CPU core)")
+    r.add_argument("--cores", type=_positive_int("--cores"), default=None,
+                   help="run on this many of the machine's cores (default: all); with "
+                        "one device per core, the default --devices follows")
     r.add_argument("--no-cache", action="store_true",
                    help="do not use the persistent compilation cache")
     r.add_argument("--cache-dir", default=None,
@@ -236,7 +239,8 @@ def _merge(args: argparse.Namespace) -> dict:
     cfg = load_config(args.config) if args.config else {"settings": {}}
     job = dict(_DEFAULTS)
     job.update({k: v for k, v in cfg.items() if k != "settings"})
-    for k in ("env", "solver", "episodes", "max_steps", "seed", "chunk_size", "devices", "out"):
+    for k in ("env", "solver", "episodes", "max_steps", "seed", "chunk_size", "devices", "cores",
+              "out"):
         v = getattr(args, k)
         if v is not None:
             job[k] = v
@@ -249,6 +253,7 @@ def _merge(args: argparse.Namespace) -> dict:
     job["settings"] = settings
     job.setdefault("chunk_size", None)
     job.setdefault("devices", None)
+    job.setdefault("cores", None)
     job.setdefault("out", None)
     return job
 
@@ -291,7 +296,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.coordinator_timeout <= 0:
         raise UsageError(f"--coordinator-timeout must be positive, got {args.coordinator_timeout}")
 
-    # Devices and processes must be set up before JAX creates its backend.
+    # Cores, devices and processes must be set up before JAX creates its backend.
+    if job["cores"] is not None:
+        batch.use_cores(job["cores"])
     batch.configure_host_devices(job["devices"])
     saved_stdout = None
     if dist is not None:

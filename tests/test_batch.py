@@ -312,3 +312,37 @@ def test_plot_returns(tmp_path):
     x = np.random.default_rng(0).normal(size=200)
     p = batch.plot_returns(tmp_path / "f" / "r.png", x, title="t")
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+_CORES_SCRIPT = textwrap.dedent("""
+    import os, sys, warnings
+    from pomdpjax import batch
+    for bad in (0, -1, True, 1.5):
+        try:
+            batch.use_cores(bad)
+        except ValueError as e:
+            assert "count must be a positive integer" in str(e), e
+        else:
+            raise SystemExit(f"use_cores({bad!r}) was accepted")
+    before = sorted(os.sched_getaffinity(0))
+    assert batch.use_cores(1) == before[:1]
+    assert sorted(os.sched_getaffinity(0)) == before[:1] and batch.available_cores() == 1
+    assert batch.use_cores(64) == before[:1]          # more than there are keeps them all
+    import jax.numpy as jnp
+    float(jnp.ones(3).sum())                          # the backend now exists
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        batch.use_cores(1)
+    assert any("already exists" in str(x.message) for x in w), [str(x.message) for x in w]
+    print("ok")
+""")
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this platform")
+def test_use_cores_restricts_the_process_and_warns_after_the_backend(tmp_path):
+    # a subprocess: affinity belongs to the process, and the test runner must keep its cores
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    p = subprocess.run([sys.executable, "-c", _CORES_SCRIPT], env=env, capture_output=True,
+                       text=True, timeout=120, cwd=REPO)
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr[-2000:]

@@ -77,6 +77,18 @@ def test_json_contract_out_dir_and_plot(tmp_path, cache_dir):
     assert not nocache.exists() or not any(nocache.iterdir())  # --no-cache wrote nothing
 
 
+
+def test_cores_flag_sets_one_device_per_core(tmp_path, cache_dir):
+    p = _run(["eval", "--env", "tiger", "--solver", "random", "--episodes", "8", "--max-steps",
+              "5", "--cores", "1", "--json", "--quiet"], cache_dir)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout)["devices"] == 1      # the default --devices follows --cores
+    p = _run(["solve", "tiger", "--solver", "fib", "--cores", "1", "--json"], cache_dir)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout)["upper"] >= 19.3721 - 1e-4
+    p = _run(["eval", "--env", "tiger", "--cores", "0"], cache_dir)
+    assert p.returncode == 2 and "--cores must be a positive integer" in p.stderr
+
 def test_config_file_table_and_cache(tmp_path, cache_dir):
     cfg = tmp_path / "job.toml"
     cfg.write_text('env = "tiger"\nepisodes = 20\nmax_steps = 6\nseed = 3\n\n'

@@ -67,6 +67,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="rescale rows of the file that do not sum to 1")
     p.add_argument("--out", default=None, help="save the policy (.npz or .policy)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--cores", type=_positive_int("--cores"), default=None,
+                   help="run on this many of the machine's cores (default: all; on 2 "
+                        "cores, 1 was faster for pbvi on RockSample_7_8, see docs/offline.md)")
     p.add_argument("--no-cache", action="store_true",
                    help="do not use the persistent compilation cache")
     p.add_argument("--cache-dir", default=None,
@@ -138,6 +141,10 @@ def run(args: argparse.Namespace) -> int:
                              f"{', '.join(SOLVERS)}")
         if args.time_limit is not None and not (math.isfinite(args.time_limit) and args.time_limit > 0):
             raise UsageError(f"--time-limit must be a positive number of seconds, got {args.time_limit}")
+        if getattr(args, "cores", None) is not None:
+            from pomdpjax import batch
+
+            batch.use_cores(args.cores)      # before JAX creates its backend
         if not getattr(args, "no_cache", True):
             # the time limit includes compilation: a second solve of the same
             # file loads the compiled programs and spends the time on backups

@@ -532,13 +532,17 @@ def simulate(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array
         go_down = branch & found
         new_leaf = branch & ~found
         can_alloc = new_leaf & has_free & room
+        # one-hot writes, not scatters: under vmap ``d`` differs per lane, and a
+        # select over the short path vectorises where a per-lane scatter does not
+        at_d = jnp.arange(depth, dtype=jnp.int32) == d
+        at_d1 = jnp.arange(depth + 1, dtype=jnp.int32) == d
         nc = dict(c)
         nc.update(
             key=k, state=out.next_state, depth=d + 1, stop=done,
             node=jnp.where(go_down, kids[slot], node), in_tree=go_down,
-            path_node=c["path_node"].at[d].set(node),
-            path_action=c["path_action"].at[d].set(a),
-            path_reward=c["path_reward"].at[d].set(jnp.asarray(out.reward, jnp.float32)),
+            path_node=jnp.where(at_d, node, c["path_node"]),
+            path_action=jnp.where(at_d, a, c["path_action"]),
+            path_reward=jnp.where(at_d1, jnp.asarray(out.reward, jnp.float32), c["path_reward"]),
             alloc=can_alloc, alloc_slot=slot, alloc_key=okey,
             obs_full=new_leaf & ~has_free,
             node_full=new_leaf & has_free & ~room,
