@@ -475,3 +475,82 @@ def test_batched_sparse_prediction_matches_one_belief_at_a_time():
         one = jax.vmap(lambda b: m.predict(b, a))(B)
         np.testing.assert_allclose(np.asarray(_predict_all(m, B, a)), np.asarray(one), atol=1e-6)
         np.testing.assert_allclose(np.asarray(one), np.asarray(B) @ T[a], atol=1e-5)
+
+
+def _brute_force_backup(T, Om, R, term, gamma, B, al):
+    """The point-based backup by explicit loops (numpy, float64): for each belief,
+    each action and each observation the best vector on the belief's non-terminal
+    mass, the backed-up vector, and the best action by its value at the belief."""
+    A, S = R.shape
+    out_a, out_u, out_v = [], [], []
+    for b in B:
+        live = np.where(term, 0.0, b)
+        best = None
+        for a in range(A):
+            pred = live @ T[a]
+            fut = np.zeros(S)
+            for o in range(Om.shape[2]):
+                n = int(np.argmax(al @ (pred * Om[a, :, o])))
+                fut += Om[a, :, o] * al[n]
+            alpha = np.where(term, 0.0, R[a] + gamma * T[a] @ fut)
+            v = float(b @ alpha)
+            if best is None or v > best[2] + 1e-9:
+                best = (alpha, a, v)
+        out_a.append(best[0]); out_u.append(best[1]); out_v.append(best[2])
+    return np.array(out_a), np.array(out_u), np.array(out_v)
+
+
+@pytest.mark.parametrize("vectorised", [True, False])
+def test_point_backup_matches_brute_force_with_terminal_states(vectorised, monkeypatch):
+    """The backup builds only the best action's vector from per-observation scores;
+    it must equal the explicit backup, on a model whose terminal state moves on
+    (its mass must not count) and on both the batched-actions and scan paths."""
+    from pomdpjax.solvers import pbvi as pbvi_mod
+
+    if not vectorised:
+        monkeypatch.setattr(pbvi_mod, "_vectorise_actions", lambda *a, **k: False)
+    rng = np.random.default_rng(5)
+    S, A, nO, gamma = 7, 3, 3, 0.9
+    T = rng.dirichlet(np.ones(S), size=(A, S))
+    T[:, S - 1] = np.eye(S)[0]                    # the terminal state resets to state 0
+    Om = rng.dirichlet(np.ones(nO), size=(A, S))
+    R = rng.normal(size=(A, S))
+    term = np.zeros(S, bool)
+    term[S - 1] = True
+    m = pomdpjax.tabular_pomdp(T, Om, R, np.full(S, 1.0 / S), gamma, terminal=term)
+    B = rng.dirichlet(np.ones(S), size=8)
+    al = np.where(term, 0.0, rng.normal(size=(6, S)))       # vectors are 0 on terminal states
+    ac = rng.integers(0, A, 6)
+    got = pbvi_mod._point_backup(m, jnp.asarray(B, jnp.float32), jnp.asarray(al, jnp.float32),
+                                 jnp.asarray(ac, jnp.int32))
+    want = _brute_force_backup(T, Om, np.asarray(pbvi_mod.masked_reward(m)), term, gamma, B, al)
+    np.testing.assert_allclose(np.asarray(got[0]), want[0], atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(got[1]), want[1])
+    np.testing.assert_allclose(np.asarray(got[2]), want[2], atol=1e-4)
+
+
+def test_actions_with_the_same_transitions_share_their_prediction():
+    """``transition_groups`` finds actions with identical transition rows, and a
+    backup that predicts once per group gives the per-action backup exactly."""
+    from pomdpjax.solvers.pbvi import _point_backup, transition_groups
+
+    rng = np.random.default_rng(7)
+    S, A, nO = 12, 4, 3
+    T = rng.dirichlet(np.ones(S) * 0.3, size=(A, S))
+    T[3] = T[1]                                   # action 3 moves the state as action 1 does
+    T[2] = np.eye(S)                              # action 2 is a pure sensing action
+    m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
+                               rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
+    groups = transition_groups(m)
+    assert groups == ((0,), (1, 3), (2,))
+    assert transition_groups(pomdpjax.tabular_pomdp(
+        rng.dirichlet(np.ones(S), size=(2, S)), rng.dirichlet(np.ones(nO), size=(2, S)),
+        rng.normal(size=(2, S)), np.full(S, 1.0 / S), 0.9)) is None
+    B = jnp.asarray(rng.dirichlet(np.ones(S), size=5), jnp.float32)
+    al = jnp.asarray(rng.normal(size=(6, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, A, 6), jnp.int32)
+    for support in (None, 8):     # dense scoring, and on each belief's 8 largest entries
+        plain = _point_backup(m, B, al, ac, support)
+        grouped = _point_backup(m, B, al, ac, support, groups=groups)
+        for x, y in zip(plain, grouped):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

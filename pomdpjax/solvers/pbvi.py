@@ -76,7 +76,8 @@ from pomdpjax.solvers.qmdp import fast_informed_bound
 from pomdpjax.solvers.sawtooth import (Sawtooth, UpperPoints, sawtooth_values, trajectory_update,
                                        upper_q)
 
-__all__ = ["pbvi", "blind_lower_bound", "point_backup", "default_max_beliefs"]
+__all__ = ["pbvi", "blind_lower_bound", "point_backup", "default_max_beliefs",
+           "transition_groups"]
 
 
 # ----- the blind-policy lower bound ------------------------------------------------
@@ -158,7 +159,7 @@ def _support_values(beliefs: jax.Array, alphas_t: jax.Array, support: int) -> ja
 
 def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax.Array,
                   support: int | None = None, alphas_t: jax.Array | None = None,
-                  obs_support: int | None = None):
+                  obs_support: int | None = None, groups: tuple | None = None):
     """One point-based backup of ``alphas`` at every belief.
 
     Args:
@@ -178,6 +179,10 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         probability zero scores 0 against every vector, so the dense backup picks
         row 0 for it, and so does this one; a batch with a wider belief takes the
         dense branch (``lax.cond``).
+      groups: ``None``, or a static partition of the actions into tuples of
+        actions with the same transition rows (:func:`transition_groups`): each
+        group predicts, finds the support and gathers vector rows once (RockSample's
+        eight checks do not move the state). Used on the batched-actions path.
 
     Returns:
       ``(new_alphas float32[M, S], new_actions int32[M], new_values float32[M],
@@ -186,7 +191,6 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
       value (for the keep-the-better rule).
     """
     O = jnp.asarray(model.O, jnp.float32)                             # [A, S', O]
-    O_rows = jnp.sum(O, axis=2)                                       # [A, S']
     R = masked_reward(model)                                          # [A, S]
     term = terminal_mask(model)
     gamma = model.discount
@@ -198,47 +202,61 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
     old_best = _argmax(old_vals_all)
     old_vals = jnp.max(old_vals_all, axis=1)
 
-    def backup_action(a):
-        """(alpha_a float32[M, S], its value at each belief float32[M])."""
-        pred = _predict_all(model, beliefs, a)                        # [M, S']
-        po = pred[:, None, :] * O[a].T[None]                          # [M, O, S']
-        if support is not None:
-            # Only the predicted belief's support matters: with ``support`` at least
-            # its size, top_k returns every non-zero entry (and some zeros), so the
-            # scores are exact at O(M O N support) instead of O(M O N S).
-            _, idx = jax.lax.top_k(pred, support)                     # [M, K]
-            rows = alphas_t[idx]                                      # [M, K, N]
+    # Beliefs without their terminal mass: every vector is 0 on terminal states,
+    # so this changes no score and makes the value identity below exact.
+    b_live = jnp.where(term[None], 0.0, beliefs)
+    r_live = b_live @ R.T                                             # [M, A]
 
-        def pick_of(po_k):                                            # [M, k, S'] -> [M, k]
+    def predicted(a):
+        """(predict(b, a) [M, S'], and with ``support`` its top entries' indices
+        [M, K] and the set's rows there [M, K, N])."""
+        pred = _predict_all(model, b_live, a)                         # [M, S']
+        if support is None:
+            return pred, None, None
+        # Only the predicted belief's support matters: with ``support`` at least
+        # its size, top_k returns every non-zero entry (and some zeros), so the
+        # scores are exact at O(M O N support) instead of O(M O N S).
+        _, idx = jax.lax.top_k(pred, support)                         # [M, K]
+        return pred, idx, alphas_t[idx]                               # rows [M, K, N]
+
+    def backup_action(a, shared=None):
+        """(pick int32[M, O], value float32[M]): the vector picked for each
+        observation and the backed-up vector's value at each belief,
+        ``b.R(a) + g sum_o max_n (p_o . alpha_n)`` (= ``b . alpha_a``, since
+        ``b . expect_next(f, a) = predict(b, a) . f``), without building
+        ``alpha_a``. ``shared``: :func:`predicted` for an action with the same
+        transitions."""
+        pred, idx, rows = predicted(a) if shared is None else shared
+        po = pred[:, None, :] * O[a].T[None]                          # [M, O, S']
+
+        def scores_of(po_k):                                          # [M, k, S'] -> [M, k, N]
             if support is None:
-                return _argmax(jnp.einsum("mos,ns->mon", po_k, alphas))
+                return jnp.einsum("mos,ns->mon", po_k, alphas)
             po_c = jnp.take_along_axis(po_k, idx[:, None, :], axis=2) # [M, k, K]
             # rows of the transposed set: a row gather is about 8x faster than
             # the column gather ``alphas[:, idx]`` on XLA:CPU
-            return _argmax(jnp.einsum("mok,mkn->mon", po_c, rows))
+            return jnp.einsum("mok,mkn->mon", po_c, rows)
 
-        def fut_all(po, p_obs):
-            sel = alphas[pick_of(po)]                                 # [M, O, S']
-            return jnp.einsum("mos,so->ms", sel, O[a])                # [M, S']
+        def picks_all(po, p_obs):
+            sc = scores_of(po)
+            return _argmax(sc), jnp.sum(jnp.max(sc, axis=2), axis=1)
 
-        def fut_few(po, p_obs):
-            _, oi = jax.lax.top_k(p_obs, obs_support)                 # [M, k]
-            sel = alphas[pick_of(jnp.take_along_axis(po, oi[:, :, None], axis=1))]
-            o_k = O[a].T[oi]                                          # [M, k, S']
+        def picks_few(po, p_obs):
             # the other observations (probability zero at b) take row 0, as in
-            # the dense backup
-            rest = O_rows[a][None] - jnp.sum(o_k, axis=1)             # [M, S']
-            return jnp.sum(sel * o_k, axis=1) + rest * alphas[0][None]
+            # the dense backup, and add nothing to the value
+            _, oi = jax.lax.top_k(p_obs, obs_support)                 # [M, k]
+            sc = scores_of(jnp.take_along_axis(po, oi[:, :, None], axis=1))
+            pick = jnp.zeros(p_obs.shape, jnp.int32)
+            pick = pick.at[jnp.arange(pick.shape[0])[:, None], oi].set(_argmax(sc))
+            return pick, jnp.sum(jnp.max(sc, axis=2), axis=1)
 
         if obs_support is None:
-            fut = fut_all(po, None)
+            pick, fut_val = picks_all(po, None)
         else:
             p_obs = jnp.sum(po, axis=2)                               # [M, O]
             few = jnp.all(jnp.sum(p_obs > 0, axis=1) <= obs_support)
-            fut = jax.lax.cond(few, fut_few, fut_all, po, p_obs)
-        alpha_a = R[a][None] + gamma * model.expect_next(fut, a)     # [M, S]
-        alpha_a = jnp.where(term[None], 0.0, alpha_a)
-        return alpha_a, jnp.sum(alpha_a * beliefs, axis=1)
+            pick, fut_val = jax.lax.cond(few, picks_few, picks_all, po, p_obs)
+        return pick, r_live[:, a] + gamma * fut_val
 
     M, S = beliefs.shape
     A = model.num_actions
@@ -246,24 +264,43 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
     if obs_support is None and _vectorise_actions(model, M, alphas.shape[0], support):
         # small problems: all actions as one batch (a few large ops instead of a
         # loop of many small ones; the loop's per-op overhead dominated Hallway)
-        al_all, val_all = jax.vmap(backup_action)(acts)               # [A, M, S], [A, M]
+        if groups is None or len(groups) == A:
+            pick_all, val_all = jax.vmap(backup_action)(acts)         # [A, M, O], [A, M]
+        else:
+            picks, vals = [None] * A, [None] * A
+            for g in groups:
+                shared = predicted(g[0])
+                pg, vg = jax.vmap(lambda a: backup_action(a, shared))(
+                    jnp.asarray(g, jnp.int32))
+                for j, a in enumerate(g):
+                    picks[a], vals[a] = pg[j], vg[j]
+            pick_all, val_all = jnp.stack(picks), jnp.stack(vals)
         new_act = _argmax(val_all.T)                                  # first best, as below
-        new_val = jnp.max(val_all, axis=0)
-        new_alpha = jnp.take_along_axis(al_all, new_act[None, :, None], axis=0)[0]
-        return new_alpha, new_act, new_val, old_best, old_vals
+        pick = jnp.take_along_axis(pick_all, new_act[None, :, None], axis=0)[0]
+    else:
+        def per_action(carry, a):
+            best_pick, best_act, best_val = carry
+            pick_a, val = backup_action(a)
+            better = val > best_val
+            best_pick = jnp.where(better[:, None], pick_a, best_pick)
+            best_act = jnp.where(better, a, best_act)
+            best_val = jnp.where(better, val, best_val)
+            return (best_pick, best_act, best_val), None
 
-    def per_action(carry, a):
-        best_alpha, best_act, best_val = carry
-        alpha_a, val = backup_action(a)
-        better = val > best_val
-        best_alpha = jnp.where(better[:, None], alpha_a, best_alpha)
-        best_act = jnp.where(better, a, best_act)
-        best_val = jnp.where(better, val, best_val)
-        return (best_alpha, best_act, best_val), None
-
-    init = (jnp.zeros((M, S), jnp.float32), jnp.zeros((M,), jnp.int32),
-            jnp.full((M,), -jnp.inf, jnp.float32))
-    (new_alpha, new_act, new_val), _ = jax.lax.scan(per_action, init, acts)
+        init = (jnp.zeros((M, model.num_obs), jnp.int32), jnp.zeros((M,), jnp.int32),
+                jnp.full((M,), -jnp.inf, jnp.float32))
+        (pick, new_act, _), _ = jax.lax.scan(per_action, init, acts)
+    # Only the best action's vector is built (A times fewer [M, O, S] gathers and
+    # expectations: a 16-belief backup on RockSample_7_8 75 -> 40 ms).
+    sel = alphas[pick]                                                # [M, O, S']
+    fut = jnp.einsum("mos,mso->ms", sel, O[new_act])                  # [M, S']
+    if hasattr(model, "num_successors"):
+        nxt = jax.vmap(lambda f, a: model.expect_next(f[None], a)[0])(fut, new_act)
+    else:       # dense rows of T: one expectation per action, masked (no [M, S, S] gather)
+        nxt = jnp.sum(jax.vmap(lambda a: model.expect_next(
+            jnp.where((new_act == a)[:, None], fut, 0.0), a))(acts), axis=0)
+    new_alpha = jnp.where(term[None], 0.0, R[new_act] + gamma * nxt)  # [M, S]
+    new_val = jnp.sum(new_alpha * beliefs, axis=1)
     return new_alpha, new_act, new_val, old_best, old_vals
 
 
@@ -279,12 +316,29 @@ def _vectorise_actions(model: Any, M: int, N: int, support: int | None,
     return A * M * O * max(N, S) <= max_elements and A * M * K * N <= max_elements
 
 
-point_backup = jax.jit(_point_backup, static_argnames=("support", "obs_support"))
+def transition_groups(model: Any) -> tuple[tuple[int, ...], ...] | None:
+    """The actions grouped by identical transition rows (host side, on a concrete
+    model), in order of their first action; ``None`` when every action moves the
+    state its own way. A static argument of the backups (:func:`_point_backup`)."""
+    if hasattr(model, "num_successors"):
+        keys = [np.asarray(model.next_states[a]).tobytes() + np.asarray(model.next_probs[a]).tobytes()
+                for a in range(model.num_actions)]
+    else:
+        keys = [np.asarray(model.T[a]).tobytes() for a in range(model.num_actions)]
+    groups: dict[bytes, list[int]] = {}
+    for a, k in enumerate(keys):
+        groups.setdefault(k, []).append(a)
+    if len(groups) == model.num_actions:
+        return None
+    return tuple(tuple(g) for g in groups.values())
 
 
-@partial(jax.jit, static_argnames=("batch", "support", "obs_support"))
+point_backup = jax.jit(_point_backup, static_argnames=("support", "obs_support", "groups"))
+
+
+@partial(jax.jit, static_argnames=("batch", "support", "obs_support", "groups"))
 def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, support: int | None = None,
-                   obs_support: int | None = None):
+                   obs_support: int | None = None, groups: tuple | None = None):
     """One Perseus sweep, entirely on device (one ``lax.while_loop``).
 
     Repeatedly picks ``batch`` beliefs at random among those whose value has not
@@ -295,7 +349,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     Args:
       beliefs: float32[M, S]; valid: bool[M] (padding rows False).
       alphas: float32[N, S]; actions: int32[N] (padding rows are copies).
-      support, obs_support: as in :func:`_point_backup`.
+      support, obs_support, groups: as in :func:`_point_backup`.
 
     Returns:
       ``(new_alphas float32[M + batch, S], new_actions int32[M + batch], count)``:
@@ -340,7 +394,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         picked = pending[idx]
         nb = beliefs[idx]
         al, ac, val, ob, _ = _point_backup(model, nb, alphas, actions, support, alphas_t,
-                                           obs_support)
+                                           obs_support, groups)
         keep_new = val >= v_old[idx]
         cand = jnp.where(keep_new[:, None], al, alphas[ob])
         cand_u = jnp.where(keep_new, ac, actions[ob])
@@ -359,9 +413,10 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     return buf_a, buf_u, n
 
 
-@partial(jax.jit, static_argnames=("support", "window", "obs_support"))
+@partial(jax.jit, static_argnames=("support", "window", "obs_support", "groups"))
 def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | None = None,
-                       window: int = 4, obs_support: int | None = None):
+                       window: int = 4, obs_support: int | None = None,
+                       groups: tuple | None = None):
     """Back up trajectory beliefs from the last step to the first (HSVI-style).
 
     Each step is backed up against the set plus the vectors of the ``window``
@@ -376,7 +431,7 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
       traj_b: float32[H, K, S] beliefs (step-major); traj_ok: bool[H, K].
       alphas: float32[C, S]; actions: int32[C] (padding rows are copies of row 0).
       window: steps of new vectors scored along with the set (static, >= 1).
-      support, obs_support: as in :func:`_point_backup`.
+      support, obs_support, groups: as in :func:`_point_backup`.
 
     Returns:
       ``(float32[C + H K, S], int32[C + H K])``: the set followed by the new vectors
@@ -399,7 +454,7 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         d = H - 1 - i
         al, ac, val, _, old_v = _point_backup(model, traj_b[d], work, worku, support,
                                               workt if support is not None else None,
-                                              obs_support)
+                                              obs_support, groups)
         use = traj_ok[d] & (val > old_v)
         al = jnp.where(use[:, None], al, alphas[0])
         ac = jnp.where(use, ac, actions[0])
@@ -716,6 +771,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         model = _with_successor_lists(model)
     gamma = check_discount(model, "pbvi")
     S = model.num_states
+    groups = transition_groups(model)
     if depth is None:
         depth = int(min(100, round(2.0 / (1.0 - gamma))))
     if int(depth) <= 0:
@@ -830,7 +886,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             if trajectory_backups:
                 buf_a, buf_u = _trajectory_backup(model, new_b, ok, jnp.asarray(al_pad),
                                                   jnp.asarray(ac_pad), support=support,
-                                                  obs_support=obs_support)
+                                                  obs_support=obs_support, groups=groups)
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
             if tighten:
                 tu = time.perf_counter()
@@ -869,7 +925,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         buf_a, buf_u, count = _perseus_sweep(model, k, jnp.asarray(B), jnp.asarray(valid),
                                              jnp.asarray(al_pad), jnp.asarray(ac_pad),
                                              batch=int(min(batch, cap_m)), support=support,
-                                             obs_support=obs_support)
+                                             obs_support=obs_support, groups=groups)
         count = int(count)
         # slice on the host: slicing the device array compiles a program per count
         new_a, new_u = np.asarray(buf_a)[:count], np.asarray(buf_u)[:count]
