@@ -227,7 +227,6 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         ``alpha_a``. ``shared``: :func:`predicted` for an action with the same
         transitions."""
         pred, idx, rows = predicted(a) if shared is None else shared
-        po = pred[:, None, :] * O[a].T[None]                          # [M, O, S']
 
         def scores_of(po_k):                                          # [M, k, S'] -> [M, k, N]
             if support is None:
@@ -237,25 +236,26 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
             # the column gather ``alphas[:, idx]`` on XLA:CPU
             return jnp.einsum("mok,mkn->mon", po_c, rows)
 
-        def picks_all(po, p_obs):
-            sc = scores_of(po)
+        def picks_all(pred, p_obs):
+            sc = scores_of(pred[:, None, :] * O[a].T[None])          # po: [M, O, S']
             return _argmax(sc), jnp.sum(jnp.max(sc, axis=2), axis=1)
 
-        def picks_few(po, p_obs):
+        def picks_few(pred, p_obs):
             # the other observations (probability zero at b) take row 0, as in
-            # the dense backup, and add nothing to the value
+            # the dense backup, and add nothing to the value; only the k
+            # successors are formed ([M, k, S'], not [M, O, S'])
             _, oi = jax.lax.top_k(p_obs, obs_support)                 # [M, k]
-            sc = scores_of(jnp.take_along_axis(po, oi[:, :, None], axis=1))
+            sc = scores_of(pred[:, None, :] * O[a].T[oi])
             pick = jnp.zeros(p_obs.shape, jnp.int32)
             pick = pick.at[jnp.arange(pick.shape[0])[:, None], oi].set(_argmax(sc))
             return pick, jnp.sum(jnp.max(sc, axis=2), axis=1)
 
         if obs_support is None:
-            pick, fut_val = picks_all(po, None)
+            pick, fut_val = picks_all(pred, None)
         else:
-            p_obs = jnp.sum(po, axis=2)                               # [M, O]
+            p_obs = pred @ O[a]                                       # [M, O]
             few = jnp.all(jnp.sum(p_obs > 0, axis=1) <= obs_support)
-            pick, fut_val = jax.lax.cond(few, picks_few, picks_all, po, p_obs)
+            pick, fut_val = jax.lax.cond(few, picks_few, picks_all, pred, p_obs)
         return pick, r_live[:, a] + gamma * fut_val
 
     M, S = beliefs.shape
@@ -335,6 +335,10 @@ def transition_groups(model: Any) -> tuple[tuple[int, ...], ...] | None:
 
 point_backup = jax.jit(_point_backup, static_argnames=("support", "obs_support", "groups"))
 
+#: Rows per block of the sweep's value computations (the belief buffer is padded
+#: to a multiple of it).
+_ROWS = 64
+
 
 @partial(jax.jit, static_argnames=("batch", "support", "obs_support", "groups"))
 def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, support: int | None = None,
@@ -357,22 +361,41 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
       it is at least its value under ``alphas``.
     """
     M, S = beliefs.shape
+    # Values are computed for the valid rows only, in blocks of ``_ROWS`` (the
+    # buffer keeps its final size all run, so early sweeps are mostly padding:
+    # TagAvoid's last sweep holds 4,203 beliefs in 8,192 rows).
+    blk = _ROWS if M % _ROWS == 0 else M
+    n_blocks = (jnp.sum(valid.astype(jnp.int32)) + blk - 1) // blk
+
+    def blockwise(row_values, init):
+        """``init`` [M] with the valid blocks replaced by ``row_values(lo)``, the
+        values of rows ``lo .. lo + blk - 1`` (float32[blk])."""
+        def body(i, out):
+            lo = i * blk
+            return jax.lax.dynamic_update_slice(out, row_values(lo), (lo,))
+        return jax.lax.fori_loop(0, n_blocks, body, init)
+
+    rows_of = lambda x, lo: jax.lax.dynamic_slice_in_dim(x, lo, blk)
     if support is None:
         alphas_t = None
-        v_old = jnp.max(beliefs @ alphas.T, axis=1)                   # [M]
+        v_old = blockwise(lambda lo: jnp.max(rows_of(beliefs, lo) @ alphas.T, axis=1),
+                          jnp.full((M,), -jnp.inf, jnp.float32))
 
-        def values_of(cand):                                          # [M, batch]
-            return beliefs @ cand.T
+        def values_of(cand, init):                                    # max over cand, [M]
+            return blockwise(lambda lo: jnp.max(rows_of(beliefs, lo) @ cand.T, axis=1), init)
     else:
         # sparse beliefs: each one's support (at most ``support`` entries) once
         # per sweep; values then cost O(M support N) instead of O(M S N)
         alphas_t = alphas.T                                           # [S, N]
         bv, bi = jax.lax.top_k(beliefs, support)                      # [M, K]
-        v_old = jax.lax.map(lambda vi: jnp.max(vi[0] @ alphas_t[vi[1]]), (bv, bi),
-                            batch_size=64)
+        v_old = blockwise(lambda lo: jnp.max(jnp.einsum(
+            "mk,mkn->mn", rows_of(bv, lo), alphas_t[rows_of(bi, lo)]), axis=1),
+            jnp.full((M,), -jnp.inf, jnp.float32))
 
-        def values_of(cand):
-            return jnp.einsum("mk,mkn->mn", bv, cand.T[bi])
+        def values_of(cand, init):
+            cand_t = cand.T
+            return blockwise(lambda lo: jnp.max(jnp.einsum(
+                "mk,mkn->mn", rows_of(bv, lo), cand_t[rows_of(bi, lo)]), axis=1), init)
     cap = M + batch
     buf_a = jnp.zeros((cap, S), jnp.float32)
     buf_u = jnp.zeros((cap,), jnp.int32)
@@ -403,7 +426,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         cand_u = jnp.where(picked, cand_u, cand_u[first])
         buf_a = jax.lax.dynamic_update_slice(buf_a, cand, (n, 0))
         buf_u = jax.lax.dynamic_update_slice(buf_u, cand_u, (n,))
-        v_new = jnp.maximum(v_new, jnp.max(values_of(cand), axis=1))
+        v_new = jnp.maximum(v_new, values_of(cand, jnp.full((M,), -jnp.inf, jnp.float32)))
         # a picked belief is covered by its own candidate (up to round-off)
         done = done.at[idx].set(done[idx] | picked)
         return buf_a, buf_u, n + batch, v_new, done, key
