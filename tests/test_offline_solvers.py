@@ -554,3 +554,14 @@ def test_actions_with_the_same_transitions_share_their_prediction():
         grouped = _point_backup(m, B, al, ac, support, groups=groups)
         for x, y in zip(plain, grouped):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+
+def test_pbvi_same_seed_same_vectors_without_the_time_share(tiger):
+    """Apart from the sawtooth's time share (a share of seconds), nothing in PBVI
+    depends on the clock: with the FIB upper bound, the same seed and the same
+    number of sweeps give the same vectors and bounds."""
+    runs = [pbvi(tiger, 60.0, seed=3, tol=0.0, max_sweeps=12, upper_bound="fib") for _ in range(2)]
+    np.testing.assert_array_equal(np.asarray(runs[0].policy.alphas), np.asarray(runs[1].policy.alphas))
+    assert [h[1:] for h in runs[0].history] == [h[1:] for h in runs[1].history]
+    assert runs[0].iterations == runs[1].iterations

@@ -678,6 +678,35 @@ def _dedupe(alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.nda
     return alphas[idx], actions[idx]
 
 
+@partial(jax.jit, donate_argnums=0)
+def _put_rows(buf: jax.Array, idx: jax.Array, rows: jax.Array) -> jax.Array:
+    """``buf`` with ``rows`` written at ``idx`` (indices past the end are dropped),
+    in place (the buffer is donated)."""
+    return buf.at[idx].set(rows, mode="drop")
+
+
+def _belief_buffer(buf: jax.Array | None, n_dev: int, beliefs: list, b0: np.ndarray,
+                   cap: int) -> tuple[jax.Array, int]:
+    """The sweep's belief buffer float32[cap, S] on device: the beliefs, then
+    copies of ``b0``. Rows added since the last call are written in place (padded
+    to a power-of-two count, at least 64, so the update compiles a few times):
+    building and uploading the whole buffer took 0.23 s per sweep on
+    RockSample_7_8 (1,600 x 12,800)."""
+    M = len(beliefs)
+    if buf is None or buf.shape[0] != cap:
+        return jnp.asarray(np.stack(beliefs + [b0] * (cap - M)).astype(np.float32)), M
+    if n_dev == M:
+        return buf, M
+    k = M - n_dev
+    width = max(64, 1 << (k - 1).bit_length())
+    rows = np.empty((width, b0.shape[0]), np.float32)
+    rows[:k] = np.stack(beliefs[n_dev:M])
+    rows[k:] = b0
+    idx = np.full(width, cap, np.int32)
+    idx[:k] = np.arange(n_dev, M)
+    return _put_rows(buf, jnp.asarray(idx), jnp.asarray(rows)), M
+
+
 def _hash_rows(x: np.ndarray, decimals: int = 6) -> list[bytes]:
     r = np.round(x.astype(np.float64), decimals) + 0.0   # +0.0 folds -0.0 into 0.0
     return [row.tobytes() for row in r]
@@ -749,7 +778,13 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         took 25 s).
       upper_share: the largest share of the wall time (counted from the end of
         the first second) spent on the sawtooth's rounds: its guided trajectories,
-        upper backups along them, at the point masses and at ``b0``.
+        upper backups along them, at the point masses and at ``b0``. Being a
+        share of seconds, it makes the schedule depend on the clock: with the
+        sawtooth on, two runs with the same seed can take different paths
+        (RockSample_7_8 took 5 or 6 sweeps to its final bound from one warm run
+        to the next). A share of backups instead was deterministic but
+        misjudged their costs (Hallway's 10 s bound 1.0 s -> 5.7 s); with
+        ``upper_bound="fib"`` the run depends on the seed alone.
       upper_trajectories: trajectories per expansion that follow HSVI's rule
         (upper-greedy action, observation drawn in proportion to its weighted
         gap) and along which the upper bound is backed up; the others stay as
@@ -833,6 +868,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     alphas = np.asarray(blind.alphas)
     actions = np.asarray(blind.actions)
     beliefs = [b0]
+    B_dev, n_dev = None, 0         # the sweep's belief buffer, on device (its first n_dev rows)
     seen = set(_hash_rows(b0[None]))
     key = jax.random.key(seed)
 
@@ -940,12 +976,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         # beliefs took 1.9-3.0 s, with 1,536 or 1,600 rows 0.34-0.37 s
         cap_m = -(-max_b // 64) * 64
         cap_a = _capacity(n_al, min_cap)
-        B = np.stack(beliefs + [b0] * (cap_m - M)).astype(np.float32)
+        B_dev, n_dev = _belief_buffer(B_dev, n_dev, beliefs, b0, cap_m)
         al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
         ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
         valid = np.arange(cap_m) < M
         key, k = jax.random.split(key)
-        buf_a, buf_u, count = _perseus_sweep(model, k, jnp.asarray(B), jnp.asarray(valid),
+        buf_a, buf_u, count = _perseus_sweep(model, k, B_dev, jnp.asarray(valid),
                                              jnp.asarray(al_pad), jnp.asarray(ac_pad),
                                              batch=int(min(batch, cap_m)), support=support,
                                              obs_support=obs_support, groups=groups)
