@@ -97,10 +97,9 @@ def use_cores(count: int) -> list[int] | None:
     bytes), and there the hand-offs cost more than the second core gives: measured
     on this project's 2-core machine, PO-UCT on Tiger at batch 1 ran 38k
     simulations/s on two cores and 80k on one, POMCP on RockSample(7,8) at batch
-    1,000 ran 114k as one program over two cores and 258k as one program per core,
-    and PBVI reached Hallway2's 60 s SARSOP bound after 1.43 s on two cores and
-    0.83 s on one (on RockSample_7_8 and TagAvoid the two were within the spread
-    between runs; BENCHMARKS.md). To use every core, give each its own device
+    1,000 ran 114k as one program over two cores and 258k as one program per core
+    (BENCHMARKS.md). Programs of larger operations (PBVI's backups on TagAvoid or
+    RockSample_7_8) do gain from the pool. To use every core, give each its own device
     (:func:`configure_host_devices`) and its own episodes, as ``run_batch`` does.
 
     Like :func:`configure_host_devices`, this must run before JAX creates its CPU

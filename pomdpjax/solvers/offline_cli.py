@@ -68,8 +68,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--out", default=None, help="save the policy (.npz or .policy)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--cores", type=_positive_int("--cores"), default=None,
-                   help="run on this many of the machine's cores (default: all; one "
-                        "core was faster for pbvi on the small files, see docs/offline.md)")
+                   help="run on this many of the machine's cores (default: all; see "
+                        "docs/offline.md for what one core against two measured)")
     p.add_argument("--no-cache", action="store_true",
                    help="do not use the persistent compilation cache")
     p.add_argument("--cache-dir", default=None,
