@@ -10,12 +10,17 @@ alpha vectors ``Gamma`` (``float32[N, S]``), and alternates
 
        alpha_{a,b} = R(a) + g expect_next(sum_o O[a, :, o] * alpha_{i*(b,a,o)}, a)
 
-   The best action's vector is kept for ``b`` when it improves on ``b``'s current
+   Every action is scored at ``b`` without building its vector
+   (``b . alpha_{a,b} = b . R(a) + g sum_o max_i p_o . alpha_i``), and only the best
+   action's vector is formed; actions with the same transition rows share their
+   prediction (:func:`transition_groups`). The best action's vector is kept for
+   ``b`` when it improves on ``b``'s current
    value, otherwise ``b``'s current best vector is kept (the Perseus rule), so the
    value at every belief of ``B``, ``b0`` included, never decreases. ``Gamma``
    becomes the distinct winners. Cost per sweep: ``O(A * M * N * O * K)`` flops,
    ``K`` the largest support of a predicted belief (``S`` when beliefs are
-   spread), plus ``A * M`` calls of ``predict`` / ``expect_next``.
+   spread), plus ``A * M`` calls of ``predict`` (one per group) and ``M`` of
+   ``expect_next``.
 2. **belief expansion** by forward simulation: a batch of trajectories from ``b0``
    (one ``lax.scan``, all trajectories at once), each step choosing the lower
    bound's greedy action, the upper bound's greedy action or a random one, and an
