@@ -74,7 +74,9 @@ def main(argv=None) -> int:
     from pomdpjax.models.io import load_model
     from pomdpjax.simulate import evaluate
 
-    out = {"machine": {"cpus": os.cpu_count(), "cores_used": len(os.sched_getaffinity(0)),
+    from pomdpjax.batch import available_cores
+
+    out = {"machine": {"cpus": os.cpu_count(), "cores_used": available_cores(),
                        "jax": jax.__version__,
                        "device": str(jax.devices()[0])},
            "cap_s": args.cap, "results": []}

@@ -162,12 +162,8 @@ def _part(name: str, args, part: str, cores: int | None, per_device: bool = Fals
     if out.returncode != 0:
         raise SystemExit(f"{' '.join(cmd)} failed:\n{out.stderr[-3000:]}")
     res = json.loads(out.stdout.strip().splitlines()[-1])
-    res["cores"] = cores or _machine_cores()
+    res["cores"] = cores or pj_batch.available_cores()
     return res
-
-
-def _machine_cores() -> int:
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
 
 
 def pomdp_py(python: str, name: str, sims: int, episodes: int, steps: int | None) -> dict:

@@ -296,7 +296,7 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
                 jnp.full((M,), -jnp.inf, jnp.float32))
         (pick, new_act, _), _ = jax.lax.scan(per_action, init, acts)
     # Only the best action's vector is built (A times fewer [M, O, S] gathers and
-    # expectations: a 16-belief backup on RockSample_7_8 75 -> 40 ms).
+    # expectations: a 16-belief backup on RockSample_7_8 75 -> 53 ms).
     sel = alphas[pick]                                                # [M, O, S']
     fut = jnp.einsum("mos,mso->ms", sel, O[new_act])                  # [M, S']
     if hasattr(model, "num_successors"):
@@ -372,35 +372,30 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     blk = _ROWS if M % _ROWS == 0 else M
     n_blocks = (jnp.sum(valid.astype(jnp.int32)) + blk - 1) // blk
 
-    def blockwise(row_values, init):
-        """``init`` [M] with the valid blocks replaced by ``row_values(lo)``, the
-        values of rows ``lo .. lo + blk - 1`` (float32[blk])."""
-        def body(i, out):
-            lo = i * blk
-            return jax.lax.dynamic_update_slice(out, row_values(lo), (lo,))
-        return jax.lax.fori_loop(0, n_blocks, body, init)
-
     rows_of = lambda x, lo: jax.lax.dynamic_slice_in_dim(x, lo, blk)
     if support is None:
         alphas_t = None
-        v_old = blockwise(lambda lo: jnp.max(rows_of(beliefs, lo) @ alphas.T, axis=1),
-                          jnp.full((M,), -jnp.inf, jnp.float32))
 
-        def values_of(cand, init):                                    # max over cand, [M]
-            return blockwise(lambda lo: jnp.max(rows_of(beliefs, lo) @ cand.T, axis=1), init)
+        def block_max(lo, vecs_t):                                    # [blk]
+            return jnp.max(rows_of(beliefs, lo) @ vecs_t, axis=1)
     else:
         # sparse beliefs: each one's support (at most ``support`` entries) once
         # per sweep; values then cost O(M support N) instead of O(M S N)
         alphas_t = alphas.T                                           # [S, N]
         bv, bi = jax.lax.top_k(beliefs, support)                      # [M, K]
-        v_old = blockwise(lambda lo: jnp.max(jnp.einsum(
-            "mk,mkn->mn", rows_of(bv, lo), alphas_t[rows_of(bi, lo)]), axis=1),
-            jnp.full((M,), -jnp.inf, jnp.float32))
 
-        def values_of(cand, init):
-            cand_t = cand.T
-            return blockwise(lambda lo: jnp.max(jnp.einsum(
-                "mk,mkn->mn", rows_of(bv, lo), cand_t[rows_of(bi, lo)]), axis=1), init)
+        def block_max(lo, vecs_t):
+            return jnp.max(jnp.einsum("mk,mkn->mn", rows_of(bv, lo), vecs_t[rows_of(bi, lo)]),
+                           axis=1)
+
+    def values_of(vecs_t):
+        """float32[M]: each valid belief's best value over the vectors
+        ``vecs_t`` float32[S, n] (-inf on the padding rows)."""
+        def body(i, out):
+            return jax.lax.dynamic_update_slice(out, block_max(i * blk, vecs_t), (i * blk,))
+        return jax.lax.fori_loop(0, n_blocks, body, jnp.full((M,), -jnp.inf, jnp.float32))
+
+    v_old = values_of(alphas.T if alphas_t is None else alphas_t)
     cap = M + batch
     buf_a = jnp.zeros((cap, S), jnp.float32)
     buf_u = jnp.zeros((cap,), jnp.int32)
@@ -431,7 +426,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         cand_u = jnp.where(picked, cand_u, cand_u[first])
         buf_a = jax.lax.dynamic_update_slice(buf_a, cand, (n, 0))
         buf_u = jax.lax.dynamic_update_slice(buf_u, cand_u, (n,))
-        v_new = jnp.maximum(v_new, values_of(cand, jnp.full((M,), -jnp.inf, jnp.float32)))
+        v_new = jnp.maximum(v_new, values_of(cand.T))
         # a picked belief is covered by its own candidate (up to round-off)
         done = done.at[idx].set(done[idx] | picked)
         return buf_a, buf_u, n + batch, v_new, done, key
