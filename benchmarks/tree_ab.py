@@ -13,7 +13,8 @@ that many beliefs), simulations per plan, rounds, then the variant files. Each
 variant is loaded as a module and patched into the planners before they are
 built. Prints each variant's actions and root Q-values (equal layouts give equal
 searches) and then one JSON line: best and median simulations/s (process CPU
-time) and the median's ratio to the first variant.
+time), the median's ratio to the first variant, and each variant's compile time
+(lowering included, wall).
 """
 import importlib.util
 import json
@@ -41,7 +42,7 @@ def main():
         model = pj.make("rocksample-7-8", legal_moves_only=True)
         belief = pj.Particles.from_model(jax.random.key(0), model, 1000)
     keys = jax.random.split(jax.random.key(2), batch)
-    compiled = []
+    compiled, compile_s = [], []
     for i, path in enumerate(files):
         spec = importlib.util.spec_from_file_location(f"tree_variant_{i}", path)
         mod = importlib.util.module_from_spec(spec)
@@ -70,7 +71,9 @@ def main():
             fn = jax.vmap(one)
             bcast = lambda x: jnp.broadcast_to(x, (batch,) + x.shape)
             args = (keys, jax.tree_util.tree_map(bcast, belief), jax.tree_util.tree_map(bcast, state))
+        t0 = time.perf_counter()
         f = jax.jit(fn).lower(*args).compile()
+        compile_s.append(time.perf_counter() - t0)
         a, q = jax.block_until_ready(f(*args))
         print(path, "actions", np.bincount(np.asarray(a), minlength=model.num_actions).tolist(),
               "mean root Q", np.asarray(q).mean(0)[:3].tolist(), file=sys.stderr)
@@ -85,7 +88,8 @@ def main():
     med0 = float(np.median(times[0]))
     print(json.dumps({"problem": name, "batch": batch, "sims": sims, "rounds": rounds, "variants": [
         {"file": p, "best_sims_per_s": n / min(t), "median_sims_per_s": n / float(np.median(t)),
-         "median_ratio_to_first": med0 / float(np.median(t))} for p, t in zip(files, times)]}))
+         "median_ratio_to_first": med0 / float(np.median(t)), "compile_s": c}
+        for p, t, c in zip(files, times, compile_s)]}))
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -103,10 +104,9 @@ def _batch1(name: str, sims: int, steps: int) -> dict:
 def _batched(name: str, sims: int, batch: int, per_device: bool) -> dict:
     """Batch B: ``vmap(plan)`` over B beliefs and keys. ``per_device``: one
     program per local device on its B / D beliefs, dispatched together (the main
-    job's layout, :func:`pomdpjax.batch.compile_per_device`); else one program
+    job's layout, :func:`pomdpjax.batch.compile_per_device`: compiled once, loaded
+    on the other devices); else one program
     on the default device."""
-    from concurrent.futures import ThreadPoolExecutor
-
     model, belief, make_planner, solver, depth = _problem(name)
     planner = make_planner(sims)
     state = planner.init(jax.random.key(0), model, belief)
@@ -126,9 +126,10 @@ def _batched(name: str, sims: int, batch: int, per_device: bool) -> dict:
         sb = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (per,) + x.shape), state)
         args.append(jax.device_put((keys[i * per:(i + 1) * per], bb, sb), d))
     t0, c0 = time.perf_counter(), time.process_time()
-    lowered = [jax.jit(jax.vmap(one)).lower(*a) for a in args]
-    with ThreadPoolExecutor(max_workers=len(lowered)) as pool:
-        compiled = list(pool.map(lambda lo: lo.compile(), lowered))
+    # compiled once, loaded on the other devices (as the main job does)
+    place = [SimpleNamespace(device=d, args=a) for d, a in zip(devices, args)]
+    compiled = pj_batch.load_on_devices(lambda it: jax.jit(jax.vmap(one)).lower(*it.args),
+                                        place[0], place[1:], fallback=False)
     compileb = (time.perf_counter() - t0, time.process_time() - c0)
 
     def run():

@@ -55,7 +55,7 @@ __all__ = [
     "configure_host_devices", "available_cores", "use_cores", "compile_small_loops",
     "SMALL_LOOP_BYTES", "prefer_wide_vectors", "xla_cpu_defaults", "enable_compilation_cache",
     "default_cache_dir", "init_distributed", "check_coordinator", "local_mesh",
-    "compile_per_device", "chunk_plan", "default_chunk_size", "run_batch",
+    "compile_per_device", "load_on_devices", "chunk_plan", "default_chunk_size", "run_batch",
     "BatchResult", "ProgressBar", "RunDirError", "load_episodes", "write_summary",
     "plot_returns", "clear_compiled",
 ]
@@ -377,8 +377,7 @@ def compile_per_device(env_model, agent_model, belief0, planner, max_steps, mesh
     """One compiled single-device runner per device of ``mesh``.
 
     ``keys`` is a key array laid out over ``mesh`` (``NamedSharding``, axis
-    ``"episodes"``); each device's program takes its own ``B / D`` keys. The
-    lowerings run in turn, the XLA compilations in parallel threads.
+    ``"episodes"``); each device's program takes its own ``B / D`` keys.
 
     Why per-device programs rather than one ``shard_map`` (or GSPMD, or ``pmap``)
     program: with jax 0.10.2 on CPU, XLA cannot lower the Philox PRNG's ``mulhi``
@@ -386,24 +385,137 @@ def compile_per_device(env_model, agent_model, belief0, planner, max_steps, mesh
     tree-search planners draw from Philox keys. Separate programs, dispatched
     asynchronously, keep every device busy, give each its own early exit, and
     compute exactly the same per-episode function.
-    """
-    from concurrent.futures import ThreadPoolExecutor
 
+    The programs are the same but for their device, so only the first device's
+    is compiled; the others load its machine code (:func:`load_on_devices`).
+    """
     from pomdpjax.simulate import make_batch_runner
 
     import inspect
 
     placed = "devices" in inspect.signature(make_batch_runner).parameters
     shards = sorted(keys.addressable_shards, key=lambda sh: sh.index[0].start or 0)
-    lowered = []
-    for sh in shards:
+
+    def lower(sh):
         extra = {"devices": [sh.device]} if placed else {}
         runner = make_batch_runner(env_model, agent_model, belief0, planner, max_steps, **extra)
-        lowered.append(runner.lower(sh.data))
-    if len(lowered) == 1:
-        return [lowered[0].compile()]
+        return runner.lower(sh.data)
+
+    return load_on_devices(lower, shards[0], shards[1:])
+
+
+def load_on_devices(lower: Callable[[Any], Any], first: Any, others: Sequence[Any],
+                    fallback: bool = True) -> list:
+    """Compile ``lower(first)`` once and load its executable on ``others``' devices.
+
+    Args:
+      lower: ``item -> jax.stages.Lowered``, a single-device program placed on
+        ``item.device`` (the programs of all items must differ in their device
+        alone: same function, same shapes).
+      first, others: items with a ``.device`` (array shards, say).
+      fallback: when loading a copy fails, compile each other item's program
+        instead (``False``: raise; the benchmarks and tests use it to be sure
+        that the copies were loaded).
+
+    Returns:
+      ``[compiled for first] + [one per item of others]``, each taking arguments
+      on its own item's device.
+
+    Why: XLA:CPU compiles a program's kernels on a thread pool over every core,
+    so one compilation on a 2-core machine takes about half the wall time of two
+    compiled side by side, one core each (measured: POMCP on RockSample(7,8), a
+    ``vmap`` over 500 beliefs, 7.7 s against 14-17 s; BENCHMARKS.md). The machine
+    code of a single-device program does not depend on which device it runs on, so
+    the other devices load a copy of it with their own device assignment
+    (``client.deserialize_executable``: 0.6 s for that program). Where that is not possible
+    (a JAX without the private serialisation API, a program with closed-over
+    constants), each device's program is compiled, in parallel threads, as
+    before.
+
+    With the persistent compilation cache on (:func:`enable_compilation_cache`),
+    every device's program is compiled, or loaded from the cache, for its own
+    device, as before, so that every one of them lands in the cache. Copies would
+    leave the cache without the other devices' programs, and cannot be made from
+    a program that was itself loaded from the cache (jaxlib 0.10.2: the copy
+    loads, then fails at its first call with "Function ... not found"); so a
+    second run would compile them all over again (measured on the main job:
+    38 s of compilation in the second run, against 10 s with every program
+    cached). As a guard, a cache hit while the first program compiles (JAX's
+    ``/jax/compilation_cache/cache_hits`` event) also rules copies out.
+    """
+    import jax
+
+    hits: list[str] = []
+
+    def on_event(event: str, **_: Any) -> None:
+        if event == _CACHE_HIT_EVENT:
+            hits.append(event)
+
+    jax.monitoring.register_event_listener(on_event)
+    try:
+        compiled0 = lower(first).compile()
+    finally:
+        jax.monitoring.unregister_event_listener(on_event)
+    out = [compiled0]
+    if not others:
+        return out
+    if not hits and not _persistent_cache_on():
+        try:
+            out += [_load_copy(compiled0, item.device) for item in others]
+            return out
+        except Exception:  # noqa: BLE001 - private API moved or refused: compile them
+            if not fallback:
+                raise
+    elif not fallback:
+        raise RuntimeError("the persistent compilation cache is on: every device's program "
+                           "is compiled (or loaded from the cache) for its own device")
+    from concurrent.futures import ThreadPoolExecutor
+
+    lowered = [lower(item) for item in others]
     with ThreadPoolExecutor(max_workers=len(lowered)) as pool:
-        return list(pool.map(lambda lo: lo.compile(), lowered))
+        return [compiled0] + list(pool.map(lambda lo: lo.compile(), lowered))
+
+
+_CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+
+
+def _persistent_cache_on() -> bool:
+    """Whether JAX's persistent compilation cache is switched on (a directory set)."""
+    import jax
+
+    return bool(jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir)
+
+
+def _load_copy(compiled: Any, device: Any) -> Any:
+    """``compiled`` (a single-device ``jax.stages.Compiled``) loaded on ``device``.
+
+    Goes through ``jax.experimental.serialize_executable`` with the device
+    assignment replaced; raises if any part of that path is missing.
+    """
+    import io
+
+    import jax
+    from jax._src.lib import xla_client as xc
+    from jax.experimental import serialize_executable as se
+
+    payload, in_tree, out_tree = se.serialize(compiled)
+    options = xc.CompileOptions()
+    options.device_assignment = xc.DeviceAssignment.create(np.array([[device.id]]))
+
+    class _Unpickler(se._JaxPjrtUnpickler):
+        def persistent_load(self, pid):
+            if pid[0] == "device":
+                return device
+            if pid[0] == "exec":
+                return self.backend.deserialize_executable(
+                    pid[1], executable_devices=self.execution_devices,
+                    compile_options=options)
+            return super().persistent_load(pid)
+
+    unloaded, args_info_flat, no_kwargs = _Unpickler(io.BytesIO(payload), device.client,
+                                                     [device]).load()
+    return jax.stages.Compiled(unloaded.load(), [], in_tree.unflatten(args_info_flat),
+                               out_tree, no_kwargs=no_kwargs)
 
 
 def _run_per_device(compiled: list, keys: Any) -> Any:

@@ -221,7 +221,19 @@ _SHARDED_SCRIPT = textwrap.dedent("""
     # Unsharded reference: a plain vmap of run_episode on one device.
     ref = jax.jit(jax.vmap(lambda k: run_episode(k, m, m, b0, pl, 12)))(episode_keys(key, 0, 101))
     ref = jax.tree_util.tree_map(np.asarray, ref)
+    # device 1 runs a copy of device 0's compiled program (loaded, not compiled)
+    copies = []
+    load = batch._load_copy
+    batch._load_copy = lambda c, d: copies.append(d.id) or load(c, d)
     r2 = batch.run_batch(key, m, m, b0, pl, 101, 12, chunk_size=25, devices=2)
+    assert copies == [1], copies
+    # and when a copy cannot be loaded, each device compiles its own
+    def refuse(c, d):
+        raise RuntimeError("no copy")
+    batch._load_copy = refuse
+    batch.clear_compiled()
+    r3 = batch.run_batch(key, m, m, b0, pl, 101, 12, chunk_size=25, devices=2)
+    np.testing.assert_array_equal(r3.discounted_returns, r2.discounted_returns)
     np.savez(sys.argv[1], ref_d=ref.discounted_return, ref_r=ref.undiscounted_return,
              ref_s=ref.steps,
              d2=r2.discounted_returns, r2=r2.returns, s2=r2.steps, dev2=r2.summary["devices"])
@@ -250,6 +262,45 @@ def test_sharded_equals_unsharded_episode_by_episode(tmp_path):
 @pytest.mark.slow
 def test_sharded_equals_unsharded_for_tree_search(tmp_path):
     _sharded_vs_unsharded(tmp_path, "pomcp")
+
+
+_COPY_SCRIPT = textwrap.dedent("""
+    import sys
+    from types import SimpleNamespace
+    from pomdpjax import batch
+    assert batch.configure_host_devices(2) == 2
+    if sys.argv[1]:
+        batch.enable_compilation_cache(sys.argv[1])
+    import jax, jax.numpy as jnp, numpy as np
+    f = jax.jit(lambda k, x: jnp.cumsum(jax.random.uniform(k, x.shape)) @ x)
+    items = [SimpleNamespace(device=d, args=jax.device_put((jax.random.key(i), jnp.arange(64.0)), d))
+             for i, d in enumerate(jax.local_devices())]
+    copies = []
+    load = batch._load_copy
+    batch._load_copy = lambda c, d: copies.append(d.id) or load(c, d)
+    cs = batch.load_on_devices(lambda it: f.lower(*it.args), items[0], items[1:])
+    for c, it in zip(cs, items):   # each program runs on its own device, as f would
+        np.testing.assert_array_equal(np.asarray(c(*it.args)), np.asarray(f(*it.args)))
+        assert c(*it.args).devices() == {it.device}
+    print(len(copies))
+""")
+
+
+def test_device_copies_and_the_persistent_cache(tmp_path):
+    # without the cache, device 1 loads a copy of device 0's executable; with it,
+    # each device compiles (then loads from the cache) its own: a copy of a program
+    # loaded from the cache fails at its first call, and copies would keep the
+    # other devices' programs out of the cache
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    made = []
+    for cache in ("", tmp_path / "cache", tmp_path / "cache"):
+        p = subprocess.run([sys.executable, "-c", _COPY_SCRIPT, str(cache)],
+                           env=env, capture_output=True, text=True, timeout=300, cwd=REPO)
+        assert p.returncode == 0, p.stderr[-3000:]
+        made.append(int(p.stdout.strip().splitlines()[-1]))
+    assert made == [1, 0, 0]
+    assert len(list((tmp_path / "cache").glob("jit__lambda-*"))) == 2   # one per device
 
 
 # ----------------------------------------------------------------------------- helpers
