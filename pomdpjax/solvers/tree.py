@@ -73,6 +73,7 @@ finite-horizon solutions.)
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from typing import Any, Callable
@@ -849,7 +850,10 @@ def search_with_time_limit(cfg: TreeSearchConfig, key: jax.Array, model: Any, be
         s = belief.sample(k)
         return init_tree(cfg, model, s, s if reservoir else None)
 
-    @jax.jit
+    # the tree is donated: each chunk updates it in place instead of copying all
+    # ``capacity`` rows (with 200,001 nodes, 88 MB on RockSample(7,8), the copies
+    # halved the simulations that fit 1 s)
+    @functools.partial(jax.jit, donate_argnums=0)
     def grow(tree, start):
         return run_simulations(cfg, model, tree, k_sims, belief.sample, start, chunk)
 
