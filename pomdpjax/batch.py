@@ -440,43 +440,31 @@ def load_on_devices(lower: Callable[[Any], Any], first: Any, others: Sequence[An
     loads, then fails at its first call with "Function ... not found"); so a
     second run would compile them all over again (measured on the main job:
     38 s of compilation in the second run, against 10 s with every program
-    cached). As a guard, a cache hit while the first program compiles (JAX's
-    ``/jax/compilation_cache/cache_hits`` event) also rules copies out.
+    cached).
     """
-    import jax
-
-    hits: list[str] = []
-
-    def on_event(event: str, **_: Any) -> None:
-        if event == _CACHE_HIT_EVENT:
-            hits.append(event)
-
-    jax.monitoring.register_event_listener(on_event)
+    if others and _persistent_cache_on():
+        if not fallback:
+            raise RuntimeError("the persistent compilation cache is on: every device's program "
+                               "is compiled (or loaded from the cache) for its own device")
+        return _compile_each(lower, [first, *others])
+    compiled0 = lower(first).compile()
     try:
-        compiled0 = lower(first).compile()
-    finally:
-        jax.monitoring.unregister_event_listener(on_event)
-    out = [compiled0]
-    if not others:
-        return out
-    if not hits and not _persistent_cache_on():
-        try:
-            out += [_load_copy(compiled0, item.device) for item in others]
-            return out
-        except Exception:  # noqa: BLE001 - private API moved or refused: compile them
-            if not fallback:
-                raise
-    elif not fallback:
-        raise RuntimeError("the persistent compilation cache is on: every device's program "
-                           "is compiled (or loaded from the cache) for its own device")
+        return [compiled0] + [_load_copy(compiled0, item.device) for item in others]
+    except Exception:  # noqa: BLE001 - private API moved or refused: compile them
+        if not fallback:
+            raise
+    return [compiled0] + _compile_each(lower, others)
+
+
+def _compile_each(lower: Callable[[Any], Any], items: Sequence[Any]) -> list:
+    """Each item's own program: lowered in turn, compiled in parallel threads."""
     from concurrent.futures import ThreadPoolExecutor
 
-    lowered = [lower(item) for item in others]
+    lowered = [lower(item) for item in items]
+    if len(lowered) == 1:
+        return [lowered[0].compile()]
     with ThreadPoolExecutor(max_workers=len(lowered)) as pool:
-        return [compiled0] + list(pool.map(lambda lo: lo.compile(), lowered))
-
-
-_CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+        return list(pool.map(lambda lo: lo.compile(), lowered))
 
 
 def _persistent_cache_on() -> bool:
