@@ -393,6 +393,105 @@ def test_observation_restricted_backup_is_exact():
     np.testing.assert_array_equal(np.asarray(d[1]), np.asarray(f[1]))
 
 
+def _few_observation_model(seed=4, S=30, A=3, nO=12):
+    """Each state moves to itself or one neighbour and emits one of two
+    observations (of ``nO``)."""
+    rng = np.random.default_rng(seed)
+    T = np.zeros((A, S, S))
+    for a in range(A):
+        for s in range(S):
+            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    O = np.zeros((A, S, nO))
+    for a in range(A):
+        for s in range(S):
+            O[a, s, [s % nO, (s + 5) % nO]] = rng.dirichlet([1, 1])
+    return pomdpjax.tabular_pomdp(T, O, rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9), rng
+
+
+def test_vectors_built_from_each_states_observations_are_exact():
+    """Building the best action's vector from the observations each state can
+    emit (``obs_per_state``) gives the vectors built over all observations."""
+    from pomdpjax.solvers.pbvi import _point_backup, observations_per_state
+
+    m, rng = _few_observation_model()
+    S = m.num_states
+    assert observations_per_state(m) == 2                     # 2 of 12
+    dense_obs = pomdpjax.tabular_pomdp(np.asarray(m.T), np.full((3, S, 12), 1.0 / 12),
+                                       np.asarray(m.R)[..., 0], np.asarray(m.b0), 0.9)
+    assert observations_per_state(dense_obs) is None          # 12 of 12
+    B = np.zeros((5, S), np.float32)
+    B[np.arange(4), rng.choice(S, 4, replace=False)] = 1.0
+    B[4] = 1.0 / S
+    al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, 3, 9), jnp.int32)
+    for obs_support in (None, 4):
+        full = _point_backup(m, jnp.asarray(B), al, ac, obs_support=obs_support)
+        few = _point_backup(m, jnp.asarray(B), al, ac, obs_support=obs_support, obs_per_state=2)
+        np.testing.assert_allclose(np.asarray(full[0]), np.asarray(few[0]), atol=1e-5)
+        for x, y in zip(full[1:], few[1:]):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
+
+
+def test_lower_support_leaves_the_few_wide_beliefs_to_dense_backups():
+    from pomdpjax.solvers.pbvi import _lower_support
+
+    tag_like = np.array([870] + [28] * 639)
+    assert _lower_support(tag_like, 870, "unset") == 32       # b0 alone is wide
+    assert _lower_support(tag_like, 870, 64) == 64            # it only grows
+    assert _lower_support(tag_like, 870, None) is None        # dense stays dense
+    # RockSample-like: a wide belief costs S / k times a narrow one, so k covers all
+    assert _lower_support(np.array([256] * 10 + [128] * 630), 12800, "unset") == 256
+    assert _lower_support(np.array([40, 50, 60]), 60, "unset") is None
+    assert _lower_support(np.array([], int), 60, "unset") is None
+
+
+def test_wide_beliefs_are_scored_densely_in_sweeps_and_left_out_of_trajectories():
+    """With a support too small for one belief (the uniform one), the sweep backs
+    that belief up densely and computes its value densely: with every belief in
+    one batch it gives the dense sweep's value function exactly. The trajectory
+    backup leaves the wide belief out."""
+    from pomdpjax.solvers.pbvi import _perseus_sweep, _pred_widths, _trajectory_backup
+
+    m, rng = _few_observation_model(seed=7)
+    S = m.num_states
+    B = np.zeros((6, S), np.float32)
+    for i in range(5):
+        B[i, rng.choice(S, 3, replace=False)] = rng.dirichlet([1, 1, 1])
+    B[5] = 1.0 / S
+    widths = np.asarray(_pred_widths(m, jnp.asarray(B)))
+    T = np.asarray(m.T)
+    want = [max(int((b > 0).sum()), max(int(((b @ T[a]) > 0).sum()) for a in range(3)))
+            for b in B]
+    np.testing.assert_array_equal(widths, want)
+    assert widths[:5].max() <= 6 and widths[5] == S
+    wide = jnp.asarray(widths > 16)
+    wide_idx = jnp.asarray(np.r_[np.flatnonzero(widths > 16), np.zeros(15, int)], jnp.int32)
+    al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, 3, 9), jnp.int32)
+    Bj, valid = jnp.asarray(B), jnp.ones(6, bool)
+    key = jax.random.key(3)
+    d = _perseus_sweep(m, key, Bj, valid, al, ac, batch=6)
+    w = _perseus_sweep(m, key, Bj, valid, al, ac, batch=6, support=16, wide=wide,
+                       wide_idx=wide_idx)
+
+    def values(out):
+        return np.max(B.astype(np.float64) @ np.asarray(out[0][:int(out[2])], np.float64).T, 1)
+
+    np.testing.assert_allclose(values(w), values(d), atol=1e-5)
+    old = np.max(B.astype(np.float64) @ np.asarray(al, np.float64).T, 1)
+    assert np.all(values(w) >= old - 1e-5)
+    # smaller batches: the wide belief comes last, in a batch of its own
+    w2 = _perseus_sweep(m, key, Bj, valid, al, ac, batch=2, support=16, wide=wide,
+                        wide_idx=wide_idx)
+    assert np.all(values(w2) >= old - 1e-5)
+    tb = Bj.reshape(3, 2, S)
+    tok = jnp.ones((3, 2), bool)
+    got = _trajectory_backup(m, tb, tok, al, ac, support=16, wide=wide.reshape(3, 2))
+    ref = _trajectory_backup(m, tb, tok & ~wide.reshape(3, 2), al, ac)
+    np.testing.assert_allclose(np.asarray(got[0]), np.asarray(ref[0]), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(ref[1]))
+
+
 def test_dense_model_with_few_successors_is_solved_as_successor_lists():
     """pbvi converts a large dense model with sparse rows of T, and only that."""
     from pomdpjax.solvers.pbvi import _with_successor_lists

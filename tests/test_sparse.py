@@ -66,6 +66,31 @@ def test_linear_algebra_matches_numpy(seed, A, S, Ob):
     np.testing.assert_array_equal(np.asarray(sp.to_dense().T), np.asarray(dense.T))
 
 
+@pytest.mark.parametrize("S, density", [(24, 1.0), (24, 0.08), (6, 0.0)])
+def test_expect_next_every_successor_count(S, density):
+    """Successor lists of 1 (a permutation), a few (the sum written out term by
+    term) and more than 16 (the gathered-rows sum), with few and many rows, and
+    with each row's own action under ``vmap`` (as PBVI's backups call it)."""
+    rng = np.random.default_rng(S)
+    T = rng.random((2, S, S)) * (rng.random((2, S, S)) < density)
+    T[:, np.arange(S), rng.permutation(S)] += 0.05 if density else 1.0
+    T /= T.sum(-1, keepdims=True)
+    dense = tabular_pomdp(T, np.full((2, S, 2), 0.5), rng.normal(size=(2, S)),
+                          np.full(S, 1.0 / S), 0.9)
+    sp = to_sparse(dense)
+    assert (sp.num_successors > 16) == (density == 1.0)
+    for rows in (3, 80):
+        v = rng.normal(size=(rows, S))
+        for a in range(2):
+            np.testing.assert_allclose(sp.expect_next(jnp.asarray(v, jnp.float32), a),
+                                       v @ T[a].T, rtol=1e-5, atol=1e-5)
+    v = rng.normal(size=(5, S))
+    acts = np.array([0, 1, 1, 0, 1])
+    got = jax.jit(jax.vmap(lambda f, a: sp.expect_next(f, a)))(jnp.asarray(v, jnp.float32),
+                                                                jnp.asarray(acts))
+    np.testing.assert_allclose(got, np.einsum("ms,mts->mt", v, T[acts]), rtol=1e-5, atol=1e-5)
+
+
 def test_predict_and_expect_next_under_jit_and_vmap(tiger_pair):
     dense, sp = tiger_pair
     probs = jnp.array([[0.3, 0.7], [0.9, 0.1]], jnp.float32)

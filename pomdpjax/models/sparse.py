@@ -41,6 +41,10 @@ from pomdpjax.models.tabular import (FiniteModel, TabularPOMDP, _fmt, tabular_po
 from pomdpjax.pytree import pytree_dataclass, static_field
 from pomdpjax import sampling
 
+#: Successor counts up to which :meth:`SparseTabularPOMDP.expect_next` writes
+#: its sum out term by term (see there).
+_UNROLL_SUCCESSORS = 16
+
 __all__ = ["SparseTabularPOMDP", "sparse_tabular_pomdp", "sparse_from_triples", "to_sparse"]
 
 
@@ -131,8 +135,21 @@ class SparseTabularPOMDP(FiniteModel):
         ``values.T`` (float32[S', R]): XLA:CPU gathers rows about 5x faster than
         along the minor axis (the fast informed bound's ``[O, A', S']`` values on
         TagAvoid: 10 ms -> 1.8 ms per action); with fewer the transposes cost more
-        than they save (PBVI's 16-32-belief backups on RockSample_7_8)."""
+        than they save (PBVI's 16-32-belief backups on RockSample_7_8).
+
+        With 2 to 16 successors the sum over them is written out term by term. As
+        a multiply-and-reduce, XLA:CPU (jaxlib 0.10) hands it to its YNNPACK
+        library, which was 17x slower on PBVI's per-belief expectations (32 rows
+        of TagAvoid, 870 states, five successors, each row with its own action:
+        7.4 ms -> 0.42 ms) and 2x slower on 150 rows (1.9 -> 1.0 ms). With one
+        successor (RockSample) there is no sum, and the row gather stays faster
+        (150 rows: 3.4 ms against 5.0 ms written out)."""
         ns, p = self.next_states[action], self.next_probs[action]       # [S, K]
+        if 2 <= ns.shape[-1] <= _UNROLL_SUCCESSORS:
+            out = jnp.take(values, ns[:, 0], axis=-1) * p[:, 0]
+            for k in range(1, ns.shape[-1]):
+                out = out + jnp.take(values, ns[:, k], axis=-1) * p[:, k]
+            return out
         lead = values.shape[:-1]
         if math.prod(lead) < 64:
             return jnp.sum(jnp.take(values, ns, axis=-1) * p, axis=-1)

@@ -32,7 +32,10 @@ Where beliefs are concentrated (a support of at most ``S / 2`` states), vectors
 are scored on the supports only, through the transposed set ``float32[S, N]``:
 the kernels gather its rows, which XLA:CPU does about 8x faster than gathering
 columns of ``float32[N, S]`` (RockSample_7_8: a 16-belief backup against 1,152
-vectors 380 ms -> 130 ms).
+vectors 380 ms -> 130 ms). The support is sized for nearly every belief, not the
+widest: the few wider ones are scored densely (:func:`_lower_support`; on
+TagAvoid only ``b0``, uniform over 870 states, and a few in a thousand exceed
+28 states, which had kept every backup dense).
 
 Bounds at ``b0``:
 
@@ -82,7 +85,7 @@ from pomdpjax.solvers.sawtooth import (Sawtooth, UpperPoints, sawtooth_values, t
                                        upper_q)
 
 __all__ = ["pbvi", "blind_lower_bound", "point_backup", "default_max_beliefs",
-           "transition_groups"]
+           "transition_groups", "observations_per_state"]
 
 
 # ----- the blind-policy lower bound ------------------------------------------------
@@ -164,7 +167,8 @@ def _support_values(beliefs: jax.Array, alphas_t: jax.Array, support: int) -> ja
 
 def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax.Array,
                   support: int | None = None, alphas_t: jax.Array | None = None,
-                  obs_support: int | None = None, groups: tuple | None = None):
+                  obs_support: int | None = None, groups: tuple | None = None,
+                  obs_per_state: int | None = None, obs_lists: tuple | None = None):
     """One point-based backup of ``alphas`` at every belief.
 
     Args:
@@ -188,6 +192,15 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         actions with the same transition rows (:func:`transition_groups`): each
         group predicts, finds the support and gathers vector rows once (RockSample's
         eight checks do not move the state). Used on the batched-actions path.
+      obs_per_state: ``None``, or a static ``k`` at least the number of
+        observations of non-zero probability in any state under any action
+        (:func:`observations_per_state`): the best action's vector is then built
+        from the picked vectors' entries at those ``k`` observations per state
+        instead of all ``O`` (exact; TagAvoid, ``k = 1`` of 30).
+      obs_lists: with ``obs_per_state``, :func:`_obs_lists` when the caller has
+        it (loops compute it once: inside a loop body XLA:CPU sorted ``O`` again
+        on every trip, 16% of a TagAvoid trajectory backup); computed when
+        ``None``.
 
     Returns:
       ``(new_alphas float32[M, S], new_actions int32[M], new_values float32[M],
@@ -199,6 +212,7 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
     R = masked_reward(model)                                          # [A, S]
     term = terminal_mask(model)
     gamma = model.discount
+    M, S = beliefs.shape
     if support is None:
         old_vals_all = beliefs @ alphas.T                             # [M, N]
     else:
@@ -263,7 +277,6 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
             pick, fut_val = jax.lax.cond(few, picks_few, picks_all, pred, p_obs)
         return pick, r_live[:, a] + gamma * fut_val
 
-    M, S = beliefs.shape
     A = model.num_actions
     acts = jnp.arange(A, dtype=jnp.int32)
     if obs_support is None and _vectorise_actions(model, M, alphas.shape[0], support):
@@ -297,8 +310,20 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         (pick, new_act, _), _ = jax.lax.scan(per_action, init, acts)
     # Only the best action's vector is built (A times fewer [M, O, S] gathers and
     # expectations: a 16-belief backup on RockSample_7_8 75 -> 53 ms).
-    sel = alphas[pick]                                                # [M, O, S']
-    fut = jnp.einsum("mos,mso->ms", sel, O[new_act])                  # [M, S']
+    if obs_per_state is None:
+        sel = alphas[pick]                                            # [M, O, S']
+        fut = jnp.einsum("mos,mso->ms", sel, O[new_act])              # [M, S']
+    else:
+        # each successor state has at most ``obs_per_state`` observations of
+        # non-zero probability (TagAvoid: one): gather the picked vectors' entries
+        # at those only, not all O of them ([M, S', k], not [M, O, S'])
+        ov, oi = _obs_lists(model, obs_per_state) if obs_lists is None else obs_lists
+        ov, oi = ov[new_act], oi[new_act]                             # [M, S', k]
+        vi = jnp.take_along_axis(pick, oi.reshape(M, -1), axis=1).reshape(oi.shape)
+        ent = alphas[vi, jnp.arange(S)[None, :, None]]                # [M, S', k]
+        fut = ent[..., 0] * ov[..., 0]
+        for j in range(1, obs_per_state):       # written out: see SparseTabularPOMDP.expect_next
+            fut = fut + ent[..., j] * ov[..., j]
     if hasattr(model, "num_successors"):
         nxt = jax.vmap(lambda f, a: model.expect_next(f[None], a)[0])(fut, new_act)
     else:       # dense rows of T: one expectation per action, masked (no [M, S, S] gather)
@@ -307,6 +332,13 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
     new_alpha = jnp.where(term[None], 0.0, R[new_act] + gamma * nxt)  # [M, S]
     new_val = jnp.sum(new_alpha * beliefs, axis=1)
     return new_alpha, new_act, new_val, old_best, old_vals
+
+
+def _obs_lists(model: Any, k: int) -> tuple[jax.Array, jax.Array]:
+    """``(probs float32[A, S', k], obs int32[A, S', k])``: the ``k`` likeliest
+    observations in every state under every action (all of non-zero probability
+    when ``k >= observations_per_state(model)``)."""
+    return jax.lax.top_k(jnp.asarray(model.O, jnp.float32), k)
 
 
 def _vectorise_actions(model: Any, M: int, N: int, support: int | None,
@@ -319,6 +351,18 @@ def _vectorise_actions(model: Any, M: int, N: int, support: int | None,
     A, O, S = model.num_actions, model.num_obs, model.num_states
     K = S if support is None else support
     return A * M * O * max(N, S) <= max_elements and A * M * K * N <= max_elements
+
+
+def observations_per_state(model: Any) -> int | None:
+    """The most observations of non-zero probability in any state under any
+    action (host side, on a concrete model), when it is at most a quarter of
+    ``O``; ``None`` otherwise (the backups then build vectors over every
+    observation). A static argument of the backups (:func:`_point_backup`):
+    TagAvoid 1 of 30, RockSample_7_8 2 of 2 (``None``), Hallway 16 of 21
+    (``None``)."""
+    O = np.asarray(model.O)
+    k = int(np.max(np.sum(O > 0, axis=-1)))
+    return k if 4 * k <= O.shape[-1] else None
 
 
 def transition_groups(model: Any) -> tuple[tuple[int, ...], ...] | None:
@@ -338,16 +382,19 @@ def transition_groups(model: Any) -> tuple[tuple[int, ...], ...] | None:
     return tuple(tuple(g) for g in groups.values())
 
 
-point_backup = jax.jit(_point_backup, static_argnames=("support", "obs_support", "groups"))
+point_backup = jax.jit(_point_backup, static_argnames=("support", "obs_support", "groups",
+                                                    "obs_per_state"))
 
 #: Rows per block of the sweep's value computations (the belief buffer is padded
 #: to a multiple of it).
 _ROWS = 64
 
 
-@partial(jax.jit, static_argnames=("batch", "support", "obs_support", "groups"))
+@partial(jax.jit, static_argnames=("batch", "support", "obs_support", "groups", "obs_per_state"))
 def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, support: int | None = None,
-                   obs_support: int | None = None, groups: tuple | None = None):
+                   obs_support: int | None = None, groups: tuple | None = None,
+                   obs_per_state: int | None = None, wide: jax.Array | None = None,
+                   wide_idx: jax.Array | None = None):
     """One Perseus sweep, entirely on device (one ``lax.while_loop``).
 
     Repeatedly picks ``batch`` beliefs at random among those whose value has not
@@ -358,7 +405,13 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     Args:
       beliefs: float32[M, S]; valid: bool[M] (padding rows False).
       alphas: float32[N, S]; actions: int32[N] (padding rows are copies).
-      support, obs_support, groups: as in :func:`_point_backup`.
+      support, obs_support, groups, obs_per_state: as in :func:`_point_backup`;
+        with ``support``, the beliefs flagged in ``wide`` are exempt from it.
+      wide: ``None``, or bool[M]: beliefs wider than ``support`` (themselves or
+        a prediction; see :func:`_pred_widths`). They are drawn after the others,
+        a batch holding one is backed up densely (``lax.cond``), and their values
+        are computed densely at the rows ``wide_idx`` int32[W] (every wide row,
+        padded with any row: a dense value is right for every row).
 
     Returns:
       ``(new_alphas float32[M + batch, S], new_actions int32[M + batch], count)``:
@@ -366,6 +419,8 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
       it is at least its value under ``alphas``.
     """
     M, S = beliefs.shape
+    mixed = support is not None and wide is not None
+    lists = None if obs_per_state is None else _obs_lists(model, obs_per_state)
     # Values are computed for the valid rows only, in blocks of ``_ROWS`` (the
     # buffer keeps its final size all run, so early sweeps are mostly padding:
     # TagAvoid's last sweep holds 4,203 beliefs in 8,192 rows).
@@ -393,7 +448,11 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         ``vecs_t`` float32[S, n] (-inf on the padding rows)."""
         def body(i, out):
             return jax.lax.dynamic_update_slice(out, block_max(i * blk, vecs_t), (i * blk,))
-        return jax.lax.fori_loop(0, n_blocks, body, jnp.full((M,), -jnp.inf, jnp.float32))
+        out = jax.lax.fori_loop(0, n_blocks, body, jnp.full((M,), -jnp.inf, jnp.float32))
+        if wide_idx is not None and support is not None:
+            dense = jnp.max(beliefs[wide_idx] @ vecs_t, axis=1)
+            out = out.at[wide_idx].set(jnp.where(valid[wide_idx], dense, -jnp.inf))
+        return out
 
     v_old = values_of(alphas.T if alphas_t is None else alphas_t)
     cap = M + batch
@@ -412,12 +471,21 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         buf_a, buf_u, n, v_new, done, key = c
         key, k = jax.random.split(key)
         pending = todo(v_new, done)
-        prio = jnp.where(pending, jax.random.uniform(k, (M,)), 2.0)
+        u = jax.random.uniform(k, (M,))
+        if mixed:           # the wide beliefs after the others, in batches of their own
+            u = u + wide.astype(jnp.float32)
+        prio = jnp.where(pending, u, 3.0)
         _, idx = jax.lax.top_k(-prio, batch)                          # [batch]
         picked = pending[idx]
         nb = beliefs[idx]
-        al, ac, val, ob, _ = _point_backup(model, nb, alphas, actions, support, alphas_t,
-                                           obs_support, groups)
+        sparse = lambda nb: _point_backup(model, nb, alphas, actions, support, alphas_t,
+                                          obs_support, groups, obs_per_state, lists)
+        if mixed:
+            dense = lambda nb: _point_backup(model, nb, alphas, actions, None, None,
+                                             obs_support, groups, obs_per_state, lists)
+            al, ac, val, ob, _ = jax.lax.cond(jnp.any(wide[idx] & picked), dense, sparse, nb)
+        else:
+            al, ac, val, ob, _ = sparse(nb)
         keep_new = val >= v_old[idx]
         cand = jnp.where(keep_new[:, None], al, alphas[ob])
         cand_u = jnp.where(keep_new, ac, actions[ob])
@@ -436,10 +504,11 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     return buf_a, buf_u, n
 
 
-@partial(jax.jit, static_argnames=("support", "window", "obs_support", "groups"))
+@partial(jax.jit, static_argnames=("support", "window", "obs_support", "groups", "obs_per_state"))
 def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | None = None,
                        window: int = 4, obs_support: int | None = None,
-                       groups: tuple | None = None):
+                       groups: tuple | None = None, obs_per_state: int | None = None,
+                       wide: jax.Array | None = None):
     """Back up trajectory beliefs from the last step to the first (HSVI-style).
 
     Each step is backed up against the set plus the vectors of the ``window``
@@ -454,7 +523,11 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
       traj_b: float32[H, K, S] beliefs (step-major); traj_ok: bool[H, K].
       alphas: float32[C, S]; actions: int32[C] (padding rows are copies of row 0).
       window: steps of new vectors scored along with the set (static, >= 1).
-      support, obs_support, groups: as in :func:`_point_backup`.
+      support, obs_support, groups, obs_per_state: as in :func:`_point_backup`.
+      wide: ``None``, or bool[H, K]: beliefs wider than ``support``, left out
+        (their scores would not be exact; the sweeps back them up densely). A
+        dense branch for them, as in the sweep, added compilation for a few
+        beliefs in a thousand on TagAvoid.
 
     Returns:
       ``(float32[C + H K, S], int32[C + H K])``: the set followed by the new vectors
@@ -463,6 +536,8 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
     H, K, S = traj_b.shape
     C = alphas.shape[0]
     W = max(1, min(int(window), H))
+    lists = None if obs_per_state is None else _obs_lists(model, obs_per_state)
+    ok = traj_ok if (support is None or wide is None) else traj_ok & ~wide
     # working set: the set, then a ring of the last W steps' vectors
     work = jnp.concatenate([alphas, jnp.broadcast_to(alphas[:1], (W * K, S))])
     worku = jnp.concatenate([actions, jnp.broadcast_to(actions[:1], (W * K,))])
@@ -477,8 +552,8 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         d = H - 1 - i
         al, ac, val, _, old_v = _point_backup(model, traj_b[d], work, worku, support,
                                               workt if support is not None else None,
-                                              obs_support, groups)
-        use = traj_ok[d] & (val > old_v)
+                                              obs_support, groups, obs_per_state, lists)
+        use = ok[d] & (val > old_v)
         al = jnp.where(use[:, None], al, alphas[0])
         ac = jnp.where(use, ac, actions[0])
         slot = C + (i % W) * K
@@ -493,7 +568,7 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
     def body(i, c):
         # steps where every trajectory has ended (terminal or impossible) are
         # skipped: their rows stay copies of row 0
-        return jax.lax.cond(jnp.any(traj_ok[H - 1 - i]), backup, lambda i, c: c, i, c)
+        return jax.lax.cond(jnp.any(ok[H - 1 - i]), backup, lambda i, c: c, i, c)
 
     _, _, _, out, outu = jax.lax.fori_loop(0, H, body, (work, worku, workt, out, outu))
     return jnp.concatenate([alphas, out]), jnp.concatenate([actions, outu])
@@ -608,6 +683,51 @@ def _dense_pred_support(model, beliefs):
     acts = jnp.arange(model.num_actions, dtype=jnp.int32)
     pred = jax.vmap(lambda a: _predict_all(model, beliefs, a))(acts)   # [A, M, S]
     return jnp.max(jnp.sum(pred > 0, axis=-1))
+
+
+@jax.jit
+def _pred_widths(model, beliefs):
+    """int32[M]: for each row ``b`` of beliefs float32[M, S], the most non-zero
+    entries of ``b`` and of ``predict(b, a)`` over the actions: the smallest
+    static support with which the backups score ``b`` exactly. One-successor
+    models (RockSample) need no prediction: their widths are the beliefs' own."""
+    own = jnp.sum(beliefs > 0, axis=-1).astype(jnp.int32)
+    if getattr(model, "num_successors", None) == 1:
+        return own
+    acts = jnp.arange(model.num_actions, dtype=jnp.int32)
+    pred = jax.vmap(lambda a: jnp.sum(_predict_all(model, beliefs, a) > 0, axis=-1))(acts)
+    return jnp.maximum(own, jnp.max(pred, axis=0).astype(jnp.int32))
+
+
+def _lower_support(widths: np.ndarray, S: int, current: int | None | str = "unset",
+                   penalty: int = 16) -> int | None:
+    """The static support of the lower-bound backups for beliefs of these
+    ``widths`` (:func:`_pred_widths`): the power of two ``k >= 16`` (at most
+    ``S / 2``) that minimises ``k`` per belief within it plus ``penalty S`` per
+    wider belief (scored densely, and a wide belief makes its whole batch dense),
+    or ``None`` (dense) when no ``k`` beats ``S`` per belief. Once set
+    (``current`` other than ``"unset"``) it only grows (each new size compiles
+    the kernels again), ``None`` counting as the largest.
+
+    TagAvoid: every belief but ``b0`` and a few others spans at most 28 of the 870
+    states and their predictions, so ``k = 32`` where the largest width would
+    give ``None``."""
+    if widths.size == 0:
+        return None if current == "unset" else current
+    M = widths.size
+    best, best_cost = None, float(M) * S
+    k = 16
+    while 2 * k <= S:
+        n_wide = int(np.sum(widths > k))
+        cost = float(M - n_wide) * k + float(penalty) * n_wide * S
+        if cost < best_cost:
+            best, best_cost = k, cost
+        k *= 2
+    if current == "unset":
+        return best
+    if current is None or best is None:
+        return None
+    return max(best, current)
 
 
 def _pow2_bucket(k: int, n: int, minimum: int) -> int | None:
@@ -744,10 +864,14 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       trajectory_backups: after each expansion, back up the new trajectories'
         beliefs from their last step to their first (carries value back along a
         whole trajectory at once), before the Perseus sweep.
-      sparse_beliefs: score vectors only on the predicted beliefs' support (the
-        largest support seen so far, rounded up to a power of two; exact, and
-        ``S / support`` times cheaper where beliefs are concentrated, as in
-        RockSample or Tag); dense scoring when the support exceeds ``S / 2``.
+      sparse_beliefs: score vectors only on the supports of the beliefs and of
+        their predictions (exact, and ``S / support`` times cheaper where beliefs
+        are concentrated, as in RockSample or Tag). The support is one static
+        size, chosen from the beliefs' widths by :func:`_lower_support`; the few
+        beliefs wider than it (TagAvoid's uniform ``b0``) are scored densely in
+        the sweeps and left out of the trajectory backups.
+        ``sparse_observations`` also turns on building vectors from each state's
+        own observations (:func:`observations_per_state`).
       sparse_observations: score, for each belief and action, only the
         observations of non-zero probability when every belief of a batch has at
         most ``k`` of them (``k`` the 90th percentile of the counts seen along the
@@ -830,6 +954,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     gamma = check_discount(model, "pbvi")
     S = model.num_states
     groups = transition_groups(model)
+    obs_k = observations_per_state(model) if sparse_observations else None
     if depth is None:
         depth = int(min(100, round(2.0 / (1.0 - gamma))))
     if int(depth) <= 0:
@@ -863,6 +988,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         return int(min(512, max(64, 1 << int(math.log2(max(1.0, 3e8 / per_vec))))))
 
     min_cap = min_capacity(model.num_obs)
+    # the lower backups' support (:func:`_lower_support`), set at the first
+    # expansion; beliefs wider than it (``b0`` on TagAvoid) are scored densely
+    lsup: int | None | str = "unset" if sparse_beliefs else None
+    widths = [int(np.asarray(_pred_widths(model, b0_j[None]))[0])]   # one per belief
 
     blind = blind_lower_bound(model)
     alphas = np.asarray(blind.alphas)
@@ -927,6 +1056,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 upper_s += time.perf_counter() - tu
             max_support = max(max_support, int(_max_pred_support(model, new_b.reshape(-1, S))))
             support = _support_bucket(max_support, S) if sparse_beliefs else None
+            tw = np.asarray(_pred_widths(model, new_b.reshape(-1, S))).reshape(ok.shape)
+            if sparse_beliefs:
+                lsup = _lower_support(np.concatenate([np.asarray(widths), tw[np.asarray(ok)]]),
+                                      S, lsup)
+            traj_wide = None if lsup is None else jnp.asarray(tw > lsup)
             if not obs_dense:
                 kb = _obs_bucket(np.asarray(n_obs)[np.asarray(ok)], model.num_obs)
                 if kb is None:
@@ -944,8 +1078,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                             max_b = default_max_beliefs(model, num_obs=obs_support)
             if trajectory_backups:
                 buf_a, buf_u = _trajectory_backup(model, new_b, ok, jnp.asarray(al_pad),
-                                                  jnp.asarray(ac_pad), support=support,
-                                                  obs_support=obs_support, groups=groups)
+                                                  jnp.asarray(ac_pad), support=lsup,
+                                                  obs_support=obs_support, groups=groups,
+                                                  obs_per_state=obs_k, wide=traj_wide)
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
             if tighten:
                 tu = time.perf_counter()
@@ -954,16 +1089,18 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                                   corner_support))
                 upper_s += time.perf_counter() - tu
             # trajectory by trajectory (host-side transposes: no compilation)
-            new_b = np.asarray(new_b).swapaxes(0, 1).reshape(-1, S)[
-                np.asarray(ok).swapaxes(0, 1).reshape(-1)]
+            ok_t = np.asarray(ok).swapaxes(0, 1).reshape(-1)
+            new_b = np.asarray(new_b).swapaxes(0, 1).reshape(-1, S)[ok_t]
+            new_w = tw.swapaxes(0, 1).reshape(-1)[ok_t]
             added = 0
-            for h, row in zip(_hash_rows(new_b), new_b):
+            for h, row, wd in zip(_hash_rows(new_b), new_b, new_w):
                 if len(beliefs) >= max_b:
                     full = True
                     break
                 if h not in seen:
                     seen.add(h)
                     beliefs.append(row / row.sum())
+                    widths.append(int(wd))
                     added += 1
             saturated = added == 0
         # --- backup
@@ -981,10 +1118,21 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
         valid = np.arange(cap_m) < M
         key, k = jax.random.split(key)
+        sup = None if lsup == "unset" else lsup
+        wide, wide_idx = None, None
+        if sup is not None:
+            wide = np.zeros(cap_m, bool)
+            wide[:M] = np.asarray(widths) > sup
+            rows = np.flatnonzero(wide)
+            wide_idx = np.zeros(_capacity(max(1, rows.size), 16), np.int32)
+            wide_idx[:rows.size] = rows
+            wide, wide_idx = jnp.asarray(wide), jnp.asarray(wide_idx)
         buf_a, buf_u, count = _perseus_sweep(model, k, B_dev, jnp.asarray(valid),
                                              jnp.asarray(al_pad), jnp.asarray(ac_pad),
-                                             batch=int(min(batch, cap_m)), support=support,
-                                             obs_support=obs_support, groups=groups)
+                                             batch=int(min(batch, cap_m)), support=sup,
+                                             obs_support=obs_support, groups=groups,
+                                             obs_per_state=obs_k, wide=wide,
+                                             wide_idx=wide_idx)
         count = int(count)
         # slice on the host: slicing the device array compiles a program per count
         new_a, new_u = np.asarray(buf_a)[:count], np.asarray(buf_u)[:count]
@@ -1024,7 +1172,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                          wall_s=time.perf_counter() - t0, iterations=sweeps, history=tuple(hist),
                          info={"solver": "pbvi", "beliefs": len(beliefs),
                                "vectors": int(alphas.shape[0]), "time_to_target": time_to_target,
-                               "sweeps_per_expansion": spe, "support": support,
+                               "sweeps_per_expansion": spe, "support": None if lsup == "unset" else lsup,
                                "obs_support": obs_support,
                                "upper_points": 0 if saw is None else len(saw),
                                "upper_s": upper_s,
