@@ -432,6 +432,34 @@ def test_vectors_built_from_each_states_observations_are_exact():
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
 
 
+def test_one_successor_support_counts_merged_states_once():
+    """With one successor per state the predicted support is the image of the
+    belief's; where two states move to the same one, it is counted once, so
+    the support-restricted backup still equals the dense one."""
+    from pomdpjax.models.sparse import to_sparse
+    from pomdpjax.solvers.pbvi import _point_backup
+
+    rng = np.random.default_rng(11)
+    S, A, nO = 64, 2, 2
+    T = np.zeros((A, S, S))
+    T[0, np.arange(S), np.arange(S) // 2] = 1.0              # pairs merge
+    T[1, np.arange(S), np.minimum(np.arange(S) + 1, S - 1)] = 1.0   # the last two merge
+    m = to_sparse(pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
+                                         rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9))
+    assert m.num_successors == 1
+    B = np.zeros((4, S), np.float32)
+    B[0, [10, 11, 30, 31]] = 0.25                            # 10, 11 -> 5 and 30, 31 -> 15
+    B[1, [S - 2, S - 1, 3]] = [0.5, 0.25, 0.25]
+    B[2, rng.choice(S, 9, replace=False)] = rng.dirichlet(np.ones(9))
+    B[3, 7] = 1.0
+    al = jnp.asarray(rng.normal(size=(7, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, A, 7), jnp.int32)
+    dense = _point_backup(m, jnp.asarray(B), al, ac)
+    sparse = _point_backup(m, jnp.asarray(B), al, ac, 16)
+    for x, y in zip(dense, sparse):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
+
+
 def test_lower_support_leaves_the_few_wide_beliefs_to_dense_backups():
     from pomdpjax.solvers.pbvi import _lower_support
 

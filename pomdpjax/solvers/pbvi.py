@@ -226,17 +226,33 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
     b_live = jnp.where(term[None], 0.0, beliefs)
     r_live = b_live @ R.T                                             # [M, A]
 
+    # one successor per state (RockSample): the predicted support is the image
+    # of the belief's, so no top_k over the S' entries of every prediction
+    one_succ = support is not None and getattr(model, "num_successors", None) == 1
+    if one_succ:
+        _, b_idx = jax.lax.top_k(b_live, support)                     # [M, K]
+
     def predicted(a):
         """(predict(b, a) [M, S'], and with ``support`` its top entries' indices
-        [M, K] and the set's rows there [M, K, N])."""
+        [M, K], the set's rows there [M, K, N] and a mask [M, K] of the indices
+        to count, or None: all)."""
         pred = _predict_all(model, b_live, a)                         # [M, S']
         if support is None:
-            return pred, None, None
+            return pred, None, None, None
+        if one_succ:
+            # the successors of the belief's support entries, sorted, each state
+            # counted once (two entries can move to one state): every non-zero
+            # entry of the prediction is among them, so the scores are exact.
+            # RockSample_7_8: seven top_k over 12,800 entries per step were half
+            # of a trajectory backup (640 beliefs, one core: 705 -> 427 ms)
+            idx = jnp.sort(model.next_states[a][b_idx, 0], axis=1)    # [M, K]
+            first = jnp.concatenate([jnp.ones((M, 1), bool), idx[:, 1:] != idx[:, :-1]], axis=1)
+            return pred, idx, alphas_t[idx], first
         # Only the predicted belief's support matters: with ``support`` at least
         # its size, top_k returns every non-zero entry (and some zeros), so the
         # scores are exact at O(M O N support) instead of O(M O N S).
         _, idx = jax.lax.top_k(pred, support)                         # [M, K]
-        return pred, idx, alphas_t[idx]                               # rows [M, K, N]
+        return pred, idx, alphas_t[idx], None                         # rows [M, K, N]
 
     def backup_action(a, shared=None):
         """(pick int32[M, O], value float32[M]): the vector picked for each
@@ -245,12 +261,14 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         ``b . expect_next(f, a) = predict(b, a) . f``), without building
         ``alpha_a``. ``shared``: :func:`predicted` for an action with the same
         transitions."""
-        pred, idx, rows = predicted(a) if shared is None else shared
+        pred, idx, rows, first = predicted(a) if shared is None else shared
 
         def scores_of(po_k):                                          # [M, k, S'] -> [M, k, N]
             if support is None:
                 return jnp.einsum("mos,ns->mon", po_k, alphas)
             po_c = jnp.take_along_axis(po_k, idx[:, None, :], axis=2) # [M, k, K]
+            if first is not None:
+                po_c = jnp.where(first[:, None, :], po_c, 0.0)
             # rows of the transposed set: a row gather is about 8x faster than
             # the column gather ``alphas[:, idx]`` on XLA:CPU
             return jnp.einsum("mok,mkn->mon", po_c, rows)
@@ -310,7 +328,16 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         (pick, new_act, _), _ = jax.lax.scan(per_action, init, acts)
     # Only the best action's vector is built (A times fewer [M, O, S] gathers and
     # expectations: a 16-belief backup on RockSample_7_8 75 -> 53 ms).
-    if obs_per_state is None:
+    if obs_per_state is None and O.shape[-1] <= _UNROLL_OBS:
+        # written out term by term, one row gather per observation: as a
+        # multiply-and-reduce over O, XLA:CPU handed it to YNNPACK (RockSample_7_8,
+        # O = 2: a trajectory backup of 640 beliefs 869 -> 705 ms, one core;
+        # Hallway, O = 21: a sweep 79 -> 67 ms)
+        Ot = jnp.swapaxes(O, 1, 2)                                    # [A, O, S']
+        fut = alphas[pick[:, 0]] * Ot[new_act, 0]
+        for o in range(1, O.shape[-1]):
+            fut = fut + alphas[pick[:, o]] * Ot[new_act, o]
+    elif obs_per_state is None:
         sel = alphas[pick]                                            # [M, O, S']
         fut = jnp.einsum("mos,mso->ms", sel, O[new_act])              # [M, S']
     else:
@@ -384,6 +411,9 @@ def transition_groups(model: Any) -> tuple[tuple[int, ...], ...] | None:
 
 point_backup = jax.jit(_point_backup, static_argnames=("support", "obs_support", "groups",
                                                     "obs_per_state"))
+
+#: Observation counts up to which a backup builds its vector term by term.
+_UNROLL_OBS = 32
 
 #: Rows per block of the sweep's value computations (the belief buffer is padded
 #: to a multiple of it).
