@@ -156,15 +156,6 @@ def _argmax(x: jax.Array) -> jax.Array:
     return jnp.minimum(jnp.min(jnp.where(x >= mx, io, n), axis=-1), n - 1)
 
 
-def _support_values(beliefs: jax.Array, alphas_t: jax.Array, support: int) -> jax.Array:
-    """float32[M, N] ``beliefs @ alphas_t`` from each belief's ``support`` largest
-    entries (exact when no belief has more non-zero entries than ``support``).
-
-    Args: beliefs float32[M, S]; alphas_t float32[S, N] (the transposed set)."""
-    bv, bi = jax.lax.top_k(beliefs, support)                          # [M, K]
-    return jnp.einsum("mk,mkn->mn", bv, alphas_t[bi])
-
-
 def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax.Array,
                   support: int | None = None, alphas_t: jax.Array | None = None,
                   obs_support: int | None = None, groups: tuple | None = None,
@@ -217,7 +208,8 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         old_vals_all = beliefs @ alphas.T                             # [M, N]
     else:
         alphas_t = alphas.T if alphas_t is None else alphas_t         # [S, N]
-        old_vals_all = _support_values(beliefs, alphas_t, support)
+        b_val, b_idx = jax.lax.top_k(beliefs, support)                # [M, K]
+        old_vals_all = jnp.einsum("mk,mkn->mn", b_val, alphas_t[b_idx])
     old_best = _argmax(old_vals_all)
     old_vals = jnp.max(old_vals_all, axis=1)
 
@@ -227,10 +219,10 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
     r_live = b_live @ R.T                                             # [M, A]
 
     # one successor per state (RockSample): the predicted support is the image
-    # of the belief's, so no top_k over the S' entries of every prediction
+    # of the belief's (``b_idx``, which covers ``b_live``'s too; terminal states'
+    # images carry no predicted mass), so no top_k over the S' entries of every
+    # prediction
     one_succ = support is not None and getattr(model, "num_successors", None) == 1
-    if one_succ:
-        _, b_idx = jax.lax.top_k(b_live, support)                     # [M, K]
 
     def predicted(a):
         """(predict(b, a) [M, S'], and with ``support`` its top entries' indices
@@ -719,7 +711,8 @@ def _dense_pred_support(model, beliefs):
 def _pred_widths(model, beliefs):
     """int32[M]: for each row ``b`` of beliefs float32[M, S], the most non-zero
     entries of ``b`` and of ``predict(b, a)`` over the actions: the smallest
-    static support with which the backups score ``b`` exactly. One-successor
+    static support with which the backups score ``b`` exactly (the largest
+    sizes the upper bound's support, the rest the lower backups'). One-successor
     models (RockSample) need no prediction: their widths are the beliefs' own."""
     own = jnp.sum(beliefs > 0, axis=-1).astype(jnp.int32)
     if getattr(model, "num_successors", None) == 1:
@@ -997,7 +990,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     fib = fast_informed_bound(model)
     q_up = fib.policy.alphas
     upper = float(min(fib.upper, _lookahead_upper(model, b0_j, q_up)))
-    max_support = int(_max_pred_support(model, b0_j[None]))
+    # each belief's width (:func:`_pred_widths`): it sizes the supports
+    widths = [int(np.asarray(_pred_widths(model, b0_j[None]))[0])]   # one per belief
+    max_support = widths[0]
     support = _support_bucket(max_support, S) if sparse_beliefs else None
     if upper_bound == "auto":
         # the sawtooth's ratios cost O(U S) per successor on spread beliefs over
@@ -1021,7 +1016,6 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     # the lower backups' support (:func:`_lower_support`), set at the first
     # expansion; beliefs wider than it (``b0`` on TagAvoid) are scored densely
     lsup: int | None | str = "unset" if sparse_beliefs else None
-    widths = [int(np.asarray(_pred_widths(model, b0_j[None]))[0])]   # one per belief
 
     blind = blind_lower_bound(model)
     alphas = np.asarray(blind.alphas)
@@ -1084,9 +1078,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             if tighten:
                 jax.block_until_ready(new_b)
                 upper_s += time.perf_counter() - tu
-            max_support = max(max_support, int(_max_pred_support(model, new_b.reshape(-1, S))))
-            support = _support_bucket(max_support, S) if sparse_beliefs else None
             tw = np.asarray(_pred_widths(model, new_b.reshape(-1, S))).reshape(ok.shape)
+            max_support = max(max_support, int(tw.max()))
+            support = _support_bucket(max_support, S) if sparse_beliefs else None
             if sparse_beliefs:
                 lsup = _lower_support(np.concatenate([np.asarray(widths), tw[np.asarray(ok)]]),
                                       S, lsup)
