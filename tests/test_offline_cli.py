@@ -129,3 +129,16 @@ def test_solve_upper_bound_flag(capsys):
         offline_cli.main(["solve", "tiger", "--upper-bound", "hull"])
     assert e.value.code == 2
     assert "--upper-bound" in capsys.readouterr().err
+
+
+def test_solve_policy_vectors_flag(capsys):
+    rc, out, _ = _run(["solve", "tiger", "--solver", "pbvi", "--time-limit", "20",
+                       "--upper-bound", "fib", "--policy-vectors", "final", "--json"], capsys)
+    assert rc == 0
+    d = json.loads(out)
+    assert d["num_vectors"] == d["policy_vectors"] == d["vectors"]
+    rc, out, _ = _run(["solve", "tiger", "--solver", "pbvi", "--time-limit", "20",
+                       "--upper-bound", "fib", "--json"], capsys)
+    d2 = json.loads(out)
+    assert d2["num_vectors"] == d2["policy_vectors"] > d2["vectors"]        # the archive
+    assert d2["lower"] == d["lower"]

@@ -692,3 +692,49 @@ def test_pbvi_same_seed_same_vectors_without_the_time_share(tiger):
     np.testing.assert_array_equal(np.asarray(runs[0].policy.alphas), np.asarray(runs[1].policy.alphas))
     assert [h[1:] for h in runs[0].history] == [h[1:] for h in runs[1].history]
     assert runs[0].iterations == runs[1].iterations
+
+
+def _bellman_values(T, Om, R, gamma, al, B):
+    """``H V (b)`` at each row of ``B`` for ``V(b) = max_i al_i . b``, by explicit
+    loops over actions and observations (numpy, float64; no terminal states):
+    ``max_a R_a . b + g sum_o max_i al_i . (b T_a * O_a[:, o])``."""
+    out = []
+    for b in B:
+        best = -np.inf
+        for a in range(T.shape[0]):
+            pred = b @ T[a]
+            v = R[a] @ b + gamma * sum(np.max(al @ (pred * Om[a, :, o])) for o in range(Om.shape[2]))
+            best = max(best, v)
+        out.append(best)
+    return np.asarray(out)
+
+
+def test_pbvi_policy_vectors_are_uniformly_improvable():
+    """With ``policy_vectors="all"`` the policy's value function satisfies
+    ``V <= H V`` at every belief (so its greedy policy earns at least ``V``); the
+    last sweep's set alone does not on this model, at a belief off the set."""
+    rng = np.random.default_rng(2)
+    S, A, nO, gamma = 8, 3, 3, 0.95
+    T = rng.dirichlet(np.ones(S) * 0.3, size=(A, S))
+    Om = rng.dirichlet(np.ones(nO) * 0.5, size=(A, S))
+    R = rng.normal(size=(A, S))
+    m = pomdpjax.tabular_pomdp(T, Om, R, np.full(S, 1.0 / S), gamma)
+    B = np.concatenate([rng.dirichlet(np.ones(S) * 0.3, size=300), np.eye(S)])
+    runs = {pv: pbvi(m, 60.0, seed=0, max_beliefs=20, upper_bound="fib", max_sweeps=40,
+                     policy_vectors=pv) for pv in ("all", "final")}
+    gaps = {}
+    for pv, r in runs.items():
+        al = np.asarray(r.policy.alphas, np.float64)
+        gaps[pv] = float(np.max((B @ al.T).max(1) - _bellman_values(T, Om, R, gamma, al, B)))
+    assert gaps["all"] <= 1e-4, gaps
+    assert gaps["final"] > 1e-3, gaps              # the witness: Perseus's set is not
+    a, f = runs["all"], runs["final"]
+    assert [h[1:] for h in a.history] == [h[1:] for h in f.history]      # the same run
+    assert f.info["vectors"] == f.info["policy_vectors"] == f.policy.num_vectors
+    assert a.policy.num_vectors == a.info["policy_vectors"] > a.info["vectors"]
+    # the last sweep's vectors are among the archive's
+    arch = {row.tobytes() for row in np.asarray(a.policy.alphas) + 0.0}
+    assert all(row.tobytes() in arch for row in np.asarray(f.policy.alphas) + 0.0)
+    assert a.value >= a.lower - 1e-5 * abs(a.lower)        # float32 against float64
+    with pytest.raises(ValueError, match="policy_vectors"):
+        pbvi(m, 1.0, policy_vectors="some")

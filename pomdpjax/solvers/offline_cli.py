@@ -63,6 +63,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="pbvi: sawtooth upper bound that tightens as it runs, the fast "
                         "informed bound alone, or auto (default: sawtooth where beliefs "
                         "are concentrated or there are at most 256 states)")
+    p.add_argument("--policy-vectors", choices=("all", "final"), default="all",
+                   help="pbvi: the policy keeps every vector built (default: its greedy "
+                        "policy earns at least the lower bound) or the last sweep's set")
     p.add_argument("--renormalize", action="store_true",
                    help="rescale rows of the file that do not sum to 1")
     p.add_argument("--out", default=None, help="save the policy (.npz or .policy)")
@@ -80,7 +83,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def solve(model: Any, solver: str, time_limit: float | None = None, horizon: int | None = None,
-          max_beliefs: int | None = None, seed: int = 0, upper_bound: str = "auto"):
+          max_beliefs: int | None = None, seed: int = 0, upper_bound: str = "auto",
+          policy_vectors: str = "all"):
     """Run offline solver ``solver`` on ``model``; returns its ``OfflineResult``.
 
     Raises:
@@ -103,7 +107,8 @@ def solve(model: Any, solver: str, time_limit: float | None = None, horizon: int
         return vi_mod.pruned_value_iteration(
             model, time_limit=vi_mod.DEFAULT_TIME_LIMIT if time_limit is None else time_limit)
     return pbvi_mod.pbvi(model, pbvi_mod.DEFAULT_TIME_LIMIT if time_limit is None else time_limit,
-                         max_beliefs=max_beliefs, seed=seed, upper_bound=upper_bound)
+                         max_beliefs=max_beliefs, seed=seed, upper_bound=upper_bound,
+                         policy_vectors=policy_vectors)
 
 
 def _load(name: str, renormalize: bool):
@@ -154,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             res = solve(model, solver, args.time_limit, getattr(args, "horizon", None),
                         getattr(args, "max_beliefs", None), getattr(args, "seed", 0),
-                        getattr(args, "upper_bound", "auto"))
+                        getattr(args, "upper_bound", "auto"),
+                        getattr(args, "policy_vectors", "all"))
         except (ValueError, TypeError) as e:
             raise UsageError(str(e))
         wall = time.perf_counter() - t0
