@@ -807,16 +807,20 @@ def _capacity(n: int, minimum: int = 32) -> int:
     return max(minimum, 1 << (int(n) - 1).bit_length())
 
 
+def _row_keys(alphas: np.ndarray) -> list[bytes]:
+    """Each row's bytes, ``-0.0`` folded into ``0.0``: equal keys, equal rows."""
+    return [row.tobytes() for row in np.ascontiguousarray(alphas) + 0.0]
+
+
 def _dedupe(alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The rows of ``alphas`` without exact repeats (first occurrences, in order).
 
-    Rows are compared by their bytes (``-0.0`` folded into ``0.0``) through a dict,
-    not by ``np.unique(axis=0)``, whose lexicographic row sort took 3 s on 768
+    Rows are compared by :func:`_row_keys` through a dict, not by
+    ``np.unique(axis=0)``, whose lexicographic row sort took 3 s on 768
     RockSample vectors of 12,800 entries."""
-    a = np.ascontiguousarray(alphas) + 0.0
     first: dict[bytes, int] = {}
-    for i, row in enumerate(a):
-        first.setdefault(row.tobytes(), i)
+    for i, key in enumerate(_row_keys(alphas)):
+        first.setdefault(key, i)
     idx = np.fromiter(first.values(), dtype=np.int64, count=len(first))
     return alphas[idx], actions[idx]
 
@@ -840,16 +844,11 @@ class _VectorArchive:
         self._acts: list[int] = []
 
     def add(self, alphas: np.ndarray, actions: np.ndarray) -> None:
-        a = np.ascontiguousarray(alphas, np.float32) + 0.0     # -0.0 folded into 0.0
-        for row, u in zip(a, np.asarray(actions).reshape(-1)):
-            key = row.tobytes()
+        for key, row, u in zip(_row_keys(alphas), alphas, np.asarray(actions).reshape(-1)):
             if key not in self._index:
                 self._index[key] = len(self._rows)
-                self._rows.append(row)
+                self._rows.append(np.array(row, np.float32))
                 self._acts.append(int(u))
-
-    def __len__(self) -> int:
-        return len(self._rows)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return np.stack(self._rows), np.asarray(self._acts, np.int32)
