@@ -835,7 +835,7 @@ class _VectorArchive:
     such a ``V`` earns at least ``V(b)`` from every belief ``b``, and ``V`` is at
     least the sweeps' lower bound, whose set is a subset. Perseus's own set keeps
     only the vectors that win somewhere on the belief set, and off the set its
-    greedy choice can earn less than the bound (RockSample_7_8, 1,000 episodes:
+    greedy choice can earn less than the bound (RockSample_7_8, 2,000 episodes:
     20.65 +- 0.15 against a bound of 21.12)."""
 
     def __init__(self) -> None:
@@ -941,9 +941,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         vectors up to round-off, and prediction and expectation cost ``O(S K)``
         instead of ``O(S^2)`` (TagAvoid: an expansion and its sweep 2.5 s -> 1.2 s).
       keep_all_vectors: back up against every vector ever built instead of only
-        the sweep's winners (a higher bound per sweep, slower sweeps: measured warm,
-        RockSample_7_8's 10 s bound 8 s -> 15 s, Hallway's 1 s bound 0.7 s -> 8.7 s,
-        TagAvoid's 1 s bound 6.3 s -> 5.2 s).
+        the sweep's winners (a higher bound per sweep, slower sweeps: measured warm
+        on 2026-12-18, against the default's figures of the same morning,
+        RockSample_7_8's 10 s bound 8.2 s -> 15.2 s, Hallway's 1 s bound 0.53 s ->
+        8.7 s, TagAvoid's 1 s bound 5.2 s either way).
       policy_vectors: the returned policy's vectors. ``"all"`` (default): every
         distinct vector the run built (:class:`_VectorArchive`); its value function
         is uniformly improvable (``V <= H V`` at every belief), so the greedy policy
