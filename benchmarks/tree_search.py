@@ -326,7 +326,8 @@ def cmd_steptime(args) -> dict:
     """Batch-1 wall time per step of POMCP with domain knowledge (RockSample's
     preferred-action rollout on the knowledge model, or Tag's chase), a fresh tree
     per step against ``reuse_tree``: one jitted ``run_episode`` of ``--steps`` steps
-    per seed, compiled apart, time divided by the steps the episode took."""
+    per seed, compiled apart, time divided by the steps the episode took.
+    ``--max-obs`` narrows the tree's observation tables (Tag: 2)."""
     rocksample = args.env.startswith("rocksample")
     if not (rocksample or args.env == "tag"):
         raise SystemExit("steptime: --env rocksample-N-K or tag")
@@ -335,9 +336,11 @@ def cmd_steptime(args) -> dict:
     agent, rollout = pj.envs.make_knowledge(args.env, model)
     kw = dict(exploration_const=5.0 if rocksample else 10.0,
               num_visits_init=0 if rocksample else 1, rollout_policy=rollout)
-    out = {"machine": machine_info(), "env": args.env, "sims": args.sims, "steps": args.steps}
+    out = {"machine": machine_info(), "env": args.env, "sims": args.sims, "steps": args.steps,
+           "max_obs": args.max_obs}
     for reuse in (False, True):
-        planner = pomcp(num_sims=args.sims, max_depth=30, reuse_tree=reuse, **kw)
+        planner = pomcp(num_sims=args.sims, max_depth=30, reuse_tree=reuse,
+                        max_obs=args.max_obs, **kw)
         b0 = pj.Particles.from_model(jax.random.key(0), agent, 1000)
         run = jax.jit(lambda k: pj.run_episode(k, model, agent, b0, planner, args.steps))
         t0 = time.perf_counter()
@@ -420,6 +423,8 @@ def main():
     st.add_argument("--sims", type=int, default=1000)
     st.add_argument("--steps", type=int, default=20)
     st.add_argument("--repeats", type=int, default=3)
+    st.add_argument("--max-obs", type=int, default=None,
+                    help="width of the observation tables (default: the tree's)")
     args = p.parse_args()
     if args.mode == "speed-part":
         # before JAX creates its backend: the cores, then one device per core

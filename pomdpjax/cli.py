@@ -27,7 +27,7 @@ __all__ = ["main", "UsageError", "load_env", "build_parser", "load_config", "use
 
 _OFFLINE_CLI = "pomdpjax.solvers.offline_cli"
 _SETTING_KEYS = ("sims", "max_depth", "exploration_const", "num_visits_init", "particles",
-                 "time_limit", "rollout", "reuse_tree")
+                 "time_limit", "rollout", "reuse_tree", "max_obs")
 _ROLLOUTS = ("random", "knowledge")
 # Solvers whose planner rolls out (and so reads --rollout).
 _ROLLOUT_SOLVERS = ("pouct", "pomcp", "porollout")
@@ -211,6 +211,12 @@ def _add_eval(sub) -> None:
     s.add_argument("--reuse-tree", action="store_true", default=None,
                    help="pouct / pomcp: keep the subtree under the real action and "
                         "observation for the next step (default: a fresh tree per step)")
+    s.add_argument("--max-obs", type=_positive_int("--max-obs"), default=None,
+                   help="pouct / pomcp: observations kept per (node, action), the width of "
+                        "the tree's observation tables (default: every observation up to "
+                        "64); a smaller width saves memory where few observations follow "
+                        "an action (Tag: 2 of 30), and an observation past it is flagged "
+                        "as a full table")
     s.add_argument("--particles", type=_positive_int("--particles"), default=None)
     s.add_argument("--time-limit", type=float, default=None, help="seconds (offline solvers)")
     r = p.add_argument_group("execution")
@@ -400,7 +406,7 @@ def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None
     if out.get("tree_full_steps", 0) > 0:
         print(f"pomdpjax: warning: the search tree was full on {out['tree_full_steps']} of "
               f"{out['total_steps']} steps; later simulations were not stored (raise the "
-              f"tree capacity or lower --sims)", file=sys.stderr)
+              f"tree capacity or --max-obs, or lower --sims)", file=sys.stderr)
     if pid != 0:
         print(f"process {pid}: done; results gathered by process 0", file=sys.stderr)
         return None
@@ -432,10 +438,11 @@ def _agent_model(job: dict, model: Any) -> tuple[Any, dict]:
 
 
 def _check_search_settings(job: dict) -> bool:
-    """Validate the ``rollout`` and ``reuse_tree`` settings (before any device is set
+    """Validate the ``rollout``, ``reuse_tree`` and ``max_obs`` settings (before any device is set
     up); ``True`` when the job uses the environment's domain knowledge."""
-    if job["settings"].get("reuse_tree") and str(job["solver"]).lower() not in ("pouct", "pomcp"):
-        raise UsageError(f"--reuse-tree applies to pouct and pomcp, not {job['solver']!r}")
+    for key, flag in (("reuse_tree", "--reuse-tree"), ("max_obs", "--max-obs")):
+        if job["settings"].get(key) and str(job["solver"]).lower() not in ("pouct", "pomcp"):
+            raise UsageError(f"{flag} applies to pouct and pomcp, not {job['solver']!r}")
     rollout = job["settings"].get("rollout")
     if rollout is None or rollout == "random":
         return False

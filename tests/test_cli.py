@@ -141,6 +141,8 @@ def test_list_and_solve_registration(capsys):
      "--rollout applies to the tree-search solvers (pouct, pomcp, porollout), not 'random'"),
     (["--env", "tiger", "--solver", "porollout", "--reuse-tree"],
      "--reuse-tree applies to pouct and pomcp, not 'porollout'"),
+    (["--env", "tiger", "--solver", "porollout", "--max-obs", "1"],
+     "--max-obs applies to pouct and pomcp, not 'porollout'"),
     (["--env", "rocksample-7-8", "--solver", "pomcp", "--belief", "exact"],
      "--belief exact: pomcp needs the particle belief"),
     (["--env", "lightdark", "--solver", "pouct", "--belief", "exact"],
@@ -293,6 +295,24 @@ def test_run_directory_guards(tmp_path, capsys, monkeypatch):
     assert "cannot resume" in capsys.readouterr().err
     assert cli.main([*job, "--resume"]) == 0  # the same job: nothing to compute
     assert "resumed episodes" in capsys.readouterr().out
+
+
+def test_max_obs_narrows_the_tables_and_a_full_table_is_flagged(capsys):
+    # Tiger has two observations: a table one wide cannot hold both, and the
+    # command says so (in its JSON and on stderr), never silently.
+    from pomdpjax.solvers.pouct import settings_to_config
+
+    cfg = settings_to_config(None, {"max_obs": 2, "reuse_tree": None})
+    assert cfg.max_obs == 2 and cfg.reuse_tree is False
+    job = ["eval", "--env", "tiger", "--solver", "pouct", "--sims", "16", "--max-depth", "3",
+           "--max-obs", "1", "--episodes", "2", "--max-steps", "2", "--devices", "1",
+           "--json", "--quiet", "--no-cache"]
+    assert cli.main(job) == 0
+    cap = capsys.readouterr()
+    res = json.loads(cap.out)
+    assert res["settings"]["max_obs"] == 1
+    assert res["tree_full_steps"] == res["total_steps"] == 4
+    assert "--max-obs" in cap.err and "full" in cap.err
 
 
 DATA = REPO / ".." / "shared" / "data" / "pomdp"

@@ -100,16 +100,17 @@ def pouct_plan_for_time(key: jax.Array, model: Any, belief: Any, time_limit_s: f
 
 def settings_to_config(model: Any, settings: dict, **defaults) -> TreeSearchConfig:
     """A :class:`TreeSearchConfig` from the command line's solver settings
-    (``sims``, ``max_depth``, ``exploration_const``, ``num_visits_init`` and
-    ``rollout_policy``, a function the command line takes from the environment's
-    domain-knowledge hook; ``None`` → ``defaults`` or the library defaults)."""
+    (``sims``, ``max_depth``, ``exploration_const``, ``num_visits_init``,
+    ``reuse_tree``, ``max_obs`` and ``rollout_policy``, a function the command
+    line takes from the environment's domain-knowledge hook; ``None`` →
+    ``defaults`` or the library defaults)."""
     del model
     kw = dict(num_sims=1000, max_depth=20, exploration_const=math.sqrt(2.0))
     kw.update(defaults)
     for src, dst in (("sims", "num_sims"), ("max_depth", "max_depth"),
                      ("exploration_const", "exploration_const"),
                      ("num_visits_init", "num_visits_init"), ("rollout_policy", "rollout_policy"),
-                     ("reuse_tree", "reuse_tree")):
+                     ("reuse_tree", "reuse_tree"), ("max_obs", "max_obs")):
         if settings.get(src) is not None:
             kw[dst] = settings[src]
     return TreeSearchConfig(**kw)
