@@ -369,10 +369,18 @@ def _prior(cfg: TreeSearchConfig, state: Any, num_actions: int,
 
 def _empty_arrays(n: int, a: int, k: int) -> dict:
     """``stats``, ``branches`` and ``links`` of ``n`` unused nodes: every action
-    illegal (visits -1), no children, no parent, depth 0."""
-    return {"stats": jnp.zeros((n, a + 1, 2), jnp.float32).at[:, :a, 0].set(-1.0),
-            "branches": jnp.zeros((n, a, k, 2), jnp.int32).at[..., 1].set(-1),
-            "links": jnp.zeros((n, 4), jnp.int32).at[:, 1:].set(-1)}
+    illegal (visits -1), no children, no parent, depth 0.
+
+    Each is one node's pattern broadcast to ``n`` rows. Written as a scatter into
+    zeros (``zeros(...).at[..., 1].set(-1)``), XLA folded it into a literal of the
+    whole array at compile time: Tag's ``int32[30001, 5, 30, 2]`` table (36 MB)
+    took over 1 s to fold, once per copy in the program, and the literal was
+    embedded in the executable."""
+    stats = np.zeros((a + 1, 2), np.float32)
+    stats[:a, 0] = -1.0
+    return {"stats": jnp.broadcast_to(jnp.asarray(stats), (n, a + 1, 2)),
+            "branches": jnp.broadcast_to(jnp.asarray([0, -1], jnp.int32), (n, a, k, 2)),
+            "links": jnp.broadcast_to(jnp.asarray([0, -1, -1, -1], jnp.int32), (n, 4))}
 
 
 def _where_tree(c, x, y):
