@@ -213,10 +213,10 @@ def _add_eval(sub) -> None:
                         "observation for the next step (default: a fresh tree per step)")
     s.add_argument("--max-obs", type=_positive_int("--max-obs"), default=None,
                    help="pouct / pomcp: observations kept per (node, action), the width of "
-                        "the tree's observation tables (default: every observation up to "
-                        "64); a smaller width saves memory where few observations follow "
-                        "an action (Tag: 2 of 30), and an observation past it is flagged "
-                        "as a full table")
+                        "the tree's observation tables (default: the model's number of "
+                        "observations when at most 64, else 16); a smaller width saves memory where few observations follow "
+                        "an action; an observation that finds its table full gets no "
+                        "node, and the step is flagged (a full tree)")
     s.add_argument("--particles", type=_positive_int("--particles"), default=None)
     s.add_argument("--time-limit", type=float, default=None, help="seconds (offline solvers)")
     r = p.add_argument_group("execution")
