@@ -327,7 +327,7 @@ def cmd_steptime(args) -> dict:
     preferred-action rollout on the knowledge model, or Tag's chase), a fresh tree
     per step against ``reuse_tree``: one jitted ``run_episode`` of ``--steps`` steps
     per seed, compiled apart, time divided by the steps the episode took.
-    ``--max-obs`` narrows the tree's observation tables (Tag: 2)."""
+    ``--max-obs`` narrows the tree's observation tables."""
     rocksample = args.env.startswith("rocksample")
     if not (rocksample or args.env == "tag"):
         raise SystemExit("steptime: --env rocksample-N-K or tag")

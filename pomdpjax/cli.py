@@ -214,9 +214,10 @@ def _add_eval(sub) -> None:
     s.add_argument("--max-obs", type=_positive_int("--max-obs"), default=None,
                    help="pouct / pomcp: observations kept per (node, action), the width of "
                         "the tree's observation tables (default: the model's number of "
-                        "observations when at most 64, else 16); a smaller width saves memory where few observations follow "
-                        "an action; an observation that finds its table full gets no "
-                        "node, and the step is flagged (a full tree)")
+                        "observations when at most 64, else 16); a smaller width saves "
+                        "memory where few observations follow an action; an observation "
+                        "that finds its table full gets no node, and the step is flagged "
+                        "(a full tree)")
     s.add_argument("--particles", type=_positive_int("--particles"), default=None)
     s.add_argument("--time-limit", type=float, default=None, help="seconds (offline solvers)")
     r = p.add_argument_group("execution")
@@ -405,7 +406,7 @@ def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None
            "max_steps": job["max_steps"], "settings": settings, **res.summary, "wall_s": wall_s}
     if out.get("tree_full_steps", 0) > 0:
         print(f"pomdpjax: warning: the search tree was full on {out['tree_full_steps']} of "
-              f"{out['total_steps']} steps; later simulations were not stored (raise the "
+              f"{out['total_steps']} steps; some simulations' new nodes were not stored (raise the "
               f"tree capacity or --max-obs, or lower --sims)", file=sys.stderr)
     if pid != 0:
         print(f"process {pid}: done; results gathered by process 0", file=sys.stderr)
@@ -438,8 +439,8 @@ def _agent_model(job: dict, model: Any) -> tuple[Any, dict]:
 
 
 def _check_search_settings(job: dict) -> bool:
-    """Validate the ``rollout``, ``reuse_tree`` and ``max_obs`` settings (before any device is set
-    up); ``True`` when the job uses the environment's domain knowledge."""
+    """Validate the ``rollout``, ``reuse_tree`` and ``max_obs`` settings (before any
+    device is set up); ``True`` when the job uses the environment's domain knowledge."""
     for key, flag in (("reuse_tree", "--reuse-tree"), ("max_obs", "--max-obs")):
         if job["settings"].get(key) and str(job["solver"]).lower() not in ("pouct", "pomcp"):
             raise UsageError(f"{flag} applies to pouct and pomcp, not {job['solver']!r}")
