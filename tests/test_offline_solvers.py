@@ -738,3 +738,30 @@ def test_pbvi_policy_vectors_are_uniformly_improvable():
     assert a.value >= a.lower - 1e-5 * abs(a.lower)        # float32 against float64
     with pytest.raises(ValueError, match="policy_vectors"):
         pbvi(m, 1.0, policy_vectors="some")
+
+
+def test_support_buffer_is_top_k_of_the_buffer_as_rows_are_added():
+    """The sweep's cached top_k equals a fresh top_k of the whole buffer, after
+    rows are written in place and when the support size changes."""
+    from pomdpjax.solvers.pbvi import _put_rows, _support_buffer
+
+    rng = np.random.default_rng(0)
+
+    def rows(n):
+        x = np.zeros((n, 64), np.float32)
+        for r in x:
+            r[rng.choice(64, 6, replace=False)] = rng.random(6) + 0.1
+        return x
+
+    buf = jnp.asarray(rows(128))
+    sup = _support_buffer(None, buf, 0, 50, 8)
+    np.testing.assert_array_equal(np.asarray(sup[1]), np.asarray(jax.lax.top_k(buf, 8)[1]))
+    buf = _put_rows(buf, jnp.arange(50, 70), jnp.asarray(rows(20)))
+    sup = _support_buffer(sup, buf, 50, 70, 8)
+    want_v, want_i = jax.lax.top_k(buf, 8)
+    np.testing.assert_array_equal(np.asarray(sup[0]), np.asarray(want_v))
+    np.testing.assert_array_equal(np.asarray(sup[1]), np.asarray(want_i))
+    assert _support_buffer(sup, buf, 70, 70, 8) is sup
+    wide = _support_buffer(sup, buf, 70, 70, 16)
+    np.testing.assert_array_equal(np.asarray(wide[1]), np.asarray(jax.lax.top_k(buf, 16)[1]))
+    assert _support_buffer(sup, buf, 70, 70, None) is None

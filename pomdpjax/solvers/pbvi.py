@@ -159,7 +159,8 @@ def _argmax(x: jax.Array) -> jax.Array:
 def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax.Array,
                   support: int | None = None, alphas_t: jax.Array | None = None,
                   obs_support: int | None = None, groups: tuple | None = None,
-                  obs_per_state: int | None = None, obs_lists: tuple | None = None):
+                  obs_per_state: int | None = None, obs_lists: tuple | None = None,
+                  belief_support: tuple | None = None):
     """One point-based backup of ``alphas`` at every belief.
 
     Args:
@@ -192,6 +193,10 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         it (loops compute it once: inside a loop body XLA:CPU sorted ``O`` again
         on every trip, 16% of a TagAvoid trajectory backup); computed when
         ``None``.
+      belief_support: with ``support``, ``jax.lax.top_k(beliefs, support)``
+        when the caller has it (the sweep keeps it for its whole belief set:
+        XLA:CPU's top_k of 32 x 12,800 entries took 5.5 ms per step on
+        RockSample_7_8); computed when ``None``.
 
     Returns:
       ``(new_alphas float32[M, S], new_actions int32[M], new_values float32[M],
@@ -208,7 +213,8 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         old_vals_all = beliefs @ alphas.T                             # [M, N]
     else:
         alphas_t = alphas.T if alphas_t is None else alphas_t         # [S, N]
-        b_val, b_idx = jax.lax.top_k(beliefs, support)                # [M, K]
+        b_val, b_idx = (jax.lax.top_k(beliefs, support) if belief_support is None
+                        else belief_support)                          # [M, K]
         old_vals_all = jnp.einsum("mk,mkn->mn", b_val, alphas_t[b_idx])
     old_best = _argmax(old_vals_all)
     old_vals = jnp.max(old_vals_all, axis=1)
@@ -416,7 +422,7 @@ _ROWS = 64
 def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, support: int | None = None,
                    obs_support: int | None = None, groups: tuple | None = None,
                    obs_per_state: int | None = None, wide: jax.Array | None = None,
-                   wide_idx: jax.Array | None = None):
+                   wide_idx: jax.Array | None = None, belief_support: tuple | None = None):
     """One Perseus sweep, entirely on device (one ``lax.while_loop``).
 
     Repeatedly picks ``batch`` beliefs at random among those whose value has not
@@ -434,6 +440,10 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         a batch holding one is backed up densely (``lax.cond``), and their values
         are computed densely at the rows ``wide_idx`` int32[W] (every wide row,
         padded with any row: a dense value is right for every row).
+      belief_support: with ``support``, ``jax.lax.top_k(beliefs, support)``
+        (:func:`_support_buffer` keeps it up to date as rows are added); computed
+        when ``None``. XLA:CPU's top_k of RockSample_7_8's 1,600 x 12,800
+        buffer took 0.25-0.29 s per sweep, and again 5.5 ms per batch.
 
     Returns:
       ``(new_alphas float32[M + batch, S], new_actions int32[M + batch], count)``:
@@ -459,7 +469,8 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         # sparse beliefs: each one's support (at most ``support`` entries) once
         # per sweep; values then cost O(M support N) instead of O(M S N)
         alphas_t = alphas.T                                           # [S, N]
-        bv, bi = jax.lax.top_k(beliefs, support)                      # [M, K]
+        bv, bi = (jax.lax.top_k(beliefs, support) if belief_support is None
+                  else belief_support)                                # [M, K]
 
         def block_max(lo, vecs_t):
             return jnp.max(jnp.einsum("mk,mkn->mn", rows_of(bv, lo), vecs_t[rows_of(bi, lo)]),
@@ -500,8 +511,9 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         _, idx = jax.lax.top_k(-prio, batch)                          # [batch]
         picked = pending[idx]
         nb = beliefs[idx]
+        sub = None if support is None else (bv[idx], bi[idx])
         sparse = lambda nb: _point_backup(model, nb, alphas, actions, support, alphas_t,
-                                          obs_support, groups, obs_per_state, lists)
+                                          obs_support, groups, obs_per_state, lists, sub)
         if mixed:
             dense = lambda nb: _point_backup(model, nb, alphas, actions, None, None,
                                              obs_support, groups, obs_per_state, lists)
@@ -883,6 +895,37 @@ def _belief_buffer(buf: jax.Array | None, n_dev: int, beliefs: list, b0: np.ndar
     return _put_rows(buf, jnp.asarray(idx), jnp.asarray(rows)), M
 
 
+@partial(jax.jit, static_argnames=("k",))
+def _top_k(x: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
+    return jax.lax.top_k(x, k)
+
+
+@partial(jax.jit, static_argnames=("k",), donate_argnames=("vals", "idxs"))
+def _put_top_k(vals, idxs, rows_at, buf, k: int):
+    """``(vals, idxs)`` with the rows ``rows_at`` int32[W] replaced by the
+    top_k of ``buf``'s rows there (indices past the end are dropped)."""
+    v, i = jax.lax.top_k(buf[jnp.minimum(rows_at, buf.shape[0] - 1)], k)
+    return vals.at[rows_at].set(v, mode="drop"), idxs.at[rows_at].set(i, mode="drop")
+
+
+def _support_buffer(sup_buf: tuple | None, buf: jax.Array, n_old: int, n_new: int,
+                    k: int | None) -> tuple | None:
+    """``jax.lax.top_k(buf, k)`` for the belief buffer, kept from sweep to sweep:
+    only the rows ``n_old:n_new`` added since are recomputed (all of them when
+    ``k`` or the buffer's size changed). ``sup_buf``: the last result, with its
+    ``k``, as ``(vals, idxs, k)``; ``None`` when ``k`` is ``None`` (dense)."""
+    if k is None:
+        return None
+    if sup_buf is None or sup_buf[2] != k or sup_buf[0].shape[0] != buf.shape[0]:
+        return (*_top_k(buf, k), k)
+    if n_new == n_old:
+        return sup_buf
+    width = max(64, 1 << (n_new - n_old - 1).bit_length())
+    at = np.full(width, buf.shape[0], np.int32)
+    at[:n_new - n_old] = np.arange(n_old, n_new)
+    return (*_put_top_k(sup_buf[0], sup_buf[1], jnp.asarray(at), buf, k), k)
+
+
 def _hash_rows(x: np.ndarray, decimals: int = 6) -> list[bytes]:
     r = np.round(x.astype(np.float64), decimals) + 0.0   # +0.0 folds -0.0 into 0.0
     return [row.tobytes() for row in r]
@@ -1070,6 +1113,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     archive.add(alphas, actions)
     beliefs = [b0]
     B_dev, n_dev = None, 0         # the sweep's belief buffer, on device (its first n_dev rows)
+    sup_buf = None                 # its rows' top_k (:func:`_support_buffer`)
     seen = set(_hash_rows(b0[None]))
     key = jax.random.key(seed)
 
@@ -1186,12 +1230,14 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         # beliefs took 1.9-3.0 s, with 1,536 or 1,600 rows 0.34-0.37 s
         cap_m = -(-max_b // 64) * 64
         cap_a = _capacity(n_al, min_cap)
+        n_before = n_dev if B_dev is not None and B_dev.shape[0] == cap_m else 0
         B_dev, n_dev = _belief_buffer(B_dev, n_dev, beliefs, b0, cap_m)
         al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
         ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
         valid = np.arange(cap_m) < M
         key, k = jax.random.split(key)
         sup = None if lsup == "unset" else lsup
+        sup_buf = _support_buffer(sup_buf, B_dev, n_before, n_dev, sup)
         wide, wide_idx = None, None
         if sup is not None:
             wide = np.zeros(cap_m, bool)
@@ -1205,7 +1251,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                              batch=int(min(batch, cap_m)), support=sup,
                                              obs_support=obs_support, groups=groups,
                                              obs_per_state=obs_k, wide=wide,
-                                             wide_idx=wide_idx)
+                                             wide_idx=wide_idx,
+                                             belief_support=None if sup_buf is None
+                                             else sup_buf[:2])
         count = int(count)
         # slice on the host: slicing the device array compiles a program per count
         new_a, new_u = np.asarray(buf_a)[:count], np.asarray(buf_u)[:count]
