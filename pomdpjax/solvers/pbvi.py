@@ -466,8 +466,9 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         def block_max(lo, vecs_t):                                    # [blk]
             return jnp.max(rows_of(beliefs, lo) @ vecs_t, axis=1)
     else:
-        # sparse beliefs: each one's support (at most ``support`` entries) once
-        # per sweep; values then cost O(M support N) instead of O(M S N)
+        # sparse beliefs: each one's support (at most ``support`` entries), kept
+        # by the caller from sweep to sweep; values then cost O(M support N)
+        # instead of O(M S N)
         alphas_t = alphas.T                                           # [S, N]
         bv, bi = (jax.lax.top_k(beliefs, support) if belief_support is None
                   else belief_support)                                # [M, K]
