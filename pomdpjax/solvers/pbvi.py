@@ -886,14 +886,20 @@ def _belief_buffer(buf: jax.Array | None, n_dev: int, beliefs: list, b0: np.ndar
         return jnp.asarray(np.stack(beliefs + [b0] * (cap - M)).astype(np.float32)), M
     if n_dev == M:
         return buf, M
-    k = M - n_dev
-    width = max(64, 1 << (k - 1).bit_length())
-    rows = np.empty((width, b0.shape[0]), np.float32)
-    rows[:k] = np.stack(beliefs[n_dev:M])
-    rows[k:] = b0
-    idx = np.full(width, cap, np.int32)
-    idx[:k] = np.arange(n_dev, M)
+    idx = _new_rows(n_dev, M, cap)
+    rows = np.empty((idx.shape[0], b0.shape[0]), np.float32)
+    rows[:M - n_dev] = np.stack(beliefs[n_dev:M])
+    rows[M - n_dev:] = b0
     return _put_rows(buf, jnp.asarray(idx), jnp.asarray(rows)), M
+
+
+def _new_rows(n_old: int, n_new: int, cap: int) -> np.ndarray:
+    """int32[W]: the rows ``n_old:n_new``, padded with ``cap`` (past the end:
+    dropped) to a power-of-two count of at least 64, so that the in-place
+    updates compile a few times per run."""
+    idx = np.full(max(64, 1 << (n_new - n_old - 1).bit_length()), cap, np.int32)
+    idx[:n_new - n_old] = np.arange(n_old, n_new)
+    return idx
 
 
 @partial(jax.jit, static_argnames=("k",))
@@ -921,10 +927,8 @@ def _support_buffer(sup_buf: tuple | None, buf: jax.Array, n_old: int, n_new: in
         return (*_top_k(buf, k), k)
     if n_new == n_old:
         return sup_buf
-    width = max(64, 1 << (n_new - n_old - 1).bit_length())
-    at = np.full(width, buf.shape[0], np.int32)
-    at[:n_new - n_old] = np.arange(n_old, n_new)
-    return (*_put_top_k(sup_buf[0], sup_buf[1], jnp.asarray(at), buf, k), k)
+    at = jnp.asarray(_new_rows(n_old, n_new, buf.shape[0]))
+    return (*_put_top_k(sup_buf[0], sup_buf[1], at, buf, k), k)
 
 
 def _hash_rows(x: np.ndarray, decimals: int = 6) -> list[bytes]:
@@ -1231,7 +1235,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         # beliefs took 1.9-3.0 s, with 1,536 or 1,600 rows 0.34-0.37 s
         cap_m = -(-max_b // 64) * 64
         cap_a = _capacity(n_al, min_cap)
-        n_before = n_dev if B_dev is not None and B_dev.shape[0] == cap_m else 0
+        n_before = n_dev   # a rebuilt buffer has a new size: its top_k is redone whole
         B_dev, n_dev = _belief_buffer(B_dev, n_dev, beliefs, b0, cap_m)
         al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
         ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
