@@ -310,6 +310,21 @@ def test_uniform_legal_action_is_uniform_over_legal():
     assert np.all(np.asarray(jax.vmap(lambda k: uniform_legal_action(k, one))(keys(50))) == 2)
 
 
+@pytest.mark.parametrize("depth", [1, 2, 3, 4, 7, 8, 10, 30, 31, 32, 33, 100])
+@pytest.mark.parametrize("gamma", [0.95, 0.5, 1.0])
+def test_returns_to_go_equals_the_recurrence(depth, gamma):
+    from pomdpjax.solvers.tree import _returns_to_go
+
+    r = np.random.default_rng(depth).normal(size=depth + 1).astype(np.float32)
+    want, g = np.zeros(depth), float(r[depth])
+    for t in range(depth - 1, -1, -1):      # G_t = r_t + gamma G_(t+1), float64
+        g = float(r[t]) + gamma * g
+        want[t] = g
+    got = np.asarray(_returns_to_go(jnp.asarray(r), gamma))
+    assert got.shape == (depth,)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
+
+
 # ----- subtree reuse ----------------------------------------------------------------
 def _subtree(tree, node):
     """Nested dict of one node's statistics and its children keyed by

@@ -565,27 +565,32 @@ def _ucb_action(tree: SearchTree, node: jax.Array, c: float,
     return a, jnp.stack([_at(n, a), _at(q, a), big_n])
 
 
-#: Up to this size (path length, actions) the backup's small reductions are
-#: unrolled element-wise code; XLA's CPU backend hands a ``[D+1] x [D]`` matrix
-#: product or a masked sum this small to a library call, which cost about 420 ns
-#: per simulation and lane of a batched Tiger search (a quarter of its backup).
+#: Up to this many actions :func:`_at` reads ``x[i]`` by unrolled selects, not a
+#: gather. (XLA's CPU backend hands small matrix products and masked sums to a
+#: library call, which cost about 420 ns per simulation and lane of a batched
+#: Tiger search, a quarter of its backup; the backup avoids both.)
 _UNROLL = 64
 
 
 def _returns_to_go(rewards: jax.Array, gamma: float) -> jax.Array:
     """float32[D]: ``G_d = sum_{t >= d} gamma^(t-d) rewards[t]`` for ``rewards``
-    float32[D+1] (the last entry is the leaf's rollout value), by the recurrence
-    ``G_d = r_d + gamma G_(d+1)``."""
+    float32[D+1] (the last entry is the leaf's rollout value).
+
+    By recursive doubling: after the round with offset ``s``, entry ``d`` holds the
+    discounted sum of the ``2 s`` rewards from ``d`` (``G_d += gamma^s G_(d+s)``,
+    zero past the end), so ``ceil(log2(D+1))`` whole-vector rounds. Why not the
+    recurrence ``G_d = r_d + gamma G_(d+1)`` unrolled: XLA fused each of its ``D``
+    outputs into a kernel of its own that recomputes the chain before it, so the
+    code grew as ``D^2``; at depth 30 (RockSample) those kernels were 28% of the
+    machine code of a batched POMCP search and about 2 of its 13 CPU seconds of
+    compilation (measured 2026-12-18), at no gain in speed. A ``[D, D+1]`` matrix
+    product is a library call (see ``_UNROLL``)."""
     n = rewards.shape[-1] - 1
-    if n > _UNROLL:
-        d = np.arange(n + 1)
-        m = np.where(d[None, :] >= d[:, None], float(gamma) ** (d[None, :] - d[:, None]), 0.0)
-        return jnp.asarray(m[:n].astype(np.float32)) @ rewards
-    g, out = rewards[n], []
-    for t in range(n - 1, -1, -1):
-        g = rewards[t] + jnp.float32(gamma) * g
-        out.append(g)
-    return jnp.stack(out[::-1])
+    g, s = rewards, 1
+    while s < n + 1:
+        g = g + jnp.float32(float(gamma) ** s) * jnp.concatenate([g[s:], jnp.zeros((s,), g.dtype)])
+        s *= 2
+    return g[:n]
 
 
 def _at(x: jax.Array, i: jax.Array) -> jax.Array:
