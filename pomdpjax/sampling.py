@@ -10,7 +10,8 @@ rollout loops millions of times, so their draws use these instead:
   of one uniform (the same distribution as ``jax.random.categorical(key,
   log(probs))``; a zero-probability entry is never drawn);
 * :func:`pick` takes the ``floor(u * count)``-th ``True`` entry of a mask (a
-  uniform draw over the legal actions from one uniform ``u``);
+  uniform draw over the legal actions from one uniform ``u``), for up to 32
+  entries in the bits of one word;
 * :func:`key_uniform` reads a uniform number straight from a *derived* key's bits.
 """
 from __future__ import annotations
@@ -42,12 +43,54 @@ def pick(u: jax.Array, mask: jax.Array) -> jax.Array:
     """int32: the ``floor(u * count)``-th ``True`` entry of ``mask`` (bool[A]),
     counting from 0, for ``u`` in [0, 1); uniform over the ``True`` entries when
     ``u`` is uniform (bias from float resolution below ``2^-23`` per entry). With no
-    ``True`` entry it returns 0."""
+    ``True`` entry it returns 0.
+
+    For ``A <= 32`` the mask is packed into one uint32 word and the entry found by
+    a binary search on population counts (:func:`_pick_word`); above that by a
+    running count. Both give the same index for the same ``u`` and mask.
+    """
     mask = jnp.asarray(mask, bool)
+    if mask.shape[-1] <= 32:
+        return _pick_word(u, mask)
     count = mask.sum()
     k = jnp.minimum(jnp.floor(u * count).astype(jnp.int32), count - 1)
     # the k-th True entry: the first index whose running count exceeds k
     return jnp.argmax(running_count(mask) > k).astype(jnp.int32)
+
+
+def _pick_word(u: jax.Array, mask: jax.Array) -> jax.Array:
+    """:func:`pick` for bool[A], ``A <= 32``, in scalar integer code.
+
+    Entry ``j`` of the mask is bit ``j`` of a word ``m``; ``count = popcount(m)``;
+    the ``k``-th set bit is the least ``p`` with ``popcount(m & (2^(p+1) - 1)) > k``,
+    found in ``ceil(log2 A)`` halving steps. Why: under ``vmap`` the running count
+    of :func:`prefix_sum` became ``A - 1`` kernels of its own (XLA does not fuse
+    the partial sums, each read by the next and by the ``argmax``), 40% of a
+    batched RockSample rollout step (13 actions); this is one.
+
+    The result passes through an ``argmax`` over ``arange(A) == p``, a reduction,
+    so XLA computes the index once and stores it: an element-wise result is fused
+    into each consumer and recomputed for every element it writes (the search's
+    ``[depth, 4]`` path record recomputed it 124 times per simulation step, and
+    the batched search ran 3x slower). Measured 2026-12-18, POMCP on
+    RockSample(7,8), 1,000 simulations, batch 1,000 over 2 devices, alternating
+    with the running count: 447k / 487k -> 562k / 521k simulations per second,
+    compile 4.8-4.9 s both; Tiger (3 actions) and batch 1 unchanged.
+    """
+    a = mask.shape[-1]
+    m = jnp.uint32(0)
+    for j in range(a):
+        m = m | (mask[j].astype(jnp.uint32) << j)
+    count = jax.lax.population_count(m).astype(jnp.int32)
+    k = jnp.minimum(jnp.floor(u * count).astype(jnp.int32), count - 1)
+    lo, hi = jnp.int32(0), jnp.int32(a - 1)         # invariant: the answer is in [lo, hi]
+    for _ in range((a - 1).bit_length()):
+        mid = (lo + hi) // 2
+        upto = m & (jnp.uint32(0xFFFFFFFF) >> (31 - mid).astype(jnp.uint32))   # bits 0..mid
+        ok = jax.lax.population_count(upto).astype(jnp.int32) > k
+        hi = jnp.where(ok, mid, hi)
+        lo = jnp.where(ok, lo, mid + 1)
+    return jnp.argmax(jnp.arange(a, dtype=jnp.int32) == lo).astype(jnp.int32)
 
 
 def running_count(mask: jax.Array) -> jax.Array:
@@ -84,3 +127,4 @@ def key_uniform(key: jax.Array) -> jax.Array:
     """
     bits = jax.random.key_data(key).reshape((-1,))[0]
     return (bits >> 8).astype(jnp.float32) * (1.0 / (1 << 24))
+

@@ -47,6 +47,24 @@ def test_pick_is_uniform_over_the_mask():
     assert int(sampling.pick(jnp.float32(0.5), jnp.zeros(4, bool))) == 0
 
 
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 40), st.floats(0.0, 1.0), st.integers(0, 2**31 - 1))
+def test_pick_is_the_floor_u_count_th_true_entry(a, density, seed):
+    # against numpy, on the packed-word path (a <= 32) and the running count above it
+    rng = np.random.default_rng(seed)
+    masks = rng.random((300, a)) < density
+    masks[0] = False                        # no True entry: 0
+    masks[1] = True
+    u = rng.random(300).astype(np.float32)
+    u[:4] = [0.0, 0.9999999, np.nextafter(np.float32(1), np.float32(0)), 0.5]
+    want = []
+    for m, x in zip(masks, u):
+        on = np.flatnonzero(m)
+        want.append(0 if len(on) == 0 else on[min(int(np.floor(np.float32(x) * np.float32(len(on)))), len(on) - 1)])
+    got = np.asarray(jax.vmap(sampling.pick)(jnp.asarray(u), jnp.asarray(masks)))
+    np.testing.assert_array_equal(got, want)
+
+
 def test_key_uniform_of_split_keys_is_uniform():
     keys = jax.random.split(jax.random.key(3), 20000)
     u = np.asarray(jax.vmap(sampling.key_uniform)(keys))
