@@ -71,3 +71,37 @@ def test_key_uniform_of_split_keys_is_uniform():
     assert u.min() >= 0.0 and u.max() < 1.0
     hist = np.histogram(u, bins=10, range=(0, 1))[0] / len(u)
     np.testing.assert_allclose(hist, 0.1, atol=0.012)
+
+
+def test_philox_matches_the_published_answers_and_jax():
+    # Random123's known-answer vectors for Philox-4x32-10: (key, counter) -> output
+    u = lambda *v: [jnp.uint32(x) for x in v]
+    kat = [((0, 0), (0, 0, 0, 0), (0x6627E8D5, 0xE169C58D, 0xBC57AC4C, 0x9B00DBD8)),
+           ((0xFFFFFFFF,) * 2, (0xFFFFFFFF,) * 4, (0x408F276D, 0x41C83B0E, 0xA20BC7C6, 0x6D5451FD)),
+           ((0xA4093822, 0x299F31D0), (0x243F6A88, 0x85A308D3, 0x13198A2E, 0x03707344),
+            (0xD16CFE09, 0x94FDCCEB, 0x5001E420, 0x24126EA1))]
+    for k, x, want in kat:
+        assert [int(v) for v in sampling._philox4x32(*u(*k), *u(*x))] == list(want)
+    # split_pair's first key is jax.random.split's first child
+    key = jax.random.key(11, impl="philox4x32")
+    a, b = sampling.split_pair(key)
+    np.testing.assert_array_equal(jax.random.key_data(a), jax.random.key_data(jax.random.split(key)[0]))
+    assert not np.array_equal(jax.random.key_data(a), jax.random.key_data(b))
+
+
+def test_split_pair_keys_are_independent_and_other_keys_split_as_jax_does():
+    keys = jax.random.split(jax.random.key(4, impl="philox4x32"), 20000)
+    a, b = jax.vmap(sampling.split_pair)(keys)
+    ua = np.asarray(jax.vmap(jax.random.uniform)(a))
+    ub = np.asarray(jax.vmap(jax.random.uniform)(b))
+    assert abs(np.corrcoef(ua, ub)[0, 1]) < 0.03            # 4 sd at n = 20000
+    np.testing.assert_allclose(np.histogram(ub, bins=10, range=(0, 1))[0] / len(ub), 0.1, atol=0.012)
+    # and the same key -> the same pair
+    a2, _ = jax.vmap(sampling.split_pair)(keys)
+    np.testing.assert_array_equal(jax.random.key_data(a), jax.random.key_data(a2))
+    for key in (jax.random.key(5), jax.random.PRNGKey(5)):      # Threefry, raw uint32[2]
+        got = sampling.split_pair(key)
+        want = jax.random.split(key)
+        for g, w in zip(got, want):
+            np.testing.assert_array_equal(jax.random.key_data(g) if g.dtype != jnp.uint32 else g,
+                                          jax.random.key_data(w) if w.dtype != jnp.uint32 else w)

@@ -192,9 +192,10 @@ class POMDP:
 
     # ----- derived ------------------------------------------------------------
     def step(self, key: PRNGKey, state: State, action: Action) -> Step:
-        """The blackbox G: ``(s', o, r, done) ~ G(s, a)`` from T, O and R."""
+        """The blackbox G: ``(s', o, r, done) ~ G(s, a)`` from T, O and R (the key
+        split in two by :func:`pomdpjax.sampling.split_pair`)."""
         check_action(action, self.num_actions)
-        k_t, k_o = jax.random.split(key)
+        k_t, k_o = sampling.split_pair(key)
         next_state = self.transition(k_t, state, action)
         obs = self.observe(k_o, next_state, action)
         r = jnp.asarray(self.reward(state, action, next_state), jnp.float32)

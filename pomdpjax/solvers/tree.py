@@ -56,7 +56,8 @@ not read its key's data. A user's rollout policy gets a key of its own. Measured
 (2026-12-18): two keys a step instead of three, 3.5% faster at batch 500 and 7.5%
 at batch 1 (Tiger). ``fold_in(key, depth)`` instead of a carried key was 7% faster
 at batch 500 but 26% slower at batch 1 (JAX does not inline its Philox
-``fold_in``), so the key is carried.
+``fold_in``), so the key is carried. Every split in two is
+:func:`pomdpjax.sampling.split_pair` (one Philox evaluation per split, not two).
 
 When an observation table is full (more distinct observations than ``K``) or the
 node capacity is exhausted, the simulation treats the new observation as a leaf
@@ -83,7 +84,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax.policies import legal_uniform_action
-from pomdpjax.sampling import key_uniform, pick
+from pomdpjax.sampling import key_uniform, pick, split_pair
 from pomdpjax.pytree import pytree_dataclass
 
 __all__ = ["SearchTree", "TreeSearchConfig", "init_tree", "simulate", "run_simulations",
@@ -639,7 +640,7 @@ def simulate(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array
         return c["in_tree"] & (~c["stop"]) & (c["depth"] < depth)
 
     def body(c):
-        k, k_step = jax.random.split(c["key"])      # UCB and model share k_step ("Keys")
+        k, k_step = split_pair(c["key"])      # UCB and model share k_step ("Keys")
         node, d = c["node"], c["depth"]
         a, nqn = _ucb_action(tree, node, c_explore, k_step)
         out = model.step(k_step, c["state"], a)
@@ -760,7 +761,7 @@ def run_simulations(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: ja
 
     def body(i, t):
         k = jax.random.fold_in(key, i)
-        k_root, k_sim = jax.random.split(k)
+        k_root, k_sim = split_pair(k)
         return simulate(cfg, model, t, k_sim, sample_root(k_root))
 
     start = jnp.asarray(start, jnp.int32)
@@ -820,7 +821,7 @@ def _rollout_n(key, model, state, steps, gamma, policy):
     def body(c):
         k, s, _, t, g, ret = c
         if legal_uniform:
-            k, k_s = jax.random.split(k)
+            k, k_s = split_pair(k)
             a = pick(key_uniform(k_s), model.legal_actions(s))
         else:
             k, k_a, k_s = jax.random.split(k, 3)
