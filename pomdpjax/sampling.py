@@ -123,47 +123,12 @@ def key_uniform(key: jax.Array) -> jax.Array:
     """float32 in [0, 1) from the first 24 bits of ``key``'s data.
 
     Only for a key that came out of ``jax.random.split``, ``fold_in`` or
-    :func:`split_pair`: its data
-    is then the output of the key's bijection, uniform bits, so reading them is a
-    uniform draw at no cost. Not for ``jax.random.key(seed)``, whose data is the
+    :func:`split_pair`: its data is then the output of the key's bijection,
+    uniform bits, so reading them is a uniform draw at no cost. Not for ``jax.random.key(seed)``, whose data is the
     seed itself.
     """
     bits = jax.random.key_data(key).reshape((-1,))[0]
     return (bits >> 8).astype(jnp.float32) * (1.0 / (1 << 24))
-
-
-
-# Philox-4x32-10 (Salmon et al., "Parallel random numbers: as easy as 1, 2, 3",
-# SC 2011): multipliers and Weyl key increments of the paper
-_PHILOX_M = (0xD2511F53, 0xCD9E8D57)
-_PHILOX_W = (0x9E3779B9, 0xBB67AE85)
-
-
-def _philox4x32(k0, k1, x0, x1, x2, x3):
-    """The Philox-4x32 bijection with 10 rounds: uint32 key words ``(k0, k1)`` and
-    counter words ``x0..x3`` to four uint32 output words."""
-    m0, m1 = jnp.uint32(_PHILOX_M[0]), jnp.uint32(_PHILOX_M[1])
-    for r in range(10):
-        if r:
-            k0, k1 = k0 + jnp.uint32(_PHILOX_W[0]), k1 + jnp.uint32(_PHILOX_W[1])
-        hi0, lo0 = jax.lax.mulhi(m0, x0), m0 * x0
-        hi1, lo1 = jax.lax.mulhi(m1, x2), m1 * x2
-        x0, x1, x2, x3 = hi1 ^ x1 ^ k0, lo1, hi0 ^ x3 ^ k1, lo0
-    return x0, x1, x2, x3
-
-
-def split_pair(key: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Two keys from ``key``, like ``jax.random.split(key)`` but for a Philox-4x32
-    key from one evaluation of its bijection (four output words, two per key)
-    where ``split`` spends one per child and keeps half of each."""
-    if str(jax.random.key_impl(key)) != "philox4x32":
-        a, b = jax.random.split(key)
-        return a, b
-    d = jax.random.key_data(key)
-    z = jnp.uint32(0)
-    o0, o1, o2, o3 = _philox4x32(d[0], d[1], z, z, z, z)
-    wrap = lambda u, v: jax.random.wrap_key_data(jnp.stack([u, v]), impl="philox4x32")
-    return wrap(o0, o1), wrap(o2, o3)
 
 
 # Philox-4x32-10 (Salmon et al., "Parallel random numbers: as easy as 1, 2, 3",
