@@ -103,11 +103,13 @@ def running_count(mask: jax.Array) -> jax.Array:
 def prefix_sum(x: jax.Array) -> jax.Array:
     """``cumsum`` over the last axis (same dtype).
 
-    For ``n <= 64`` as ``n - 1`` unrolled additions, which XLA fuses into one
-    element-wise kernel: it lowers ``cumsum`` to a ``reduce-window``, which on CPU
-    under ``vmap`` cost about 28 ns per lane over RockSample's 13 actions (16 µs a
-    call at batch 500), against 0.3 ns unrolled; a triangular masked sum (30 ns),
-    a matrix product (11 ns) and ``associative_scan`` (8 ns) were measured too.
+    For ``n <= 64`` as ``n - 1`` unrolled additions: XLA lowers ``cumsum`` to a
+    ``reduce-window``, which on CPU under ``vmap`` cost about 28 ns per lane over
+    RockSample's 13 actions (16 µs a call at batch 500), against 0.3 ns unrolled
+    in isolation; a triangular masked sum (30 ns), a matrix product (11 ns) and
+    ``associative_scan`` (8 ns) were measured too. Inside a batched search the
+    partial sums, each read by the next and by the consumer, became ``n - 1``
+    kernels of their own, which is why :func:`pick` packs its mask into a word.
     """
     x = jnp.asarray(x)
     n = x.shape[-1]
