@@ -99,9 +99,7 @@ def test_split_pair_keys_are_independent_and_other_keys_split_as_jax_does():
     # and the same key -> the same pair
     a2, _ = jax.vmap(sampling.split_pair)(keys)
     np.testing.assert_array_equal(jax.random.key_data(a), jax.random.key_data(a2))
+    data = lambda k: k if k.dtype == jnp.uint32 else jax.random.key_data(k)
     for key in (jax.random.key(5), jax.random.PRNGKey(5)):      # Threefry, raw uint32[2]
-        got = sampling.split_pair(key)
-        want = jax.random.split(key)
-        for g, w in zip(got, want):
-            np.testing.assert_array_equal(jax.random.key_data(g) if g.dtype != jnp.uint32 else g,
-                                          jax.random.key_data(w) if w.dtype != jnp.uint32 else w)
+        for g, w in zip(sampling.split_pair(key), jax.random.split(key)):
+            np.testing.assert_array_equal(data(g), data(w))
