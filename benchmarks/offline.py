@@ -2,17 +2,24 @@
 
 For every file of ``../shared/data/pomdp`` with reference values in REFERENCE.md,
 PBVI runs once *cold* (a fresh process state: compilation included, as a user
-running ``pomdpjax solve`` sees it) and once *warm* (same seed, so the same
-sequence of array shapes: every function is already compiled, so this is run time
-alone; when the cold run stopped at the cap, a warm-up run of 1.5 times the cap
-first compiles the shapes that the faster warm run reaches). For each of SARSOP's 1 s, 10 s and 60 s lower bounds it reports the first
+running ``pomdpjax solve`` sees it) and then *warm* (same seed): run time alone,
+every function already compiled. A rerun with the same seed can still take a path
+the cold run did not (the sawtooth's share of the time is counted in seconds, so
+a faster run schedules its upper backups differently) and compile new shapes, so
+warm runs are repeated (``--warm-tries``) until one compiles nothing (JAX's
+``backend_compile`` events, counted with ``jax.monitoring``); that run is the
+warm row, and the earlier ones are listed with their compilation counts (before
+2026-12-19 the first rerun was reported, compilations included: RockSample_7_8's
+5 compilations took 2.9 s of its 6.3 s). When the cold run stopped at the cap, a
+warm-up run of 1.5 times the cap first compiles the shapes that the faster warm
+run reaches. For each of SARSOP's 1 s, 10 s and 60 s lower bounds it reports the first
 time PBVI's lower bound at ``b0`` reached it (``null``: not within the cap) and
 the ratio to SARSOP's time. Each run is capped (``--cap`` seconds) and stops early
 once the 60 s bound is reached. Then the final policy is simulated
 (``pomdpjax.simulate.evaluate`` with a Histogram belief) and its mean discounted
 return is compared with the bound.
 
-    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000] [--cores 1]
+    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000] [--cores 1] [--warm-tries 4]
 """
 from __future__ import annotations
 
@@ -41,13 +48,28 @@ def first_time(history, target):
     return None
 
 
+_COMPILES = [0, 0.0]          # backend compilations seen, and their seconds
+
+
+def _count_compiles() -> None:
+    import jax.monitoring
+
+    def listen(event: str, secs: float, **_) -> None:
+        if "backend_compile" in event:
+            _COMPILES[0] += 1
+            _COMPILES[1] += secs
+    jax.monitoring.register_event_duration_secs_listener(listen)
+
+
 def one_run(model, cap, target, seed):
+    """``(result, wall seconds, compilations, their seconds)`` of one PBVI run."""
     from pomdpjax.solvers.pbvi import pbvi
 
+    c0, s0 = _COMPILES
     t0 = time.perf_counter()
     res = pbvi(model, cap, seed=seed, target_lower=target)
     wall = time.perf_counter() - t0
-    return res, wall
+    return res, wall, _COMPILES[0] - c0, _COMPILES[1] - s0
 
 
 def main(argv=None) -> int:
@@ -58,6 +80,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-steps", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-warm", action="store_true", help="skip the warm (compiled) rerun")
+    ap.add_argument("--warm-tries", type=int, default=4,
+                    help="warm reruns at most, until one compiles nothing (default 4)")
     ap.add_argument("--cores", type=int, default=None,
                     help="run on this many cores (pomdpjax.batch.use_cores; default: all)")
     args = ap.parse_args(argv)
@@ -70,6 +94,7 @@ def main(argv=None) -> int:
         use_cores(args.cores)            # before JAX creates its backend
     import jax
 
+    _count_compiles()
     from pomdpjax.beliefs import Histogram
     from pomdpjax.models.io import load_model
     from pomdpjax.simulate import evaluate
@@ -86,21 +111,34 @@ def main(argv=None) -> int:
         model = load_model(DATA / name)
         ref = SARSOP[name]
         row = {"file": name, "states": model.num_states, "sarsop_lower": ref}
-        runs = [("cold", None)] + ([] if args.no_warm else [("warm", None)])
-        for label, _ in runs:
-            if label == "warm" and row["cold"]["time_to"]["60"] is None:
-                # the cold run stopped at the cap, so the warm run (faster) would
-                # reach array shapes it never compiled: a longer warm-up run first
-                _, row["warmup_s"] = one_run(model, 1.5 * args.cap, ref[60], args.seed)
-            res, wall = one_run(model, args.cap, ref[60], args.seed)
+        def record(res, wall, n_comp, comp_s):
             times = {str(k): first_time(res.history, v) for k, v in ref.items()}
-            row[label] = {
+            return {
                 "wall_s": wall, "lower": res.lower, "upper": res.upper,
                 "sweeps": res.iterations, "beliefs": res.info["beliefs"],
                 "vectors": res.info["vectors"], "time_to": times,
                 "ratio_vs_sarsop": {k: (None if t is None else t / float(k)) for k, t in times.items()},
+                "compilations": n_comp, "compile_s": comp_s,
             }
-            last = res
+
+        res, *rest = one_run(model, args.cap, ref[60], args.seed)
+        row["cold"] = record(res, *rest)
+        last = res
+        if not args.no_warm:
+            if row["cold"]["time_to"]["60"] is None:
+                # the cold run stopped at the cap, so the warm run (faster) would
+                # reach array shapes it never compiled: a longer warm-up run first
+                _, row["warmup_s"], *_ = one_run(model, 1.5 * args.cap, ref[60], args.seed)
+            row["warm_tries"] = []
+            for _ in range(max(1, args.warm_tries)):
+                res, *rest = one_run(model, args.cap, ref[60], args.seed)
+                row["warm"] = record(res, *rest)
+                last = res
+                if row["warm"]["compilations"] == 0:
+                    break
+                row["warm_tries"].append({"wall_s": row["warm"]["wall_s"],
+                                          "compilations": row["warm"]["compilations"],
+                                          "compile_s": row["warm"]["compile_s"]})
         planner = last.policy.as_planner("pbvi")
         ev = evaluate(jax.random.key(args.seed + 1), model, model, Histogram.from_model(model),
                       planner, args.episodes, args.max_steps)
