@@ -765,3 +765,60 @@ def test_support_buffer_is_top_k_of_the_buffer_as_rows_are_added():
     wide = _support_buffer(sup, buf, 70, 70, 16)
     np.testing.assert_array_equal(np.asarray(wide[1]), np.asarray(jax.lax.top_k(buf, 16)[1]))
     assert _support_buffer(sup, buf, 70, 70, None) is None
+
+
+def test_support_buffer_broadcasts_the_top_k_of_copied_rows():
+    """With ``copies_after`` (the belief buffer's padding: copies of ``b0``), the
+    first top_k of a buffer computes its leading rows only and still equals a
+    fresh top_k of the whole buffer; the belief buffer is that layout."""
+    from pomdpjax.solvers.pbvi import _belief_buffer, _support_buffer
+
+    rng = np.random.default_rng(1)
+    S = 64
+    b0 = np.zeros(S, np.float32)
+    b0[rng.choice(S, 6, replace=False)] = rng.dirichlet(np.ones(6))
+    beliefs = []
+    for _ in range(70):
+        r = np.zeros(S, np.float32)
+        r[rng.choice(S, 5, replace=False)] = rng.dirichlet(np.ones(5))
+        beliefs.append(r)
+    buf, n = _belief_buffer(None, 0, beliefs, b0, 256)
+    want = np.concatenate([np.stack(beliefs), np.repeat(b0[None], 256 - 70, 0)])
+    np.testing.assert_array_equal(np.asarray(buf), want)
+    assert n == 70
+    sup = _support_buffer(None, buf, 0, n, 8, copies_after=True)
+    v, i = jax.lax.top_k(jnp.asarray(want), 8)
+    np.testing.assert_array_equal(np.asarray(sup[0]), np.asarray(v))
+    np.testing.assert_array_equal(np.asarray(sup[1]), np.asarray(i))
+
+
+def test_predecessor_lists_predict_as_the_successor_lists_do():
+    """The gather over predecessor lists gives the scatter's predictions and
+    supports (repeated successors merged); a state with more predecessors than
+    the cap keeps the successor lists."""
+    from pomdpjax.models import sparse_tabular_pomdp
+    from pomdpjax.solvers.pbvi import (_Predecessors, _pred_widths, _predict_all,
+                                       _with_predecessor_lists)
+
+    rng = np.random.default_rng(3)
+    S, A, K, O = 40, 3, 4, 2
+    ns = rng.integers(0, S, (A, S, K))
+    ns[0, :, 1] = ns[0, :, 0]                       # a repeated successor
+    pr = rng.dirichlet(np.ones(K), size=(A, S))
+    pr[1, :, 3] = 0.0                               # padding-like zero entries
+    pr[1] /= pr[1].sum(-1, keepdims=True)
+    Om = rng.dirichlet(np.ones(O), size=(A, S))
+    m = sparse_tabular_pomdp(ns, pr, Om, rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.95)
+    mp = _with_predecessor_lists(m, max_in=64)
+    assert isinstance(mp, _Predecessors)
+    B = np.zeros((24, S), np.float32)
+    for r in B:
+        r[rng.choice(S, 5, replace=False)] = rng.dirichlet(np.ones(5))
+    B = jnp.asarray(B)
+    for a in range(A):
+        np.testing.assert_allclose(np.asarray(_predict_all(mp, B, a)),
+                                   np.asarray(_predict_all(m, B, a)), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(mp.predict(B[0], a)),
+                                   np.asarray(m.predict(B[0], a)), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(_pred_widths(mp, B)), np.asarray(_pred_widths(m, B)))
+    assert _with_predecessor_lists(m, max_in=1) is m

@@ -67,6 +67,7 @@ sweep is reused until a capacity doubles.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from functools import partial
@@ -76,7 +77,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.models.sparse import to_sparse
+from pomdpjax.models.sparse import SparseTabularPOMDP, to_sparse
+from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_discount,
                                     check_time_limit, linear_model, masked_reward,
                                     terminal_mask)
@@ -129,10 +131,13 @@ def blind_lower_bound(model: Any, tol: float = 1e-4, max_iter: int = 10_000) -> 
 def _predict_all(model, beliefs, a):
     """float32[M, S']: ``predict(b, a)`` for every row of beliefs float32[M, S].
 
-    Successor lists with at least 16 beliefs scatter rows of ``beliefs.T``
-    (``[S', M]``) rather than one belief at a time: XLA:CPU scatters contiguous
-    rows faster (32 beliefs: RockSample_7_8 1.95 -> 1.00 ms, TagAvoid 0.77 ->
-    0.23 ms)."""
+    With predecessor lists (:class:`_Predecessors`), a gather of rows of
+    ``beliefs.T``. Otherwise successor lists with at least 16 beliefs scatter
+    rows of ``beliefs.T`` (``[S', M]``) rather than one belief at a time:
+    XLA:CPU scatters contiguous rows faster (32 beliefs: RockSample_7_8 1.95 ->
+    1.00 ms, TagAvoid 0.77 -> 0.23 ms)."""
+    if isinstance(model, _Predecessors) and beliefs.shape[0] >= 16:
+        return _gather_predecessors(model, beliefs.T, a).T
     if hasattr(model, "num_successors") and beliefs.shape[0] >= 16:
         ns, p = model.next_states[a], model.next_probs[a]            # [S, K]
         M = beliefs.shape[0]
@@ -418,11 +423,13 @@ _UNROLL_OBS = 32
 _ROWS = 64
 
 
-@partial(jax.jit, static_argnames=("batch", "support", "obs_support", "groups", "obs_per_state"))
+@partial(jax.jit, static_argnames=("batch", "support", "obs_support", "groups", "obs_per_state",
+                                   "wide_batch"))
 def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, support: int | None = None,
                    obs_support: int | None = None, groups: tuple | None = None,
                    obs_per_state: int | None = None, wide: jax.Array | None = None,
-                   wide_idx: jax.Array | None = None, belief_support: tuple | None = None):
+                   wide_idx: jax.Array | None = None, belief_support: tuple | None = None,
+                   wide_batch: int | None = None):
     """One Perseus sweep, entirely on device (one ``lax.while_loop``).
 
     Repeatedly picks ``batch`` beliefs at random among those whose value has not
@@ -437,21 +444,27 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         with ``support``, the beliefs flagged in ``wide`` are exempt from it.
       wide: ``None``, or bool[M]: beliefs wider than ``support`` (themselves or
         a prediction; see :func:`_pred_widths`). They are drawn after the others,
-        a batch holding one is backed up densely (``lax.cond``), and their values
-        are computed densely at the rows ``wide_idx`` int32[W] (every wide row,
-        padded with any row: a dense value is right for every row).
+        in batches of their own of ``wide_batch`` rows (static, at most ``batch``;
+        default ``batch``), backed up densely (``lax.cond``), and their values are
+        computed densely at the rows ``wide_idx`` int32[W] (every wide row, padded
+        with any row: a dense value is right for every row). Why a batch of their
+        own: TagAvoid has two wide beliefs (``b0`` among them) in thousands, and
+        the dense backup of a whole batch of 32 rows (``[32 * 30, 870] x [870,
+        512]`` per action) had been the largest single cost of its sweeps.
       belief_support: with ``support``, ``jax.lax.top_k(beliefs, support)``
         (:func:`_support_buffer` keeps it up to date as rows are added); computed
         when ``None``. XLA:CPU's top_k of RockSample_7_8's 1,600 x 12,800
         buffer took 0.25-0.29 s per sweep, and again 5.5 ms per batch.
 
     Returns:
-      ``(new_alphas float32[M + batch, S], new_actions int32[M + batch], count)``:
-      the first ``count`` rows are the new set; every valid belief's value under
-      it is at least its value under ``alphas``.
+      ``(new_alphas float32[C, S], new_actions int32[C], count)``, ``C = M +
+      batch`` (``M + 2 batch`` with ``wide``: a batch of narrow beliefs may end
+      part-full before the wide ones): the first ``count`` rows are the new set;
+      every valid belief's value under it is at least its value under ``alphas``.
     """
     M, S = beliefs.shape
     mixed = support is not None and wide is not None
+    wb = int(batch) if wide_batch is None else max(1, min(int(wide_batch), int(batch)))
     lists = None if obs_per_state is None else _obs_lists(model, obs_per_state)
     # Values are computed for the valid rows only, in blocks of ``_ROWS`` (the
     # buffer keeps its final size all run, so early sweeps are mostly padding:
@@ -489,7 +502,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         return out
 
     v_old = values_of(alphas.T if alphas_t is None else alphas_t)
-    cap = M + batch
+    cap = M + (2 * batch if mixed else batch)
     buf_a = jnp.zeros((cap, S), jnp.float32)
     buf_u = jnp.zeros((cap,), jnp.int32)
     v_new = jnp.full((M,), -jnp.inf, jnp.float32)
@@ -506,21 +519,34 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         key, k = jax.random.split(key)
         pending = todo(v_new, done)
         u = jax.random.uniform(k, (M,))
-        if mixed:           # the wide beliefs after the others, in batches of their own
-            u = u + wide.astype(jnp.float32)
-        prio = jnp.where(pending, u, 3.0)
-        _, idx = jax.lax.top_k(-prio, batch)                          # [batch]
-        picked = pending[idx]
-        nb = beliefs[idx]
-        sub = None if support is None else (bv[idx], bi[idx])
-        sparse = lambda nb: _point_backup(model, nb, alphas, actions, support, alphas_t,
-                                          obs_support, groups, obs_per_state, lists, sub)
+
+        def sparse(pend):
+            prio = jnp.where(pend, u, 3.0)
+            _, idx = jax.lax.top_k(-prio, batch)                      # [batch]
+            sub = None if support is None else (bv[idx], bi[idx])
+            out = _point_backup(model, beliefs[idx], alphas, actions, support, alphas_t,
+                                obs_support, groups, obs_per_state, lists, sub)
+            return (idx, pend[idx]) + out[:4]
+
         if mixed:
-            dense = lambda nb: _point_backup(model, nb, alphas, actions, None, None,
-                                             obs_support, groups, obs_per_state, lists)
-            al, ac, val, ob, _ = jax.lax.cond(jnp.any(wide[idx] & picked), dense, sparse, nb)
+            # the narrow beliefs first; once none is pending, the wide ones, in
+            # batches of ``wb`` rows backed up densely (the batch's other rows are
+            # not picked: they repeat the first row's results)
+            def dense(pend):
+                prio = jnp.where(pend, u, 3.0)
+                _, idx = jax.lax.top_k(-prio, batch)                  # distinct rows
+                out = _point_backup(model, beliefs[idx[:wb]], alphas, actions, None, None,
+                                    obs_support, groups, obs_per_state, lists)
+                fill = lambda x: jnp.concatenate(
+                    [x[:wb], jnp.broadcast_to(x[:1], (batch - wb,) + x.shape[1:])])
+                picked = pend[idx] & (jnp.arange(batch) < wb)
+                return (idx, picked) + tuple(fill(x) for x in out[:4])
+
+            narrow = pending & ~wide
+            idx, picked, al, ac, val, ob = jax.lax.cond(jnp.any(narrow), lambda: sparse(narrow),
+                                                        lambda: dense(pending))
         else:
-            al, ac, val, ob, _ = sparse(nb)
+            idx, picked, al, ac, val, ob = sparse(pending)
         keep_new = val >= v_old[idx]
         cand = jnp.where(keep_new[:, None], al, alphas[ob])
         cand_u = jnp.where(keep_new, ac, actions[ob])
@@ -730,6 +756,16 @@ def _pred_widths(model, beliefs):
     own = jnp.sum(beliefs > 0, axis=-1).astype(jnp.int32)
     if getattr(model, "num_successors", None) == 1:
         return own
+    if isinstance(model, _Predecessors):
+        # which states each prediction reaches: an ``or`` over the predecessor
+        # lists of the beliefs' non-zero pattern (no masses, no sums)
+        nz = jnp.concatenate([(beliefs > 0).T, jnp.zeros((1, beliefs.shape[0]), bool)])
+        w = own
+        for a in range(model.num_actions):
+            idx = jnp.where(model.prev_probs[a] > 0, model.prev_states[a], model.num_states)
+            hit = jnp.any(nz[idx], axis=1)                               # [S', M]
+            w = jnp.maximum(w, jnp.sum(hit, axis=0).astype(jnp.int32))
+        return w
     acts = jnp.arange(model.num_actions, dtype=jnp.int32)
     pred = jax.vmap(lambda a: jnp.sum(_predict_all(model, beliefs, a) > 0, axis=-1))(acts)
     return jnp.maximum(own, jnp.max(pred, axis=0).astype(jnp.int32))
@@ -776,6 +812,76 @@ def _pow2_bucket(k: int, n: int, minimum: int) -> int | None:
 def _support_bucket(k: int, S: int) -> int | None:
     """A static belief-support size for ``k`` non-zero states (>= 16), or None."""
     return _pow2_bucket(k, S, 16)
+
+
+@pytree_dataclass
+class _Predecessors(SparseTabularPOMDP):
+    """Successor lists and their transpose, the predecessor lists (PBVI-internal).
+
+    Attributes (besides :class:`~pomdpjax.models.SparseTabularPOMDP`'s):
+      prev_states: int32[A, S', D], the states ``s`` with ``T(s' | s, a) > 0``
+        (padding points at ``S``, a zero row appended to the values gathered);
+      prev_probs: float32[A, S', D], those probabilities (padding is 0).
+
+    Prediction is then a gather, ``p'[s'] = sum_j p[prev[s', j]] w[s', j]``,
+    instead of a scatter-add over the successor lists. XLA:CPU's scatter is
+    slow where its output leaves the cache: the predicted supports of 640
+    TagAvoid beliefs under its five actions (:func:`_pred_widths`) took 44 ms
+    as a scatter and 1.3 ms as this gather (in-degree ``D = 6``). Only for
+    bounded in-degrees (:func:`_with_predecessor_lists`): RockSample_7_8's
+    terminal state has thousands of predecessors."""
+
+    prev_states: Any = None
+    prev_probs: Any = None
+
+    def predict(self, probs: jax.Array, action: jax.Array) -> jax.Array:
+        """float32[S']: ``sum_s probs[s] T[a, s, s']`` for probs float32[S] (a gather)."""
+        return _gather_predecessors(self, probs[:, None], action)[:, 0]
+
+
+def _gather_predecessors(model: _Predecessors, rows: jax.Array, a) -> jax.Array:
+    """float32[S', M]: ``sum_s rows[s] T[a, s, s']`` for rows float32[S, M], by
+    gathering rows at the predecessor lists; the sum over them is written out
+    term by term (see ``SparseTabularPOMDP.expect_next``)."""
+    rows = jnp.concatenate([rows, jnp.zeros((1,) + rows.shape[1:], rows.dtype)])
+    idx, w = model.prev_states[a], model.prev_probs[a]               # [S', D]
+    out = rows[idx[:, 0]] * w[:, 0, None]
+    for j in range(1, idx.shape[-1]):
+        out = out + rows[idx[:, j]] * w[:, j, None]
+    return out
+
+
+def _with_predecessor_lists(model: Any, max_in: int = 16) -> Any:
+    """``model`` (successor lists) as a :class:`_Predecessors` when no state has
+    more than ``max_in`` distinct predecessors under any action; otherwise
+    ``model`` itself. Host side, once per solve (TagAvoid: ``D = 6``)."""
+    if isinstance(model, _Predecessors) or not hasattr(model, "num_successors"):
+        return model
+    ns, pr = np.asarray(model.next_states), np.asarray(model.next_probs, np.float64)
+    A, S, _ = ns.shape
+    lists = []
+    for a in range(A):
+        m = pr[a] > 0
+        src = np.broadcast_to(np.arange(S)[:, None], ns[a].shape)[m]
+        dst, w = ns[a][m], pr[a][m]
+        # merge repeated (s, s') pairs, then group by s'
+        key, inv = np.unique(dst.astype(np.int64) * S + src, return_inverse=True)
+        w = np.bincount(inv, weights=w, minlength=key.size)
+        dst, src = key // S, key % S
+        counts = np.bincount(dst, minlength=S)
+        if counts.max(initial=0) > max_in:
+            return model
+        lists.append((dst, src, w, counts))
+    D = max(1, max(int(c.max(initial=0)) for *_, c in lists))
+    prev = np.full((A, S, D), S, np.int32)
+    prob = np.zeros((A, S, D), np.float32)
+    for a, (dst, src, w, counts) in enumerate(lists):
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        pos = np.arange(dst.size) - start[dst]          # rank within its group (sorted by s')
+        prev[a, dst, pos] = src
+        prob[a, dst, pos] = w
+    fields = {f.name: getattr(model, f.name) for f in dataclasses.fields(model)}
+    return _Predecessors(**fields, prev_states=jnp.asarray(prev), prev_probs=jnp.asarray(prob))
 
 
 def _with_successor_lists(model: Any, min_states: int = 256, ratio: int = 16) -> Any:
@@ -883,7 +989,9 @@ def _belief_buffer(buf: jax.Array | None, n_dev: int, beliefs: list, b0: np.ndar
     RockSample_7_8 (1,600 x 12,800)."""
     M = len(beliefs)
     if buf is None or buf.shape[0] != cap:
-        return jnp.asarray(np.stack(beliefs + [b0] * (cap - M)).astype(np.float32)), M
+        # copies of b0 made on device, then the beliefs written in: uploading the
+        # whole buffer took 0.12 s on RockSample_7_8 (1,600 x 12,800 floats)
+        buf, n_dev = _broadcast_rows(jnp.asarray(b0, jnp.float32), cap), 0
     if n_dev == M:
         return buf, M
     idx = _new_rows(n_dev, M, cap)
@@ -891,6 +999,12 @@ def _belief_buffer(buf: jax.Array | None, n_dev: int, beliefs: list, b0: np.ndar
     rows[:M - n_dev] = np.stack(beliefs[n_dev:M])
     rows[M - n_dev:] = b0
     return _put_rows(buf, jnp.asarray(idx), jnp.asarray(rows)), M
+
+
+@partial(jax.jit, static_argnames=("n",))
+def _broadcast_rows(row: jax.Array, n: int) -> jax.Array:
+    """float32[n, S]: ``n`` copies of ``row``."""
+    return jnp.broadcast_to(row, (n,) + row.shape)
 
 
 def _new_rows(n_old: int, n_new: int, cap: int) -> np.ndarray:
@@ -916,15 +1030,25 @@ def _put_top_k(vals, idxs, rows_at, buf, k: int):
 
 
 def _support_buffer(sup_buf: tuple | None, buf: jax.Array, n_old: int, n_new: int,
-                    k: int | None) -> tuple | None:
+                    k: int | None, copies_after: bool = False) -> tuple | None:
     """``jax.lax.top_k(buf, k)`` for the belief buffer, kept from sweep to sweep:
     only the rows ``n_old:n_new`` added since are recomputed (all of them when
-    ``k`` or the buffer's size changed). ``sup_buf``: the last result, with its
+    ``k`` or the buffer's size changed; ``copies_after``: the rows from
+    ``n_new`` on are copies of the last row, as in :func:`_belief_buffer`, and
+    its top_k is broadcast to them). ``sup_buf``: the last result, with its
     ``k``, as ``(vals, idxs, k)``; ``None`` when ``k`` is ``None`` (dense)."""
     if k is None:
         return None
     if sup_buf is None or sup_buf[2] != k or sup_buf[0].shape[0] != buf.shape[0]:
-        return (*_top_k(buf, k), k)
+        # every row past ``n_new`` is a copy of the last (``b0``): its top_k is
+        # broadcast, and only the rows before are computed (RockSample_7_8: the
+        # top_k of the whole 1,600 x 12,800 buffer took 56 ms)
+        if not copies_after or n_new == 0 or n_new >= buf.shape[0]:
+            return (*_top_k(buf, k), k)
+        v, i = _top_k(buf[-1:], k)
+        vals, idxs = _broadcast_rows(v[0], buf.shape[0]), _broadcast_rows(i[0], buf.shape[0])
+        at = jnp.asarray(_new_rows(0, n_new, buf.shape[0]))
+        return (*_put_top_k(vals, idxs, at, buf, k), k)
     if n_new == n_old:
         return sup_buf
     at = jnp.asarray(_new_rows(n_old, n_new, buf.shape[0]))
@@ -1067,7 +1191,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     t0 = time.perf_counter()
     model = linear_model(model)
     if sparse_transitions:
-        model = _with_successor_lists(model)
+        model = _with_predecessor_lists(_with_successor_lists(model))
     gamma = check_discount(model, "pbvi")
     S = model.num_states
     groups = transition_groups(model)
@@ -1242,8 +1366,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         valid = np.arange(cap_m) < M
         key, k = jax.random.split(key)
         sup = None if lsup == "unset" else lsup
-        sup_buf = _support_buffer(sup_buf, B_dev, n_before, n_dev, sup)
-        wide, wide_idx = None, None
+        sup_buf = _support_buffer(sup_buf, B_dev, n_before, n_dev, sup, copies_after=True)
+        wide, wide_idx, wide_batch = None, None, None
         if sup is not None:
             wide = np.zeros(cap_m, bool)
             wide[:M] = np.asarray(widths) > sup
@@ -1251,12 +1375,14 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             wide_idx = np.zeros(_capacity(max(1, rows.size), 16), np.int32)
             wide_idx[:rows.size] = rows
             wide, wide_idx = jnp.asarray(wide), jnp.asarray(wide_idx)
+            # the wide beliefs' own batches: a power of two, so it compiles a few times
+            wide_batch = _capacity(max(1, rows.size), 2)
         buf_a, buf_u, count = _perseus_sweep(model, k, B_dev, jnp.asarray(valid),
                                              jnp.asarray(al_pad), jnp.asarray(ac_pad),
                                              batch=int(min(batch, cap_m)), support=sup,
                                              obs_support=obs_support, groups=groups,
                                              obs_per_state=obs_k, wide=wide,
-                                             wide_idx=wide_idx,
+                                             wide_idx=wide_idx, wide_batch=wide_batch,
                                              belief_support=None if sup_buf is None
                                              else sup_buf[:2])
         count = int(count)
