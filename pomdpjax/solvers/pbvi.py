@@ -926,6 +926,14 @@ def _capacity(n: int, minimum: int = 32) -> int:
     return max(minimum, 1 << (int(n) - 1).bit_length())
 
 
+def _pad_set(alphas: np.ndarray, actions: np.ndarray, cap: int) -> tuple[np.ndarray, np.ndarray]:
+    """The set padded to ``cap`` rows with copies of its first vector (a copy
+    changes no max, so the kernels need no mask)."""
+    n = alphas.shape[0]
+    return (np.concatenate([alphas, np.repeat(alphas[:1], cap - n, 0)]),
+            np.concatenate([actions, np.repeat(actions[:1], cap - n)]))
+
+
 def _row_keys(alphas: np.ndarray) -> list[bytes]:
     """Each row's bytes, ``-0.0`` folded into ``0.0``: equal keys, equal rows."""
     return [row.tobytes() for row in np.ascontiguousarray(alphas) + 0.0]
@@ -1277,8 +1285,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             key, k = jax.random.split(key)
             n_al = alphas.shape[0]
             cap_a = _capacity(n_al, min_cap)
-            al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
-            ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
+            al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
             # upper backups (and the trajectories that guide them) take at most
             # ``upper_share`` of the time so far, unless the lower bound has
             # stalled (then the time would go to sweeps that change nothing)
@@ -1321,6 +1328,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                         min_cap = min_capacity(obs_support)
                         if max_beliefs is None:
                             max_b = default_max_beliefs(model, num_obs=obs_support)
+                        # the trajectory backup below pads to the new capacity
+                        # already (TagAvoid: one compilation of it fewer, 1.3 s)
+                        cap_a = _capacity(n_al, min_cap)
+                        al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
             if trajectory_backups:
                 buf_a, buf_u = _trajectory_backup(model, new_b, ok, jnp.asarray(al_pad),
                                                   jnp.asarray(ac_pad), support=lsup,
@@ -1361,8 +1372,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         cap_a = _capacity(n_al, min_cap)
         n_before = n_dev   # a rebuilt buffer has a new size: its top_k is redone whole
         B_dev, n_dev = _belief_buffer(B_dev, n_dev, beliefs, b0, cap_m)
-        al_pad = np.concatenate([alphas, np.repeat(alphas[:1], cap_a - n_al, 0)])
-        ac_pad = np.concatenate([actions, np.repeat(actions[:1], cap_a - n_al)])
+        al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
         valid = np.arange(cap_m) < M
         key, k = jax.random.split(key)
         sup = None if lsup == "unset" else lsup
@@ -1375,8 +1385,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             wide_idx = np.zeros(_capacity(max(1, rows.size), 16), np.int32)
             wide_idx[:rows.size] = rows
             wide, wide_idx = jnp.asarray(wide), jnp.asarray(wide_idx)
-            # the wide beliefs' own batches: a power of two, so it compiles a few times
-            wide_batch = _capacity(max(1, rows.size), 2)
+            # the wide beliefs' own batches: a power of two, at least 8 (TagAvoid has
+            # 2 to 4 wide beliefs: sized to their count, the sweep compiled twice,
+            # 3.3 s each on a 2-core host; a dense backup of 8 rows costs ~2 ms)
+            wide_batch = _capacity(max(1, rows.size), 8)
         buf_a, buf_u, count = _perseus_sweep(model, k, B_dev, jnp.asarray(valid),
                                              jnp.asarray(al_pad), jnp.asarray(ac_pad),
                                              batch=int(min(batch, cap_m)), support=sup,
