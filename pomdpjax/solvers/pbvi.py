@@ -1378,10 +1378,13 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         sup = None if lsup == "unset" else lsup
         sup_buf = _support_buffer(sup_buf, B_dev, n_before, n_dev, sup, copies_after=True)
         wide, wide_idx, wide_batch = None, None, None
-        if sup is not None:
+        rows = (np.flatnonzero(np.asarray(widths) > sup) if sup is not None
+                else np.zeros(0, np.int64))
+        if rows.size:
+            # without wide beliefs (RockSample_7_8) the sweep has no dense
+            # branch: 1.9 s to compile instead of 2.8 s, three times a run
             wide = np.zeros(cap_m, bool)
-            wide[:M] = np.asarray(widths) > sup
-            rows = np.flatnonzero(wide)
+            wide[rows] = True
             wide_idx = np.zeros(_capacity(max(1, rows.size), 16), np.int32)
             wide_idx[:rows.size] = rows
             wide, wide_idx = jnp.asarray(wide), jnp.asarray(wide_idx)
