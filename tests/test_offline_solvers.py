@@ -349,6 +349,50 @@ def test_support_restricted_backup_is_exact():
     np.testing.assert_array_equal(np.asarray(d[1]), np.asarray(s_[1]))
 
 
+def test_sweep_covers_every_belief_over_many_blocks():
+    """A Perseus sweep over a buffer of several row blocks (valid rows ending in
+    the middle of one) leaves no valid belief below its old value, and scoring
+    only the beliefs still pending after each batch gives the same set as
+    scoring every belief (a belief scored too low would be backed up again, one
+    scored too high would be left below its value). Dense and
+    support-restricted scoring give the same set."""
+    from pomdpjax.solvers.pbvi import _ROWS, _perseus_sweep, _support_bucket
+
+    rng = np.random.default_rng(11)
+    S, A, nO = 40, 3, 4
+    T = np.zeros((A, S, S))
+    for a in range(A):
+        for s in range(S):
+            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
+                               rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
+    M, n_valid = 3 * _ROWS, 2 * _ROWS + 17
+    B = np.zeros((M, S), np.float32)
+    for i in range(M):
+        B[i, rng.choice(S, 3, replace=False)] = rng.dirichlet([1, 1, 1])
+    valid = np.arange(M) < n_valid
+    al = rng.normal(size=(7, S)).astype(np.float32)
+    ac = rng.integers(0, A, 7).astype(np.int32)
+    old = np.max(B[valid].astype(np.float64) @ al.astype(np.float64).T, 1)
+    outs = []
+    for sup in (None, _support_bucket(6, S)):
+        a_, u_, n = _perseus_sweep(m, jax.random.key(4), jnp.asarray(B), jnp.asarray(valid),
+                                   jnp.asarray(al), jnp.asarray(ac), batch=8, support=sup)
+        n = int(n)
+        assert 0 < n <= M + 8
+        vals = B[valid].astype(np.float64) @ np.asarray(a_[:n], np.float64).T
+        assert np.all(vals.max(1) >= old - 1e-5)
+        outs.append((np.asarray(a_[:n]), np.asarray(u_[:n])))
+        ref = _perseus_sweep(m, jax.random.key(4), jnp.asarray(B), jnp.asarray(valid),
+                             jnp.asarray(al), jnp.asarray(ac), batch=8, support=sup,
+                             pending_only=False)
+        assert int(ref[2]) == n
+        np.testing.assert_array_equal(np.asarray(ref[1][:n]), outs[-1][1])
+        np.testing.assert_allclose(np.asarray(ref[0][:n]), outs[-1][0], atol=1e-6)
+    np.testing.assert_allclose(outs[0][0], outs[1][0], atol=1e-5)
+    np.testing.assert_array_equal(outs[0][1], outs[1][1])
+
+
 def test_observation_restricted_backup_is_exact():
     """Scoring only the observations of non-zero probability gives the dense
     backup: on a batch of narrow beliefs (the restricted branch) and on a batch

@@ -424,12 +424,12 @@ _ROWS = 64
 
 
 @partial(jax.jit, static_argnames=("batch", "support", "obs_support", "groups", "obs_per_state",
-                                   "wide_batch"))
+                                   "wide_batch", "pending_only"))
 def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, support: int | None = None,
                    obs_support: int | None = None, groups: tuple | None = None,
                    obs_per_state: int | None = None, wide: jax.Array | None = None,
                    wide_idx: jax.Array | None = None, belief_support: tuple | None = None,
-                   wide_batch: int | None = None):
+                   wide_batch: int | None = None, pending_only: bool = True):
     """One Perseus sweep, entirely on device (one ``lax.while_loop``).
 
     Repeatedly picks ``batch`` beliefs at random among those whose value has not
@@ -455,6 +455,13 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         (:func:`_support_buffer` keeps it up to date as rows are added); computed
         when ``None``. XLA:CPU's top_k of RockSample_7_8's 1,600 x 12,800
         buffer took 0.25-0.29 s per sweep, and again 5.5 ms per batch.
+      pending_only: after each batch, score its vectors at the beliefs still
+        pending only (default; a covered or backed-up belief stays so, so the
+        sweep is the same), gathered in blocks of ``_ROWS``, rather than at
+        every valid belief. TagAvoid's sweep over 3,488 beliefs (416 vectors,
+        13 batches): 87-112 ms -> 61-85 ms; RockSample_7_8's and Hallway's,
+        whose costs are their backups, unchanged (2026-12-19, one process,
+        alternating).
 
     Returns:
       ``(new_alphas float32[C, S], new_actions int32[C], count)``, ``C = M +
@@ -478,6 +485,9 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
 
         def block_max(lo, vecs_t):                                    # [blk]
             return jnp.max(rows_of(beliefs, lo) @ vecs_t, axis=1)
+
+        def rows_max(r, vecs_t):                                      # [blk]
+            return jnp.max(beliefs[r] @ vecs_t, axis=1)
     else:
         # sparse beliefs: each one's support (at most ``support`` entries), kept
         # by the caller from sweep to sweep; values then cost O(M support N)
@@ -490,12 +500,29 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
             return jnp.max(jnp.einsum("mk,mkn->mn", rows_of(bv, lo), vecs_t[rows_of(bi, lo)]),
                            axis=1)
 
-    def values_of(vecs_t):
+        def rows_max(r, vecs_t):
+            return jnp.max(jnp.einsum("mk,mkn->mn", bv[r], vecs_t[bi[r]]), axis=1)
+
+    def values_of(vecs_t, rows=None):
         """float32[M]: each valid belief's best value over the vectors
-        ``vecs_t`` float32[S, n] (-inf on the padding rows)."""
-        def body(i, out):
-            return jax.lax.dynamic_update_slice(out, block_max(i * blk, vecs_t), (i * blk,))
-        out = jax.lax.fori_loop(0, n_blocks, body, jnp.full((M,), -jnp.inf, jnp.float32))
+        ``vecs_t`` float32[S, n] (-inf on the padding rows). With ``rows``
+        bool[M], only the flagged rows are scored (others -inf; a few others may
+        get their exact value): they are gathered in blocks, as many as they fill."""
+        if rows is None or not pending_only:
+            def body(i, out):
+                return jax.lax.dynamic_update_slice(out, block_max(i * blk, vecs_t), (i * blk,))
+            nb = n_blocks
+        else:
+            flag = rows.astype(jnp.int32)
+            pos = jnp.where(rows, jnp.cumsum(flag) - 1, M)
+            perm = jnp.zeros((M,), jnp.int32).at[pos].set(jnp.arange(M, dtype=jnp.int32),
+                                                          mode="drop")
+            nb = (jnp.sum(flag) + blk - 1) // blk
+
+            def body(i, out):
+                r = jax.lax.dynamic_slice_in_dim(perm, i * blk, blk)
+                return out.at[r].max(rows_max(r, vecs_t))
+        out = jax.lax.fori_loop(0, nb, body, jnp.full((M,), -jnp.inf, jnp.float32))
         if wide_idx is not None and support is not None:
             dense = jnp.max(beliefs[wide_idx] @ vecs_t, axis=1)
             out = out.at[wide_idx].set(jnp.where(valid[wide_idx], dense, -jnp.inf))
@@ -555,9 +582,11 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         cand_u = jnp.where(picked, cand_u, cand_u[first])
         buf_a = jax.lax.dynamic_update_slice(buf_a, cand, (n, 0))
         buf_u = jax.lax.dynamic_update_slice(buf_u, cand_u, (n,))
-        v_new = jnp.maximum(v_new, values_of(cand.T))
         # a picked belief is covered by its own candidate (up to round-off)
         done = done.at[idx].set(done[idx] | picked)
+        # only the beliefs still pending need the new values: once covered or
+        # done a belief stays so (``v_new`` only grows)
+        v_new = jnp.maximum(v_new, values_of(cand.T, todo(v_new, done)))
         return buf_a, buf_u, n + batch, v_new, done, key
 
     buf_a, buf_u, n, _, _, _ = jax.lax.while_loop(
