@@ -304,16 +304,24 @@ def test_registry_and_linear_model(tiger):
         linear_model(object())
 
 
+def _ring_transitions(rng: np.random.Generator, S: int, A: int) -> np.ndarray:
+    """float64[A, S, S]: under action ``a`` each state moves to itself or to the
+    state ``1 + a`` ahead (mod ``S``), with random probabilities (two
+    successors per state: the sparse paths' test models)."""
+    T = np.zeros((A, S, S))
+    for a in range(A):
+        for s in range(S):
+            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    return T
+
+
 def test_support_restricted_backup_is_exact():
     """Scoring on the predicted belief's support gives the dense backup exactly."""
     from pomdpjax.solvers.pbvi import _max_pred_support, _point_backup, _support_bucket
 
     rng = np.random.default_rng(2)
     S, A, nO = 40, 3, 4
-    T = np.zeros((A, S, S))
-    for a in range(A):   # each state moves to itself or one of the next two
-        for s in range(S):
-            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    T = _ring_transitions(rng, S, A)
     m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
                                rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
     B = np.zeros((6, S), np.float32)
@@ -360,10 +368,7 @@ def test_sweep_covers_every_belief_over_many_blocks():
 
     rng = np.random.default_rng(11)
     S, A, nO = 40, 3, 4
-    T = np.zeros((A, S, S))
-    for a in range(A):
-        for s in range(S):
-            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    T = _ring_transitions(rng, S, A)
     m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
                                rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
     M, n_valid = 3 * _ROWS, 2 * _ROWS + 17
@@ -402,10 +407,7 @@ def test_observation_restricted_backup_is_exact():
 
     rng = np.random.default_rng(4)
     S, A, nO = 30, 3, 12
-    T = np.zeros((A, S, S))
-    for a in range(A):
-        for s in range(S):
-            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    T = _ring_transitions(rng, S, A)
     O = np.zeros((A, S, nO))
     for a in range(A):   # each state emits one of two observations
         for s in range(S):
@@ -441,10 +443,7 @@ def _few_observation_model(seed=4, S=30, A=3, nO=12):
     """Each state moves to itself or one neighbour and emits one of two
     observations (of ``nO``)."""
     rng = np.random.default_rng(seed)
-    T = np.zeros((A, S, S))
-    for a in range(A):
-        for s in range(S):
-            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    T = _ring_transitions(rng, S, A)
     O = np.zeros((A, S, nO))
     for a in range(A):
         for s in range(S):
@@ -570,10 +569,7 @@ def test_dense_model_with_few_successors_is_solved_as_successor_lists():
 
     rng = np.random.default_rng(6)
     S, A = 256, 2
-    T = np.zeros((A, S, S))
-    for a in range(A):
-        for s in range(S):
-            T[a, s, [s, (s + 1 + a) % S]] = rng.dirichlet([1, 1])
+    T = _ring_transitions(rng, S, A)
     m = pomdpjax.tabular_pomdp(T, np.full((A, S, 2), 0.5), rng.normal(size=(A, S)),
                                np.full(S, 1.0 / S), 0.9)
     sp = _with_successor_lists(m)
