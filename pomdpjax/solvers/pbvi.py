@@ -52,7 +52,7 @@ Bounds at ``b0``:
   points are made by upper backups along a few HSVI-guided trajectories per
   expansion (upper-greedy action, observation drawn by weighted gap), at the
   point masses and at ``b0``; these rounds get at most ``upper_share`` of the
-  time, after the first second.
+  time, after the first two seconds.
 
 Two more exact reductions, both measured on TagAvoid (870 states, 30
 observations): a backup scores only the observations of non-zero probability
@@ -1176,7 +1176,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         beliefs over 870 states keep the FIB, where the sawtooth's first round
         took 25 s).
       upper_share: the largest share of the wall time (counted from the end of
-        the first second) spent on the sawtooth's rounds: its guided trajectories,
+        the first sweep, and at least 2 s from the start) spent on the sawtooth's rounds: its guided trajectories,
         upper backups along them, at the point masses and at ``b0``. Being a
         share of seconds, it makes the schedule depend on the clock: with the
         sawtooth on, two runs with the same seed can take different paths
@@ -1255,7 +1255,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         upper_bound = "sawtooth" if (support is not None or S <= _UPPER_K) else "fib"
     saw = UpperPoints(q_up) if upper_bound == "sawtooth" else None
     upper_s = 0.0                  # seconds spent on sawtooth backups
-    upper_from = None              # they are budgeted from the first sweep's end (>= 1 s)
+    upper_from = None              # they are budgeted from the first sweep's end (>= 2 s)
     eye, corner_support = None, None
     if saw is not None and S <= _MAX_CORNER_STATES:
         eye = jnp.eye(S, dtype=jnp.float32)
@@ -1481,11 +1481,17 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
 
 # ----- the sawtooth upper bound (pomdpjax.solvers.sawtooth) -------------------------
 _MAX_CORNER_STATES = 1024      # upper backups at every point mass up to this many states
-# The first sweep, and at least the first second, are the lower bound's alone: the
-# sawtooth's first round, with its compilation, delayed Hallway2's 1 s bound from
-# 0.35 s to 1.4 s. Waiting a further second after the first sweep delayed
+# The first sweep, and at least the first two seconds, are the lower bound's alone:
+# the sawtooth's first round, with its compilation, delayed Hallway2's 1 s bound
+# from 0.35 s to 1.4 s. Waiting a further second after the first sweep delayed
 # RockSample_7_8's guided trajectories by one expansion (60 s bound 15.4 s -> 23.7 s).
-_UPPER_START_S = 1.0
+# Two seconds from the start rather than one (2026-12-19, warm, alternating in
+# one process, nine runs each, two of them compiling 3-5 programs):
+# RockSample_7_8's 1 s bound 1.38-1.94 s against 1.73-2.68 s (median 1.71
+# against 1.75; with 1 s a guided round sometimes began just before the bound:
+# 2.6 s), its 10 s and 60 s bounds the same (medians 4.3 s); Hallway and
+# Hallway2 reach all three bounds before either start.
+_UPPER_START_S = 2.0
 _upper_trajectory = jax.jit(trajectory_update, static_argnames=(
     "support", "window", "sequential", "k", "tail_support", "tail_k"))
 _UPPER_K = 256                 # dense beliefs: sawtooth ratios on each successor's 256 largest entries (exact below 256 states)
