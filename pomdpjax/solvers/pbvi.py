@@ -1176,8 +1176,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         beliefs over 870 states keep the FIB, where the sawtooth's first round
         took 25 s).
       upper_share: the largest share of the wall time (counted from the end of
-        the first sweep, and at least 2 s from the start) spent on the sawtooth's rounds: its guided trajectories,
-        upper backups along them, at the point masses and at ``b0``. Being a
+        the first sweep, and at least 2 s from the start) spent on the
+        sawtooth's rounds: its guided trajectories, upper backups along them,
+        at the point masses and at ``b0``. Being a
         share of seconds, it makes the schedule depend on the clock: with the
         sawtooth on, two runs with the same seed can take different paths
         (RockSample_7_8 took 5 or 6 sweeps to its final bound from one warm run
@@ -1357,10 +1358,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                         min_cap = min_capacity(obs_support)
                         if max_beliefs is None:
                             max_b = default_max_beliefs(model, num_obs=obs_support)
-                        # the trajectory backup below pads to the new capacity
-                        # already (TagAvoid: one compilation of it fewer, 1.3 s)
-                        cap_a = _capacity(n_al, min_cap)
-                        al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
+            if _capacity(n_al, min_cap) != cap_a:
+                # a capacity raised by the observation count above: the trajectory
+                # backup takes it already (TagAvoid: one compilation fewer, 1.3 s)
+                cap_a = _capacity(n_al, min_cap)
+                al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
             if trajectory_backups:
                 buf_a, buf_u = _trajectory_backup(model, new_b, ok, jnp.asarray(al_pad),
                                                   jnp.asarray(ac_pad), support=lsup,
