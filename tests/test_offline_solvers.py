@@ -723,6 +723,93 @@ def test_actions_with_the_same_transitions_share_their_prediction():
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
+    """Actions run as batches of their transition groups (sharing prediction and
+    gathered rows) where all actions at once would be too large: the same
+    backup as the loop over actions, which ignores the groups."""
+    from pomdpjax.solvers import pbvi as pbvi_mod
+
+    rng = np.random.default_rng(8)
+    S, A, nO = 16, 5, 2
+    T = rng.dirichlet(np.ones(S) * 0.3, size=(A, S))
+    T[2:] = np.eye(S)                             # three sensing actions: one group
+    m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
+                               rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
+    groups = pbvi_mod.transition_groups(m)
+    assert groups == ((0,), (1,), (2, 3, 4))
+    B = jnp.asarray(rng.dirichlet(np.ones(S), size=6), jnp.float32)
+    al = jnp.asarray(rng.normal(size=(7, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, A, 7), jnp.int32)
+    # a budget that the grouped batches fit and all five actions at once do not
+    limit = 3 * 6 * S * 7                         # the largest group's [3, M, K, N] rows
+    assert pbvi_mod._vectorise_actions(m, 6, 7, None, groups, max_elements=limit)
+    assert not pbvi_mod._vectorise_actions(m, 6, 7, None, None, max_elements=limit)
+    orig = pbvi_mod._vectorise_actions
+    for support in (None, 8):
+        monkeypatch.setattr(pbvi_mod, "_vectorise_actions",
+                            lambda *a, **k: orig(*a, **k, max_elements=limit))
+        grouped = pbvi_mod._point_backup(m, B, al, ac, support, groups=groups)
+        monkeypatch.setattr(pbvi_mod, "_vectorise_actions", lambda *a, **k: False)
+        looped = pbvi_mod._point_backup(m, B, al, ac, support, groups=groups)
+        for x, y in zip(grouped, looped):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-6)
+
+
+def test_belief_keys_match_rows_equal_after_rounding():
+    """Rows equal to 6 decimals share a key; rows that differ do not (here, 2,000
+    distinct beliefs, some of them a single entry apart)."""
+    from pomdpjax.solvers.pbvi import _belief_keys, _keys_to_int
+
+    rng = np.random.default_rng(11)
+    B = rng.dirichlet(np.ones(30) * 0.2, size=2000).astype(np.float32)
+    B[1] = B[0]
+    B[1, 3] += 1e-4
+    B[1, 4] -= 1e-4                               # one entry pair apart
+    grid = np.round(B[:5].astype(np.float64), 6).astype(np.float32)    # on the 1e-6 grid
+    near = grid + np.float32(1e-7) * (np.arange(30) % 2)               # well within it
+    keys = _keys_to_int(_belief_keys(jnp.asarray(np.concatenate([B, B[:5], grid, near]))))
+    assert len(set(keys[:2000])) == 2000
+    assert keys[2000:2005] == keys[:5]
+    assert keys[2010:] == keys[2005:2010]
+
+
+def test_live_predecessor_lists_serve_the_backups():
+    """A terminal state with more predecessors than the cap: the lists cover the
+    live states only (``prev_exact`` False). ``predict`` stays the exact
+    scatter, the backups' live predictions agree with it on every live state,
+    and a backup against vectors that are 0 at terminal states is unchanged."""
+    from pomdpjax.models import sparse_tabular_pomdp
+    from pomdpjax.solvers.pbvi import (_point_backup, _predict_all,
+                                       _with_predecessor_lists)
+
+    rng = np.random.default_rng(4)
+    S, A, K, nO = 40, 3, 2, 2
+    ns = rng.integers(0, S - 1, (A, S, K))
+    ns[0, ::2, 0] = S - 1                         # half the states can end under action 0
+    ns[:, S - 1] = S - 1                          # the terminal state is absorbing
+    pr = rng.dirichlet(np.ones(K), size=(A, S))
+    Om = rng.dirichlet(np.ones(nO), size=(A, S))
+    term = np.zeros(S, bool)
+    term[S - 1] = True
+    m = sparse_tabular_pomdp(ns, pr, Om, rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.95,
+                             terminal=term)
+    mp = _with_predecessor_lists(m, max_in=12)
+    assert mp is not m and not mp.prev_exact
+    B = np.zeros((20, S), np.float32)
+    for r in B:
+        r[rng.choice(S - 1, 6, replace=False)] = rng.dirichlet(np.ones(6))
+    B = jnp.asarray(B)
+    for a in range(A):
+        np.testing.assert_allclose(np.asarray(mp.predict(B[0], a)),
+                                   np.asarray(m.predict(B[0], a)), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(_predict_all(mp, B, a, live=True))[:, :S - 1],
+                                   np.asarray(_predict_all(m, B, a))[:, :S - 1], atol=1e-6)
+    al = jnp.asarray(np.where(term, 0.0, rng.normal(size=(9, S))), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, A, 9), jnp.int32)
+    for x, y in zip(_point_backup(mp, B, al, ac), _point_backup(m, B, al, ac)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
+
+
 
 def test_pbvi_same_seed_same_vectors_without_the_time_share(tiger):
     """Apart from the sawtooth's time share (a share of seconds), nothing in PBVI

@@ -78,7 +78,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax.models.sparse import SparseTabularPOMDP, to_sparse
-from pomdpjax.pytree import pytree_dataclass
+from pomdpjax.pytree import pytree_dataclass, static_field
 from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_discount,
                                     check_time_limit, linear_model, masked_reward,
                                     terminal_mask)
@@ -128,15 +128,19 @@ def blind_lower_bound(model: Any, tol: float = 1e-4, max_iter: int = 10_000) -> 
 
 
 # ----- the point-based backup ------------------------------------------------------
-def _predict_all(model, beliefs, a):
+def _predict_all(model, beliefs, a, live: bool = False):
     """float32[M, S']: ``predict(b, a)`` for every row of beliefs float32[M, S].
 
     With predecessor lists (:class:`_Predecessors`), a gather of rows of
-    ``beliefs.T``. Otherwise successor lists with at least 16 beliefs scatter
-    rows of ``beliefs.T`` (``[S', M]``) rather than one belief at a time:
-    XLA:CPU scatters contiguous rows faster (32 beliefs: RockSample_7_8 1.95 ->
-    1.00 ms, TagAvoid 0.77 -> 0.23 ms)."""
-    if isinstance(model, _Predecessors) and beliefs.shape[0] >= 16:
+    ``beliefs.T``; ``live``: the caller's beliefs have no mass on terminal
+    states and it needs no predicted mass there (the backups: every vector is
+    0 on terminal states), so lists made for live states only serve too.
+    Otherwise successor lists with at least 16 beliefs scatter rows of
+    ``beliefs.T`` (``[S', M]``) rather than one belief at a time: XLA:CPU
+    scatters contiguous rows faster (32 beliefs: RockSample_7_8 1.95 -> 1.00
+    ms, TagAvoid 0.77 -> 0.23 ms)."""
+    if (isinstance(model, _Predecessors) and (model.prev_exact or live)
+            and beliefs.shape[0] >= 16):
         return _gather_predecessors(model, beliefs.T, a).T
     if hasattr(model, "num_successors") and beliefs.shape[0] >= 16:
         ns, p = model.next_states[a], model.next_probs[a]            # [S, K]
@@ -239,7 +243,10 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         """(predict(b, a) [M, S'], and with ``support`` its top entries' indices
         [M, K], the set's rows there [M, K, N] and a mask [M, K] of the indices
         to count, or None: all)."""
-        pred = _predict_all(model, b_live, a)                         # [M, S']
+        # no predicted mass on terminal states is needed: every vector is 0
+        # there, so it scores 0, and an observation whose only mass it is
+        # picks row 0 with or without it
+        pred = _predict_all(model, b_live, a, live=True)              # [M, S']
         if support is None:
             return pred, None, None, None
         if one_succ:
@@ -300,7 +307,7 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
 
     A = model.num_actions
     acts = jnp.arange(A, dtype=jnp.int32)
-    if obs_support is None and _vectorise_actions(model, M, alphas.shape[0], support):
+    if obs_support is None and _vectorise_actions(model, M, alphas.shape[0], support, groups):
         # small problems: all actions as one batch (a few large ops instead of a
         # loop of many small ones; the loop's per-op overhead dominated Hallway)
         if groups is None or len(groups) == A:
@@ -372,15 +379,25 @@ def _obs_lists(model: Any, k: int) -> tuple[jax.Array, jax.Array]:
 
 
 def _vectorise_actions(model: Any, M: int, N: int, support: int | None,
-                       max_elements: int = 1 << 24) -> bool:
-    """Whether :func:`_point_backup` runs all actions as one batch: when its
-    largest intermediate (the ``[A, M, O, N]`` scores or the ``[A, M, O, S]``
-    successor beliefs) stays under ``max_elements`` (64 MB of float32). Never
-    with ``obs_support``: under ``vmap`` its ``lax.cond`` would run both
-    branches."""
+                       groups: tuple | None = None, max_elements: int = 1 << 24) -> bool:
+    """Whether :func:`_point_backup` runs all actions as one batch (or, with
+    ``groups``, each group of actions as one batch, sharing its prediction and
+    gathered rows): when its largest intermediate (the ``[A, M, O, N]`` scores,
+    the ``[A, M, O, S]`` successor beliefs or the ``[A, M, K, N]`` gathered
+    rows; with ``groups``, the largest group's scores and successors and one
+    group's rows) stays under ``max_elements`` (64 MB of float32). Never with
+    ``obs_support``: under ``vmap`` its ``lax.cond`` would run both branches.
+
+    By groups, RockSample_7_8's eight checks (one group) predict and gather
+    their rows once instead of eight times a step, where its thirteen actions
+    had run as a loop: a trajectory backup of 640 beliefs against 256 vectors
+    224-268 ms -> 200-229 ms (2026-12-19, one process, alternating)."""
     A, O, S = model.num_actions, model.num_obs, model.num_states
     K = S if support is None else support
-    return A * M * O * max(N, S) <= max_elements and A * M * K * N <= max_elements
+    if groups is None or len(groups) == A:
+        return A * M * O * max(N, S) <= max_elements and A * M * K * N <= max_elements
+    g = max(len(x) for x in groups)
+    return g * M * O * max(N, S) <= max_elements and g * M * K * N <= max_elements
 
 
 def observations_per_state(model: Any) -> int | None:
@@ -775,8 +792,7 @@ def _dense_pred_support(model, beliefs):
     return jnp.max(jnp.sum(pred > 0, axis=-1))
 
 
-@jax.jit
-def _pred_widths(model, beliefs):
+def _widths(model, beliefs):
     """int32[M]: for each row ``b`` of beliefs float32[M, S], the most non-zero
     entries of ``b`` and of ``predict(b, a)`` over the actions: the smallest
     static support with which the backups score ``b`` exactly (the largest
@@ -785,7 +801,7 @@ def _pred_widths(model, beliefs):
     own = jnp.sum(beliefs > 0, axis=-1).astype(jnp.int32)
     if getattr(model, "num_successors", None) == 1:
         return own
-    if isinstance(model, _Predecessors):
+    if isinstance(model, _Predecessors) and model.prev_exact:
         # which states each prediction reaches: an ``or`` over the predecessor
         # lists of the beliefs' non-zero pattern (no masses, no sums)
         nz = jnp.concatenate([(beliefs > 0).T, jnp.zeros((1, beliefs.shape[0]), bool)])
@@ -798,6 +814,9 @@ def _pred_widths(model, beliefs):
     acts = jnp.arange(model.num_actions, dtype=jnp.int32)
     pred = jax.vmap(lambda a: jnp.sum(_predict_all(model, beliefs, a) > 0, axis=-1))(acts)
     return jnp.maximum(own, jnp.max(pred, axis=0).astype(jnp.int32))
+
+
+_pred_widths = jax.jit(_widths)
 
 
 def _lower_support(widths: np.ndarray, S: int, current: int | None | str = "unset",
@@ -857,14 +876,26 @@ class _Predecessors(SparseTabularPOMDP):
     slow where its output leaves the cache: the predicted supports of 640
     TagAvoid beliefs under its five actions (:func:`_pred_widths`) took 44 ms
     as a scatter and 1.3 ms as this gather (in-degree ``D = 6``). Only for
-    bounded in-degrees (:func:`_with_predecessor_lists`): RockSample_7_8's
-    terminal state has thousands of predecessors."""
+    bounded in-degrees (:func:`_with_predecessor_lists`).
+
+    ``prev_exact`` False: the lists hold only the transitions between live
+    (non-terminal) states, and serve only the backups' predictions of live
+    mass (:func:`_predict_all` with ``live``); :meth:`predict` is then the
+    scatter. RockSample_7_8's terminal states have thousands of predecessors
+    and its live states at most 2: the last sweep of a run to SARSOP's 1 s
+    bound (a 1,600-row buffer, 256 vectors) took 181-239 ms with the scatter
+    and 164-239 ms with these lists (medians of ten 208 and 182 ms,
+    2026-12-19, one process, alternating)."""
 
     prev_states: Any = None
     prev_probs: Any = None
+    prev_exact: bool = static_field(default=True)
 
     def predict(self, probs: jax.Array, action: jax.Array) -> jax.Array:
-        """float32[S']: ``sum_s probs[s] T[a, s, s']`` for probs float32[S] (a gather)."""
+        """float32[S']: ``sum_s probs[s] T[a, s, s']`` for probs float32[S] (a
+        gather; the scatter of the successor lists without ``prev_exact``)."""
+        if not self.prev_exact:
+            return SparseTabularPOMDP.predict(self, probs, action)
         return _gather_predecessors(self, probs[:, None], action)[:, 0]
 
 
@@ -882,15 +913,36 @@ def _gather_predecessors(model: _Predecessors, rows: jax.Array, a) -> jax.Array:
 
 def _with_predecessor_lists(model: Any, max_in: int = 16) -> Any:
     """``model`` (successor lists) as a :class:`_Predecessors` when no state has
-    more than ``max_in`` distinct predecessors under any action; otherwise
-    ``model`` itself. Host side, once per solve (TagAvoid: ``D = 6``)."""
+    more than ``max_in`` distinct predecessors under any action (TagAvoid:
+    ``D = 6``), or else no live state among live ones (``prev_exact`` False;
+    RockSample_7_8: ``D = 2``); otherwise ``model`` itself. Host side, once
+    per solve."""
     if isinstance(model, _Predecessors) or not hasattr(model, "num_successors"):
         return model
+    lists = _predecessor_lists(model, max_in, None)
+    exact = lists is not None
+    term = np.asarray(terminal_mask(model))
+    if not exact and term.any():
+        lists = _predecessor_lists(model, max_in, term)
+    if lists is None:
+        return model
+    fields = {f.name: getattr(model, f.name) for f in dataclasses.fields(model)}
+    return _Predecessors(**fields, prev_states=jnp.asarray(lists[0]),
+                         prev_probs=jnp.asarray(lists[1]), prev_exact=exact)
+
+
+def _predecessor_lists(model: Any, max_in: int, term: np.ndarray | None):
+    """``(int32[A, S, D], float32[A, S, D])`` predecessor lists of the
+    successor lists (of the transitions between non-terminal states only, when
+    ``term`` bool[S] is given), or ``None`` when some state has more than
+    ``max_in`` predecessors under some action."""
     ns, pr = np.asarray(model.next_states), np.asarray(model.next_probs, np.float64)
     A, S, _ = ns.shape
     lists = []
     for a in range(A):
         m = pr[a] > 0
+        if term is not None:
+            m &= ~term[:, None] & ~term[ns[a]]
         src = np.broadcast_to(np.arange(S)[:, None], ns[a].shape)[m]
         dst, w = ns[a][m], pr[a][m]
         # merge repeated (s, s') pairs, then group by s'
@@ -899,7 +951,7 @@ def _with_predecessor_lists(model: Any, max_in: int = 16) -> Any:
         dst, src = key // S, key % S
         counts = np.bincount(dst, minlength=S)
         if counts.max(initial=0) > max_in:
-            return model
+            return None
         lists.append((dst, src, w, counts))
     D = max(1, max(int(c.max(initial=0)) for *_, c in lists))
     prev = np.full((A, S, D), S, np.int32)
@@ -909,8 +961,7 @@ def _with_predecessor_lists(model: Any, max_in: int = 16) -> Any:
         pos = np.arange(dst.size) - start[dst]          # rank within its group (sorted by s')
         prev[a, dst, pos] = src
         prob[a, dst, pos] = w
-    fields = {f.name: getattr(model, f.name) for f in dataclasses.fields(model)}
-    return _Predecessors(**fields, prev_states=jnp.asarray(prev), prev_probs=jnp.asarray(prob))
+    return prev, prob
 
 
 def _with_successor_lists(model: Any, min_states: int = 256, ratio: int = 16) -> Any:
@@ -1092,9 +1143,37 @@ def _support_buffer(sup_buf: tuple | None, buf: jax.Array, n_old: int, n_new: in
     return (*_put_top_k(sup_buf[0], sup_buf[1], at, buf, k), k)
 
 
-def _hash_rows(x: np.ndarray, decimals: int = 6) -> list[bytes]:
-    r = np.round(x.astype(np.float64), decimals) + 0.0   # +0.0 folds -0.0 into 0.0
-    return [row.tobytes() for row in r]
+def _belief_keys(beliefs: jax.Array) -> jax.Array:
+    """uint32[M, 2]: a key for each row of beliefs float32[M, S], for the
+    host's set of beliefs seen: the bits of two random projections ``q . r_j``
+    of the row rounded to 6 decimals (``q = round(1e6 b)``, ``r_j`` fixed
+    uniforms in ``[1, 2)``). Rows equal after rounding get equal keys (the
+    projections of equal rows are equal, up to the rare row whose sum XLA
+    orders differently: then one belief is kept twice, which only costs its
+    backups); two different rows share both keys only where both projections
+    of their difference vanish to float32 precision (about ``2^-23`` of the
+    sum each), and such a collision only keeps a belief out of the set. On
+    device, as a matrix product: rounding and hashing RockSample_7_8's 640
+    trajectory beliefs of 12,800 entries on the host, as bytes, took 76 ms (up
+    to 135 ms within a run); this takes about 6 ms, and an integer hash
+    (``sum q_s m_s mod 2^32``) on device 37 ms."""
+    q = jnp.round(jnp.clip(beliefs, 0.0, 1.0) * 1e6)                      # [M, S]
+    r = jax.random.uniform(jax.random.key(0x5EED), (beliefs.shape[-1], 2), jnp.float32,
+                           1.0, 2.0)
+    return jax.lax.bitcast_convert_type(q @ r, jnp.uint32)
+
+
+@jax.jit
+def _widths_and_keys(model, beliefs):
+    """``(int32[M], uint32[M, 2])``: :func:`_pred_widths` and
+    :func:`_belief_keys` of beliefs float32[M, S], in one program."""
+    return _widths(model, beliefs), _belief_keys(beliefs)
+
+
+def _keys_to_int(keys: Any) -> list[int]:
+    """The host-side set keys (Python ints) of :func:`_belief_keys`' rows."""
+    k = np.asarray(keys).astype(np.uint64)
+    return ((k[:, 0] << np.uint64(32)) | k[:, 1]).tolist()
 
 
 def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
@@ -1247,7 +1326,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     q_up = fib.policy.alphas
     upper = float(min(fib.upper, _lookahead_upper(model, b0_j, q_up)))
     # each belief's width (:func:`_pred_widths`): it sizes the supports
-    widths = [int(np.asarray(_pred_widths(model, b0_j[None]))[0])]   # one per belief
+    w0, k0 = _widths_and_keys(model, b0_j[None])
+    widths = [int(np.asarray(w0)[0])]   # one per belief
     max_support = widths[0]
     support = _support_bucket(max_support, S) if sparse_beliefs else None
     if upper_bound == "auto":
@@ -1281,7 +1361,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     beliefs = [b0]
     B_dev, n_dev = None, 0         # the sweep's belief buffer, on device (its first n_dev rows)
     sup_buf = None                 # its rows' top_k (:func:`_support_buffer`)
-    seen = set(_hash_rows(b0[None]))
+    seen = set(_keys_to_int(k0))   # the beliefs' keys (:func:`_belief_keys`)
     key = jax.random.key(seed)
 
     def lower_at_b0(al):
@@ -1336,7 +1416,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             if tighten:
                 jax.block_until_ready(new_b)
                 upper_s += time.perf_counter() - tu
-            tw = np.asarray(_pred_widths(model, new_b.reshape(-1, S))).reshape(ok.shape)
+            tw, tkeys = _widths_and_keys(model, new_b.reshape(-1, S))
+            tw = np.asarray(tw).reshape(ok.shape)
             max_support = max(max_support, int(tw.max()))
             support = _support_bucket(max_support, S) if sparse_beliefs else None
             if sparse_beliefs:
@@ -1380,8 +1461,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             ok_t = np.asarray(ok).swapaxes(0, 1).reshape(-1)
             new_b = np.asarray(new_b).swapaxes(0, 1).reshape(-1, S)[ok_t]
             new_w = tw.swapaxes(0, 1).reshape(-1)[ok_t]
+            new_k = np.asarray(tkeys).reshape(ok.shape + (2,)).swapaxes(0, 1).reshape(-1, 2)[ok_t]
             added = 0
-            for h, row, wd in zip(_hash_rows(new_b), new_b, new_w):
+            for h, row, wd in zip(_keys_to_int(new_k), new_b, new_w):
                 if len(beliefs) >= max_b:
                     full = True
                     break
