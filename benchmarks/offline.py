@@ -19,7 +19,13 @@ once the 60 s bound is reached. Then the final policy is simulated
 (``pomdpjax.simulate.evaluate`` with a Histogram belief) and its mean discounted
 return is compared with the bound.
 
-    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000] [--cores 1] [--warm-tries 4]
+The path to a bound depends on the seed (which beliefs the trajectories find,
+and so when the lower bound jumps): TagAvoid's 1 s bound took 1.0-2.9 s warm
+over seeds 0-5 on one host. So ``--seeds N`` (default 5) also runs seeds 1 to
+N - 1 warm, each repeated until a run compiles nothing, and every row reports
+the median time to each bound over all N seeds (``seeds``) next to seed 0's.
+
+    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000] [--cores 1] [--warm-tries 4] [--seeds 5]
 """
 from __future__ import annotations
 
@@ -72,6 +78,38 @@ def one_run(model, cap, target, seed):
     return res, wall, _COMPILES[0] - c0, _COMPILES[1] - s0
 
 
+def seed_runs(model, args, ref, warm0):
+    """Seeds ``args.seed + 1 ..`` warm (each repeated until a run compiles
+    nothing, at most ``args.warm_tries + 1`` runs), with seed ``args.seed``'s
+    warm row ``warm0``: each seed's times to the bounds, and their medians and
+    ratios to SARSOP (``null`` where fewer than half the seeds reached a bound)."""
+    import statistics
+
+    per_seed = [{"seed": args.seed, "time_to": warm0["time_to"],
+                 "compilations": warm0["compilations"], "earlier_tries": None}]
+    for seed in range(args.seed + 1, args.seed + args.seeds):
+        tries = []
+        for _ in range(max(1, args.warm_tries) + 1):
+            res, wall, n_comp, comp_s = one_run(model, args.cap, ref[60], seed)
+            if n_comp == 0:
+                break
+            tries.append({"wall_s": wall, "compilations": n_comp, "compile_s": comp_s})
+        per_seed.append({"seed": seed,
+                         "time_to": {str(k): first_time(res.history, v) for k, v in ref.items()},
+                         "compilations": n_comp, "earlier_tries": tries})
+    median, ratio, reached = {}, {}, {}
+    for k in ref:
+        ts = [r["time_to"][str(k)] for r in per_seed]
+        ok = [t for t in ts if t is not None]
+        reached[str(k)] = len(ok)
+        # unreached seeds count as slower than every reached one
+        m = statistics.median([t if t is not None else float("inf") for t in ts])
+        median[str(k)] = None if m == float("inf") else m
+        ratio[str(k)] = None if median[str(k)] is None else median[str(k)] / float(k)
+    return {"runs": per_seed, "median_time_to": median, "median_ratio_vs_sarsop": ratio,
+            "reached": reached}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cap", type=float, default=60.0, help="seconds per run (default 60)")
@@ -82,6 +120,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-warm", action="store_true", help="skip the warm (compiled) rerun")
     ap.add_argument("--warm-tries", type=int, default=4,
                     help="warm reruns at most, until one compiles nothing (default 4)")
+    ap.add_argument("--seeds", type=int, default=5,
+                    help="seeds 0..N-1 run warm; medians over them (default 5)")
     ap.add_argument("--cores", type=int, default=None,
                     help="run on this many cores (pomdpjax.batch.use_cores; default: all)")
     args = ap.parse_args(argv)
@@ -139,6 +179,8 @@ def main(argv=None) -> int:
                 row["warm_tries"].append({"wall_s": row["warm"]["wall_s"],
                                           "compilations": row["warm"]["compilations"],
                                           "compile_s": row["warm"]["compile_s"]})
+        if not args.no_warm and args.seeds > 1:
+            row["seeds"] = seed_runs(model, args, ref, row["warm"])
         planner = last.policy.as_planner("pbvi")
         ev = evaluate(jax.random.key(args.seed + 1), model, model, Histogram.from_model(model),
                       planner, args.episodes, args.max_steps)
