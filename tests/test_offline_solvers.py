@@ -811,6 +811,21 @@ def test_live_predecessor_lists_serve_the_backups():
 
 
 
+def test_default_trajectories_follow_the_observations_per_state(tiger):
+    """24 trajectories per expansion where every state emits at most a quarter of
+    the observations, 16 otherwise (Tiger: both observations in every state);
+    an explicit count is kept."""
+    rng = np.random.default_rng(2)
+    S, A, nO = 6, 2, 4
+    Om = np.zeros((A, S, nO))
+    Om[:, np.arange(S), np.arange(S) % nO] = 1.0          # one observation per state
+    m = pomdpjax.tabular_pomdp(rng.dirichlet(np.ones(S), size=(A, S)), Om,
+                               rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
+    assert pbvi(m, 30.0, max_sweeps=2).info["trajectories"] == 24
+    assert pbvi(m, 30.0, max_sweeps=2, num_trajectories=8).info["trajectories"] == 8
+    assert pbvi(tiger, 30.0, max_sweeps=2).info["trajectories"] == 16
+
+
 def test_pbvi_same_seed_same_vectors_without_the_time_share(tiger):
     """Apart from the sawtooth's time share (a share of seconds), nothing in PBVI
     depends on the clock: with the FIB upper bound, the same seed and the same

@@ -1176,8 +1176,29 @@ def _keys_to_int(keys: Any) -> list[int]:
     return ((k[:, 0] << np.uint64(32)) | k[:, 1]).tolist()
 
 
+def _default_trajectories(obs_per_state: int | None) -> int:
+    """Trajectories per expansion by default: 24 where every state emits few
+    observations (``observations_per_state`` not ``None``: backups score few
+    observations, so more beliefs per expansion cost little; on TagAvoid an
+    expansion and its sweep took 0.13-0.16 s with 24 against 0.10-0.13 s
+    with 16), 16 otherwise.
+
+    Measured warm (2026-12-19, one process, alternating, seeds 0-5, medians of
+    the times to SARSOP's 1 s / 10 s / 60 s bounds): TagAvoid 2.57 / 3.63 /
+    4.29 s with 16, 1.34 / 1.96 / 3.06 s with 24, 2.12 / 2.81 / 4.32 s with
+    32 (its 1 s bound over seeds 0-7: 2.35 and 2.26 s with 16 and 20, 1.31 s
+    with 24, 1.50 s with 32). RockSample_7_8 (2 observations; its belief cap of 1,550
+    fills sooner) 2.16 / 3.34 / 4.35 s with 16 and 2.13 / 5.16 / 5.50 s with
+    24, Hallway 0.16 / 0.36 / 0.59 s and 0.22 / 0.42 / 0.67 s, Hallway2 0.06
+    / 0.12 / 0.20 s and 0.08 / 0.17 / 0.28 s: so 16 for them. On Tag's model
+    with the opponent moving away with probability 0.5 or 0.95 (also one
+    observation per state) 24 was level with 16 (lower bounds at 1, 2 and 4
+    s within 0.1 of each other, medians over six seeds)."""
+    return 16 if obs_per_state is None else 24
+
+
 def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
-         num_trajectories: int = 16, depth: int | None = None,
+         num_trajectories: int | None = None, depth: int | None = None,
          sweeps_per_expansion: int | None = None,
          batch: int = 32, trajectory_backups: bool = True, keep_all_vectors: bool = False,
          policy_vectors: str = "all",
@@ -1195,8 +1216,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         between sweeps, so a run overshoots by at most one sweep.
       seed: seeds the belief-expansion simulation (same seed, same belief set).
       max_beliefs: cap on ``|B|`` (default :func:`default_max_beliefs`).
-      num_trajectories: trajectories per expansion; depth: their length (default
-        ``min(100, 2 / (1 - g))``).
+      num_trajectories: trajectories per expansion (default
+        :func:`_default_trajectories`: 24 where every state emits few
+        observations, as in TagAvoid, 16 otherwise); depth: their length
+        (default ``min(100, 2 / (1 - g))``).
       sweeps_per_expansion: Perseus sweeps of the whole set per expansion (an
         expansion is followed by one sweep; the others sweep the set alone).
         ``None`` (default): 2, dropping to 1 for the rest of the run after the
@@ -1278,7 +1301,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       ``upper`` (the smallest upper bound at ``b0`` found), ``history`` of
       ``(seconds, lower, upper)`` after every sweep and ``info`` with ``beliefs``,
       ``vectors`` (the last sweep's set), ``policy_vectors``, ``time_to_target``,
-      ``sweeps_per_expansion`` (the last used),
+      ``sweeps_per_expansion`` (the last used), ``trajectories`` (per expansion),
       ``support`` and ``obs_support`` (the static sizes of the last backups,
       ``None``: dense), ``upper_kind`` (``"sawtooth"`` or ``"fib+lookahead"``),
       ``upper_points`` and ``upper_s`` (the sawtooth's points and seconds).
@@ -1286,7 +1309,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     tl = check_time_limit(time_limit, "time_limit")
     if tl is None:
         raise ValueError("time_limit must be a positive number of seconds, got None")
-    for name, v in (("num_trajectories", num_trajectories),
+    for name, v in (("num_trajectories", 16 if num_trajectories is None else num_trajectories),
                     ("sweeps_per_expansion", 1 if sweeps_per_expansion is None else sweeps_per_expansion),
                     ("batch", batch),
                     ("max_sweeps", max_sweeps)):
@@ -1317,6 +1340,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         depth = int(min(100, round(2.0 / (1.0 - gamma))))
     if int(depth) <= 0:
         raise ValueError(f"depth must be a positive integer, got {depth}")
+    if num_trajectories is None:
+        num_trajectories = _default_trajectories(obs_k)
     max_b = int(max_beliefs) if max_beliefs is not None else default_max_beliefs(model)
     b0 = np.asarray(model.b0, np.float32)
     b0_j = jnp.asarray(b0)
@@ -1556,7 +1581,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                "vectors": int(alphas.shape[0]),
                                "policy_vectors": int(pol_a.shape[0]),
                                "time_to_target": time_to_target,
-                               "sweeps_per_expansion": spe, "support": None if lsup == "unset" else lsup,
+                               "sweeps_per_expansion": spe, "trajectories": int(num_trajectories),
+                               "support": None if lsup == "unset" else lsup,
                                "obs_support": obs_support,
                                "upper_points": 0 if saw is None else len(saw),
                                "upper_s": upper_s,
