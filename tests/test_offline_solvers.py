@@ -826,6 +826,31 @@ def test_default_trajectories_follow_the_observations_per_state(tiger):
     assert pbvi(tiger, 30.0, max_sweeps=2).info["trajectories"] == 16
 
 
+def test_expansion_on_supports_matches_the_dense_expansion():
+    """With one successor per state a belief's support never grows along a
+    trajectory, so the lower bound's greedy action from its ``support``
+    largest entries is the dense one, and the trajectories are the same."""
+    from pomdpjax.models import sparse_tabular_pomdp
+    from pomdpjax.solvers.pbvi import _simulate_beliefs
+
+    rng = np.random.default_rng(9)
+    S, A, nO = 64, 3, 2
+    ns = rng.integers(0, S, (A, S, 1))
+    b0 = np.zeros(S)
+    b0[rng.choice(S, 8, replace=False)] = rng.dirichlet(np.ones(8))
+    m = sparse_tabular_pomdp(ns, np.ones((A, S, 1)), rng.dirichlet(np.ones(nO), size=(A, S)),
+                             rng.normal(size=(A, S)), b0, 0.95)
+    al = jnp.asarray(rng.normal(size=(32, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, A, 32), jnp.int32)
+    q_up = jnp.asarray(rng.normal(size=(A, S)), jnp.float32)
+    args = (m, jax.random.key(1), (al, ac), q_up, jnp.asarray(b0, jnp.float32),
+            jnp.float32(0.05), jnp.float32(0.3))
+    dense = _simulate_beliefs(*args, num_traj=8, depth=12)
+    sparse = _simulate_beliefs(*args, num_traj=8, depth=12, support=16)
+    for x, y in zip(dense, sparse):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
+
+
 def test_pbvi_same_seed_same_vectors_without_the_time_share(tiger):
     """Apart from the sawtooth's time share (a share of seconds), nothing in PBVI
     depends on the clock: with the FIB upper bound, the same seed and the same

@@ -708,13 +708,24 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
     G = num_guided if bound is not None else 0
 
     alphas, actions = lower_set
+    alphas_t = None if support is None else alphas.T                 # [S, N]
 
     def step(carry, u):
         # all trajectories at once: b float32[K, S], alive bool[K], u float32[K, 3]
         # uniforms (mode, random action, observation), drawn up front: random-bit
         # generation inside the scan body compiles far slower on CPU
         b, alive = carry
-        a_low = actions[_argmax(b @ alphas.T)]
+        if support is None:
+            a_low = actions[_argmax(b @ alphas.T)]
+        else:
+            # the lower bound's greedy action from each belief's ``support``
+            # largest entries (exact where they hold its support, as on
+            # RockSample, whose supports never grow along a trajectory;
+            # otherwise a near-greedy choice, which only steers the expansion):
+            # RockSample_7_8's expansion against 64 vectors 87-94 -> 68-73 ms,
+            # against 256 vectors 125-132 -> 90-102 ms
+            bv, bi = jax.lax.top_k(b, support)                        # [K, k]
+            a_low = actions[_argmax(jnp.einsum("kj,kjn->kn", bv, alphas_t[bi]))]
         a_up = _argmax(b @ q_upper.T)
         if G:
             a_hsvi = _argmax(upper_q(model, bound, b[:G], support, sequential, k))
