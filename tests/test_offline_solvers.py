@@ -725,8 +725,9 @@ def test_actions_with_the_same_transitions_share_their_prediction():
 
 def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
     """Actions run as batches of their transition groups (sharing prediction and
-    gathered rows) where all actions at once would be too large: the same
-    backup as the loop over actions, which ignores the groups."""
+    gathered rows) where all actions at once would be too large, or as loops
+    over each group's actions: the same backup either way, ties going to the
+    first action even where the loops visit a later action first."""
     from pomdpjax.solvers import pbvi as pbvi_mod
 
     rng = np.random.default_rng(8)
@@ -751,8 +752,25 @@ def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
         grouped = pbvi_mod._point_backup(m, B, al, ac, support, groups=groups)
         monkeypatch.setattr(pbvi_mod, "_vectorise_actions", lambda *a, **k: False)
         looped = pbvi_mod._point_backup(m, B, al, ac, support, groups=groups)
-        for x, y in zip(grouped, looped):
+        plain = pbvi_mod._point_backup(m, B, al, ac, support)
+        for x, y, z in zip(grouped, looped, plain):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-6)
+            np.testing.assert_allclose(np.asarray(x), np.asarray(z), rtol=1e-6, atol=1e-6)
+    # every action ties (zero rewards and vectors); action 2 moves as action 0
+    # does, so the loops visit the single actions 1, 3, 4 before the group (0, 2)
+    T2 = T.copy()
+    T2[2] = T2[0]
+    T2[3], T2[4] = T2[1] @ T2[1], np.eye(S)
+    m2 = pomdpjax.tabular_pomdp(T2, rng.dirichlet(np.ones(nO), size=(A, S)), np.zeros((A, S)),
+                                np.full(S, 1.0 / S), 0.9)
+    g2 = pbvi_mod.transition_groups(m2)
+    assert g2 == ((0, 2), (1,), (3,), (4,))
+    zero = jnp.zeros((3, S), jnp.float32)
+    got = pbvi_mod._point_backup(m2, B, zero, ac[:3], None, groups=g2)
+    monkeypatch.setattr(pbvi_mod, "_vectorise_actions", orig)
+    want = pbvi_mod._point_backup(m2, B, zero, ac[:3], None)
+    np.testing.assert_array_equal(np.asarray(want[1]), 0)
+    np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(want[1]))
 
 
 def test_belief_keys_match_rows_equal_after_rounding():

@@ -324,18 +324,36 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         new_act = _argmax(val_all.T)                                  # first best, as below
         pick = jnp.take_along_axis(pick_all, new_act[None, :, None], axis=0)[0]
     else:
-        def per_action(carry, a):
+        def per_action(shared, carry, a):
             best_pick, best_act, best_val = carry
-            pick_a, val = backup_action(a)
-            better = val > best_val
+            pick_a, val = backup_action(a, shared)
+            # the first best action, whatever order the groups visit them in
+            better = (val > best_val) | ((val == best_val) & (a < best_act))
             best_pick = jnp.where(better[:, None], pick_a, best_pick)
             best_act = jnp.where(better, a, best_act)
             best_val = jnp.where(better, val, best_val)
             return (best_pick, best_act, best_val), None
 
-        init = (jnp.zeros((M, model.num_obs), jnp.int32), jnp.zeros((M,), jnp.int32),
-                jnp.full((M,), -jnp.inf, jnp.float32))
-        (pick, new_act, _), _ = jax.lax.scan(per_action, init, acts)
+        carry = (jnp.zeros((M, model.num_obs), jnp.int32), jnp.zeros((M,), jnp.int32),
+                 jnp.full((M,), -jnp.inf, jnp.float32))
+        if groups is None or len(groups) == A:
+            carry, _ = jax.lax.scan(partial(per_action, None), carry, acts)
+        else:
+            # a loop over each group's actions, sharing its prediction and gathered
+            # rows (RockSample_7_8's eight checks: one gather instead of eight),
+            # after one loop over the single actions. Against 512 vectors, six
+            # runs each alternating in one process: its last sweep 450-612 ->
+            # 336-396 ms, a trajectory backup 369-468 -> 312-424 ms (a loop
+            # per single action instead had made the backup 10% slower)
+            singles = [g[0] for g in groups if len(g) == 1]
+            if singles:
+                carry, _ = jax.lax.scan(partial(per_action, None), carry,
+                                        jnp.asarray(singles, jnp.int32))
+            for g in groups:
+                if len(g) > 1:
+                    carry, _ = jax.lax.scan(partial(per_action, predicted(g[0])), carry,
+                                            jnp.asarray(g, jnp.int32))
+        pick, new_act, _ = carry
     # Only the best action's vector is built (A times fewer [M, O, S] gathers and
     # expectations: a 16-belief backup on RockSample_7_8 75 -> 53 ms).
     if obs_per_state is None and O.shape[-1] <= _UNROLL_OBS:
