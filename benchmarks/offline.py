@@ -20,7 +20,7 @@ once the 60 s bound is reached. Then the final policy is simulated
 return is compared with the bound.
 
 The path to a bound depends on the seed (which beliefs the trajectories find,
-and so when the lower bound jumps): TagAvoid's 1 s bound took 1.0-2.9 s warm
+and so when the lower bound jumps): TagAvoid's 1 s bound took 1.0-3.2 s warm
 over seeds 0-5 on one host. So ``--seeds N`` (default 5) also runs seeds 1 to
 N - 1 warm, each repeated until a run compiles nothing, and every row reports
 the median time to each bound over all N seeds (``seeds``) next to seed 0's.

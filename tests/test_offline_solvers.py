@@ -521,7 +521,7 @@ def test_wide_beliefs_are_scored_densely_in_sweeps_and_left_out_of_trajectories(
     that belief up densely and computes its value densely: with every belief in
     one batch it gives the dense sweep's value function exactly. The trajectory
     backup leaves the wide belief out."""
-    from pomdpjax.solvers.pbvi import _perseus_sweep, _pred_widths, _trajectory_backup
+    from pomdpjax.solvers.pbvi import _perseus_sweep, _trajectory_backup, _widths_and_keys
 
     m, rng = _few_observation_model(seed=7)
     S = m.num_states
@@ -529,7 +529,7 @@ def test_wide_beliefs_are_scored_densely_in_sweeps_and_left_out_of_trajectories(
     for i in range(5):
         B[i, rng.choice(S, 3, replace=False)] = rng.dirichlet([1, 1, 1])
     B[5] = 1.0 / S
-    widths = np.asarray(_pred_widths(m, jnp.asarray(B)))
+    widths = np.asarray(_widths_and_keys(m, jnp.asarray(B))[0])
     T = np.asarray(m.T)
     want = [max(int((b > 0).sum()), max(int(((b @ T[a]) > 0).sum()) for a in range(3)))
             for b in B]
@@ -828,7 +828,6 @@ def test_live_predecessor_lists_serve_the_backups():
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
 
 
-
 def test_default_trajectories_follow_the_observations_per_state(tiger):
     """24 trajectories per expansion where every state emits at most a quarter of
     the observations, 16 otherwise (Tiger: both observations in every state);
@@ -982,7 +981,7 @@ def test_predecessor_lists_predict_as_the_successor_lists_do():
     supports (repeated successors merged); a state with more predecessors than
     the cap keeps the successor lists."""
     from pomdpjax.models import sparse_tabular_pomdp
-    from pomdpjax.solvers.pbvi import (_Predecessors, _pred_widths, _predict_all,
+    from pomdpjax.solvers.pbvi import (_Predecessors, _predict_all, _widths_and_keys,
                                        _with_predecessor_lists)
 
     rng = np.random.default_rng(3)
@@ -1005,5 +1004,6 @@ def test_predecessor_lists_predict_as_the_successor_lists_do():
                                    np.asarray(_predict_all(m, B, a)), atol=1e-6)
         np.testing.assert_allclose(np.asarray(mp.predict(B[0], a)),
                                    np.asarray(m.predict(B[0], a)), atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(_pred_widths(mp, B)), np.asarray(_pred_widths(m, B)))
+    np.testing.assert_array_equal(np.asarray(_widths_and_keys(mp, B)[0]),
+                                  np.asarray(_widths_and_keys(m, B)[0]))
     assert _with_predecessor_lists(m, max_in=1) is m

@@ -478,7 +478,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
       support, obs_support, groups, obs_per_state: as in :func:`_point_backup`;
         with ``support``, the beliefs flagged in ``wide`` are exempt from it.
       wide: ``None``, or bool[M]: beliefs wider than ``support`` (themselves or
-        a prediction; see :func:`_pred_widths`). They are drawn after the others,
+        a prediction; see :func:`_widths`). They are drawn after the others,
         in batches of their own of ``wide_batch`` rows (static, at most ``batch``;
         default ``batch``), backed up densely (``lax.cond``), and their values are
         computed densely at the rows ``wide_idx`` int32[W] (every wide row, padded
@@ -845,13 +845,10 @@ def _widths(model, beliefs):
     return jnp.maximum(own, jnp.max(pred, axis=0).astype(jnp.int32))
 
 
-_pred_widths = jax.jit(_widths)
-
-
 def _lower_support(widths: np.ndarray, S: int, current: int | None | str = "unset",
                    penalty: int = 16) -> int | None:
     """The static support of the lower-bound backups for beliefs of these
-    ``widths`` (:func:`_pred_widths`): the power of two ``k >= 16`` (at most
+    ``widths`` (:func:`_widths`): the power of two ``k >= 16`` (at most
     ``S / 2``) that minimises ``k`` per belief within it plus ``penalty S`` per
     wider belief (scored densely, and a wide belief makes its whole batch dense),
     or ``None`` (dense) when no ``k`` beats ``S`` per belief. Once set
@@ -903,7 +900,7 @@ class _Predecessors(SparseTabularPOMDP):
     Prediction is then a gather, ``p'[s'] = sum_j p[prev[s', j]] w[s', j]``,
     instead of a scatter-add over the successor lists. XLA:CPU's scatter is
     slow where its output leaves the cache: the predicted supports of 640
-    TagAvoid beliefs under its five actions (:func:`_pred_widths`) took 44 ms
+    TagAvoid beliefs under its five actions (:func:`_widths`) took 44 ms
     as a scatter and 1.3 ms as this gather (in-degree ``D = 6``). Only for
     bounded in-degrees (:func:`_with_predecessor_lists`).
 
@@ -943,9 +940,9 @@ def _gather_predecessors(model: _Predecessors, rows: jax.Array, a) -> jax.Array:
 def _with_predecessor_lists(model: Any, max_in: int = 16) -> Any:
     """``model`` (successor lists) as a :class:`_Predecessors` when no state has
     more than ``max_in`` distinct predecessors under any action (TagAvoid:
-    ``D = 6``), or else no live state among live ones (``prev_exact`` False;
-    RockSample_7_8: ``D = 2``); otherwise ``model`` itself. Host side, once
-    per solve."""
+    ``D = 6``), or else when no live state has more than ``max_in`` live
+    predecessors (``prev_exact`` False; RockSample_7_8: ``D = 2``); otherwise
+    ``model`` itself. Host side, once per solve."""
     if isinstance(model, _Predecessors) or not hasattr(model, "num_successors"):
         return model
     lists = _predecessor_lists(model, max_in, None)
@@ -1194,7 +1191,7 @@ def _belief_keys(beliefs: jax.Array) -> jax.Array:
 
 @jax.jit
 def _widths_and_keys(model, beliefs):
-    """``(int32[M], uint32[M, 2])``: :func:`_pred_widths` and
+    """``(int32[M], uint32[M, 2])``: :func:`_widths` and
     :func:`_belief_keys` of beliefs float32[M, S], in one program."""
     return _widths(model, beliefs), _belief_keys(beliefs)
 
@@ -1216,9 +1213,9 @@ def _default_trajectories(obs_per_state: int | None) -> int:
     the times to SARSOP's 1 s / 10 s / 60 s bounds): TagAvoid 2.57 / 3.63 /
     4.29 s with 16, 1.34 / 1.96 / 3.06 s with 24, 2.12 / 2.81 / 4.32 s with
     32 (its 1 s bound over seeds 0-7: 2.35 and 2.26 s with 16 and 20, 1.31 s
-    with 24, 1.50 s with 32). RockSample_7_8 (2 observations; its belief cap of 1,550
-    fills sooner) 2.16 / 3.34 / 4.35 s with 16 and 2.13 / 5.16 / 5.50 s with
-    24, Hallway 0.16 / 0.36 / 0.59 s and 0.22 / 0.42 / 0.67 s, Hallway2 0.06
+    with 24, 1.50 s with 32). RockSample_7_8 (2 observations; its belief cap
+    of 1,550 fills sooner) 2.16 / 3.34 / 4.35 s with 16 and 2.13 / 5.16 /
+    5.50 s with 24, Hallway 0.16 / 0.36 / 0.59 s and 0.22 / 0.42 / 0.67 s, Hallway2 0.06
     / 0.12 / 0.20 s and 0.08 / 0.17 / 0.28 s: so 16 for them. On Tag's model
     with the opponent moving away with probability 0.5 or 0.95 (also one
     observation per state) 24 was level with 16 (lower bounds at 1, 2 and 4
@@ -1379,7 +1376,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     fib = fast_informed_bound(model)
     q_up = fib.policy.alphas
     upper = float(min(fib.upper, _lookahead_upper(model, b0_j, q_up)))
-    # each belief's width (:func:`_pred_widths`): it sizes the supports
+    # each belief's width (:func:`_widths`): it sizes the supports
     w0, k0 = _widths_and_keys(model, b0_j[None])
     widths = [int(np.asarray(w0)[0])]   # one per belief
     max_support = widths[0]
