@@ -828,19 +828,26 @@ def test_live_predecessor_lists_serve_the_backups():
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
 
 
-def test_default_trajectories_follow_the_observations_per_state(tiger):
-    """24 trajectories per expansion where every state emits at most a quarter of
-    the observations, 16 otherwise (Tiger: both observations in every state);
-    an explicit count is kept."""
+def test_default_exploration_follows_the_observations_per_state(tiger):
+    """24 trajectories per expansion and p_upper 0.3 where every state emits at
+    most a quarter of the observations, 8 and 0.5 otherwise (Tiger: both
+    observations in every state); explicit values are kept, and the default
+    p_upper leaves room for eps_random."""
     rng = np.random.default_rng(2)
     S, A, nO = 6, 2, 4
     Om = np.zeros((A, S, nO))
     Om[:, np.arange(S), np.arange(S) % nO] = 1.0          # one observation per state
     m = pomdpjax.tabular_pomdp(rng.dirichlet(np.ones(S), size=(A, S)), Om,
                                rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
-    assert pbvi(m, 30.0, max_sweeps=2).info["trajectories"] == 24
-    assert pbvi(m, 30.0, max_sweeps=2, num_trajectories=8).info["trajectories"] == 8
-    assert pbvi(tiger, 30.0, max_sweeps=2).info["trajectories"] == 16
+    info = pbvi(m, 30.0, max_sweeps=2).info
+    assert (info["trajectories"], info["p_upper"]) == (24, 0.3)
+    info = pbvi(m, 30.0, max_sweeps=2, num_trajectories=8, p_upper=0.1).info
+    assert (info["trajectories"], info["p_upper"]) == (8, 0.1)
+    info = pbvi(tiger, 30.0, max_sweeps=2).info
+    assert (info["trajectories"], info["p_upper"]) == (8, 0.5)
+    assert pbvi(tiger, 30.0, max_sweeps=2, eps_random=0.8).info["p_upper"] == pytest.approx(0.2)
+    with pytest.raises(ValueError, match="eps_random"):
+        pbvi(tiger, 30.0, max_sweeps=2, eps_random=1.5)
 
 
 def test_expansion_on_supports_matches_the_dense_expansion():
@@ -904,8 +911,10 @@ def test_pbvi_policy_vectors_are_uniformly_improvable():
     R = rng.normal(size=(A, S))
     m = pomdpjax.tabular_pomdp(T, Om, R, np.full(S, 1.0 / S), gamma)
     B = np.concatenate([rng.dirichlet(np.ones(S) * 0.3, size=300), np.eye(S)])
+    # (16 trajectories and p_upper 0.3: a run whose last sweep's set is a witness)
     runs = {pv: pbvi(m, 60.0, seed=0, max_beliefs=20, upper_bound="fib", max_sweeps=40,
-                     policy_vectors=pv) for pv in ("all", "final")}
+                     num_trajectories=16, p_upper=0.3, policy_vectors=pv)
+            for pv in ("all", "final")}
     gaps = {}
     for pv, r in runs.items():
         al = np.asarray(r.policy.alphas, np.float64)

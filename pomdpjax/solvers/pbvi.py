@@ -1202,25 +1202,40 @@ def _keys_to_int(keys: Any) -> list[int]:
     return ((k[:, 0] << np.uint64(32)) | k[:, 1]).tolist()
 
 
-def _default_trajectories(obs_per_state: int | None) -> int:
-    """Trajectories per expansion by default: 24 where every state emits few
-    observations (``observations_per_state`` not ``None``: backups score few
-    observations, so more beliefs per expansion cost little; on TagAvoid an
-    expansion and its sweep took 0.13-0.16 s with 24 against 0.10-0.13 s
-    with 16), 16 otherwise.
+def _default_exploration(obs_per_state: int | None) -> tuple[int, float]:
+    """``(trajectories per expansion, p_upper)`` by default: ``(24, 0.3)`` where
+    every state emits few observations (``observations_per_state`` not
+    ``None``, as in TagAvoid: backups score few observations, so more beliefs
+    per expansion cost little; an expansion and its sweep took 0.13-0.16 s with
+    24 against 0.10-0.13 s with 16), ``(8, 0.5)`` otherwise.
 
-    Measured warm (2026-12-19, one process, alternating, seeds 0-5, medians of
-    the times to SARSOP's 1 s / 10 s / 60 s bounds): TagAvoid 2.57 / 3.63 /
-    4.29 s with 16, 1.34 / 1.96 / 3.06 s with 24, 2.12 / 2.81 / 4.32 s with
-    32 (its 1 s bound over seeds 0-7: 2.35 and 2.26 s with 16 and 20, 1.31 s
-    with 24, 1.50 s with 32). RockSample_7_8 (2 observations; its belief cap
-    of 1,550 fills sooner) 2.16 / 3.34 / 4.35 s with 16 and 2.13 / 5.16 /
-    5.50 s with 24, Hallway 0.16 / 0.36 / 0.59 s and 0.22 / 0.42 / 0.67 s, Hallway2 0.06
-    / 0.12 / 0.20 s and 0.08 / 0.17 / 0.28 s: so 16 for them. On Tag's model
-    with the opponent moving away with probability 0.5 or 0.95 (also one
-    observation per state) 24 was level with 16 (lower bounds at 1, 2 and 4
-    s within 0.1 of each other, medians over six seeds)."""
-    return 16 if obs_per_state is None else 24
+    Measured warm, medians of the times to SARSOP's 1 s / 10 s / 60 s bounds
+    over seeds (one process, specs alternating seed by seed):
+
+    - TagAvoid (2026-12-19, seeds 0-5): 2.57 / 3.63 / 4.29 s with 16
+      trajectories, 1.34 / 1.96 / 3.06 s with 24, 2.12 / 2.81 / 4.32 s with 32
+      (its 1 s bound over seeds 0-7: 2.35 and 2.26 s with 16 and 20, 1.31 s
+      with 24, 1.50 s with 32). With ``p_upper`` 0.5 (2026-12-20, seeds 0-7, a
+      slower host) its 1 s bound took 3.72 s against 3.78 s (mean 4.71 against
+      4.06 s), and 5.87 s with 16 trajectories as well: so 24 and 0.3.
+    - RockSample_7_8 (2026-12-20, seeds 0-7, its 1 s bound): 16 trajectories
+      and 0.3 (the settings before) 3.91 / 4.85 s in two runs, 0.5 alone 2.10 /
+      3.96 s, 8 trajectories alone 1.89 / 4.00 s, both 1.41 / 2.23 s (worst
+      seed 2.1 / 4.6 s); with 8 trajectories, ``p_upper`` 0.3 / 0.4 / 0.6
+      took 4.18 / 4.49 / 2.50 s, and with 0.5, 4 / 6 / 12 trajectories took
+      3.20 / 2.41 / 1.81 s. Over seeds 0-5 to all three bounds: 5.25 / 6.01 /
+      7.52 s before, 2.15 / 5.85 / 7.15 s with 8 and 0.5. (Earlier, with 0.3:
+      24 trajectories 2.13 / 5.16 / 5.50 s against 16's 2.16 / 3.34 / 4.35 s.)
+      Its FIB's greedy action heads for the rocks while the early lower bound
+      only knows to leave; fewer trajectories per expansion update the lower
+      bound's greedy action more often.
+    - Hallway (seeds 0-5): 0.43 / 0.92 / 1.75 s before, 0.48 / 0.94 / 1.39 s
+      with 8 and 0.5; Hallway2 0.20 / 0.43 / 0.70 s and 0.23 / 0.30 / 0.68 s.
+    - On Tag's model with the opponent moving away with probability 0.5 or
+      0.95 (also one observation per state) 24 trajectories were level with 16
+      (lower bounds at 1, 2 and 4 s within 0.1 of each other, medians over six
+      seeds)."""
+    return (8, 0.5) if obs_per_state is None else (24, 0.3)
 
 
 def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
@@ -1230,7 +1245,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
          policy_vectors: str = "all",
          sparse_beliefs: bool = True, sparse_observations: bool = True,
          sparse_transitions: bool = True,
-         eps_random: float = 0.05, p_upper: float = 0.3, upper_bound: str = "auto",
+         eps_random: float = 0.05, p_upper: float | None = None, upper_bound: str = "auto",
          upper_share: float = 0.2, upper_trajectories: int = 4,
          target_lower: float | None = None,
          tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
@@ -1243,8 +1258,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       seed: seeds the belief-expansion simulation (same seed, same belief set).
       max_beliefs: cap on ``|B|`` (default :func:`default_max_beliefs`).
       num_trajectories: trajectories per expansion (default
-        :func:`_default_trajectories`: 24 where every state emits few
-        observations, as in TagAvoid, 16 otherwise); depth: their length
+        :func:`_default_exploration`: 24 where every state emits few
+        observations, as in TagAvoid, 8 otherwise); depth: their length
         (default ``min(100, 2 / (1 - g))``).
       sweeps_per_expansion: Perseus sweeps of the whole set per expansion (an
         expansion is followed by one sweep; the others sweep the set alone).
@@ -1292,7 +1307,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         alone (smaller; its greedy policy can earn less than the bound off the
         belief set: RockSample_7_8 20.65 +- 0.15 against 21.12, 2,000 episodes).
       eps_random, p_upper: probabilities of a random action and of the upper bound's
-        greedy action during expansion (otherwise the lower bound's). Measured on
+        (the FIB's) greedy action during expansion (otherwise the lower
+        bound's). ``p_upper=None`` (default): :func:`_default_exploration`'s, 0.3
+        where every state emits few observations (TagAvoid), 0.5 otherwise, at
+        most ``1 - eps_random``. Measured on
         one core (seed 0, time to SARSOP's 1 s lower bound): ``eps_random`` 0.2 ->
         0.05 took TagAvoid 12.3 s -> 9.4 s, Hallway 1.14 s -> 0.81 s, RockSample_7_8
         over 60 s -> 24 s, Hallway2 0.26 s -> 0.43 s; with 0 RockSample_7_8 stalled
@@ -1328,6 +1346,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       ``(seconds, lower, upper)`` after every sweep and ``info`` with ``beliefs``,
       ``vectors`` (the last sweep's set), ``policy_vectors``, ``time_to_target``,
       ``sweeps_per_expansion`` (the last used), ``trajectories`` (per expansion),
+      ``p_upper``,
       ``support`` and ``obs_support`` (the static sizes of the last backups,
       ``None``: dense), ``upper_kind`` (``"sawtooth"`` or ``"fib+lookahead"``),
       ``upper_points`` and ``upper_s`` (the sawtooth's points and seconds).
@@ -1351,9 +1370,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         raise ValueError(f"policy_vectors must be 'all' or 'final', got {policy_vectors!r}")
     if upper_bound not in ("auto", "sawtooth", "fib"):
         raise ValueError(f"upper_bound must be 'auto', 'sawtooth' or 'fib', got {upper_bound!r}")
-    if not (0.0 <= eps_random <= 1.0 and 0.0 <= p_upper <= 1.0 and eps_random + p_upper <= 1.0):
+    if p_upper is not None and not (0.0 <= eps_random <= 1.0 and 0.0 <= p_upper <= 1.0
+                                    and eps_random + p_upper <= 1.0):
         raise ValueError(f"eps_random={eps_random} and p_upper={p_upper} must be probabilities "
                          f"with sum at most 1")
+    if not 0.0 <= eps_random <= 1.0:
+        raise ValueError(f"eps_random must be a probability, got {eps_random}")
     t0 = time.perf_counter()
     model = linear_model(model)
     if sparse_transitions:
@@ -1366,8 +1388,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         depth = int(min(100, round(2.0 / (1.0 - gamma))))
     if int(depth) <= 0:
         raise ValueError(f"depth must be a positive integer, got {depth}")
+    traj_default, p_default = _default_exploration(obs_k)
     if num_trajectories is None:
-        num_trajectories = _default_trajectories(obs_k)
+        num_trajectories = traj_default
+    if p_upper is None:
+        p_upper = min(p_default, 1.0 - eps_random)
     max_b = int(max_beliefs) if max_beliefs is not None else default_max_beliefs(model)
     b0 = np.asarray(model.b0, np.float32)
     b0_j = jnp.asarray(b0)
@@ -1608,6 +1633,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                "policy_vectors": int(pol_a.shape[0]),
                                "time_to_target": time_to_target,
                                "sweeps_per_expansion": spe, "trajectories": int(num_trajectories),
+                               "p_upper": float(p_upper),
                                "support": None if lsup == "unset" else lsup,
                                "obs_support": obs_support,
                                "upper_points": 0 if saw is None else len(saw),
