@@ -829,10 +829,11 @@ def test_live_predecessor_lists_serve_the_backups():
 
 
 def test_default_exploration_follows_the_observations_per_state(tiger):
-    """24 trajectories per expansion and p_upper 0.3 where every state emits at
-    most a quarter of the observations, 8 and 0.5 otherwise (Tiger: both
-    observations in every state); explicit values are kept, and the default
-    p_upper leaves room for eps_random."""
+    """24 trajectories per expansion, p_upper 0.3 and the two-then-one sweeps
+    rule where every state emits at most a quarter of the observations, 8, 0.5
+    and one sweep per expansion otherwise (Tiger: both observations in every
+    state); explicit values are kept, and the default p_upper leaves room for
+    eps_random."""
     rng = np.random.default_rng(2)
     S, A, nO = 6, 2, 4
     Om = np.zeros((A, S, nO))
@@ -844,7 +845,11 @@ def test_default_exploration_follows_the_observations_per_state(tiger):
     info = pbvi(m, 30.0, max_sweeps=2, num_trajectories=8, p_upper=0.1).info
     assert (info["trajectories"], info["p_upper"]) == (8, 0.1)
     info = pbvi(tiger, 30.0, max_sweeps=2).info
-    assert (info["trajectories"], info["p_upper"]) == (8, 0.5)
+    assert (info["trajectories"], info["p_upper"], info["sweeps_per_expansion"]) == (8, 0.5, 1)
+    r = pbvi(tiger, 30.0, max_sweeps=2, sweeps_per_expansion=2)
+    assert r.info["sweeps_per_expansion"] == 2
+    with pytest.raises(ValueError, match="sweeps_per_expansion"):
+        pbvi(tiger, 30.0, max_sweeps=2, sweeps_per_expansion="often")
     assert pbvi(tiger, 30.0, max_sweeps=2, eps_random=0.8).info["p_upper"] == pytest.approx(0.2)
     with pytest.raises(ValueError, match="eps_random"):
         pbvi(tiger, 30.0, max_sweeps=2, eps_random=1.5)
@@ -911,9 +916,11 @@ def test_pbvi_policy_vectors_are_uniformly_improvable():
     R = rng.normal(size=(A, S))
     m = pomdpjax.tabular_pomdp(T, Om, R, np.full(S, 1.0 / S), gamma)
     B = np.concatenate([rng.dirichlet(np.ones(S) * 0.3, size=300), np.eye(S)])
-    # (16 trajectories and p_upper 0.3: a run whose last sweep's set is a witness)
+    # (16 trajectories, p_upper 0.3 and the "auto" sweeps: a run whose last
+    # sweep's set is a witness)
     runs = {pv: pbvi(m, 60.0, seed=0, max_beliefs=20, upper_bound="fib", max_sweeps=40,
-                     num_trajectories=16, p_upper=0.3, policy_vectors=pv)
+                     num_trajectories=16, p_upper=0.3, sweeps_per_expansion="auto",
+                     policy_vectors=pv)
             for pv in ("all", "final")}
     gaps = {}
     for pv, r in runs.items():

@@ -1202,12 +1202,14 @@ def _keys_to_int(keys: Any) -> list[int]:
     return ((k[:, 0] << np.uint64(32)) | k[:, 1]).tolist()
 
 
-def _default_exploration(obs_per_state: int | None) -> tuple[int, float]:
-    """``(trajectories per expansion, p_upper)`` by default: ``(24, 0.3)`` where
+def _default_exploration(obs_per_state: int | None) -> tuple[int, float, int | None]:
+    """``(trajectories per expansion, p_upper, sweeps per expansion)`` by default
+    (``None`` sweeps: 2, dropping to 1 after the first sweep alone that leaves
+    the lower bound at ``b0`` unchanged): ``(24, 0.3, None)`` where
     every state emits few observations (``observations_per_state`` not
     ``None``, as in TagAvoid: backups score few observations, so more beliefs
     per expansion cost little; an expansion and its sweep took 0.13-0.16 s with
-    24 against 0.10-0.13 s with 16), ``(8, 0.5)`` otherwise.
+    24 against 0.10-0.13 s with 16), ``(8, 0.5, 1)`` otherwise.
 
     Measured warm, medians of the times to SARSOP's 1 s / 10 s / 60 s bounds
     over seeds (one process, specs alternating seed by seed):
@@ -1234,13 +1236,24 @@ def _default_exploration(obs_per_state: int | None) -> tuple[int, float]:
     - On Tag's model with the opponent moving away with probability 0.5 or
       0.95 (also one observation per state) 24 trajectories were level with 16
       (lower bounds at 1, 2 and 4 s within 0.1 of each other, medians over six
-      seeds)."""
-    return (8, 0.5) if obs_per_state is None else (24, 0.3)
+      seeds).
+    - One sweep per expansion from the start, not two until a sweep alone
+      leaves the bound unchanged (2026-12-20, with 8 trajectories and 0.5):
+      RockSample_7_8, whose bound only the trajectory backups move, reached
+      its 1 s bound after a median of 2.40 s against 3.61 s over seeds 0-7,
+      and over seeds 0-5 its 1 / 10 / 60 s bounds after 1.78 / 5.24 / 7.21 s
+      against 2.30 / 6.57 / 6.94 s (a comparison on 2026-12-19, with 16
+      trajectories: 1.99 s against 3.38 s). Hallway 0.42 / 0.88 / 1.36 s
+      against 0.43 / 0.86 / 1.45 s, Hallway2 0.21 / 0.32 / 0.73 s against
+      0.24 / 0.32 / 0.70 s. TagAvoid, whose sweeps alone do move its bound,
+      4.98 s against 4.39 s (seeds 0-7, the day's slowest host): it keeps
+      the rule."""
+    return (8, 0.5, 1) if obs_per_state is None else (24, 0.3, None)
 
 
 def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
          num_trajectories: int | None = None, depth: int | None = None,
-         sweeps_per_expansion: int | None = None,
+         sweeps_per_expansion: int | str | None = None,
          batch: int = 32, trajectory_backups: bool = True, keep_all_vectors: bool = False,
          policy_vectors: str = "all",
          sparse_beliefs: bool = True, sparse_observations: bool = True,
@@ -1263,9 +1276,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         (default ``min(100, 2 / (1 - g))``).
       sweeps_per_expansion: Perseus sweeps of the whole set per expansion (an
         expansion is followed by one sweep; the others sweep the set alone).
-        ``None`` (default): 2, dropping to 1 for the rest of the run after the
-        first sweep alone that leaves the lower bound at ``b0`` unchanged
-        (within ``tol (1 - g)``). Measured, 60 s on one core: sweeps alone move
+        ``"auto"``: 2, dropping to 1 for the rest of the run after the first
+        sweep alone that leaves the lower bound at ``b0`` unchanged (within
+        ``tol (1 - g)``). ``None`` (default): :func:`_default_exploration`'s,
+        ``"auto"`` where every state emits few observations (TagAvoid), 1
+        otherwise. Measured, 60 s on one core: sweeps alone move
         TagAvoid's bound (SARSOP's 1 s bound after 18.6 s with 2, 46.4 s with 1)
         and never RockSample_7_8's (its 1 s bound after 32 s with 1, 51 s with 2).
       batch: beliefs backed up at once inside a sweep (larger: fewer steps, more
@@ -1354,8 +1369,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     tl = check_time_limit(time_limit, "time_limit")
     if tl is None:
         raise ValueError("time_limit must be a positive number of seconds, got None")
+    if isinstance(sweeps_per_expansion, str) and sweeps_per_expansion != "auto":
+        raise ValueError(f"sweeps_per_expansion must be a positive integer, 'auto' or None, "
+                         f"got {sweeps_per_expansion!r}")
     for name, v in (("num_trajectories", 16 if num_trajectories is None else num_trajectories),
-                    ("sweeps_per_expansion", 1 if sweeps_per_expansion is None else sweeps_per_expansion),
+                    ("sweeps_per_expansion", 1 if sweeps_per_expansion in (None, "auto")
+                     else sweeps_per_expansion),
                     ("batch", batch),
                     ("max_sweeps", max_sweeps)):
         if int(v) <= 0:
@@ -1388,7 +1407,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         depth = int(min(100, round(2.0 / (1.0 - gamma))))
     if int(depth) <= 0:
         raise ValueError(f"depth must be a positive integer, got {depth}")
-    traj_default, p_default = _default_exploration(obs_k)
+    traj_default, p_default, spe_default = _default_exploration(obs_k)
     if num_trajectories is None:
         num_trajectories = traj_default
     if p_upper is None:
@@ -1451,7 +1470,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     stalls = 0
     upper_stalls = 0
     saturated = False
-    spe = 2 if sweeps_per_expansion is None else int(sweeps_per_expansion)
+    if sweeps_per_expansion is None:
+        sweeps_per_expansion = "auto" if spe_default is None else spe_default
+    spe_auto = sweeps_per_expansion == "auto"
+    spe = 2 if spe_auto else int(sweeps_per_expansion)
     since_expansion = spe          # sweeps since the last expansion
     obs_support = None             # set from the first expansion's observation counts
     obs_dense = not sparse_observations
@@ -1613,7 +1635,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         if target_lower is not None and lower >= target_lower and time_to_target is None:
             time_to_target = now
         since_expansion += 1
-        if sweeps_per_expansion is None and not expand and improved < tol * (1.0 - gamma):
+        if spe_auto and not expand and improved < tol * (1.0 - gamma):
             spe = 1                # a sweep alone did not move the bound at b0
         # a stall: the set is full or adds nothing new and the lower bound does
         # not move; with the sawtooth, its last two rounds must not have moved
