@@ -622,6 +622,22 @@ def test_sparse_support_bound_and_dedupe():
     d_al, d_ac = _dedupe(al, ac)
     np.testing.assert_array_equal(d_al, [[1.0, 0.0], [2.0, 3.0]])
     np.testing.assert_array_equal(d_ac, [0, 2])
+    # rows that agree on every fingerprinted entry but differ elsewhere are kept
+    from pomdpjax.solvers.pbvi import _FINGERPRINT, _VectorArchive
+    W = 4 * _FINGERPRINT
+    big = np.zeros((5, W), np.float32)
+    big[1, 1] = 1.0                      # off the fingerprint's columns (0, ~4, ...)
+    big[2] = -0.0                        # the same as row 0
+    big[3, 1] = 1.0                      # the same as row 1
+    big[4, 2] = 2.0
+    d_al, d_ac = _dedupe(big, np.arange(5))
+    np.testing.assert_array_equal(d_ac, [0, 1, 4])
+    arch = _VectorArchive()
+    arch.add(big[:2], np.arange(2))
+    arch.add(big[1:], np.arange(1, 5))
+    a_al, a_ac = arch.arrays()
+    np.testing.assert_array_equal(a_ac, [0, 1, 4])
+    np.testing.assert_array_equal(a_al, big[[0, 1, 4]])
 
 
 def test_batched_sparse_prediction_matches_one_belief_at_a_time():

@@ -1040,21 +1040,39 @@ def _pad_set(alphas: np.ndarray, actions: np.ndarray, cap: int) -> tuple[np.ndar
             np.concatenate([actions, np.repeat(actions[:1], cap - n)]))
 
 
-def _row_keys(alphas: np.ndarray) -> list[bytes]:
-    """Each row's bytes, ``-0.0`` folded into ``0.0``: equal keys, equal rows."""
-    return [row.tobytes() for row in np.ascontiguousarray(alphas) + 0.0]
+_FINGERPRINT = 64             # entries per row in a vector's fingerprint
+
+
+def _fingerprints(alphas: np.ndarray) -> list[bytes]:
+    """A short key per row: the bytes of ``_FINGERPRINT`` evenly spaced entries,
+    ``-0.0`` folded into ``0.0``. Equal rows have equal keys; rows with equal keys
+    are compared whole (:func:`_same_row`), so the keys only narrow the search.
+    Keying rows by all their bytes took 43 ms for 900 RockSample_7_8 vectors of
+    12,800 entries (a copy of each row), more than the rest of the dedupe."""
+    S = alphas.shape[1]
+    cols = np.unique(np.linspace(0, S - 1, min(S, _FINGERPRINT)).astype(np.int64))
+    return [row.tobytes() for row in alphas[:, cols] + np.float32(0.0)]
+
+
+def _same_row(x: np.ndarray, y: np.ndarray) -> bool:
+    """Exactly equal entries (``-0.0 == 0.0``; the vectors are finite)."""
+    return bool(np.array_equal(x, y))
 
 
 def _dedupe(alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The rows of ``alphas`` without exact repeats (first occurrences, in order).
 
-    Rows are compared by :func:`_row_keys` through a dict, not by
-    ``np.unique(axis=0)``, whose lexicographic row sort took 3 s on 768
-    RockSample vectors of 12,800 entries."""
-    first: dict[bytes, int] = {}
-    for i, key in enumerate(_row_keys(alphas)):
-        first.setdefault(key, i)
-    idx = np.fromiter(first.values(), dtype=np.int64, count=len(first))
+    Rows are grouped by :func:`_fingerprints` through a dict and compared whole
+    within a group, not sorted by ``np.unique(axis=0)``, whose lexicographic row
+    sort took 3 s on 768 RockSample vectors of 12,800 entries."""
+    groups: dict[bytes, list[int]] = {}
+    keep: list[int] = []
+    for i, key in enumerate(_fingerprints(alphas)):
+        group = groups.setdefault(key, [])
+        if not any(_same_row(alphas[j], alphas[i]) for j in group):
+            group.append(i)
+            keep.append(i)
+    idx = np.asarray(keep, dtype=np.int64)
     return alphas[idx], actions[idx]
 
 
@@ -1072,14 +1090,15 @@ class _VectorArchive:
     20.65 +- 0.15 against a bound of 21.12)."""
 
     def __init__(self) -> None:
-        self._index: dict[bytes, int] = {}
+        self._index: dict[bytes, list[int]] = {}
         self._rows: list[np.ndarray] = []
         self._acts: list[int] = []
 
     def add(self, alphas: np.ndarray, actions: np.ndarray) -> None:
-        for key, row, u in zip(_row_keys(alphas), alphas, np.asarray(actions).reshape(-1)):
-            if key not in self._index:
-                self._index[key] = len(self._rows)
+        for key, row, u in zip(_fingerprints(alphas), alphas, np.asarray(actions).reshape(-1)):
+            group = self._index.setdefault(key, [])
+            if not any(_same_row(self._rows[j], row) for j in group):
+                group.append(len(self._rows))
                 self._rows.append(np.array(row, np.float32))
                 self._acts.append(int(u))
 
