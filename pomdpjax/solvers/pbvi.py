@@ -1221,10 +1221,10 @@ def _keys_to_int(keys: Any) -> list[int]:
     return ((k[:, 0] << np.uint64(32)) | k[:, 1]).tolist()
 
 
-def _default_exploration(obs_per_state: int | None) -> tuple[int, float, int | None]:
+def _default_exploration(obs_per_state: int | None) -> tuple[int, float, int | str]:
     """``(trajectories per expansion, p_upper, sweeps per expansion)`` by default
-    (``None`` sweeps: 2, dropping to 1 after the first sweep alone that leaves
-    the lower bound at ``b0`` unchanged): ``(24, 0.3, None)`` where
+    (``"auto"`` sweeps: 2, dropping to 1 after the first sweep alone that leaves
+    the lower bound at ``b0`` unchanged): ``(24, 0.3, "auto")`` where
     every state emits few observations (``observations_per_state`` not
     ``None``, as in TagAvoid: backups score few observations, so more beliefs
     per expansion cost little; an expansion and its sweep took 0.13-0.16 s with
@@ -1267,7 +1267,7 @@ def _default_exploration(obs_per_state: int | None) -> tuple[int, float, int | N
       0.24 / 0.32 / 0.70 s. TagAvoid, whose sweeps alone do move its bound,
       4.98 s against 4.39 s (seeds 0-7, the day's slowest host): it keeps
       the rule."""
-    return (8, 0.5, 1) if obs_per_state is None else (24, 0.3, None)
+    return (8, 0.5, 1) if obs_per_state is None else (24, 0.3, "auto")
 
 
 def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
@@ -1391,7 +1391,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     if isinstance(sweeps_per_expansion, str) and sweeps_per_expansion != "auto":
         raise ValueError(f"sweeps_per_expansion must be a positive integer, 'auto' or None, "
                          f"got {sweeps_per_expansion!r}")
-    for name, v in (("num_trajectories", 16 if num_trajectories is None else num_trajectories),
+    for name, v in (("num_trajectories", 1 if num_trajectories is None else num_trajectories),
                     ("sweeps_per_expansion", 1 if sweeps_per_expansion in (None, "auto")
                      else sweeps_per_expansion),
                     ("batch", batch),
@@ -1408,12 +1408,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         raise ValueError(f"policy_vectors must be 'all' or 'final', got {policy_vectors!r}")
     if upper_bound not in ("auto", "sawtooth", "fib"):
         raise ValueError(f"upper_bound must be 'auto', 'sawtooth' or 'fib', got {upper_bound!r}")
-    if p_upper is not None and not (0.0 <= eps_random <= 1.0 and 0.0 <= p_upper <= 1.0
-                                    and eps_random + p_upper <= 1.0):
-        raise ValueError(f"eps_random={eps_random} and p_upper={p_upper} must be probabilities "
-                         f"with sum at most 1")
     if not 0.0 <= eps_random <= 1.0:
         raise ValueError(f"eps_random must be a probability, got {eps_random}")
+    if p_upper is not None and not (0.0 <= p_upper <= 1.0 and eps_random + p_upper <= 1.0):
+        raise ValueError(f"eps_random={eps_random} and p_upper={p_upper} must be probabilities "
+                         f"with sum at most 1")
     t0 = time.perf_counter()
     model = linear_model(model)
     if sparse_transitions:
@@ -1490,7 +1489,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     upper_stalls = 0
     saturated = False
     if sweeps_per_expansion is None:
-        sweeps_per_expansion = "auto" if spe_default is None else spe_default
+        sweeps_per_expansion = spe_default
     spe_auto = sweeps_per_expansion == "auto"
     spe = 2 if spe_auto else int(sweeps_per_expansion)
     since_expansion = spe          # sweeps since the last expansion
