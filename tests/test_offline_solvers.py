@@ -640,6 +640,41 @@ def test_sparse_support_bound_and_dedupe():
     np.testing.assert_array_equal(a_al, big[[0, 1, 4]])
 
 
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 40), chunks=st.integers(1, 4))
+def test_dedupe_and_archive_match_a_pairwise_reference(seed, n, chunks):
+    """_dedupe keeps the first occurrence of each distinct row, in order, and an
+    archive fed the rows in chunks holds the same rows: checked against a plain
+    pairwise comparison, on rows built from a few bases with changes on and off
+    the fingerprinted columns (so keys collide while rows differ) and -0.0."""
+    from pomdpjax.solvers.pbvi import _FINGERPRINT, _VectorArchive, _dedupe
+
+    rng = np.random.default_rng(seed)
+    W = 2 * _FINGERPRINT + 3
+    bases = rng.choice([0.0, 1.0, 2.5], size=(3, W)).astype(np.float32)
+    rows = bases[rng.integers(0, 3, n)].copy()
+    for i in range(n):
+        r = rng.integers(0, 4)
+        if r == 1:
+            rows[i, rng.integers(0, W)] = rng.choice([-1.0, 7.0])
+        elif r == 2:
+            rows[i] = np.where(rows[i] == 0.0, np.float32(-0.0), rows[i])
+    acts = np.arange(n)
+    ref: list[int] = []
+    for i in range(n):
+        if not any(np.array_equal(rows[j], rows[i]) for j in ref):
+            ref.append(i)
+    d_al, d_ac = _dedupe(rows, acts)
+    np.testing.assert_array_equal(d_ac, ref)
+    np.testing.assert_array_equal(d_al, rows[ref])
+    arch = _VectorArchive()
+    for part in np.array_split(np.arange(n), chunks):
+        arch.add(rows[part], acts[part])
+    a_al, a_ac = arch.arrays()
+    np.testing.assert_array_equal(a_ac, ref)
+    np.testing.assert_array_equal(a_al, rows[ref])
+
+
 def test_batched_sparse_prediction_matches_one_belief_at_a_time():
     """PBVI's row scatter (16 or more beliefs) gives each belief's own prediction."""
     from pomdpjax.models.sparse import to_sparse

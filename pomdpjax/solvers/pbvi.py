@@ -1043,36 +1043,71 @@ def _pad_set(alphas: np.ndarray, actions: np.ndarray, cap: int) -> tuple[np.ndar
 _FINGERPRINT = 64             # entries per row in a vector's fingerprint
 
 
-def _fingerprints(alphas: np.ndarray) -> list[bytes]:
-    """A short key per row: the bytes of ``_FINGERPRINT`` evenly spaced entries,
-    ``-0.0`` folded into ``0.0``. Equal rows have equal keys; rows with equal keys
-    are compared whole (:func:`_same_row`), so the keys only narrow the search.
-    Keying rows by all their bytes took 43 ms for 900 RockSample_7_8 vectors of
-    12,800 entries (a copy of each row), more than the rest of the dedupe."""
-    S = alphas.shape[1]
+def _fingerprints(alphas: np.ndarray) -> np.ndarray:
+    """A short key per row (a void-dtype array [N], hashable through ``.tobytes()``
+    and sortable by ``np.unique``): the bytes of ``_FINGERPRINT`` evenly spaced
+    entries, ``-0.0`` folded into ``0.0``. Equal rows have equal keys; rows with
+    equal keys are compared whole, so the keys only narrow the search. Keying rows
+    by all their bytes took 43 ms for 900 RockSample_7_8 vectors of 12,800 entries
+    (a copy of each row), more than the rest of the dedupe."""
+    N, S = alphas.shape
     cols = np.unique(np.linspace(0, S - 1, min(S, _FINGERPRINT)).astype(np.int64))
-    return [row.tobytes() for row in alphas[:, cols] + np.float32(0.0)]
+    fp = np.ascontiguousarray(alphas[:, cols] + np.float32(0.0))
+    return fp.view(np.dtype((np.void, fp.dtype.itemsize * cols.size))).reshape(N)
 
 
-def _same_row(x: np.ndarray, y: np.ndarray) -> bool:
-    """Exactly equal entries (``-0.0 == 0.0``; the vectors are finite)."""
-    return bool(np.array_equal(x, y))
+def _distinct_in_group(alphas: np.ndarray, members: np.ndarray) -> list[int]:
+    """The rows of ``members`` (indices, ascending) that repeat no earlier member
+    (the rare groups whose fingerprints agree while their rows differ)."""
+    kept: list[int] = []
+    rest = members
+    while rest.size:
+        kept.append(int(rest[0]))
+        rest = rest[1:][~np.all(alphas[rest[1:]] == alphas[rest[0]], axis=1)]
+    return kept
 
 
 def _dedupe(alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The rows of ``alphas`` without exact repeats (first occurrences, in order).
+    """The rows of ``alphas`` without exact repeats (first occurrences, in order;
+    ``-0.0 == 0.0``, the vectors being finite).
 
-    Rows are grouped by :func:`_fingerprints` through a dict and compared whole
-    within a group, not sorted by ``np.unique(axis=0)``, whose lexicographic row
-    sort took 3 s on 768 RockSample vectors of 12,800 entries."""
-    groups: dict[bytes, list[int]] = {}
-    keep: list[int] = []
-    for i, key in enumerate(_fingerprints(alphas)):
-        group = groups.setdefault(key, [])
-        if not any(_same_row(alphas[j], alphas[i]) for j in group):
-            group.append(i)
-            keep.append(i)
-    idx = np.asarray(keep, dtype=np.int64)
+    Rows are grouped by :func:`_fingerprints` (``np.unique`` of the short keys)
+    and each row of a group is compared with its group's first row in one array
+    comparison; only rows that differ from it while sharing its key are compared
+    one by one. A row sort by ``np.unique(axis=0)`` took 3 s on 768 RockSample
+    vectors of 12,800 entries; comparing rows pairwise in Python (a dict of keys,
+    ``np.array_equal`` per pair) made 27,000 comparisons over a TagAvoid run, whose
+    trajectory backups return hundreds of copies of row 0: 0.22 s of 4.1 s.
+    Replaying one run's dedupes and archive additions (2026-12-20, medians of
+    five replays): TagAvoid seed 2, 36 calls, 325 -> 162 ms; RockSample_7_8
+    seed 1, 7 calls, 30.6 -> 34.6 ms (its rows are few and long)."""
+    N = alphas.shape[0]
+    if N == 0:
+        return alphas, actions
+    _, first, inv = np.unique(_fingerprints(alphas), return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    lead = first[inv]                                   # each row's group's first row
+    later = np.flatnonzero(lead != np.arange(N))
+    # each row against its group's first row: a large group's rows against that
+    # row broadcast (gathering a copy of it for each of 323 RockSample_7_8 rows
+    # made the comparison five times slower), the rest in one comparison (a call
+    # per group cost more for TagAvoid's hundreds of pairs)
+    leads, sizes = np.unique(lead[later], return_counts=True)
+    big = np.isin(lead[later], leads[sizes >= 8])
+    same = np.zeros(later.size, bool)
+    for g in leads[sizes >= 8]:
+        at = np.flatnonzero(lead[later] == g)
+        same[at] = np.all(alphas[later[at]] == alphas[g], axis=1)
+    rest = later[~big]
+    same[~big] = np.all(alphas[rest] == alphas[lead[rest]], axis=1)
+    keep = np.zeros(N, bool)
+    keep[first] = True
+    odd = later[~same]                                  # same key, another row
+    for g in np.unique(inv[odd]):
+        members = np.flatnonzero(inv == g)              # ascending; the first is kept
+        for i in _distinct_in_group(alphas, members)[1:]:
+            keep[i] = True
+    idx = np.flatnonzero(keep)
     return alphas[idx], actions[idx]
 
 
@@ -1087,20 +1122,41 @@ class _VectorArchive:
     least the sweeps' lower bound, whose set is a subset. Perseus's own set keeps
     only the vectors that win somewhere on the belief set, and off the set its
     greedy choice can earn less than the bound (RockSample_7_8, 2,000 episodes:
-    20.65 +- 0.15 against a bound of 21.12)."""
+    20.65 +- 0.15 against a bound of 21.12).
+
+    Rows are indexed by fingerprint; an added batch is deduplicated
+    (:func:`_dedupe`), looked up by key, and compared with the rows found in one
+    array comparison. Each batch's new rows are kept as one block (a growing
+    array copied RockSample_7_8's 12,800-entry rows at every doubling)."""
 
     def __init__(self) -> None:
         self._index: dict[bytes, list[int]] = {}
-        self._rows: list[np.ndarray] = []
+        self._rows: list[np.ndarray] = []       # views into each batch's block
         self._acts: list[int] = []
 
-    def add(self, alphas: np.ndarray, actions: np.ndarray) -> None:
-        for key, row, u in zip(_fingerprints(alphas), alphas, np.asarray(actions).reshape(-1)):
-            group = self._index.setdefault(key, [])
-            if not any(_same_row(self._rows[j], row) for j in group):
-                group.append(len(self._rows))
-                self._rows.append(np.array(row, np.float32))
-                self._acts.append(int(u))
+    def add(self, alphas: np.ndarray, actions: np.ndarray, distinct: bool = False) -> None:
+        """Adds the rows not held yet (``distinct``: the caller's rows repeat
+        none of their own, as :func:`_dedupe`'s output, so they are not
+        deduplicated again)."""
+        alphas = np.asarray(alphas, np.float32)
+        actions = np.asarray(actions).reshape(-1)
+        if not distinct:
+            alphas, actions = _dedupe(alphas, actions)
+        keys = [k.tobytes() for k in _fingerprints(alphas)]
+        found = [self._index.get(k) for k in keys]
+        hit = np.asarray([i for i, f in enumerate(found) if f is not None], np.int64)
+        same = np.zeros(len(keys), bool)
+        if hit.size:
+            held = np.stack([self._rows[found[i][0]] for i in hit])
+            same[hit] = np.all(held == alphas[hit], axis=1)
+            for i in hit[~same[hit]]:                  # same key as another row
+                same[i] = any(np.array_equal(self._rows[j], alphas[i]) for j in found[i][1:])
+        new = np.flatnonzero(~same)
+        block = alphas[new]
+        for j, i in enumerate(new):
+            self._index.setdefault(keys[i], []).append(len(self._rows))
+            self._rows.append(block[j])
+            self._acts.append(int(actions[i]))
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         return np.stack(self._rows), np.asarray(self._acts, np.int32)
@@ -1566,7 +1622,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                                   obs_support=obs_support, groups=groups,
                                                   obs_per_state=obs_k, wide=traj_wide)
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
-                archive.add(alphas, actions)
+                archive.add(alphas, actions, distinct=True)
             if tighten:
                 tu = time.perf_counter()
                 upper = min(upper, _tighten_upper(model, saw, bound, new_b[:, :n_up],
@@ -1636,7 +1692,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             new_a = np.concatenate([new_a, alphas])
             new_u = np.concatenate([new_u, actions])
         alphas, actions = _dedupe(new_a, new_u)
-        archive.add(alphas, actions)
+        archive.add(alphas, actions, distinct=True)
         if not np.all(np.isfinite(alphas)):
             raise FloatingPointError("pbvi produced non-finite alpha vectors (check the model)")
         sweeps += 1
