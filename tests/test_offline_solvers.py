@@ -166,6 +166,43 @@ def test_qmdp_fib_bound_sarsop_lower_on_every_file(file_models):
         assert q.upper >= SARSOP_LOWER[name], (name, q.upper)
 
 
+def test_fib_grouped_by_observation_matches_the_dense_backup():
+    """A sparse model whose states emit few of many observations takes the grouped
+    FIB backup (successor-observation pairs grouped by observation); it equals the
+    dense backup on random Q, with padding successors, a terminal state and
+    successors that share an observation, and so does the whole bound."""
+    from pomdpjax.models.sparse import to_sparse
+    from pomdpjax.solvers.qmdp import fib_backup, fib_backup_grouped, fib_observation_groups
+
+    rng = np.random.default_rng(11)
+    S, A, nO = 24, 3, 20
+    T = np.zeros((A, S, S))
+    for a in range(A):
+        for s in range(S):
+            nxt = rng.choice(S, rng.integers(1, 4), replace=False)    # 1-3 successors
+            T[a, s, nxt] = rng.dirichlet(np.ones(nxt.size))
+    O = np.zeros((A, S, nO))
+    for a in range(A):
+        for s in range(S):
+            obs = rng.choice(4, rng.integers(1, 3), replace=False) + 4 * (s % 5)
+            O[a, s, obs] = rng.dirichlet(np.ones(obs.size))
+    m = pomdpjax.tabular_pomdp(T, O, rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9,
+                               terminal=np.arange(S) == S - 1)
+    sp = to_sparse(m)
+    groups = fib_observation_groups(sp)
+    assert groups is not None and fib_observation_groups(m) is None
+    for _ in range(3):
+        q = jnp.asarray(rng.normal(size=(A, S)), jnp.float32)
+        np.testing.assert_allclose(fib_backup_grouped(sp, q, groups), fib_backup(m, q),
+                                   rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(fast_informed_bound(sp).policy.alphas,
+                               fast_informed_bound(m).policy.alphas, atol=1e-4)
+    # every state emitting most observations: the dense backup
+    assert fib_observation_groups(to_sparse(pomdpjax.tabular_pomdp(
+        T, np.full((A, S, nO), 1.0 / nO), rng.normal(size=(A, S)), np.full(S, 1.0 / S),
+        0.9))) is None
+
+
 def test_sparse_and_dense_agree(tiger):
     sparse = pytest.importorskip("pomdpjax.models.sparse")
     sp = sparse.to_sparse(tiger)
