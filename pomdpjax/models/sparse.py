@@ -346,19 +346,22 @@ def to_sparse(model: TabularPOMDP, K: int | None = None) -> SparseTabularPOMDP:
     """
     T = np.asarray(model.T, np.float64)
     A, S, _ = T.shape
-    nz = T > 0
-    need = max(int(nz.sum(-1).max()), 1)
+    # the non-zero entries in row-major order: each row's successors ascending
+    # (a stable argsort of every row took 18 of TagAvoid's 43 ms here)
+    a_i, s_i, t_i = np.nonzero(T > 0)
+    row = a_i * S + s_i
+    counts = np.bincount(row, minlength=A * S)
+    need = max(int(counts.max()) if counts.size else 0, 1)
     if K is None:
         K = need
     elif K < need:
-        a, s = np.unravel_index(int(np.argmax(nz.sum(-1))), (A, S))
+        a, s = np.unravel_index(int(np.argmax(counts)), (A, S))
         raise ValueError(f"K={K} is too small: T[a={a}, s={s}] has {need} non-zero successors")
-    order = np.argsort(~nz, axis=-1, kind="stable")[..., :min(K, S)]
-    probs = np.take_along_axis(T, order, axis=-1)
-    if K > S:
-        pad = K - S
-        order = np.concatenate([order, np.zeros((A, S, pad), order.dtype)], -1)
-        probs = np.concatenate([probs, np.zeros((A, S, pad))], -1)
+    pos = np.arange(row.size) - (np.cumsum(counts) - counts)[row]
+    order = np.broadcast_to(np.arange(S)[None, :, None], (A, S, K)).copy()   # padding: s
+    probs = np.zeros((A, S, K), np.float64)
+    order.reshape(A * S, K)[row, pos] = t_i
+    probs.reshape(A * S, K)[row, pos] = T[a_i, s_i, t_i]
     R = np.einsum("ast,ast->as", T, np.asarray(model.R, np.float64))
     return sparse_tabular_pomdp(order, probs, np.asarray(model.O, np.float64), R,
                                 np.asarray(model.b0, np.float64), model.discount,
