@@ -31,7 +31,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.optimize import linprog
 
 from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_time_limit,
                                     linear_model, masked_reward, terminal_mask)
@@ -166,6 +165,9 @@ def _witness_lp(v: np.ndarray, others: np.ndarray) -> tuple[float, np.ndarray]:
     b_ub = np.zeros(others.shape[0])
     A_eq = np.hstack([np.ones((1, S)), np.zeros((1, 1))])
     bounds = [(0, None)] * S + [(None, None)]
+    # imported here: scipy.optimize took 0.4 s of every `import pomdpjax`
+    from scipy.optimize import linprog
+
     res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=[1.0], bounds=bounds, method="highs")
     if res.status != 0:
         raise RuntimeError(f"linear program for the pruning filter failed: {res.message}")
