@@ -12,10 +12,22 @@ import dataclasses
 from typing import Any, TypeVar
 
 import jax
+import numpy as np
 
 T = TypeVar("T")
 
-__all__ = ["pytree_dataclass", "static_field", "replace"]
+__all__ = ["pytree_dataclass", "static_field", "replace", "device_array"]
+
+
+def device_array(x: Any, dtype: Any) -> jax.Array:
+    """``x`` (anything ``np.asarray`` takes) as a device array of ``dtype``, converted
+    on the host and copied with ``jax.device_put``.
+
+    ``jnp.asarray`` of a NumPy array compiles a small XLA program for each new
+    shape and dtype (jax 0.10: a copy, or a dtype conversion), 10-30 ms each on a
+    CPU; a cold ``pbvi`` run on TagAvoid compiled 56 such programs (2.5 s of its
+    20.7 s). ``device_put`` of a host array compiles nothing."""
+    return jax.device_put(np.asarray(x, dtype))
 
 
 def static_field(**kwargs: Any) -> Any:

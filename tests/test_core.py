@@ -391,3 +391,29 @@ def test_bad_counts_and_keys(tiger):
         Histogram.create([0.5, 0.6])
     with pytest.raises(ValueError, match="num_particles must be positive"):
         Particles.from_model(jax.random.key(0), tiger, 0)
+
+
+def test_device_array_and_model_building_compile_nothing():
+    """``device_array`` (and so building a tabular model from host arrays) copies
+    to the device without compiling: ``jnp.asarray`` of a NumPy array compiles a
+    small program per shape and dtype, which cold solver runs paid dozens of."""
+    import jax.monitoring
+
+    from pomdpjax.pytree import device_array
+
+    count = [0]
+
+    def listen(event, duration, **_):
+        count[0] += "backend_compile" in event
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        x = device_array(np.arange(17 * 3, dtype=np.float64).reshape(17, 3), np.float32)
+        m = tabular_pomdp(np.full((2, 13, 13), 1 / 13), np.full((2, 13, 7), 1 / 7),
+                          np.zeros((2, 13)), np.full(13, 1 / 13), 0.9)
+        assert count[0] == 0
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert x.dtype == jnp.float32 and x.shape == (17, 3)
+    np.testing.assert_array_equal(np.asarray(x), np.arange(51).reshape(17, 3))
+    assert m.T.dtype == jnp.float32 and m.terminal.dtype == jnp.bool_

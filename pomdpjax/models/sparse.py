@@ -38,7 +38,7 @@ import numpy as np
 from pomdpjax.models.base import check_action
 from pomdpjax.models.tabular import (FiniteModel, TabularPOMDP, _fmt, tabular_pomdp,
                                      validate_distribution)
-from pomdpjax.pytree import pytree_dataclass, static_field
+from pomdpjax.pytree import device_array, pytree_dataclass, static_field
 from pomdpjax import sampling
 
 #: Successor counts up to which :meth:`SparseTabularPOMDP.expect_next` writes
@@ -265,12 +265,12 @@ def sparse_tabular_pomdp(
     # Padding (probability 0) points at the row's own state: harmless and canonical.
     ns = np.where(P > 0, ns, np.arange(S)[None, :, None])
     return SparseTabularPOMDP(
-        next_states=jnp.asarray(ns, jnp.int32),
-        next_probs=jnp.asarray(P, jnp.float32),
-        O=jnp.asarray(O, jnp.float32),
-        R=jnp.asarray(R, jnp.float32),
-        b0=jnp.asarray(b0, jnp.float32),
-        terminal=jnp.asarray(terminal),
+        next_states=device_array(ns, np.int32),
+        next_probs=device_array(P, np.float32),
+        O=device_array(O, np.float32),
+        R=device_array(R, np.float32),
+        b0=device_array(b0, np.float32),
+        terminal=device_array(terminal, bool),
         discount=float(discount),
         state_names=tuple(state_names) if state_names is not None else None,
         action_names=tuple(action_names) if action_names is not None else None,

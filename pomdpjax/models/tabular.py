@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax.models.base import POMDP, check_action
-from pomdpjax.pytree import pytree_dataclass, static_field
+from pomdpjax.pytree import device_array, pytree_dataclass, static_field
 from pomdpjax import sampling
 
 __all__ = ["FiniteModel", "TabularPOMDP", "tabular_pomdp", "tabulate", "validate_distribution"]
@@ -227,11 +227,11 @@ def tabular_pomdp(
         if names is not None and len(names) != n:
             raise ValueError(f"{label} has {len(names)} names, expected {n}")
     return TabularPOMDP(
-        T=jnp.asarray(T, jnp.float32),
-        O=jnp.asarray(O, jnp.float32),
-        R=jnp.asarray(R, jnp.float32),
-        b0=jnp.asarray(b0, jnp.float32),
-        terminal=jnp.asarray(terminal),
+        T=device_array(T, np.float32),
+        O=device_array(O, np.float32),
+        R=device_array(R, np.float32),
+        b0=device_array(b0, np.float32),
+        terminal=device_array(terminal, bool),
         discount=float(discount),
         state_names=tuple(state_names) if state_names is not None else None,
         action_names=tuple(action_names) if action_names is not None else None,

@@ -78,7 +78,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax.models.sparse import SparseTabularPOMDP, to_sparse
-from pomdpjax.pytree import pytree_dataclass, static_field
+from pomdpjax.pytree import device_array, pytree_dataclass, static_field
 from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_discount,
                                     check_time_limit, linear_model, masked_reward,
                                     terminal_mask)
@@ -123,8 +123,8 @@ def blind_lower_bound(model: Any, tol: float = 1e-4, max_iter: int = 10_000) -> 
     """
     model = linear_model(model)
     check_discount(model, "blind lower bound")
-    al, _ = _blind(model, jnp.float32(tol), int(max_iter))
-    return AlphaVectorPolicy(al, jnp.arange(model.num_actions, dtype=jnp.int32))
+    al, _ = _blind(model, np.float32(tol), int(max_iter))
+    return AlphaVectorPolicy(al, device_array(np.arange(model.num_actions), np.int32))
 
 
 # ----- the point-based backup ------------------------------------------------------
@@ -434,11 +434,13 @@ def transition_groups(model: Any) -> tuple[tuple[int, ...], ...] | None:
     """The actions grouped by identical transition rows (host side, on a concrete
     model), in order of their first action; ``None`` when every action moves the
     state its own way. A static argument of the backups (:func:`_point_backup`)."""
+    # rows of host copies (indexing the device arrays compiles small programs)
     if hasattr(model, "num_successors"):
-        keys = [np.asarray(model.next_states[a]).tobytes() + np.asarray(model.next_probs[a]).tobytes()
-                for a in range(model.num_actions)]
+        ns, npr = np.asarray(model.next_states), np.asarray(model.next_probs)
+        keys = [ns[a].tobytes() + npr[a].tobytes() for a in range(model.num_actions)]
     else:
-        keys = [np.asarray(model.T[a]).tobytes() for a in range(model.num_actions)]
+        T = np.asarray(model.T)
+        keys = [T[a].tobytes() for a in range(model.num_actions)]
     groups: dict[bytes, list[int]] = {}
     for a, k in enumerate(keys):
         groups.setdefault(k, []).append(a)
@@ -953,8 +955,8 @@ def _with_predecessor_lists(model: Any, max_in: int = 16) -> Any:
     if lists is None:
         return model
     fields = {f.name: getattr(model, f.name) for f in dataclasses.fields(model)}
-    return _Predecessors(**fields, prev_states=jnp.asarray(lists[0]),
-                         prev_probs=jnp.asarray(lists[1]), prev_exact=exact)
+    return _Predecessors(**fields, prev_states=device_array(lists[0], np.int32),
+                         prev_probs=device_array(lists[1], np.float32), prev_exact=exact)
 
 
 def _predecessor_lists(model: Any, max_in: int, term: np.ndarray | None):
@@ -1180,14 +1182,14 @@ def _belief_buffer(buf: jax.Array | None, n_dev: int, beliefs: list, b0: np.ndar
     if buf is None or buf.shape[0] != cap:
         # copies of b0 made on device, then the beliefs written in: uploading the
         # whole buffer took 0.12 s on RockSample_7_8 (1,600 x 12,800 floats)
-        buf, n_dev = _broadcast_rows(jnp.asarray(b0, jnp.float32), cap), 0
+        buf, n_dev = _broadcast_rows(device_array(b0, np.float32), cap), 0
     if n_dev == M:
         return buf, M
     idx = _new_rows(n_dev, M, cap)
     rows = np.empty((idx.shape[0], b0.shape[0]), np.float32)
     rows[:M - n_dev] = np.stack(beliefs[n_dev:M])
     rows[M - n_dev:] = b0
-    return _put_rows(buf, jnp.asarray(idx), jnp.asarray(rows)), M
+    return _put_rows(buf, device_array(idx, idx.dtype), device_array(rows, np.float32)), M
 
 
 @partial(jax.jit, static_argnames=("n",))
@@ -1208,6 +1210,14 @@ def _new_rows(n_old: int, n_new: int, cap: int) -> np.ndarray:
 @partial(jax.jit, static_argnames=("k",))
 def _top_k(x: jax.Array, k: int) -> tuple[jax.Array, jax.Array]:
     return jax.lax.top_k(x, k)
+
+
+@partial(jax.jit, static_argnames=("k", "n"))
+def _last_row_top_k(x: jax.Array, k: int, n: int) -> tuple[jax.Array, jax.Array]:
+    """The top_k of the last row of ``x``, broadcast to ``n`` rows (one program,
+    not eager slices and broadcasts)."""
+    v, i = jax.lax.top_k(x[-1], k)
+    return jnp.broadcast_to(v, (n, k)), jnp.broadcast_to(i, (n, k))
 
 
 @partial(jax.jit, static_argnames=("k",), donate_argnames=("vals", "idxs"))
@@ -1234,14 +1244,14 @@ def _support_buffer(sup_buf: tuple | None, buf: jax.Array, n_old: int, n_new: in
         # top_k of the whole 1,600 x 12,800 buffer took 56 ms)
         if not copies_after or n_new == 0 or n_new >= buf.shape[0]:
             return (*_top_k(buf, k), k)
-        v, i = _top_k(buf[-1:], k)
-        vals, idxs = _broadcast_rows(v[0], buf.shape[0]), _broadcast_rows(i[0], buf.shape[0])
-        at = jnp.asarray(_new_rows(0, n_new, buf.shape[0]))
+        vals, idxs = _last_row_top_k(buf, k, buf.shape[0])
+        at = _new_rows(0, n_new, buf.shape[0])
+        at = device_array(at, at.dtype)
         return (*_put_top_k(vals, idxs, at, buf, k), k)
     if n_new == n_old:
         return sup_buf
-    at = jnp.asarray(_new_rows(n_old, n_new, buf.shape[0]))
-    return (*_put_top_k(sup_buf[0], sup_buf[1], at, buf, k), k)
+    at = _new_rows(n_old, n_new, buf.shape[0])
+    return (*_put_top_k(sup_buf[0], sup_buf[1], device_array(at, at.dtype), buf, k), k)
 
 
 def _belief_keys(beliefs: jax.Array) -> jax.Array:
@@ -1267,8 +1277,18 @@ def _belief_keys(beliefs: jax.Array) -> jax.Array:
 @jax.jit
 def _widths_and_keys(model, beliefs):
     """``(int32[M], uint32[M, 2])``: :func:`_widths` and
-    :func:`_belief_keys` of beliefs float32[M, S], in one program."""
+    :func:`_belief_keys` of beliefs float32[..., S] (flattened to ``M`` rows
+    here, not by an eager reshape), in one program."""
+    beliefs = beliefs.reshape(-1, beliefs.shape[-1])
     return _widths(model, beliefs), _belief_keys(beliefs)
+
+
+@jax.jit
+def _split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``jax.random.split(key)`` as a pair, in one program (split, then unpacking
+    the result, compiled two on a cold start)."""
+    a, b = jax.random.split(key)
+    return a, b
 
 
 def _keys_to_int(keys: Any) -> list[int]:
@@ -1488,14 +1508,16 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         p_upper = min(p_default, 1.0 - eps_random)
     max_b = int(max_beliefs) if max_beliefs is not None else default_max_beliefs(model)
     b0 = np.asarray(model.b0, np.float32)
-    b0_j = jnp.asarray(b0)
+    # host arrays go to the device with ``device_array``: ``jnp.asarray`` and eager
+    # operations would each compile a small program (cold runs)
+    b0_j = device_array(b0, np.float32)
 
     # Upper bound: FIB, with a one-step lookahead at b0.
     fib = fast_informed_bound(model)
     q_up = fib.policy.alphas
-    upper = float(min(fib.upper, _lookahead_upper(model, b0_j, q_up)))
+    upper = min(float(fib.upper), float(_lookahead_upper(model, b0_j, q_up)))
     # each belief's width (:func:`_widths`): it sizes the supports
-    w0, k0 = _widths_and_keys(model, b0_j[None])
+    w0, k0 = _widths_and_keys(model, b0_j)
     widths = [int(np.asarray(w0)[0])]   # one per belief
     max_support = widths[0]
     support = _support_bucket(max_support, S) if sparse_beliefs else None
@@ -1506,10 +1528,14 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     saw = UpperPoints(q_up) if upper_bound == "sawtooth" else None
     upper_s = 0.0                  # seconds spent on sawtooth backups
     upper_from = None              # they are budgeted from the first sweep's end (>= 2 s)
-    eye, corner_support = None, None
+    # the upper backups' last rows: b0, then every point mass up to _MAX_CORNER_STATES
+    corner_support = None
+    upper_tail = device_array(b0[None], np.float32)
     if saw is not None and S <= _MAX_CORNER_STATES:
-        eye = jnp.eye(S, dtype=jnp.float32)
-        corner_support = _support_bucket(int(_max_pred_support(model, eye)), S)
+        eye = np.eye(S, dtype=np.float32)
+        upper_tail = device_array(np.concatenate([b0[None], eye]), np.float32)
+        corner_support = _support_bucket(
+            int(_max_pred_support(model, device_array(eye, np.float32))), S)
 
     # smallest vector capacity: as large as keeps one batch's backup near 3e8 flops
     # (fewer capacities, fewer compilations)
@@ -1564,7 +1590,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         expand = not full and since_expansion >= spe
         if expand:
             since_expansion = 0
-            key, k = jax.random.split(key)
+            key, k = _split_key(key)
             n_al = alphas.shape[0]
             cap_a = _capacity(n_al, min_cap)
             al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
@@ -1579,8 +1605,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             bound = saw.bound() if tighten else None
             kk = _upper_k(support, S)
             new_b, ok, n_obs = _simulate_beliefs(
-                model, k, (jnp.asarray(al_pad), jnp.asarray(ac_pad)), q_up, b0_j,
-                jnp.float32(eps_random), jnp.float32(p_upper),
+                model, k, (device_array(al_pad, np.float32), device_array(ac_pad, np.int32)), q_up, b0_j,
+                np.float32(eps_random), np.float32(p_upper),
                 num_traj=int(num_trajectories), depth=int(depth), bound=bound,
                 num_guided=n_up if tighten else 0, support=support, k=kk,
                 sequential=tighten and _sequential_upper(model, n_up, bound.num_points,
@@ -1588,14 +1614,14 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             if tighten:
                 jax.block_until_ready(new_b)
                 upper_s += time.perf_counter() - tu
-            tw, tkeys = _widths_and_keys(model, new_b.reshape(-1, S))
+            tw, tkeys = _widths_and_keys(model, new_b)
             tw = np.asarray(tw).reshape(ok.shape)
             max_support = max(max_support, int(tw.max()))
             support = _support_bucket(max_support, S) if sparse_beliefs else None
             if sparse_beliefs:
                 lsup = _lower_support(np.concatenate([np.asarray(widths), tw[np.asarray(ok)]]),
                                       S, lsup)
-            traj_wide = None if lsup is None else jnp.asarray(tw > lsup)
+            traj_wide = None if lsup is None else device_array(tw > lsup, bool)
             if not obs_dense:
                 kb = _obs_bucket(np.asarray(n_obs)[np.asarray(ok)], model.num_obs)
                 if kb is None:
@@ -1617,17 +1643,16 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 cap_a = _capacity(n_al, min_cap)
                 al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
             if trajectory_backups:
-                buf_a, buf_u = _trajectory_backup(model, new_b, ok, jnp.asarray(al_pad),
-                                                  jnp.asarray(ac_pad), support=lsup,
+                buf_a, buf_u = _trajectory_backup(model, new_b, ok, device_array(al_pad, np.float32),
+                                                  device_array(ac_pad, np.int32), support=lsup,
                                                   obs_support=obs_support, groups=groups,
                                                   obs_per_state=obs_k, wide=traj_wide)
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
                 archive.add(alphas, actions, distinct=True)
             if tighten:
                 tu = time.perf_counter()
-                upper = min(upper, _tighten_upper(model, saw, bound, new_b[:, :n_up],
-                                                  ok[:, :n_up], b0_j, support, eye,
-                                                  corner_support))
+                upper = min(upper, _tighten_upper(model, saw, bound, new_b, ok, n_up,
+                                                  upper_tail, b0, support, corner_support))
                 upper_s += time.perf_counter() - tu
             # trajectory by trajectory (host-side transposes: no compilation)
             ok_t = np.asarray(ok).swapaxes(0, 1).reshape(-1)
@@ -1659,7 +1684,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         B_dev, n_dev = _belief_buffer(B_dev, n_dev, beliefs, b0, cap_m)
         al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
         valid = np.arange(cap_m) < M
-        key, k = jax.random.split(key)
+        key, k = _split_key(key)
         sup = None if lsup == "unset" else lsup
         sup_buf = _support_buffer(sup_buf, B_dev, n_before, n_dev, sup, copies_after=True)
         wide, wide_idx, wide_batch = None, None, None
@@ -1672,13 +1697,13 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             wide[rows] = True
             wide_idx = np.zeros(_capacity(max(1, rows.size), 16), np.int32)
             wide_idx[:rows.size] = rows
-            wide, wide_idx = jnp.asarray(wide), jnp.asarray(wide_idx)
+            wide, wide_idx = device_array(wide, bool), device_array(wide_idx, np.int32)
             # the wide beliefs' own batches: a power of two, at least 8 (TagAvoid has
             # 2 to 4 wide beliefs: sized to their count, the sweep compiled twice,
             # 3.3 s each on a 2-core host; a dense backup of 8 rows costs ~2 ms)
             wide_batch = _capacity(max(1, rows.size), 8)
-        buf_a, buf_u, count = _perseus_sweep(model, k, B_dev, jnp.asarray(valid),
-                                             jnp.asarray(al_pad), jnp.asarray(ac_pad),
+        buf_a, buf_u, count = _perseus_sweep(model, k, B_dev, device_array(valid, bool),
+                                             device_array(al_pad, np.float32), device_array(ac_pad, np.int32),
                                              batch=int(min(batch, cap_m)), support=sup,
                                              obs_support=obs_support, groups=groups,
                                              obs_per_state=obs_k, wide=wide,
@@ -1721,8 +1746,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         if stalls >= 3 and (saw is None or full or upper_stalls >= 2):
             break
     pol_a, pol_u = archive.arrays() if policy_vectors == "all" else (alphas, actions)
-    policy = AlphaVectorPolicy(jnp.asarray(pol_a, jnp.float32), jnp.asarray(pol_u, jnp.int32))
-    return OfflineResult(policy=policy, lower=lower, upper=upper, value=float(policy.value(b0_j)),
+    policy = AlphaVectorPolicy(device_array(pol_a, np.float32), device_array(pol_u, np.int32))
+    value = float(np.max(np.asarray(pol_a, np.float32) @ b0))      # as policy.value(b0)
+    return OfflineResult(policy=policy, lower=lower, upper=upper, value=value,
                          wall_s=time.perf_counter() - t0, iterations=sweeps, history=tuple(hist),
                          info={"solver": "pbvi", "beliefs": len(beliefs),
                                "vectors": int(alphas.shape[0]),
@@ -1772,18 +1798,23 @@ def _sequential_upper(model: Any, M: int, U: int, support: int | None,
 
 
 def _tighten_upper(model: Any, saw: UpperPoints, bound: Sawtooth, traj_b: jax.Array,
-                   traj_ok: jax.Array, b0: jax.Array, support: int | None,
-                   eye: jax.Array | None, corner_support: int | None) -> float:
-    """Upper backups along new trajectories (last step first), then at ``b0`` and
-    at every point mass (when ``eye`` is given), in one program, against
-    ``bound`` (``saw.bound()``, already packed for the guided expansion); adds
-    the new points to ``saw`` and returns the bound at ``b0``."""
+                   traj_ok: jax.Array, n_up: int, tail: jax.Array, b0: np.ndarray,
+                   support: int | None, corner_support: int | None) -> float:
+    """Upper backups along the first ``n_up`` new trajectories (last step first),
+    then at ``tail`` float32[1 or 1 + S, S]: ``b0`` (float32[S], on the host too),
+    then every point mass when there are ``S + 1`` rows, in one program, against ``bound`` (``saw.bound()``,
+    already packed for the guided expansion); adds the new points to ``saw`` and
+    returns the bound at ``b0``. The trajectories are sliced on the host and
+    copied back, and the caller builds ``tail`` once: eager slices and
+    concatenations each compiled a small program."""
+    traj_b = device_array(np.asarray(traj_b)[:, :n_up], np.float32)
+    traj_ok = device_array(np.asarray(traj_ok)[:, :n_up], bool)
     H, K, S = traj_b.shape
     k = _upper_k(support, S)
-    if eye is None:
-        tail, t_sup, t_k = b0[None], support, k
+    corners = tail.shape[0] > 1
+    if not corners:
+        t_sup, t_k = support, k
     else:
-        tail = jnp.concatenate([b0[None], eye])
         t_sup = None if (support is None or corner_support is None) else max(support,
                                                                               corner_support)
         t_k = _upper_k(t_sup, S)
@@ -1795,11 +1826,11 @@ def _tighten_upper(model: Any, saw: UpperPoints, bound: Sawtooth, traj_b: jax.Ar
     imp = np.asarray(imp).reshape(-1)
     saw.add(np.asarray(traj_b).reshape(-1, S)[imp], np.asarray(vals).reshape(-1)[imp])
     tv, tc = np.asarray(tv), np.asarray(tc)
-    if eye is not None:
+    if corners:
         saw.lower_corners(tv[1:])
     v0, cur0 = float(tv[0]), float(tc[0])
     if v0 < cur0:
-        saw.add(np.asarray(b0)[None], np.asarray([v0]))
+        saw.add(b0[None], np.asarray([v0]))
     return min(v0, cur0)
 
 

@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pomdpjax.pytree import device_array
 from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_discount,
                                     check_time_limit, linear_model, masked_reward,
                                     terminal_mask)
@@ -109,7 +110,8 @@ def fib_observation_groups(model: Any) -> tuple[jax.Array, ...] | None:
     for i in range(1, J * k):
         lead[..., i] = np.all(obs[..., :i] != obs[..., i:i + 1], axis=-1)
     succ = np.repeat(ns, k, axis=-1)
-    return (jnp.asarray(succ, jnp.int32), jnp.asarray(w), jnp.asarray(same), jnp.asarray(lead))
+    return (device_array(succ, np.int32), device_array(w, np.float32),
+            device_array(same, np.float32), device_array(lead, np.float32))
 
 
 def fib_backup_grouped(model: Any, q: jax.Array, groups: tuple[jax.Array, ...]) -> jax.Array:
@@ -129,6 +131,9 @@ def fib_backup_grouped(model: Any, q: jax.Array, groups: tuple[jax.Array, ...]) 
 
 @partial(jax.jit, static_argnames=("kind", "max_iter"))
 def _iterate(model, q0, tol, kind: str, max_iter: int, groups=None):
+    """``(Q, last change, iterations)`` from ``q0`` (``None``: :func:`upper_start`,
+    computed here rather than as eager operations, each its own small program)."""
+    q0 = upper_start(model) if q0 is None else q0
     if kind == "qmdp":
         backup = qmdp_backup
     elif groups is None:
@@ -155,18 +160,17 @@ def _solve(model: Any, kind: str, tol: float, max_iter: int, q0=None) -> tuple[j
         raise ValueError(f"tol must be positive, got {tol}")
     if int(max_iter) <= 0:
         raise ValueError(f"max_iter must be a positive integer, got {max_iter}")
-    q0 = upper_start(model) if q0 is None else q0
     groups = fib_observation_groups(model) if kind == "fib" else None
-    q, delta, k = _iterate(model, q0, jnp.float32(tol), kind, int(max_iter), groups)
-    q = np.asarray(q)
-    if not np.all(np.isfinite(q)):
+    q, delta, k = _iterate(model, q0, np.float32(tol), kind, int(max_iter), groups)
+    if not np.all(np.isfinite(np.asarray(q))):
         raise FloatingPointError(f"{kind} produced non-finite values (check the model's rewards)")
-    return jnp.asarray(q), int(k), float(delta)
+    return q, int(k), float(delta)
 
 
 def _result(model, q, iters, delta, t0, name) -> OfflineResult:
-    policy = AlphaVectorPolicy(q, jnp.arange(model.num_actions, dtype=jnp.int32))
-    v0 = float(policy.value(model.b0))
+    policy = AlphaVectorPolicy(q, device_array(np.arange(model.num_actions), np.int32))
+    # on the host: eager operations would each compile a small program
+    v0 = float(np.max(np.asarray(q, np.float64) @ np.asarray(model.b0, np.float64)))
     return OfflineResult(policy=policy, lower=None, upper=v0, value=v0,
                          wall_s=time.perf_counter() - t0, iterations=iters,
                          history=((time.perf_counter() - t0, float("nan"), v0),),

@@ -93,8 +93,10 @@ def with_points(q: Any, points: np.ndarray, values: np.ndarray, capacity: int,
     nnz = np.zeros((capacity,), np.int32)
     nnz[:n] = pos.sum(axis=1)
     nnz[n:] = S
-    return Sawtooth(jnp.asarray(corner), jnp.asarray(q), jnp.asarray(inv.T), jnp.asarray(delta),
-                    jnp.asarray(nnz))
+    # device_put, not jnp.asarray: that compiles a small program per shape (cold runs)
+    return Sawtooth(*(jax.device_put(x) for x in (
+        np.asarray(corner, np.float32), np.asarray(q, np.float32),
+        np.ascontiguousarray(inv.T), delta, nnz)))
 
 
 def sawtooth_values(bound: Sawtooth, p: jax.Array, idx: jax.Array | None = None,
