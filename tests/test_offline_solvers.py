@@ -964,8 +964,44 @@ def test_expansion_on_supports_matches_the_dense_expansion():
             jnp.float32(0.05), jnp.float32(0.3))
     dense = _simulate_beliefs(*args, num_traj=8, depth=12)
     sparse = _simulate_beliefs(*args, num_traj=8, depth=12, support=16)
-    for x, y in zip(dense, sparse):
+    for x, y in zip(dense[:3], sparse[:3]):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
+    # the tracked supports (sorted, repeats allowed) cover every belief's support
+    assert dense[3] is None
+    bs, sups = np.asarray(sparse[0]), np.asarray(sparse[3])
+    assert sups.shape == (12, 8, 16) and np.all(np.diff(sups, axis=-1) >= 0)
+    for t in range(12):
+        for k in range(8):
+            assert set(np.flatnonzero(bs[t, k])) <= set(sups[t, k].tolist())
+
+
+def test_trajectory_backup_on_tracked_supports_matches_top_k():
+    """The supports the expansion tracks for a one-successor model (repeats
+    allowed) give the trajectory backup the same vectors as its own top_k, and
+    the sparse backup the dense one's values."""
+    from pomdpjax.models import sparse_tabular_pomdp
+    from pomdpjax.solvers.pbvi import _simulate_beliefs, _trajectory_backup
+
+    rng = np.random.default_rng(12)
+    S, A, nO = 64, 3, 2
+    ns = rng.integers(0, S, (A, S, 1))          # many states share a successor
+    b0 = np.zeros(S)
+    b0[rng.choice(S, 8, replace=False)] = rng.dirichlet(np.ones(8))
+    m = sparse_tabular_pomdp(ns, np.ones((A, S, 1)), rng.dirichlet(np.ones(nO), size=(A, S)),
+                             rng.normal(size=(A, S)), b0, 0.95)
+    al = jnp.asarray(rng.normal(size=(32, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, A, 32), jnp.int32)
+    q_up = jnp.asarray(rng.normal(size=(A, S)), jnp.float32)
+    bs, ok, _, sups = _simulate_beliefs(m, jax.random.key(2), (al, ac), q_up,
+                                        jnp.asarray(b0, jnp.float32), np.float32(0.2),
+                                        np.float32(0.3), num_traj=6, depth=10, support=16)
+    assert np.any(np.diff(np.asarray(sups), axis=-1) == 0)   # repeats occur
+    own = _trajectory_backup(m, bs, ok, al, ac, support=16)
+    tracked = _trajectory_backup(m, bs, ok, al, ac, support=16, traj_support=sups)
+    dense = _trajectory_backup(m, bs, ok, al, ac)
+    np.testing.assert_allclose(np.asarray(tracked[0]), np.asarray(own[0]), atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(tracked[1]), np.asarray(own[1]))
+    np.testing.assert_allclose(np.asarray(tracked[0]), np.asarray(dense[0]), atol=1e-4)
 
 
 def test_pbvi_same_seed_same_vectors_without_the_time_share(tiger):

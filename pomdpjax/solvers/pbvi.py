@@ -635,7 +635,7 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
 def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | None = None,
                        window: int = 4, obs_support: int | None = None,
                        groups: tuple | None = None, obs_per_state: int | None = None,
-                       wide: jax.Array | None = None):
+                       wide: jax.Array | None = None, traj_support: jax.Array | None = None):
     """Back up trajectory beliefs from the last step to the first (HSVI-style).
 
     Each step is backed up against the set plus the vectors of the ``window``
@@ -655,6 +655,10 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         (their scores would not be exact; the sweeps back them up densely). A
         dense branch for them, as in the sweep, added compilation for a few
         beliefs in a thousand on TagAvoid.
+      traj_support: ``None``, or int32[H, K, support], sorted indices covering each
+        belief's support (repeats allowed), as :func:`_simulate_beliefs` tracks
+        them for one-successor models: they replace the backup's ``top_k`` of
+        every step's beliefs (RockSample_7_8: 8 x 12,800 entries, 0.75 ms a step).
 
     Returns:
       ``(float32[C + H K, S], int32[C + H K])``: the set followed by the new vectors
@@ -677,9 +681,11 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
     def backup(i, c):
         work, worku, workt, out, outu = c
         d = H - 1 - i
+        bsup = None if traj_support is None else _support_values(traj_b[d], traj_support[d])
         al, ac, val, _, old_v = _point_backup(model, traj_b[d], work, worku, support,
                                               workt if support is not None else None,
-                                              obs_support, groups, obs_per_state, lists)
+                                              obs_support, groups, obs_per_state, lists,
+                                              belief_support=bsup)
         use = ok[d] & (val > old_v)
         al = jnp.where(use[:, None], al, alphas[0])
         ac = jnp.where(use, ac, actions[0])
@@ -699,6 +705,16 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
 
     _, _, _, out, outu = jax.lax.fori_loop(0, H, body, (work, worku, workt, out, outu))
     return jnp.concatenate([alphas, out]), jnp.concatenate([actions, outu])
+
+
+def _support_values(beliefs: jax.Array, idx: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(float32[M, k], int32[M, k])``: the entries of beliefs float32[M, S] at
+    sorted indices idx int32[M, k] that cover their supports, a repeated index's
+    entry counted once (0 at its repeats), and ``idx``: what
+    ``jax.lax.top_k(beliefs, k)`` gives the scores (each non-zero entry once)."""
+    first = jnp.concatenate([jnp.ones(idx.shape[:1] + (1,), bool),
+                             idx[:, 1:] != idx[:, :-1]], axis=1)
+    return jnp.where(first, jnp.take_along_axis(beliefs, idx, axis=1), 0.0), idx
 
 
 # ----- belief expansion by forward simulation --------------------------------------
@@ -729,14 +745,21 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
 
     alphas, actions = lower_set
     alphas_t = None if support is None else alphas.T                 # [S, N]
+    # one successor per state (RockSample): each belief's support is tracked as
+    # the sorted successors of the last one's (a belief's support never grows),
+    # instead of a top_k of every step's beliefs
+    track = support is not None and getattr(model, "num_successors", None) == 1
 
     def step(carry, u):
         # all trajectories at once: b float32[K, S], alive bool[K], u float32[K, 3]
         # uniforms (mode, random action, observation), drawn up front: random-bit
         # generation inside the scan body compiles far slower on CPU
-        b, alive = carry
+        b, alive, sup = carry
         if support is None:
             a_low = actions[_argmax(b @ alphas.T)]
+        elif track:
+            bv, bi = _support_values(b, sup)
+            a_low = actions[_argmax(jnp.einsum("kj,kjn->kn", bv, alphas_t[bi]))]
         else:
             # the lower bound's greedy action from each belief's ``support``
             # largest entries (exact where they hold its support, as on
@@ -789,13 +812,18 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
         alive2 = alive & (live_mass > 1e-6) & (p_o > 0)
         nb = jnp.where(alive2[:, None], nb, b)
         n_obs = jnp.sum(p_obs > 0, axis=1).astype(jnp.int32)
-        return (nb, alive2), (nb, alive2, n_obs)
+        if track:
+            nxt = jnp.sort(model.next_states[a[:, None], sup, 0], axis=1)   # [K, support]
+            sup = jnp.where(alive2[:, None], nxt, sup)
+        return (nb, alive2, sup), (nb, alive2, n_obs, sup)
 
     us = jax.random.uniform(key, (num_traj, depth, 3), jnp.float32)
     b_init = jnp.broadcast_to(b0, (num_traj, b0.shape[0]))
-    _, (bs, ok, n_obs) = jax.lax.scan(step, (b_init, jnp.ones((num_traj,), bool)),
-                                      jnp.swapaxes(us, 0, 1))
-    return bs, ok, n_obs
+    sup0 = (jnp.broadcast_to(jnp.sort(jax.lax.top_k(b0, support)[1]), (num_traj, support))
+            if track else jnp.zeros((num_traj, 0), jnp.int32))
+    _, (bs, ok, n_obs, sups) = jax.lax.scan(
+        step, (b_init, jnp.ones((num_traj,), bool), sup0), jnp.swapaxes(us, 0, 1))
+    return bs, ok, n_obs, (sups if track else None)
 
 
 def _max_pred_support(model, beliefs):
@@ -1604,7 +1632,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             tu = time.perf_counter()
             bound = saw.bound() if tighten else None
             kk = _upper_k(support, S)
-            new_b, ok, n_obs = _simulate_beliefs(
+            new_b, ok, n_obs, new_sup = _simulate_beliefs(
                 model, k, (device_array(al_pad, np.float32), device_array(ac_pad, np.int32)), q_up, b0_j,
                 np.float32(eps_random), np.float32(p_upper),
                 num_traj=int(num_trajectories), depth=int(depth), bound=bound,
@@ -1646,7 +1674,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 buf_a, buf_u = _trajectory_backup(model, new_b, ok, device_array(al_pad, np.float32),
                                                   device_array(ac_pad, np.int32), support=lsup,
                                                   obs_support=obs_support, groups=groups,
-                                                  obs_per_state=obs_k, wide=traj_wide)
+                                                  obs_per_state=obs_k, wide=traj_wide,
+                                                  traj_support=new_sup if lsup == support
+                                                  else None)
                 alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
                 archive.add(alphas, actions, distinct=True)
             if tighten:
