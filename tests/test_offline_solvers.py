@@ -943,14 +943,13 @@ def test_default_exploration_follows_the_observations_per_state(tiger):
         pbvi(tiger, 30.0, max_sweeps=2, eps_random=1.5)
 
 
-def test_expansion_on_supports_matches_the_dense_expansion():
-    """With one successor per state a belief's support never grows along a
-    trajectory, so the lower bound's greedy action from its ``support``
-    largest entries is the dense one, and the trajectories are the same."""
+def _one_successor_problem(seed: int):
+    """A random one-successor sparse model (64 states, many sharing a successor)
+    with a b0 over 8 states, 32 random vectors and actions, and random upper
+    Q-vectors: ``(model, b0 float64[S], alphas, actions, q_upper)``."""
     from pomdpjax.models import sparse_tabular_pomdp
-    from pomdpjax.solvers.pbvi import _simulate_beliefs
 
-    rng = np.random.default_rng(9)
+    rng = np.random.default_rng(seed)
     S, A, nO = 64, 3, 2
     ns = rng.integers(0, S, (A, S, 1))
     b0 = np.zeros(S)
@@ -960,6 +959,16 @@ def test_expansion_on_supports_matches_the_dense_expansion():
     al = jnp.asarray(rng.normal(size=(32, S)), jnp.float32)
     ac = jnp.asarray(rng.integers(0, A, 32), jnp.int32)
     q_up = jnp.asarray(rng.normal(size=(A, S)), jnp.float32)
+    return m, b0, al, ac, q_up
+
+
+def test_expansion_on_supports_matches_the_dense_expansion():
+    """With one successor per state a belief's support never grows along a
+    trajectory, so the lower bound's greedy action from its ``support``
+    largest entries is the dense one, and the trajectories are the same."""
+    from pomdpjax.solvers.pbvi import _simulate_beliefs
+
+    m, b0, al, ac, q_up = _one_successor_problem(9)
     args = (m, jax.random.key(1), (al, ac), q_up, jnp.asarray(b0, jnp.float32),
             jnp.float32(0.05), jnp.float32(0.3))
     dense = _simulate_beliefs(*args, num_traj=8, depth=12)
@@ -979,19 +988,9 @@ def test_trajectory_backup_on_tracked_supports_matches_top_k():
     """The supports the expansion tracks for a one-successor model (repeats
     allowed) give the trajectory backup the same vectors as its own top_k, and
     the sparse backup the dense one's values."""
-    from pomdpjax.models import sparse_tabular_pomdp
     from pomdpjax.solvers.pbvi import _simulate_beliefs, _trajectory_backup
 
-    rng = np.random.default_rng(12)
-    S, A, nO = 64, 3, 2
-    ns = rng.integers(0, S, (A, S, 1))          # many states share a successor
-    b0 = np.zeros(S)
-    b0[rng.choice(S, 8, replace=False)] = rng.dirichlet(np.ones(8))
-    m = sparse_tabular_pomdp(ns, np.ones((A, S, 1)), rng.dirichlet(np.ones(nO), size=(A, S)),
-                             rng.normal(size=(A, S)), b0, 0.95)
-    al = jnp.asarray(rng.normal(size=(32, S)), jnp.float32)
-    ac = jnp.asarray(rng.integers(0, A, 32), jnp.int32)
-    q_up = jnp.asarray(rng.normal(size=(A, S)), jnp.float32)
+    m, b0, al, ac, q_up = _one_successor_problem(12)   # states share successors
     bs, ok, _, sups = _simulate_beliefs(m, jax.random.key(2), (al, ac), q_up,
                                         jnp.asarray(b0, jnp.float32), np.float32(0.2),
                                         np.float32(0.3), num_traj=6, depth=10, support=16)

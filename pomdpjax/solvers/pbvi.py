@@ -256,7 +256,7 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
             # RockSample_7_8: seven top_k over 12,800 entries per step were half
             # of a trajectory backup (640 beliefs, one core: 705 -> 427 ms)
             idx = jnp.sort(model.next_states[a][b_idx, 0], axis=1)    # [M, K]
-            first = jnp.concatenate([jnp.ones((M, 1), bool), idx[:, 1:] != idx[:, :-1]], axis=1)
+            first = _first_of_runs(idx)
             return pred, idx, alphas_t[idx], first
         # Only the predicted belief's support matters: with ``support`` at least
         # its size, top_k returns every non-zero entry (and some zeros), so the
@@ -712,9 +712,14 @@ def _support_values(beliefs: jax.Array, idx: jax.Array) -> tuple[jax.Array, jax.
     sorted indices idx int32[M, k] that cover their supports, a repeated index's
     entry counted once (0 at its repeats), and ``idx``: what
     ``jax.lax.top_k(beliefs, k)`` gives the scores (each non-zero entry once)."""
-    first = jnp.concatenate([jnp.ones(idx.shape[:1] + (1,), bool),
-                             idx[:, 1:] != idx[:, :-1]], axis=1)
-    return jnp.where(first, jnp.take_along_axis(beliefs, idx, axis=1), 0.0), idx
+    return jnp.where(_first_of_runs(idx), jnp.take_along_axis(beliefs, idx, axis=1), 0.0), idx
+
+
+def _first_of_runs(idx: jax.Array) -> jax.Array:
+    """bool[M, k]: where each row of sorted indices idx int32[M, k] holds a value
+    for the first time (so a state reached twice is counted once)."""
+    return jnp.concatenate([jnp.ones(idx.shape[:1] + (1,), bool), idx[:, 1:] != idx[:, :-1]],
+                           axis=1)
 
 
 # ----- belief expansion by forward simulation --------------------------------------
@@ -1062,12 +1067,13 @@ def _capacity(n: int, minimum: int = 32) -> int:
     return max(minimum, 1 << (int(n) - 1).bit_length())
 
 
-def _pad_set(alphas: np.ndarray, actions: np.ndarray, cap: int) -> tuple[np.ndarray, np.ndarray]:
+def _pad_set(alphas: np.ndarray, actions: np.ndarray, cap: int) -> tuple[jax.Array, jax.Array]:
     """The set padded to ``cap`` rows with copies of its first vector (a copy
-    changes no max, so the kernels need no mask)."""
+    changes no max, so the kernels need no mask), on the device: float32[cap, S]
+    and int32[cap], uploaded once for every kernel that takes it."""
     n = alphas.shape[0]
-    return (np.concatenate([alphas, np.repeat(alphas[:1], cap - n, 0)]),
-            np.concatenate([actions, np.repeat(actions[:1], cap - n)]))
+    return (device_array(np.concatenate([alphas, np.repeat(alphas[:1], cap - n, 0)]), np.float32),
+            device_array(np.concatenate([actions, np.repeat(actions[:1], cap - n)]), np.int32))
 
 
 _FINGERPRINT = 64             # entries per row in a vector's fingerprint
@@ -1633,7 +1639,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             bound = saw.bound() if tighten else None
             kk = _upper_k(support, S)
             new_b, ok, n_obs, new_sup = _simulate_beliefs(
-                model, k, (device_array(al_pad, np.float32), device_array(ac_pad, np.int32)), q_up, b0_j,
+                model, k, (al_pad, ac_pad), q_up, b0_j,
                 np.float32(eps_random), np.float32(p_upper),
                 num_traj=int(num_trajectories), depth=int(depth), bound=bound,
                 num_guided=n_up if tighten else 0, support=support, k=kk,
@@ -1671,8 +1677,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 cap_a = _capacity(n_al, min_cap)
                 al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
             if trajectory_backups:
-                buf_a, buf_u = _trajectory_backup(model, new_b, ok, device_array(al_pad, np.float32),
-                                                  device_array(ac_pad, np.int32), support=lsup,
+                buf_a, buf_u = _trajectory_backup(model, new_b, ok, al_pad, ac_pad, support=lsup,
                                                   obs_support=obs_support, groups=groups,
                                                   obs_per_state=obs_k, wide=traj_wide,
                                                   traj_support=new_sup if lsup == support
@@ -1733,7 +1738,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             # 3.3 s each on a 2-core host; a dense backup of 8 rows costs ~2 ms)
             wide_batch = _capacity(max(1, rows.size), 8)
         buf_a, buf_u, count = _perseus_sweep(model, k, B_dev, device_array(valid, bool),
-                                             device_array(al_pad, np.float32), device_array(ac_pad, np.int32),
+                                             al_pad, ac_pad,
                                              batch=int(min(batch, cap_m)), support=sup,
                                              obs_support=obs_support, groups=groups,
                                              obs_per_state=obs_k, wide=wide,
@@ -1832,12 +1837,14 @@ def _tighten_upper(model: Any, saw: UpperPoints, bound: Sawtooth, traj_b: jax.Ar
                    support: int | None, corner_support: int | None) -> float:
     """Upper backups along the first ``n_up`` new trajectories (last step first),
     then at ``tail`` float32[1 or 1 + S, S]: ``b0`` (float32[S], on the host too),
-    then every point mass when there are ``S + 1`` rows, in one program, against ``bound`` (``saw.bound()``,
-    already packed for the guided expansion); adds the new points to ``saw`` and
+    then every point mass when there are ``S + 1`` rows, in one program, against
+    ``bound`` (``saw.bound()``, already packed for the guided expansion); adds the
+    new points to ``saw`` and
     returns the bound at ``b0``. The trajectories are sliced on the host and
     copied back, and the caller builds ``tail`` once: eager slices and
     concatenations each compiled a small program."""
-    traj_b = device_array(np.asarray(traj_b)[:, :n_up], np.float32)
+    traj_h = np.asarray(traj_b)[:, :n_up]
+    traj_b = device_array(traj_h, np.float32)
     traj_ok = device_array(np.asarray(traj_ok)[:, :n_up], bool)
     H, K, S = traj_b.shape
     k = _upper_k(support, S)
@@ -1854,7 +1861,7 @@ def _tighten_upper(model: Any, saw: UpperPoints, bound: Sawtooth, traj_b: jax.Ar
         sequential=_sequential_upper(model, max(K, tail.shape[0]),
                                      bound.num_points + _UPPER_WINDOW * K, t_sup or t_k))
     imp = np.asarray(imp).reshape(-1)
-    saw.add(np.asarray(traj_b).reshape(-1, S)[imp], np.asarray(vals).reshape(-1)[imp])
+    saw.add(traj_h.reshape(-1, S)[imp], np.asarray(vals).reshape(-1)[imp])
     tv, tc = np.asarray(tv), np.asarray(tc)
     if corners:
         saw.lower_corners(tv[1:])
