@@ -394,6 +394,84 @@ def test_support_restricted_backup_is_exact():
     np.testing.assert_array_equal(np.asarray(d[1]), np.asarray(s_[1]))
 
 
+def test_sweep_backs_up_its_always_rows_even_when_covered(tiger):
+    """Tiger, one old vector alpha = (0, -100), b0 = (.5, .5) flagged wide (drawn
+    last) and b1 = (.9, .1). By hand: b1's backup is listen, -1 + .95 (-10) =
+    -10.5 < -10, so b1 keeps alpha, which covers b0 at its old value -50; b0's own
+    backup is listen, -1 + .95 (-50) = -48.5. Plain Perseus never backs b0 up;
+    with b0 among the ``always`` rows the new set is worth -48.5 there."""
+    from pomdpjax.solvers.pbvi import _perseus_sweep
+
+    m = linear_model(tiger)
+    B = jnp.asarray([[0.5, 0.5], [0.9, 0.1]], jnp.float32)
+    al = jnp.asarray([[0.0, -100.0]], jnp.float32)
+    ac = jnp.zeros((1,), jnp.int32)
+    kw = dict(batch=1, support=2, wide=jnp.asarray([True, False]),
+              wide_idx=jnp.asarray([0], jnp.int32), wide_batch=1)
+
+    def values(always):
+        a_, _, n = _perseus_sweep(m, jax.random.key(0), B, jnp.asarray([True, True]), al, ac,
+                                  always=always, **kw)
+        return np.max(np.asarray(B) @ np.asarray(a_[:int(n)]).T, axis=1)
+
+    plain = values(None)
+    np.testing.assert_allclose(plain, [-50.0, -10.0], atol=1e-4)
+    forced = values(jnp.asarray([True, False]))
+    np.testing.assert_allclose(forced, [-48.5, -10.0], atol=1e-4)
+
+
+def test_initial_beliefs_are_b0s_children_and_the_corners(tiger):
+    """Tiger's children of b0 by hand: listening gives (.85, .15) and (.15, .85);
+    opening resets to (.5, .5) whatever is heard. Then the point masses. Fewer
+    than ``4 A O`` beliefs allowed: no children; corners forced where they do not
+    fit: an error naming the argument."""
+    from pomdpjax.solvers.pbvi import _initial_beliefs
+
+    b0 = jnp.asarray(tiger.b0, jnp.float32)
+    rows = _initial_beliefs(tiger, b0, 8192, True, None)
+    want = [[0.85, 0.15], [0.15, 0.85]] + [[0.5, 0.5]] * 4 + [[1.0, 0.0], [0.0, 1.0]]
+    np.testing.assert_allclose(rows, want, atol=1e-6)
+    assert rows.dtype == np.float32
+    np.testing.assert_allclose(_initial_beliefs(tiger, b0, 8192, True, False), want[:6],
+                               atol=1e-6)
+    np.testing.assert_allclose(_initial_beliefs(tiger, b0, 23, True, None), want[6:])
+    assert _initial_beliefs(tiger, b0, 23, False, False).shape == (0, 2)
+    with pytest.raises(ValueError, match="corner_beliefs"):
+        _initial_beliefs(tiger, b0, 2, False, True)
+
+
+def test_corner_beliefs_value_states_the_trajectories_never_reach():
+    """A fully observed random MDP in POMDP form (each state its own
+    observation), started surely in state 0, whose states 2 and 3 cannot be
+    reached from 0 or 1: a point mass's optimal value is then the MDP's, found
+    here by value iteration on the arrays. With the corner beliefs PBVI's lower
+    bound reaches it at every state; without them, not at the states that no
+    trajectory visits."""
+    from pomdpjax.models.tabular import TabularPOMDP
+
+    rng = np.random.default_rng(3)
+    S, A, g = 4, 2, 0.95
+    T = rng.dirichlet(np.ones(S), size=(A, S))
+    T[:, :2, 2:] = 0.0
+    T[:, :2, :2] /= T[:, :2, :2].sum(-1, keepdims=True)
+    R = np.broadcast_to(rng.normal(size=(A, S, 1)) * 5, (A, S, S)).copy()
+    m = TabularPOMDP(T=jnp.asarray(T, jnp.float32),
+                     O=jnp.asarray(np.broadcast_to(np.eye(S), (A, S, S)), jnp.float32),
+                     R=jnp.asarray(R, jnp.float32), b0=jnp.asarray([1.0, 0.0, 0.0, 0.0]),
+                     terminal=jnp.zeros(S, bool), discount=g)
+    V = np.zeros(S)
+    for _ in range(3000):
+        V = np.max(R[:, :, 0] + g * T @ V, axis=0)
+    eye = jnp.eye(S)
+    on = pbvi(m, 30.0, seed=0, tol=1e-3, corner_beliefs=True)
+    off = pbvi(m, 30.0, seed=0, tol=1e-3, corner_beliefs=False, root_children=False)
+    v_on = np.asarray(jax.vmap(on.policy.value)(eye))
+    v_off = np.asarray(jax.vmap(off.policy.value)(eye))
+    np.testing.assert_allclose(v_on, V, atol=0.01)
+    assert np.all(v_off <= V + 1e-3)
+    assert v_off[3] < V[3] - 0.5
+
+
 def test_sweep_covers_every_belief_over_many_blocks():
     """A Perseus sweep over a buffer of several row blocks (valid rows ending in
     the middle of one) leaves no valid belief below its old value, and scoring

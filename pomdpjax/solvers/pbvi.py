@@ -466,12 +466,14 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
                    obs_support: int | None = None, groups: tuple | None = None,
                    obs_per_state: int | None = None, wide: jax.Array | None = None,
                    wide_idx: jax.Array | None = None, belief_support: tuple | None = None,
-                   wide_batch: int | None = None, pending_only: bool = True):
+                   wide_batch: int | None = None, pending_only: bool = True,
+                   always: jax.Array | None = None):
     """One Perseus sweep, entirely on device (one ``lax.while_loop``).
 
     Repeatedly picks ``batch`` beliefs at random among those whose value has not
-    yet reached its value under ``alphas``, backs them up against ``alphas`` (the
-    old set), keeps the new vector when it is at least as good at its belief and the
+    yet reached its value under ``alphas`` (and those flagged in ``always`` that
+    have not been backed up yet), backs them up against ``alphas`` (the old
+    set), keeps the new vector when it is at least as good at its belief and the
     old best vector otherwise, and marks every belief that the new vectors cover.
 
     Args:
@@ -499,6 +501,13 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         13 batches): 87-112 ms -> 61-85 ms; RockSample_7_8's and Hallway's,
         whose costs are their backups, unchanged (2026-12-19, one process,
         alternating).
+      always: ``None``, or bool[M]: beliefs backed up in every sweep, covered
+        or not (the solver flags ``b0`` and the wide beliefs). In plain
+        Perseus a belief covered by an old vector, which some other belief
+        keeps, is never backed up again while that lasts; the wide ones, drawn
+        last, always were covered by then: TagAvoid's lower bound at ``b0``,
+        with the corner beliefs (:func:`_initial_beliefs`), stayed at -6.5365 for 18 sweeps (seed 6) while one backup of ``b0``
+        against the vectors built by then gave -6.014.
 
     Returns:
       ``(new_alphas float32[C, S], new_actions int32[C], count)``, ``C = M +
@@ -571,8 +580,10 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     buf_u = jnp.zeros((cap,), jnp.int32)
     v_new = jnp.full((M,), -jnp.inf, jnp.float32)
 
+    always = jnp.zeros((M,), bool) if always is None else always
+
     def todo(v_new, done):
-        return valid & ~done & (v_new < v_old)
+        return valid & ~done & ((v_new < v_old) | always)
 
     def cond(c):
         _, _, n, v_new, done, _ = c
@@ -1331,6 +1342,68 @@ def _keys_to_int(keys: Any) -> list[int]:
     return ((k[:, 0] << np.uint64(32)) | k[:, 1]).tolist()
 
 
+@jax.jit
+def _root_predictions(model, b0):
+    """float32[A, S']: ``predict(b0, a)`` for every action."""
+    return jax.vmap(lambda a: _predict_all(model, b0[None], a)[0])(
+        jnp.arange(model.num_actions, dtype=jnp.int32))
+
+
+def _initial_beliefs(model: Any, b0: jax.Array, max_beliefs: int, root_children: bool,
+                     corner_beliefs: bool | None) -> np.ndarray:
+    """float32[K, S]: the beliefs that join PBVI's set next to ``b0`` before any
+    expansion (``K`` may be 0): ``b0``'s children, then the corners.
+
+    - ``root_children``: the posterior after every action and every observation of
+      non-zero probability from ``b0`` (a live belief, as the expansion keeps them;
+      at most ``A O``), when they fill at most a quarter of ``max_beliefs``. The
+      bound at ``b0`` is its backup over them, and an expansion's trajectories
+      reach only some of them (TagAvoid: 24 trajectories against 29 robot
+      cells), so the others were valued by whichever vector happened to fit.
+    - ``corner_beliefs``: the point mass of every live state. ``None`` (auto):
+      where the live states fill at most half of ``max_beliefs`` (Tiger, Hallway,
+      Hallway2, TagAvoid; not RockSample_7_8's 12,800 states); ``True``: always
+      (an error where they do not fit); ``False``: never. A belief that an
+      observation collapses onto a state (TagAvoid's robot that sees its target)
+      is then valued by a vector backed up there, not by the blind bound: the
+      trajectory backups carry those values back to the first tagging plans.
+
+    Measured warm on TagAvoid (2026-12-20, 07:35-07:50 UTC, a slow host, seeds
+    0-7, one process per setting, alternating): to SARSOP's 1 s / 60 s bounds,
+    medians 2.36 / 4.65 s without either and without the sweeps' ``always``
+    rows (:func:`_perseus_sweep`), 1.02 / 1.48 s with the corners and those rows,
+    0.82 / 1.35 s with all three (worst seeds 1.00 / 2.06 s). Hallway, Hallway2 and RockSample_7_8 moved
+    within the noise (seeds 0-5 or 0-7)."""
+    S = model.num_states
+    t = getattr(model, "terminal", None)
+    term = np.zeros(S, bool) if t is None else np.asarray(t, bool)
+    live = np.flatnonzero(~term)
+    rows = []
+    if root_children and 4 * model.num_actions * model.num_obs <= max_beliefs:
+        pred = np.asarray(_root_predictions(model, b0), np.float64)        # [A, S']
+        O = np.asarray(model.O, np.float64)                                # [A, S', O]
+        for a in range(model.num_actions):
+            po = pred[a][:, None] * O[a]                                   # [S', O]
+            p_o = po.sum(axis=0)
+            kids = (po / np.maximum(p_o, 1e-30)).T                         # [O, S']
+            keep = (p_o > 0) & (kids[:, ~term].sum(axis=1) > 1e-6)
+            rows.append(kids[keep])
+    if corner_beliefs is None:
+        corner_beliefs = 2 * live.size <= max_beliefs
+    if corner_beliefs:
+        if live.size + 1 > max_beliefs:
+            raise ValueError(f"corner_beliefs=True needs max_beliefs of at least "
+                             f"{live.size + 1} (b0 and a point mass per live state), "
+                             f"got {max_beliefs}")
+        eye = np.zeros((live.size, S))
+        eye[np.arange(live.size), live] = 1.0
+        rows.append(eye)
+    if not rows:
+        return np.zeros((0, S), np.float32)
+    out = np.concatenate(rows)
+    return (out / out.sum(axis=1, keepdims=True)).astype(np.float32)
+
+
 def _default_exploration(obs_per_state: int | None) -> tuple[int, float, int | str]:
     """``(trajectories per expansion, p_upper, sweeps per expansion)`` by default
     (``"auto"`` sweeps: 2, dropping to 1 after the first sweep alone that leaves
@@ -1387,7 +1460,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
          policy_vectors: str = "all",
          sparse_beliefs: bool = True, sparse_observations: bool = True,
          sparse_transitions: bool = True,
-         eps_random: float = 0.05, p_upper: float | None = None, upper_bound: str = "auto",
+         eps_random: float = 0.05, p_upper: float | None = None,
+         root_children: bool = True, corner_beliefs: bool | None = None,
+         upper_bound: str = "auto",
          upper_share: float = 0.2, upper_trajectories: int = 4,
          target_lower: float | None = None,
          tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
@@ -1459,6 +1534,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         0.05 took TagAvoid 12.3 s -> 9.4 s, Hallway 1.14 s -> 0.81 s, RockSample_7_8
         over 60 s -> 24 s, Hallway2 0.26 s -> 0.43 s; with 0 RockSample_7_8 stalled
         at 19.03.
+      root_children, corner_beliefs: beliefs in the set from the start, besides
+        ``b0``: its children (every action, every observation) and the point
+        mass of every live state (``None``: where they fill at most half of
+        ``max_beliefs``); see :func:`_initial_beliefs`. With them, and with
+        ``b0`` and the wide beliefs backed up in every sweep, TagAvoid reached
+        SARSOP's 1 s bound after a median of 0.82 s against 2.36 s (seeds 0-7).
       upper_bound: ``"sawtooth"`` (the FIB and a sawtooth bound that tightens
         as the solver runs), ``"fib"`` (the FIB with a lookahead at ``b0`` only)
         or ``"auto"`` (default: the sawtooth where beliefs are concentrated, a
@@ -1592,6 +1673,14 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     sup_buf = None                 # its rows' top_k (:func:`_support_buffer`)
     seen = set(_keys_to_int(k0))   # the beliefs' keys (:func:`_belief_keys`)
     key = jax.random.key(seed)
+    init = _initial_beliefs(model, b0_j, max_b, root_children, corner_beliefs)
+    if init.shape[0]:
+        iw, ik = _widths_and_keys(model, device_array(init, np.float32))
+        for h, row, wd in zip(_keys_to_int(np.asarray(ik)), init, np.asarray(iw)):
+            if h not in seen:
+                seen.add(h)
+                beliefs.append(row)
+                widths.append(int(wd))
 
     def lower_at_b0(al):
         return float(np.max(al.astype(np.float64) @ b0.astype(np.float64)))
@@ -1737,6 +1826,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             # 2 to 4 wide beliefs: sized to their count, the sweep compiled twice,
             # 3.3 s each on a 2-core host; a dense backup of 8 rows costs ~2 ms)
             wide_batch = _capacity(max(1, rows.size), 8)
+        # b0 and the wide beliefs are backed up in every sweep (``always``)
+        always = np.zeros(cap_m, bool)
+        always[0] = True
+        always[rows] = True
         buf_a, buf_u, count = _perseus_sweep(model, k, B_dev, device_array(valid, bool),
                                              al_pad, ac_pad,
                                              batch=int(min(batch, cap_m)), support=sup,
@@ -1744,7 +1837,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                              obs_per_state=obs_k, wide=wide,
                                              wide_idx=wide_idx, wide_batch=wide_batch,
                                              belief_support=None if sup_buf is None
-                                             else sup_buf[:2])
+                                             else sup_buf[:2],
+                                             always=device_array(always, bool))
         count = int(count)
         # slice on the host: slicing the device array compiles a program per count
         new_a, new_u = np.asarray(buf_a)[:count], np.asarray(buf_u)[:count]
