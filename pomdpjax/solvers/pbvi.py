@@ -506,8 +506,9 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         Perseus a belief covered by an old vector, which some other belief
         keeps, is never backed up again while that lasts; the wide ones, drawn
         last, always were covered by then: TagAvoid's lower bound at ``b0``,
-        with the corner beliefs (:func:`_initial_beliefs`), stayed at -6.5365 for 18 sweeps (seed 6) while one backup of ``b0``
-        against the vectors built by then gave -6.014.
+        with the corner beliefs (:func:`_initial_beliefs`), stayed at -6.5365
+        for 18 sweeps (seed 6) while one backup of ``b0`` against the vectors
+        built by then gave -6.014.
 
     Returns:
       ``(new_alphas float32[C, S], new_actions int32[C], count)``, ``C = M +
@@ -1372,8 +1373,8 @@ def _initial_beliefs(model: Any, b0: jax.Array, max_beliefs: int, root_children:
     0-7, one process per setting, alternating): to SARSOP's 1 s / 60 s bounds,
     medians 2.36 / 4.65 s without either and without the sweeps' ``always``
     rows (:func:`_perseus_sweep`), 1.02 / 1.48 s with the corners and those rows,
-    0.82 / 1.35 s with all three (worst seeds 1.00 / 2.06 s). Hallway, Hallway2 and RockSample_7_8 moved
-    within the noise (seeds 0-5 or 0-7)."""
+    0.82 / 1.35 s with all three (worst seeds 1.00 / 2.06 s). Hallway, Hallway2
+    and RockSample_7_8 moved within the noise (seeds 0-5 or 0-7)."""
     S = model.num_states
     t = getattr(model, "terminal", None)
     term = np.zeros(S, bool) if t is None else np.asarray(t, bool)
@@ -1381,13 +1382,11 @@ def _initial_beliefs(model: Any, b0: jax.Array, max_beliefs: int, root_children:
     rows = []
     if root_children and 4 * model.num_actions * model.num_obs <= max_beliefs:
         pred = np.asarray(_root_predictions(model, b0), np.float64)        # [A, S']
-        O = np.asarray(model.O, np.float64)                                # [A, S', O]
-        for a in range(model.num_actions):
-            po = pred[a][:, None] * O[a]                                   # [S', O]
-            p_o = po.sum(axis=0)
-            kids = (po / np.maximum(p_o, 1e-30)).T                         # [O, S']
-            keep = (p_o > 0) & (kids[:, ~term].sum(axis=1) > 1e-6)
-            rows.append(kids[keep])
+        po = pred[:, :, None] * np.asarray(model.O, np.float64)            # [A, S', O]
+        p_o = po.sum(axis=1)                                               # [A, O]
+        kids = np.swapaxes(po / np.maximum(p_o, 1e-30)[:, None], 1, 2)     # [A, O, S']
+        keep = (p_o > 0) & (kids[..., ~term].sum(axis=-1) > 1e-6)
+        rows.append(kids[keep])
     if corner_beliefs is None:
         corner_beliefs = 2 * live.size <= max_beliefs
     if corner_beliefs:
@@ -1400,8 +1399,7 @@ def _initial_beliefs(model: Any, b0: jax.Array, max_beliefs: int, root_children:
         rows.append(eye)
     if not rows:
         return np.zeros((0, S), np.float32)
-    out = np.concatenate(rows)
-    return (out / out.sum(axis=1, keepdims=True)).astype(np.float32)
+    return np.concatenate(rows).astype(np.float32)
 
 
 def _default_exploration(obs_per_state: int | None) -> tuple[int, float, int | str]:
@@ -1673,14 +1671,25 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     sup_buf = None                 # its rows' top_k (:func:`_support_buffer`)
     seen = set(_keys_to_int(k0))   # the beliefs' keys (:func:`_belief_keys`)
     key = jax.random.key(seed)
+
+    def add_beliefs(keys, rows, row_widths) -> tuple[int, bool]:
+        """Appends the rows (normalised) whose keys are new, until the set holds
+        ``max_b``: ``(rows added, whether the set is full)``."""
+        added = 0
+        for h, row, wd in zip(_keys_to_int(keys), rows, row_widths):
+            if len(beliefs) >= max_b:
+                return added, True
+            if h not in seen:
+                seen.add(h)
+                beliefs.append(row / row.sum())
+                widths.append(int(wd))
+                added += 1
+        return added, False
+
     init = _initial_beliefs(model, b0_j, max_b, root_children, corner_beliefs)
     if init.shape[0]:
         iw, ik = _widths_and_keys(model, device_array(init, np.float32))
-        for h, row, wd in zip(_keys_to_int(np.asarray(ik)), init, np.asarray(iw)):
-            if h not in seen:
-                seen.add(h)
-                beliefs.append(row)
-                widths.append(int(wd))
+        add_beliefs(np.asarray(ik), init, np.asarray(iw))
 
     def lower_at_b0(al):
         return float(np.max(al.astype(np.float64) @ b0.astype(np.float64)))
@@ -1783,16 +1792,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             new_b = np.asarray(new_b).swapaxes(0, 1).reshape(-1, S)[ok_t]
             new_w = tw.swapaxes(0, 1).reshape(-1)[ok_t]
             new_k = np.asarray(tkeys).reshape(ok.shape + (2,)).swapaxes(0, 1).reshape(-1, 2)[ok_t]
-            added = 0
-            for h, row, wd in zip(_keys_to_int(new_k), new_b, new_w):
-                if len(beliefs) >= max_b:
-                    full = True
-                    break
-                if h not in seen:
-                    seen.add(h)
-                    beliefs.append(row / row.sum())
-                    widths.append(int(wd))
-                    added += 1
+            added, full = add_beliefs(new_k, new_b, new_w)
             saturated = added == 0
         # --- backup
         M = len(beliefs)

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.pytree import pytree_dataclass
+from pomdpjax.pytree import device_array, pytree_dataclass
 from pomdpjax.solvers.alpha import masked_reward, terminal_mask
 
 __all__ = ["Sawtooth", "UpperPoints", "point_update", "sawtooth_values",
@@ -93,10 +93,9 @@ def with_points(q: Any, points: np.ndarray, values: np.ndarray, capacity: int,
     nnz = np.zeros((capacity,), np.int32)
     nnz[:n] = pos.sum(axis=1)
     nnz[n:] = S
-    # device_put, not jnp.asarray: that compiles a small program per shape (cold runs)
-    return Sawtooth(*(jax.device_put(x) for x in (
-        np.asarray(corner, np.float32), np.asarray(q, np.float32),
-        np.ascontiguousarray(inv.T), delta, nnz)))
+    return Sawtooth(device_array(corner, np.float32), device_array(q, np.float32),
+                    device_array(np.ascontiguousarray(inv.T), np.float32),
+                    device_array(delta, np.float32), device_array(nnz, np.int32))
 
 
 def sawtooth_values(bound: Sawtooth, p: jax.Array, idx: jax.Array | None = None,
