@@ -410,14 +410,45 @@ def test_sweep_backs_up_its_always_rows_even_when_covered(tiger):
               wide_idx=jnp.asarray([0], jnp.int32), wide_batch=1)
 
     def values(always):
-        a_, _, n = _perseus_sweep(m, jax.random.key(0), B, jnp.asarray([True, True]), al, ac,
-                                  always=always, **kw)
+        a_, _, n, complete = _perseus_sweep(m, jax.random.key(0), B, jnp.asarray([True, True]),
+                                            al, ac, always=always, **kw)
+        assert bool(complete)
         return np.max(np.asarray(B) @ np.asarray(a_[:int(n)]).T, axis=1)
 
     plain = values(None)
     np.testing.assert_allclose(plain, [-50.0, -10.0], atol=1e-4)
     forced = values(jnp.asarray([True, False]))
     np.testing.assert_allclose(forced, [-48.5, -10.0], atol=1e-4)
+
+
+def test_sweep_that_fills_its_buffer_keeps_the_old_set(tiger):
+    """The sweep's output holds at most ``min(M, max(2 N, 8 batch)) + batch``
+    rows. Twelve Tiger beliefs, all flagged ``always`` (each backed up whatever
+    covers it), one old vector and batches of one: nine rows, nine backups,
+    three beliefs left, so the sweep reports itself incomplete and
+    :func:`_sweep_set` adds the old vector; with four flagged beliefs it
+    completes and adds nothing. Either way no belief ends below its old value."""
+    from pomdpjax.solvers.pbvi import _perseus_sweep, _sweep_set
+
+    m = linear_model(tiger)
+    p = np.linspace(0.02, 0.98, 12).astype(np.float32)
+    B = np.stack([p, 1.0 - p], axis=1)
+    al = np.asarray([[-20.0, -20.0]], np.float32)
+    ac = np.zeros((1,), np.int32)
+    old = np.max(B @ al.T, axis=1)
+    for flagged, want_complete in ((12, False), (4, True)):
+        always = jnp.asarray(np.arange(12) < flagged)
+        buf_a, buf_u, n, complete = _perseus_sweep(
+            m, jax.random.key(0), jnp.asarray(B), jnp.ones(12, bool), jnp.asarray(al),
+            jnp.asarray(ac), batch=1, always=always)
+        assert bool(complete) is want_complete
+        assert buf_a.shape == (9, 2)
+        if not want_complete:
+            assert int(n) == 9
+        new_a, new_u = _sweep_set(buf_a, buf_u, n, complete, al, ac)
+        assert new_a.shape[0] == int(n) + (0 if want_complete else 1)
+        assert new_u.shape == new_a.shape[:1]
+        assert np.all(np.max(B @ new_a.T, axis=1) >= old - 1e-5)
 
 
 def test_initial_beliefs_are_b0s_children_and_the_corners(tiger):
@@ -496,9 +527,11 @@ def test_sweep_covers_every_belief_over_many_blocks():
     old = np.max(B[valid].astype(np.float64) @ al.astype(np.float64).T, 1)
     outs = []
     for sup in (None, _support_bucket(6, S)):
-        a_, u_, n = _perseus_sweep(m, jax.random.key(4), jnp.asarray(B), jnp.asarray(valid),
-                                   jnp.asarray(al), jnp.asarray(ac), batch=8, support=sup)
+        a_, u_, n, complete = _perseus_sweep(m, jax.random.key(4), jnp.asarray(B),
+                                             jnp.asarray(valid), jnp.asarray(al),
+                                             jnp.asarray(ac), batch=8, support=sup)
         n = int(n)
+        assert bool(complete)
         assert 0 < n <= M + 8
         vals = B[valid].astype(np.float64) @ np.asarray(a_[:n], np.float64).T
         assert np.all(vals.max(1) >= old - 1e-5)
@@ -663,6 +696,7 @@ def test_wide_beliefs_are_scored_densely_in_sweeps_and_left_out_of_trajectories(
     def values(out):
         return np.max(B.astype(np.float64) @ np.asarray(out[0][:int(out[2])], np.float64).T, 1)
 
+    assert bool(d[3]) and bool(w[3])
     np.testing.assert_allclose(values(w), values(d), atol=1e-5)
     old = np.max(B.astype(np.float64) @ np.asarray(al, np.float64).T, 1)
     assert np.all(values(w) >= old - 1e-5)

@@ -511,10 +511,12 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         built by then gave -6.014.
 
     Returns:
-      ``(new_alphas float32[C, S], new_actions int32[C], count)``, ``C = M +
-      batch`` (``M + 2 batch`` with ``wide``: a batch of narrow beliefs may end
-      part-full before the wide ones): the first ``count`` rows are the new set;
-      every valid belief's value under it is at least its value under ``alphas``.
+      ``(new_alphas float32[C, S], new_actions int32[C], count, complete)``,
+      ``C = min(M, 2 N) + batch`` (``+ 2 batch`` with ``wide``: a batch of
+      narrow beliefs may end part-full before the wide ones): the first
+      ``count`` rows are the new set. With ``complete`` (bool) True every valid
+      belief's value under it is at least its value under ``alphas``; False
+      when the buffer filled first (:func:`_sweep_set` then adds the old set).
     """
     M, S = beliefs.shape
     mixed = support is not None and wide is not None
@@ -576,7 +578,19 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         return out
 
     v_old = values_of(alphas.T if alphas_t is None else alphas_t)
-    cap = M + (2 * batch if mixed else batch)
+    # Output rows: one per belief (``M``) at most, but no more than twice the
+    # input set's rows or eight batches, whichever is more (shapes the caller
+    # already has, so no new compilation): a sweep writes one batch per step,
+    # and a step's vectors cover far more beliefs than its batch (measured in
+    # 10 s runs: at most 0.75 times the input's rows on Tiger, the Hallways and
+    # TagAvoid, 1.5 times in RockSample_7_8's first sweep, of 64). With ``M +
+    # batch`` rows, RockSample_7_8's 1,632 x 12,800 floats were zeroed and
+    # copied out in every sweep. Warm, seeds 0-3, the same paths, against the
+    # previous commit, alternating (2026-12-21): seconds in sweeps
+    # RockSample_7_8 1.18-1.31 -> 1.00-1.08, TagAvoid 1.78-1.87 -> 1.48-1.65.
+    # A sweep that fills its buffer stops with beliefs pending (``complete``
+    # False) and the caller keeps the old set as well (:func:`_sweep_set`).
+    cap = min(M, max(2 * alphas.shape[0], 8 * batch)) + (2 * batch if mixed else batch)
     buf_a = jnp.zeros((cap, S), jnp.float32)
     buf_u = jnp.zeros((cap,), jnp.int32)
     v_new = jnp.full((M,), -jnp.inf, jnp.float32)
@@ -638,9 +652,24 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         v_new = jnp.maximum(v_new, values_of(cand.T, todo(v_new, done)))
         return buf_a, buf_u, n + batch, v_new, done, key
 
-    buf_a, buf_u, n, _, _, _ = jax.lax.while_loop(
+    buf_a, buf_u, n, v_new, done, _ = jax.lax.while_loop(
         cond, body, (buf_a, buf_u, jnp.asarray(0, jnp.int32), v_new, jnp.zeros((M,), bool), key))
-    return buf_a, buf_u, n
+    return buf_a, buf_u, n, ~jnp.any(todo(v_new, done))
+
+
+def _sweep_set(buf_a: jax.Array, buf_u: jax.Array, count: Any, complete: Any,
+               alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The new set from :func:`_perseus_sweep`'s outputs, on the host: its
+    first ``count`` rows, followed by the old set ``alphas`` float32[N, S],
+    ``actions`` int32[N] when the sweep stopped with beliefs pending (its
+    buffer full), so that no belief's value falls. Sliced on the host: slicing
+    the device array compiles a program per count."""
+    count = int(count)
+    new_a, new_u = np.asarray(buf_a)[:count], np.asarray(buf_u)[:count]
+    if not bool(complete):
+        new_a = np.concatenate([new_a, np.asarray(alphas, np.float32)])
+        new_u = np.concatenate([new_u, np.asarray(actions, np.int32)])
+    return new_a, new_u
 
 
 @partial(jax.jit, static_argnames=("support", "window", "obs_support", "groups", "obs_per_state"))
@@ -1830,7 +1859,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         always = np.zeros(cap_m, bool)
         always[0] = True
         always[rows] = True
-        buf_a, buf_u, count = _perseus_sweep(model, k, B_dev, device_array(valid, bool),
+        buf_a, buf_u, count, complete = _perseus_sweep(model, k, B_dev, device_array(valid, bool),
                                              al_pad, ac_pad,
                                              batch=int(min(batch, cap_m)), support=sup,
                                              obs_support=obs_support, groups=groups,
@@ -1839,9 +1868,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                              belief_support=None if sup_buf is None
                                              else sup_buf[:2],
                                              always=device_array(always, bool))
-        count = int(count)
-        # slice on the host: slicing the device array compiles a program per count
-        new_a, new_u = np.asarray(buf_a)[:count], np.asarray(buf_u)[:count]
+        new_a, new_u = _sweep_set(buf_a, buf_u, count, complete, alphas, actions)
         if keep_all_vectors:
             new_a = np.concatenate([new_a, alphas])
             new_u = np.concatenate([new_u, actions])
