@@ -702,8 +702,11 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         every step's beliefs (RockSample_7_8: 8 x 12,800 entries, 0.75 ms a step).
 
     Returns:
-      ``(float32[C + H K, S], int32[C + H K])``: the set followed by the new vectors
-      (rows that did not improve their belief are copies of row 0).
+      ``(float32[H K, S], int32[H K])``: the new vectors, step by step from the
+      last (rows that did not improve their belief are copies of row 0 of the
+      set). The set itself is not returned: the caller holds it, and joining
+      the two here had copied RockSample_7_8's 256 x 12,800 set into a new
+      buffer and back to the host in every expansion.
     """
     H, K, S = traj_b.shape
     C = alphas.shape[0]
@@ -745,7 +748,7 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         return jax.lax.cond(jnp.any(ok[H - 1 - i]), backup, lambda i, c: c, i, c)
 
     _, _, _, out, outu = jax.lax.fori_loop(0, H, body, (work, worku, workt, out, outu))
-    return jnp.concatenate([alphas, out]), jnp.concatenate([actions, outu])
+    return out, outu
 
 
 def _support_values(beliefs: jax.Array, idx: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -1809,7 +1812,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                                   obs_per_state=obs_k, wide=traj_wide,
                                                   traj_support=new_sup if lsup == support
                                                   else None)
-                alphas, actions = _dedupe(np.asarray(buf_a), np.asarray(buf_u))
+                # the set and its new vectors, joined on the host (the set is here)
+                alphas, actions = _dedupe(np.concatenate([alphas, np.asarray(buf_a)]),
+                                          np.concatenate([actions, np.asarray(buf_u)]))
                 archive.add(alphas, actions, distinct=True)
             if tighten:
                 tu = time.perf_counter()
