@@ -512,8 +512,8 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
 
     Returns:
       ``(new_alphas float32[C, S], new_actions int32[C], count, complete)``,
-      ``C = min(M, 2 N) + batch`` (``+ 2 batch`` with ``wide``: a batch of
-      narrow beliefs may end part-full before the wide ones): the first
+      ``C = min(M, max(2 N, 8 batch)) + batch`` (``+ 2 batch`` with ``wide``:
+      a batch of narrow beliefs may end part-full before the wide ones): the first
       ``count`` rows are the new set. With ``complete`` (bool) True every valid
       belief's value under it is at least its value under ``alphas``; False
       when the buffer filled first (:func:`_sweep_set` then adds the old set).
@@ -1873,10 +1873,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                              belief_support=None if sup_buf is None
                                              else sup_buf[:2],
                                              always=device_array(always, bool))
-        new_a, new_u = _sweep_set(buf_a, buf_u, count, complete, alphas, actions)
-        if keep_all_vectors:
-            new_a = np.concatenate([new_a, alphas])
-            new_u = np.concatenate([new_u, actions])
+        # ``keep_all_vectors`` keeps the old set as an incomplete sweep does
+        new_a, new_u = _sweep_set(buf_a, buf_u, count, bool(complete) and not keep_all_vectors,
+                                  alphas, actions)
         alphas, actions = _dedupe(new_a, new_u)
         archive.add(alphas, actions, distinct=True)
         if not np.all(np.isfinite(alphas)):
