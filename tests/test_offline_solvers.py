@@ -896,6 +896,42 @@ def test_point_backup_matches_brute_force_with_terminal_states(vectorised, monke
     np.testing.assert_allclose(np.asarray(got[2]), want[2], atol=1e-4)
 
 
+@pytest.mark.parametrize("sparse", [False, True])
+def test_blind_vectors_match_the_linear_solve_from_below(sparse):
+    """Each blind vector is "always do a" evaluated exactly, ``(I - g T_a) alpha =
+    r_a`` with terminal states' values fixed at 0 (numpy's solver), approached
+    from below: never above it, within ``tol / (1 - g)`` of it, on actions whose
+    rewards differ in sign and scale (so their loops take different counts)."""
+    from pomdpjax.models.sparse import to_sparse
+    from pomdpjax.solvers import pbvi as pbvi_mod
+
+    rng = np.random.default_rng(11)
+    S, A, nO, gamma = 9, 4, 2, 0.93
+    T = rng.dirichlet(np.ones(S) * 0.3, size=(A, S))
+    R = rng.normal(size=(A, S)) * np.array([0.1, 1.0, 10.0, 3.0])[:, None]
+    R[1] = np.abs(R[1])                               # one action never loses
+    term = np.zeros(S, bool)
+    term[S - 1] = True
+    m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)), R,
+                               np.full(S, 1.0 / S), gamma, terminal=term)
+    if sparse:
+        m = to_sparse(m)
+    r = np.asarray(pbvi_mod.masked_reward(m), np.float64)
+    live = ~term
+    tol = 1e-4
+    al, iters = pbvi_mod._blind(m, np.float32(tol), 10_000)
+    for a in range(A):
+        Tl = T[a][np.ix_(live, live)]                 # terminal successors are worth 0
+        want = np.zeros(S)
+        want[live] = np.linalg.solve(np.eye(live.sum()) - gamma * Tl, r[a, live])
+        got = np.asarray(al[a], np.float64)
+        assert np.all(got <= want + 1e-4), a
+        np.testing.assert_allclose(got, want, atol=tol / (1 - gamma) + 1e-4)
+    assert len(set(np.asarray(iters).tolist())) > 1   # each action stops on its own
+    pol = blind_lower_bound(m, tol=tol)
+    np.testing.assert_array_equal(np.asarray(pol.actions), np.arange(A))
+
+
 def test_actions_with_the_same_transitions_share_their_prediction():
     """``transition_groups`` finds actions with identical transition rows, and a
     backup that predicts once per group gives the per-action backup exactly."""
@@ -1029,11 +1065,11 @@ def test_live_predecessor_lists_serve_the_backups():
 
 
 def test_default_exploration_follows_the_observations_per_state(tiger):
-    """24 trajectories per expansion, p_upper 0.3 and the two-then-one sweeps
-    rule where every state emits at most a quarter of the observations, 8, 0.5
-    and one sweep per expansion otherwise (Tiger: both observations in every
-    state); explicit values are kept, and the default p_upper leaves room for
-    eps_random."""
+    """24 trajectories of 1.5 / (1 - g) steps per expansion, p_upper 0.3 and the
+    two-then-one sweeps rule where every state emits at most a quarter of the
+    observations, 8 of 2 / (1 - g) steps, 0.5 and one sweep per expansion
+    otherwise (Tiger: both observations in every state); explicit values are
+    kept, and the default p_upper leaves room for eps_random."""
     rng = np.random.default_rng(2)
     S, A, nO = 6, 2, 4
     Om = np.zeros((A, S, nO))
@@ -1041,11 +1077,12 @@ def test_default_exploration_follows_the_observations_per_state(tiger):
     m = pomdpjax.tabular_pomdp(rng.dirichlet(np.ones(S), size=(A, S)), Om,
                                rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
     info = pbvi(m, 30.0, max_sweeps=2).info
-    assert (info["trajectories"], info["p_upper"]) == (24, 0.3)
-    info = pbvi(m, 30.0, max_sweeps=2, num_trajectories=8, p_upper=0.1).info
-    assert (info["trajectories"], info["p_upper"]) == (8, 0.1)
+    assert (info["trajectories"], info["p_upper"], info["depth"]) == (24, 0.3, 15)
+    info = pbvi(m, 30.0, max_sweeps=2, num_trajectories=8, p_upper=0.1, depth=7).info
+    assert (info["trajectories"], info["p_upper"], info["depth"]) == (8, 0.1, 7)
     info = pbvi(tiger, 30.0, max_sweeps=2).info
-    assert (info["trajectories"], info["p_upper"], info["sweeps_per_expansion"]) == (8, 0.5, 1)
+    assert (info["trajectories"], info["p_upper"], info["sweeps_per_expansion"],
+            info["depth"]) == (8, 0.5, 1, 40)
     r = pbvi(tiger, 30.0, max_sweeps=2, sweeps_per_expansion=2)
     assert r.info["sweeps_per_expansion"] == 2
     with pytest.raises(ValueError, match="sweeps_per_expansion"):

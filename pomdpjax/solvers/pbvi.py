@@ -93,29 +93,48 @@ __all__ = ["pbvi", "blind_lower_bound", "point_backup", "default_max_beliefs",
 # ----- the blind-policy lower bound ------------------------------------------------
 @partial(jax.jit, static_argnames=("max_iter",))
 def _blind(model, tol, max_iter: int):
+    """float32[A, S] blind-policy vectors and int32[A] the iterations each took.
+
+    Each action iterates on its own (``lax.map`` of a ``while_loop`` over one
+    ``[S]`` vector), from its own floor ``min_s R(a, s) / (1 - g)`` (with 0 in
+    the minimum where terminal states exist): an action's loop stops when its
+    own vector has converged. All actions in one loop from the global floor had
+    every action iterate as long as the slowest, from the lowest start
+    (RockSample_7_8: 283 sweeps of all 13 actions, 42 ms, where its moves and
+    checks converge in a few)."""
     r = masked_reward(model)                                          # [A, S]
     term = terminal_mask(model)
-    rmin = jnp.min(r)
+    rmin = jnp.min(r, axis=1)                                         # [A]
     rmin = jnp.where(jnp.any(term), jnp.minimum(rmin, 0.0), rmin)
-    a0 = jnp.full(r.shape, rmin / (1.0 - model.discount), jnp.float32)
+    g = model.discount
+
+    def one(args):
+        ra, a, lo = args
+
+        def body(c):
+            al, _, k = c
+            al2 = jnp.where(term, 0.0, ra + g * model.expect_next(al, a))
+            return al2, jnp.max(jnp.abs(al2 - al)), k + 1
+
+        def cond(c):
+            return (c[1] > tol) & (c[2] < max_iter)
+
+        a0 = jnp.full(ra.shape, lo / (1.0 - g), jnp.float32)
+        al, _, k = jax.lax.while_loop(cond, body, (a0, jnp.asarray(jnp.inf, jnp.float32),
+                                                   jnp.asarray(0, jnp.int32)))
+        return al, k
+
     acts = jnp.arange(model.num_actions, dtype=jnp.int32)
-
-    def body(c):
-        al, _, k = c
-        fut = jax.vmap(lambda v, a: model.expect_next(v, a))(al, acts)
-        al2 = jnp.where(term[None], 0.0, r + model.discount * fut)
-        return al2, jnp.max(jnp.abs(al2 - al)), k + 1
-
-    def cond(c):
-        return (c[1] > tol) & (c[2] < max_iter)
-
-    al, _, k = jax.lax.while_loop(cond, body, (a0, jnp.asarray(jnp.inf, jnp.float32),
-                                               jnp.asarray(0, jnp.int32)))
-    return al, k
+    return jax.lax.map(one, (r, acts, rmin))
 
 
 def blind_lower_bound(model: Any, tol: float = 1e-4, max_iter: int = 10_000) -> AlphaVectorPolicy:
     """The blind-policy vectors: ``alpha_a`` = value of "always do ``a``" (from below).
+
+    Each vector is iterated up from the constant ``min_s R(a, s) / (1 - g)`` (0
+    in the minimum where terminal states exist), a floor of its blind policy's
+    value from which the policy's backup only rises, so every iterate is a lower
+    bound; it stops when an iteration changes it by at most ``tol``.
 
     Returns an :class:`AlphaVectorPolicy` with ``A`` vectors (``actions = arange(A)``);
     each vector is at most the value of its blind policy, so ``max_a alpha_a . b`` is
@@ -1434,14 +1453,26 @@ def _initial_beliefs(model: Any, b0: jax.Array, max_beliefs: int, root_children:
     return np.concatenate(rows).astype(np.float32)
 
 
-def _default_exploration(obs_per_state: int | None) -> tuple[int, float, int | str]:
-    """``(trajectories per expansion, p_upper, sweeps per expansion)`` by default
-    (``"auto"`` sweeps: 2, dropping to 1 after the first sweep alone that leaves
-    the lower bound at ``b0`` unchanged): ``(24, 0.3, "auto")`` where
-    every state emits few observations (``observations_per_state`` not
-    ``None``, as in TagAvoid: backups score few observations, so more beliefs
-    per expansion cost little; an expansion and its sweep took 0.13-0.16 s with
-    24 against 0.10-0.13 s with 16), ``(8, 0.5, 1)`` otherwise.
+def _default_exploration(obs_per_state: int | None) -> tuple[int, float, int | str, float]:
+    """``(trajectories per expansion, p_upper, sweeps per expansion, horizons)``
+    by default (``"auto"`` sweeps: 2, dropping to 1 after the first sweep alone
+    that leaves the lower bound at ``b0`` unchanged; a trajectory's depth is
+    ``horizons / (1 - g)`` steps): ``(24, 0.3, "auto", 1.5)`` where every state
+    emits few observations (``observations_per_state`` not ``None``, as in
+    TagAvoid: backups score few observations, so more beliefs per expansion
+    cost little; an expansion and its sweep took 0.13-0.16 s with 24 against
+    0.10-0.13 s with 16), ``(8, 0.5, 1, 2.0)`` otherwise.
+
+    Depth (2026-12-21, warm, seeds 0-9 or 0-7, the depths alternating seed by
+    seed in one process, each seed's faster of two runs): TagAvoid's 1 s bound
+    took a median of 0.76 s (sum over seeds 8.57 s) with 40 steps (2 / (1 -
+    g)), 0.67 s (6.67 s) with 35 and 0.65 s (6.65 s) with 30; to its 1 / 10 /
+    60 s bounds over seeds 0-7, 0.85 / 1.11 / 1.17 s (sums 7.0 / 8.9 / 10.3 s)
+    with 40 and 0.63 / 0.75 / 1.07 s (5.6 / 7.0 / 9.4 s) with 30. Its
+    trajectories' last steps carry little value (0.95^30 = 0.21) and cost a
+    quarter of each expansion and trajectory backup. RockSample_7_8, whose
+    plans walk to rocks and out, was level with 30 (median 1.05 s against 1.04
+    s) and slower with 35 (1.30 s): it keeps 40.
 
     Measured warm, medians of the times to SARSOP's 1 s / 10 s / 60 s bounds
     over seeds (one process, specs alternating seed by seed):
@@ -1480,7 +1511,7 @@ def _default_exploration(obs_per_state: int | None) -> tuple[int, float, int | s
       0.24 / 0.32 / 0.70 s. TagAvoid, whose sweeps alone do move its bound,
       4.98 s against 4.39 s (seeds 0-7, the day's slowest host): it keeps
       the rule."""
-    return (8, 0.5, 1) if obs_per_state is None else (24, 0.3, "auto")
+    return (8, 0.5, 1, 2.0) if obs_per_state is None else (24, 0.3, "auto", 1.5)
 
 
 def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
@@ -1507,7 +1538,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       num_trajectories: trajectories per expansion (default
         :func:`_default_exploration`: 24 where every state emits few
         observations, as in TagAvoid, 8 otherwise); depth: their length
-        (default ``min(100, 2 / (1 - g))``).
+        (default ``min(100, 1.5 / (1 - g))`` where every state emits few
+        observations, ``min(100, 2 / (1 - g))`` otherwise).
       sweeps_per_expansion: Perseus sweeps of the whole set per expansion (an
         expansion is followed by one sweep; the others sweep the set alone).
         ``"auto"``: 2, dropping to 1 for the rest of the run after the first
@@ -1642,11 +1674,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     S = model.num_states
     groups = transition_groups(model)
     obs_k = observations_per_state(model) if sparse_observations else None
+    traj_default, p_default, spe_default, horizons = _default_exploration(obs_k)
     if depth is None:
-        depth = int(min(100, round(2.0 / (1.0 - gamma))))
+        depth = int(min(100, max(1, round(horizons / (1.0 - gamma)))))
     if int(depth) <= 0:
         raise ValueError(f"depth must be a positive integer, got {depth}")
-    traj_default, p_default, spe_default = _default_exploration(obs_k)
     if num_trajectories is None:
         num_trajectories = traj_default
     if p_upper is None:
@@ -1915,6 +1947,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                "policy_vectors": int(pol_a.shape[0]),
                                "time_to_target": time_to_target,
                                "sweeps_per_expansion": spe, "trajectories": int(num_trajectories),
+                               "depth": int(depth),
                                "p_upper": float(p_upper),
                                "support": None if lsup == "unset" else lsup,
                                "obs_support": obs_support,
