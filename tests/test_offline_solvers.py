@@ -251,6 +251,26 @@ def test_pbvi_tiger_bounds_and_monotone(tiger_pbvi, tiger):
     assert np.all(np.diff(hist[:, 2]) <= 1e-6), "upper bound increased"
 
 
+def test_pbvi_records_a_bound_raised_by_a_trajectory_backup(tiger):
+    """On Tiger every trajectory backup raises the bound at b0 before its sweep
+    does: the history holds a point after each (one more per sweep), and a run
+    whose target such a point meets stops there, before that sweep. Its lower
+    bound is then the returned policy's value at b0, with the default archive
+    and with the last set alone, and never above V*."""
+    full = pbvi(tiger, 30.0, seed=0, max_sweeps=4)
+    hist = np.asarray(full.history)
+    assert len(hist) == 2 * full.iterations + 1
+    assert np.all(np.diff(hist[:, 1]) > 0)
+    target = float(hist[3, 1])          # the second expansion's trajectory backup
+    for kind in ("all", "final"):
+        r = pbvi(tiger, 30.0, seed=0, target_lower=target, policy_vectors=kind)
+        assert r.iterations == 1 and len(r.history) == 4
+        assert r.lower == pytest.approx(target, abs=1e-6)
+        assert r.info["time_to_target"] == r.history[-1][0]
+        assert r.value == pytest.approx(r.lower, abs=1e-5)
+        assert r.lower <= 19.3721 + 1e-3
+
+
 def test_pbvi_simulated_return_agrees_with_bound(tiger_pbvi, tiger):
     planner = tiger_pbvi.policy.as_planner()
     res = pomdpjax.evaluate(jax.random.key(3), tiger, tiger, pomdpjax.Histogram.from_model(tiger),

@@ -1630,10 +1630,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     Returns:
       :class:`OfflineResult` with the vectors of ``policy_vectors`` as the policy, ``lower``,
       ``upper`` (the smallest upper bound at ``b0`` found), ``history`` of
-      ``(seconds, lower, upper)`` after every sweep and ``info`` with ``beliefs``,
-      ``vectors`` (the last sweep's set), ``policy_vectors``, ``time_to_target``,
-      ``sweeps_per_expansion`` (the last used), ``trajectories`` (per expansion),
-      ``p_upper``,
+      ``(seconds, lower, upper)`` after every sweep and after every trajectory
+      backup that raised the lower bound (a run with ``target_lower`` stops
+      there when it meets the target), and ``info`` with ``beliefs``,
+      ``vectors`` (the last set), ``policy_vectors``, ``time_to_target``,
+      ``sweeps_per_expansion`` (the last used), ``trajectories`` (per
+      expansion), ``depth``, ``p_upper``,
       ``support`` and ``obs_support`` (the static sizes of the last backups,
       ``None``: dense), ``upper_kind`` (``"sawtooth"`` or ``"fib+lookahead"``),
       ``upper_points`` and ``upper_s`` (the sawtooth's points and seconds).
@@ -1755,8 +1757,12 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         iw, ik = _widths_and_keys(model, device_array(init, np.float32))
         add_beliefs(np.asarray(ik), init, np.asarray(iw))
 
+    # b0's support only (RockSample_7_8: 256 of 12,800 states), in float64
+    b0_nz = np.flatnonzero(b0)
+    b0_p = b0[b0_nz].astype(np.float64)
+
     def lower_at_b0(al):
-        return float(np.max(al.astype(np.float64) @ b0.astype(np.float64)))
+        return float(np.max(al[:, b0_nz].astype(np.float64) @ b0_p))
 
     lower = lower_at_b0(alphas)
     hist = [(time.perf_counter() - t0, lower, upper)]
@@ -1781,6 +1787,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         if upper - lower <= tol:
             break
         upper_before = upper
+        lower_start = lower
         tighten = False
         # --- expansion
         expand = not full and since_expansion >= spe
@@ -1845,9 +1852,26 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                                   traj_support=new_sup if lsup == support
                                                   else None)
                 # the set and its new vectors, joined on the host (the set is here)
-                alphas, actions = _dedupe(np.concatenate([alphas, np.asarray(buf_a)]),
+                new_a = np.asarray(buf_a)
+                alphas, actions = _dedupe(np.concatenate([alphas, new_a]),
                                           np.concatenate([actions, np.asarray(buf_u)]))
                 archive.add(alphas, actions, distinct=True)
+                # the set with its new vectors is a valid lower bound already:
+                # where they raise b0's value, it is recorded (and a target met)
+                # now, not after the sweep. RockSample_7_8, seeds 0-9, the two
+                # alternating seed by seed in one process: 5 of 10 runs met
+                # SARSOP's 1 s bound here, sum of times 11.27 -> 10.66 s
+                traj_lower = lower_at_b0(new_a)
+                if traj_lower > lower:
+                    lower = traj_lower
+                    now = time.perf_counter() - t0
+                    hist.append((now, lower, upper))
+                    if verbose:
+                        print(f"[pbvi] t={now:.2f}s trajectory backup |Gamma|="
+                              f"{alphas.shape[0]} lower={lower:.4f}")
+                    if target_lower is not None and lower >= target_lower:
+                        time_to_target = now
+                        break
             if tighten:
                 tu = time.perf_counter()
                 upper = min(upper, _tighten_upper(model, saw, bound, new_b, ok, n_up,
@@ -1916,7 +1940,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         if upper_from is None:
             upper_from = max(time.perf_counter(), t0 + _UPPER_START_S)
         new_lower = lower_at_b0(alphas)
-        improved = new_lower - lower
+        improved = new_lower - lower_start
         lower = new_lower
         now = time.perf_counter() - t0
         hist.append((now, lower, upper))
