@@ -218,7 +218,8 @@ class OfflineResult:
       wall_s: seconds spent solving (including compilation).
       iterations: backups / sweeps performed.
       history: ``(seconds, lower, upper)`` after each iteration (``nan`` where a
-        bound is unknown).
+        bound is unknown; PBVI also adds one after each trajectory backup that
+        raised the lower bound).
       info: solver-specific extras (belief-set size, number of vectors, ...).
     """
 
