@@ -1767,6 +1767,19 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     lower = lower_at_b0(alphas)
     hist = [(time.perf_counter() - t0, lower, upper)]
     time_to_target = 0.0 if (target_lower is not None and lower >= target_lower) else None
+
+    def record(what: str) -> bool:
+        """Append ``(seconds, lower, upper)`` to the history; True when the lower
+        bound meets ``target_lower`` for the first time."""
+        nonlocal time_to_target
+        now = time.perf_counter() - t0
+        hist.append((now, lower, upper))
+        if verbose:
+            print(f"[pbvi] t={now:.2f}s {what} lower={lower:.4f} upper={upper:.4f}")
+        if target_lower is not None and lower >= target_lower and time_to_target is None:
+            time_to_target = now
+            return True
+        return False
     sweeps = 0
     full = False
     stalls = 0
@@ -1864,13 +1877,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 traj_lower = lower_at_b0(new_a)
                 if traj_lower > lower:
                     lower = traj_lower
-                    now = time.perf_counter() - t0
-                    hist.append((now, lower, upper))
-                    if verbose:
-                        print(f"[pbvi] t={now:.2f}s trajectory backup |Gamma|="
-                              f"{alphas.shape[0]} lower={lower:.4f}")
-                    if target_lower is not None and lower >= target_lower:
-                        time_to_target = now
+                    if record(f"trajectory backup |Gamma|={alphas.shape[0]}"):
                         break
             if tighten:
                 tu = time.perf_counter()
@@ -1942,13 +1949,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         new_lower = lower_at_b0(alphas)
         improved = new_lower - lower_start
         lower = new_lower
-        now = time.perf_counter() - t0
-        hist.append((now, lower, upper))
-        if verbose:
-            print(f"[pbvi] t={now:.2f}s sweep={sweeps} |B|={M} |Gamma|={alphas.shape[0]} "
-                  f"lower={lower:.4f} upper={upper:.4f}")
-        if target_lower is not None and lower >= target_lower and time_to_target is None:
-            time_to_target = now
+        record(f"sweep={sweeps} |B|={M} |Gamma|={alphas.shape[0]}")
         since_expansion += 1
         if spe_auto and not expand and improved < tol * (1.0 - gamma):
             spe = 1                # a sweep alone did not move the bound at b0
