@@ -100,12 +100,13 @@ def _blind(model, tol, max_iter: int):
     the minimum where terminal states exist): an action's loop stops when its
     own vector has converged. All actions in one loop from the global floor had
     every action iterate as long as the slowest, from the lowest start
-    (RockSample_7_8: 283 sweeps of all 13 actions, 42 ms, where its moves and
-    checks converge in a few)."""
+    (RockSample_7_8: 271 iterations of all 13 actions, 32 ms, where its moves
+    take 8-9 and its checks 1; now 5 ms)."""
     r = masked_reward(model)                                          # [A, S]
     term = terminal_mask(model)
+    # masked_reward is 0 at terminal states, so where they exist this minimum
+    # is already at most 0
     rmin = jnp.min(r, axis=1)                                         # [A]
-    rmin = jnp.where(jnp.any(term), jnp.minimum(rmin, 0.0), rmin)
     g = model.discount
 
     def one(args):
@@ -1780,6 +1781,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             time_to_target = now
             return True
         return False
+
     sweeps = 0
     full = False
     stalls = 0
