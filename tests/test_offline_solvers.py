@@ -979,6 +979,41 @@ def test_actions_with_the_same_transitions_share_their_prediction():
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+def test_rows_dot_loop_and_einsum_agree_with_numpy(monkeypatch):
+    """The sparse scores ``sum_k w[m, .., k] table_t[idx[m, k]]``, by one gather
+    and einsum and by the loop over the support, against numpy; and the support
+    backup with every score looped agrees with the dense backup."""
+    from pomdpjax.solvers import pbvi as pbvi_mod
+
+    rng = np.random.default_rng(3)
+    M, X, K, S, N = 5, 3, 11, 30, 7
+    w = rng.normal(size=(M, X, K)).astype(np.float32)
+    idx = rng.integers(0, S, size=(M, K)).astype(np.int32)
+    tab = rng.normal(size=(S, N)).astype(np.float32)
+    want = np.einsum("mxk,mkn->mxn", w, tab[idx])
+    for limits in ((1 << 30, 1 << 30), (0, 0)):             # einsum, then loop
+        monkeypatch.setattr(pbvi_mod, "_LOOP_ELEMENTS", limits)
+        got = pbvi_mod._rows_dot(jnp.asarray(w), jnp.asarray(idx), jnp.asarray(tab))
+        assert got.shape == (M, X, N)
+        np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)
+        one = pbvi_mod._rows_dot(jnp.asarray(w[:, 0]), jnp.asarray(idx), jnp.asarray(tab))
+        assert one.shape == (M, N)
+        np.testing.assert_allclose(np.asarray(one), want[:, 0], rtol=1e-5, atol=1e-5)
+    S, A, nO = 40, 3, 4
+    T = _ring_transitions(rng, S, A)
+    m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
+                               rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
+    B = np.zeros((6, S), np.float32)
+    for i in range(6):
+        B[i, rng.choice(S, 3, replace=False)] = rng.dirichlet([1, 1, 1])
+    al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, A, 9), jnp.int32)
+    dense = pbvi_mod._point_backup(m, jnp.asarray(B), al, ac)
+    looped = pbvi_mod._point_backup(m, jnp.asarray(B), al, ac, 16)
+    for x, y in zip(dense, looped):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
+
+
 def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
     """Actions run as batches of their transition groups (sharing prediction and
     gathered rows) where all actions at once would be too large, or as loops

@@ -185,6 +185,50 @@ def _argmax(x: jax.Array) -> jax.Array:
     return jnp.minimum(jnp.min(jnp.where(x >= mx, io, n), axis=-1), n - 1)
 
 
+#: Gather sizes (``M * K * N`` floats) from which :func:`_rows_dot` loops over the
+#: support: with one weight row per index row, and with more.
+_LOOP_ELEMENTS = (1 << 18, 1 << 22)
+
+
+def _rows_dot(w: jax.Array, idx: jax.Array, table_t: jax.Array) -> jax.Array:
+    """``sum_k w[m, ..., k] * table_t[idx[m, k]]``: float32[M, ..., N], for
+    weights float32[M, ..., K], indices int32[M, K] and a table float32[S, N]
+    (the transposed vector set: row ``s`` holds every vector's entry at ``s``).
+
+    What the sparse scores are made of: ``einsum("m...k,mkn->m...n", w,
+    table_t[idx])``. Where that gather would be large (:data:`_LOOP_ELEMENTS`)
+    it is a loop over the ``K`` indices instead, each trip gathering ``M`` rows
+    and adding them into the ``[M, ..., N]`` result, so the ``[M, K, N]`` gather
+    is never formed: XLA:CPU writes it out whole and reads it back (64 x 256 x
+    512 floats are 33 MB). Measured on a 2-core host (one weight row, then two;
+    the loop's time first): ``K = 256``, ``N = 512``, ``M = 64``: 19.1 ->
+    1.5 ms and 14.3 -> 3.0 ms; ``N = 256``, ``M = 256``: 35.4 -> 1.8 ms and
+    34.7 -> 3.9 ms; ``N = 64``, ``M = 64``: 1.9 -> 0.29 ms, but 0.78 -> 1.1 ms
+    with two rows (each trip's small multiply costs more than the small gather
+    saves), hence the larger threshold for several rows. With every action of
+    a group batched (:func:`_point_backup`'s vmap) the weights gain a leading
+    axis that this function does not see; that path keeps a batch's gathers
+    under 2^24 floats in all (:func:`_vectorise_actions`), so with RockSample_7_8's
+    group of eight it keeps the einsum (the loop had made its trajectory
+    backups of 8 beliefs 2.4x slower). The sum runs in another order:
+    scores move by round-off, and every vector built from them is a lower bound
+    either way."""
+    M, K = idx.shape
+    lead = w.shape[1:-1]
+    X = int(np.prod(lead, dtype=int))
+    if M * K * table_t.shape[1] < _LOOP_ELEMENTS[X > 1]:
+        out = jnp.einsum("mxk,mkn->mxn", w.reshape(M, -1, K), table_t[idx])
+        return out.reshape((M,) + lead + (table_t.shape[1],))
+    w_t = jnp.moveaxis(w.reshape(M, -1, K), 2, 0)                     # [K, M, X]
+    idx_t = idx.T                                                     # [K, M]
+
+    def add(k, acc):
+        return acc + w_t[k][:, :, None] * table_t[idx_t[k]][:, None, :]
+
+    acc = jnp.zeros((M, w_t.shape[2], table_t.shape[1]), table_t.dtype)
+    return jax.lax.fori_loop(0, K, add, acc, unroll=8).reshape((M,) + lead + (table_t.shape[1],))
+
+
 def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax.Array,
                   support: int | None = None, alphas_t: jax.Array | None = None,
                   obs_support: int | None = None, groups: tuple | None = None,
@@ -211,8 +255,9 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         dense branch (``lax.cond``).
       groups: ``None``, or a static partition of the actions into tuples of
         actions with the same transition rows (:func:`transition_groups`): each
-        group predicts, finds the support and gathers vector rows once (RockSample's
-        eight checks do not move the state). Used on the batched-actions path.
+        group predicts and finds the support once (RockSample's eight checks do
+        not move the state); on the batched-actions path it also gathers the
+        vector rows once.
       obs_per_state: ``None``, or a static ``k`` at least the number of
         observations of non-zero probability in any state under any action
         (:func:`observations_per_state`): the best action's vector is then built
@@ -244,7 +289,7 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         alphas_t = alphas.T if alphas_t is None else alphas_t         # [S, N]
         b_val, b_idx = (jax.lax.top_k(beliefs, support) if belief_support is None
                         else belief_support)                          # [M, K]
-        old_vals_all = jnp.einsum("mk,mkn->mn", b_val, alphas_t[b_idx])
+        old_vals_all = _rows_dot(b_val, b_idx, alphas_t)
     old_best = _argmax(old_vals_all)
     old_vals = jnp.max(old_vals_all, axis=1)
 
@@ -261,14 +306,14 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
 
     def predicted(a):
         """(predict(b, a) [M, S'], and with ``support`` its top entries' indices
-        [M, K], the set's rows there [M, K, N] and a mask [M, K] of the indices
-        to count, or None: all)."""
+        [M, K] and its entries there [M, K] (each state counted once), or
+        None)."""
         # no predicted mass on terminal states is needed: every vector is 0
         # there, so it scores 0, and an observation whose only mass it is
         # picks row 0 with or without it
         pred = _predict_all(model, b_live, a, live=True)              # [M, S']
         if support is None:
-            return pred, None, None, None
+            return pred, None, None
         if one_succ:
             # the successors of the belief's support entries, sorted, each state
             # counted once (two entries can move to one state): every non-zero
@@ -276,13 +321,13 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
             # RockSample_7_8: seven top_k over 12,800 entries per step were half
             # of a trajectory backup (640 beliefs, one core: 705 -> 427 ms)
             idx = jnp.sort(model.next_states[a][b_idx, 0], axis=1)    # [M, K]
-            first = _first_of_runs(idx)
-            return pred, idx, alphas_t[idx], first
+            pred_c = jnp.where(_first_of_runs(idx), jnp.take_along_axis(pred, idx, axis=1), 0.0)
+            return pred, idx, pred_c
         # Only the predicted belief's support matters: with ``support`` at least
         # its size, top_k returns every non-zero entry (and some zeros), so the
         # scores are exact at O(M O N support) instead of O(M O N S).
-        _, idx = jax.lax.top_k(pred, support)                         # [M, K]
-        return pred, idx, alphas_t[idx], None                         # rows [M, K, N]
+        pred_c, idx = jax.lax.top_k(pred, support)                    # [M, K]
+        return pred, idx, pred_c
 
     def backup_action(a, shared=None):
         """(pick int32[M, O], value float32[M]): the vector picked for each
@@ -291,28 +336,32 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         ``b . expect_next(f, a) = predict(b, a) . f``), without building
         ``alpha_a``. ``shared``: :func:`predicted` for an action with the same
         transitions."""
-        pred, idx, rows, first = predicted(a) if shared is None else shared
+        pred, idx, pred_c = predicted(a) if shared is None else shared
 
-        def scores_of(po_k):                                          # [M, k, S'] -> [M, k, N]
+        def scores_of(oi=None):                                       # [M, k, N]
+            """The scores of every vector at each successor ``pred * O[a, :, o]``,
+            for all observations (``oi`` None) or those of int32[M, k] ``oi``."""
             if support is None:
-                return jnp.einsum("mos,ns->mon", po_k, alphas)
-            po_c = jnp.take_along_axis(po_k, idx[:, None, :], axis=2) # [M, k, K]
-            if first is not None:
-                po_c = jnp.where(first[:, None, :], po_c, 0.0)
-            # rows of the transposed set: a row gather is about 8x faster than
-            # the column gather ``alphas[:, idx]`` on XLA:CPU
-            return jnp.einsum("mok,mkn->mon", po_c, rows)
+                o_t = O[a].T[None] if oi is None else O[a].T[oi]      # [(M,) k, S']
+                return jnp.einsum("mos,ns->mon", pred[:, None, :] * o_t, alphas)
+            o_c = O[a][idx]                                           # [M, K, O]
+            if oi is not None:
+                o_c = jnp.take_along_axis(o_c, oi[:, None, :], axis=2)   # [M, K, k]
+            # the successors on the prediction's support only, and the rows of the
+            # transposed set there (a row gather is about 8x faster than the
+            # column gather ``alphas[:, idx]`` on XLA:CPU)
+            return _rows_dot(jnp.swapaxes(o_c, 1, 2) * pred_c[:, None, :], idx, alphas_t)
 
         def picks_all(pred, p_obs):
-            sc = scores_of(pred[:, None, :] * O[a].T[None])          # po: [M, O, S']
+            sc = scores_of()
             return _argmax(sc), jnp.sum(jnp.max(sc, axis=2), axis=1)
 
         def picks_few(pred, p_obs):
             # the other observations (probability zero at b) take row 0, as in
             # the dense backup, and add nothing to the value; only the k
-            # successors are formed ([M, k, S'], not [M, O, S'])
+            # successors are scored
             _, oi = jax.lax.top_k(p_obs, obs_support)                 # [M, k]
-            sc = scores_of(pred[:, None, :] * O[a].T[oi])
+            sc = scores_of(oi)
             pick = jnp.zeros(p_obs.shape, jnp.int32)
             pick = pick.at[jnp.arange(pick.shape[0])[:, None], oi].set(_argmax(sc))
             return pick, jnp.sum(jnp.max(sc, axis=2), axis=1)
@@ -359,12 +408,17 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         if groups is None or len(groups) == A:
             carry, _ = jax.lax.scan(partial(per_action, None), carry, acts)
         else:
-            # a loop over each group's actions, sharing its prediction and gathered
-            # rows (RockSample_7_8's eight checks: one gather instead of eight),
-            # after one loop over the single actions. Against 512 vectors, six
-            # runs each alternating in one process: its last sweep 450-612 ->
-            # 336-396 ms, a trajectory backup 369-468 -> 312-424 ms (a loop
-            # per single action instead had made the backup 10% slower)
+            # a loop over each group's actions, sharing its prediction and support
+            # (RockSample_7_8's eight checks), after one loop over the single
+            # actions. When it also shared the gathered rows ``alphas_t[idx]``
+            # (before :func:`_rows_dot`), against 512 vectors, six runs each
+            # alternating in one process: its last sweep 450-612 -> 336-396 ms, a
+            # trajectory backup 369-468 -> 312-424 ms (a loop per single action
+            # instead had made the backup 10% slower). Without ``obs_support``,
+            # this path is taken where the batched one's gathers would pass 2^24
+            # floats (``M K N > 2^21`` with eight actions); from ``M K N = 2^22``
+            # :func:`_rows_dot` loops over the support and never forms those rows,
+            # and between the two each action gathers its own.
             singles = [g[0] for g in groups if len(g) == 1]
             if singles:
                 carry, _ = jax.lax.scan(partial(per_action, None), carry,
@@ -566,11 +620,10 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
                   else belief_support)                                # [M, K]
 
         def block_max(lo, vecs_t):
-            return jnp.max(jnp.einsum("mk,mkn->mn", rows_of(bv, lo), vecs_t[rows_of(bi, lo)]),
-                           axis=1)
+            return jnp.max(_rows_dot(rows_of(bv, lo), rows_of(bi, lo), vecs_t), axis=1)
 
         def rows_max(r, vecs_t):
-            return jnp.max(jnp.einsum("mk,mkn->mn", bv[r], vecs_t[bi[r]]), axis=1)
+            return jnp.max(_rows_dot(bv[r], bi[r], vecs_t), axis=1)
 
     def values_of(vecs_t, rows=None):
         """float32[M]: each valid belief's best value over the vectors
@@ -828,7 +881,7 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
             a_low = actions[_argmax(b @ alphas.T)]
         elif track:
             bv, bi = _support_values(b, sup)
-            a_low = actions[_argmax(jnp.einsum("kj,kjn->kn", bv, alphas_t[bi]))]
+            a_low = actions[_argmax(_rows_dot(bv, bi, alphas_t))]
         else:
             # the lower bound's greedy action from each belief's ``support``
             # largest entries (exact where they hold its support, as on
@@ -837,7 +890,7 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
             # RockSample_7_8's expansion against 64 vectors 87-94 -> 68-73 ms,
             # against 256 vectors 125-132 -> 90-102 ms
             bv, bi = jax.lax.top_k(b, support)                        # [K, k]
-            a_low = actions[_argmax(jnp.einsum("kj,kjn->kn", bv, alphas_t[bi]))]
+            a_low = actions[_argmax(_rows_dot(bv, bi, alphas_t))]
         a_up = _argmax(b @ q_upper.T)
         if G:
             a_hsvi = _argmax(upper_q(model, bound, b[:G], support, sequential, k))
@@ -866,8 +919,8 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
                 up = sawtooth_values(bound, pot, None, k)
             else:
                 idx = jax.lax.top_k(pred[:G], support)[1]             # [G, K]
-                lo = jnp.max(jnp.einsum("gok,gkn->gon", jnp.take_along_axis(
-                    pot, idx[:, None, :], axis=2), alphas.T[idx]), axis=-1)
+                lo = jnp.max(_rows_dot(jnp.take_along_axis(pot, idx[:, None, :], axis=2),
+                                       idx, alphas_t), axis=-1)
                 up = sawtooth_values(bound, pot, idx)
             gap = jnp.where(p_obs[:G] > 0, jnp.maximum(up - lo, 0.0), 0.0)   # [G, O]
             gap = jnp.where(jnp.sum(gap, axis=1, keepdims=True) > 0, gap, p_obs[:G])
