@@ -1047,6 +1047,19 @@ def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
         for x, y, z in zip(grouped, looped, plain):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-6)
             np.testing.assert_allclose(np.asarray(x), np.asarray(z), rtol=1e-6, atol=1e-6)
+        if support is not None:
+            # the scores looped over the support (no rows gathered, so the
+            # grouped batches are taken whatever their size), batched by group
+            small = 3 * 6 * nO * S                # the group's [3, M, O, S] successors
+            assert not orig(m, 6, 7, support, groups, max_elements=small)
+            monkeypatch.setattr(pbvi_mod, "_LOOP_ELEMENTS", (0, 0))
+            assert orig(m, 6, 7, support, groups, max_elements=small)
+            monkeypatch.setattr(pbvi_mod, "_vectorise_actions",
+                                lambda *a, **k: orig(*a, **k, max_elements=small))
+            batched = pbvi_mod._point_backup(m, B, al, ac, support, groups=groups)
+            for x, y in zip(grouped, batched):
+                np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
+            monkeypatch.undo()
     # every action ties (zero rewards and vectors); action 2 moves as action 0
     # does, so the loops visit the single actions 1, 3, 4 before the group (0, 2)
     T2 = T.copy()

@@ -207,10 +207,12 @@ def _rows_dot(w: jax.Array, idx: jax.Array, table_t: jax.Array) -> jax.Array:
     with two rows (each trip's small multiply costs more than the small gather
     saves), hence the larger threshold for several rows. With every action of
     a group batched (:func:`_point_backup`'s vmap) the weights gain a leading
-    axis that this function does not see; that path keeps a batch's gathers
-    under 2^24 floats in all (:func:`_vectorise_actions`), so with RockSample_7_8's
-    group of eight it keeps the einsum (the loop had made its trajectory
-    backups of 8 beliefs 2.4x slower). The sum runs in another order:
+    axis that this function does not see: below the thresholds the einsum
+    over rows gathered once for the group is kept (RockSample_7_8's trajectory
+    backups of 8 beliefs, with its group of eight checks, were 2.4x slower with
+    the loop); above them the batched loop, which gathers each trip's rows once
+    for the group, beats a loop over its actions (:func:`_vectorise_actions`:
+    32 beliefs against 512 vectors 19.0 -> 11.3 ms). The sum runs in another order:
     scores move by round-off, and every vector built from them is a lower bound
     either way."""
     M, K = idx.shape
@@ -483,13 +485,20 @@ def _vectorise_actions(model: Any, M: int, N: int, support: int | None,
     By groups, RockSample_7_8's eight checks (one group) predict and gather
     their rows once instead of eight times a step, where its thirteen actions
     had run as a loop: a trajectory backup of 640 beliefs against 256 vectors
-    224-268 ms -> 200-229 ms (2026-12-19, one process, alternating)."""
+    224-268 ms -> 200-229 ms (2026-12-19, one process, alternating). Where
+    :func:`_rows_dot` loops over the support (``M K N`` from
+    :data:`_LOOP_ELEMENTS`) no rows are gathered and they are not counted: a
+    backup of 32 beliefs against 512 vectors then runs batched, 19.0 ->
+    11.3 ms."""
     A, O, S = model.num_actions, model.num_obs, model.num_states
     K = S if support is None else support
+    rows = M * K * N
+    if support is not None and rows >= _LOOP_ELEMENTS[O > 1]:
+        rows = 0                      # :func:`_rows_dot` loops: no rows are gathered
     if groups is None or len(groups) == A:
-        return A * M * O * max(N, S) <= max_elements and A * M * K * N <= max_elements
+        return A * M * O * max(N, S) <= max_elements and A * rows <= max_elements
     g = max(len(x) for x in groups)
-    return g * M * O * max(N, S) <= max_elements and g * M * K * N <= max_elements
+    return g * M * O * max(N, S) <= max_elements and g * rows <= max_elements
 
 
 def observations_per_state(model: Any) -> int | None:
