@@ -372,25 +372,30 @@ def _ring_transitions(rng: np.random.Generator, S: int, A: int) -> np.ndarray:
     return T
 
 
-def test_support_restricted_backup_is_exact():
-    """Scoring on the predicted belief's support gives the dense backup exactly."""
-    from pomdpjax.solvers.pbvi import _max_pred_support, _point_backup, _support_bucket
-
-    rng = np.random.default_rng(2)
-    S, A, nO = 40, 3, 4
+def _ring_problem(rng: np.random.Generator, S: int = 40, A: int = 3, nO: int = 4):
+    """A ring model (:func:`_ring_transitions`), six beliefs with three states
+    each, and nine random vectors with their actions: the support tests' case."""
     T = _ring_transitions(rng, S, A)
     m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
                                rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
     B = np.zeros((6, S), np.float32)
     for i in range(6):
         B[i, rng.choice(S, 3, replace=False)] = rng.dirichlet([1, 1, 1])
-    B = jnp.asarray(B)
+    al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
+    ac = jnp.asarray(rng.integers(0, A, 9), jnp.int32)
+    return m, jnp.asarray(B), al, ac
+
+
+def test_support_restricted_backup_is_exact():
+    """Scoring on the predicted belief's support gives the dense backup exactly."""
+    from pomdpjax.solvers.pbvi import _max_pred_support, _point_backup, _support_bucket
+
+    m, B, al, ac = _ring_problem(np.random.default_rng(2))
+    S = m.num_states
     k = int(_max_pred_support(m, B))
     assert k <= 6
     sup = _support_bucket(k, S)
     assert sup == 16
-    al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
-    ac = jnp.asarray(rng.integers(0, A, 9), jnp.int32)
     dense = _point_backup(m, B, al, ac)
     sparse = _point_backup(m, B, al, ac, sup)
     for x, y in zip(dense, sparse):
@@ -999,17 +1004,9 @@ def test_rows_dot_loop_and_einsum_agree_with_numpy(monkeypatch):
         one = pbvi_mod._rows_dot(jnp.asarray(w[:, 0]), jnp.asarray(idx), jnp.asarray(tab))
         assert one.shape == (M, N)
         np.testing.assert_allclose(np.asarray(one), want[:, 0], rtol=1e-5, atol=1e-5)
-    S, A, nO = 40, 3, 4
-    T = _ring_transitions(rng, S, A)
-    m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
-                               rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
-    B = np.zeros((6, S), np.float32)
-    for i in range(6):
-        B[i, rng.choice(S, 3, replace=False)] = rng.dirichlet([1, 1, 1])
-    al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
-    ac = jnp.asarray(rng.integers(0, A, 9), jnp.int32)
-    dense = pbvi_mod._point_backup(m, jnp.asarray(B), al, ac)
-    looped = pbvi_mod._point_backup(m, jnp.asarray(B), al, ac, 16)
+    m, B, al, ac = _ring_problem(rng)
+    dense = pbvi_mod._point_backup(m, B, al, ac)
+    looped = pbvi_mod._point_backup(m, B, al, ac, 16)
     for x, y in zip(dense, looped):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
 
