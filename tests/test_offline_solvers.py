@@ -674,6 +674,35 @@ def test_one_successor_support_counts_merged_states_once():
     sparse = _point_backup(m, jnp.asarray(B), al, ac, 16)
     for x, y in zip(dense, sparse):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
+    # with predecessor lists the prediction is taken at the successors only
+    # (``_predict_at``), with the observations' probabilities summed from those
+    # entries where ``obs_support`` needs them; and with lists of the live
+    # states only, where a terminal state has too many predecessors
+    from pomdpjax.solvers.pbvi import _Predecessors, _with_predecessor_lists
+
+    mp = _with_predecessor_lists(m)
+    assert isinstance(mp, _Predecessors) and mp.prev_exact
+    for obs_support in (None, nO):
+        got = _point_backup(mp, jnp.asarray(B), al, ac, 16, obs_support=obs_support)
+        for x, y in zip(dense, got):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
+    T2 = T.copy()
+    T2[0, ::2] = 0.0
+    T2[0, ::2, S - 1] = 1.0                                  # 32 states can end under 0
+    T2[:, S - 1] = 0.0
+    T2[:, S - 1, S - 1] = 1.0
+    term = np.zeros(S, bool)
+    term[S - 1] = True
+    m2 = to_sparse(pomdpjax.tabular_pomdp(T2, np.asarray(m.O), rng.normal(size=(A, S)),
+                                          np.full(S, 1.0 / S), 0.9, terminal=term))
+    mp2 = _with_predecessor_lists(m2)
+    assert isinstance(mp2, _Predecessors) and not mp2.prev_exact
+    al2 = jnp.where(jnp.asarray(term)[None], 0.0, al)
+    want = _point_backup(m2, jnp.asarray(B), al2, ac)
+    for obs_support in (None, nO):
+        got = _point_backup(mp2, jnp.asarray(B), al2, ac, 16, obs_support=obs_support)
+        for x, y in zip(want, got):
+            np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
 
 
 def test_lower_support_leaves_the_few_wide_beliefs_to_dense_backups():

@@ -307,15 +307,12 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
     one_succ = support is not None and getattr(model, "num_successors", None) == 1
 
     def predicted(a):
-        """(predict(b, a) [M, S'], and with ``support`` its top entries' indices
-        [M, K] and its entries there [M, K] (each state counted once), or
-        None)."""
+        """(predict(b, a) [M, S'] (None where the next two hold all of it), and
+        with ``support`` its top entries' indices [M, K] and its entries there
+        [M, K] (each state counted once), or None)."""
         # no predicted mass on terminal states is needed: every vector is 0
         # there, so it scores 0, and an observation whose only mass it is
         # picks row 0 with or without it
-        pred = _predict_all(model, b_live, a, live=True)              # [M, S']
-        if support is None:
-            return pred, None, None
         if one_succ:
             # the successors of the belief's support entries, sorted, each state
             # counted once (two entries can move to one state): every non-zero
@@ -323,8 +320,19 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
             # RockSample_7_8: seven top_k over 12,800 entries per step were half
             # of a trajectory backup (640 beliefs, one core: 705 -> 427 ms)
             idx = jnp.sort(model.next_states[a][b_idx, 0], axis=1)    # [M, K]
-            pred_c = jnp.where(_first_of_runs(idx), jnp.take_along_axis(pred, idx, axis=1), 0.0)
-            return pred, idx, pred_c
+            first = _first_of_runs(idx)
+            if isinstance(model, _Predecessors):
+                # the prediction at those K states only, along their predecessor
+                # lists (live ones serve: see _predict_all), never over all S'
+                # states: RockSample_7_8, 8 beliefs, 0.15-0.18 -> 0.09-0.10 ms
+                # per action, 32 beliefs 0.37 -> 0.27-0.29 ms
+                pred_c = _predict_at(model, b_live, a, idx)
+                return None, idx, jnp.where(first, pred_c, 0.0)
+            pred = _predict_all(model, b_live, a, live=True)          # [M, S']
+            return pred, idx, jnp.where(first, jnp.take_along_axis(pred, idx, axis=1), 0.0)
+        pred = _predict_all(model, b_live, a, live=True)              # [M, S']
+        if support is None:
+            return pred, None, None
         # Only the predicted belief's support matters: with ``support`` at least
         # its size, top_k returns every non-zero entry (and some zeros), so the
         # scores are exact at O(M O N support) instead of O(M O N S).
@@ -371,7 +379,8 @@ def _point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: ja
         if obs_support is None:
             pick, fut_val = picks_all(pred, None)
         else:
-            p_obs = pred @ O[a]                                       # [M, O]
+            p_obs = (pred @ O[a] if pred is not None                  # [M, O]
+                     else jnp.einsum("mk,mko->mo", pred_c, O[a][idx]))
             few = jnp.all(jnp.sum(p_obs > 0, axis=1) <= obs_support)
             pick, fut_val = jax.lax.cond(few, picks_few, picks_all, pred, p_obs)
         return pick, r_live[:, a] + gamma * fut_val
@@ -1095,6 +1104,21 @@ def _gather_predecessors(model: _Predecessors, rows: jax.Array, a) -> jax.Array:
     out = rows[idx[:, 0]] * w[:, 0, None]
     for j in range(1, idx.shape[-1]):
         out = out + rows[idx[:, j]] * w[:, j, None]
+    return out
+
+
+def _predict_at(model: _Predecessors, beliefs: jax.Array, a, idx: jax.Array) -> jax.Array:
+    """float32[M, K]: ``predict(b, a)[idx]`` for beliefs float32[M, S] and
+    states int32[M, K], gathered along the predecessor lists of those states
+    only (the sum written out term by term; live lists: as in
+    :func:`_predict_all` with ``live``)."""
+    M = beliefs.shape[0]
+    rows = jnp.concatenate([beliefs, jnp.zeros((M, 1), beliefs.dtype)], axis=1)
+    prev, w = model.prev_states[a][idx], model.prev_probs[a][idx]      # [M, K, D]
+    vals = jnp.take_along_axis(rows, prev.reshape(M, -1), axis=1).reshape(prev.shape)
+    out = vals[..., 0] * w[..., 0]
+    for j in range(1, prev.shape[-1]):
+        out = out + vals[..., j] * w[..., j]
     return out
 
 
