@@ -476,6 +476,36 @@ def test_sweep_that_fills_its_buffer_keeps_the_old_set(tiger):
         assert np.all(np.max(B @ new_a.T, axis=1) >= old - 1e-5)
 
 
+def test_sweep_writes_into_donated_buffers_and_host_rows_outlive_them(tiger):
+    """A sweep given last sweep's outputs as ``out`` builds the same set as one
+    that allocates its own; the host copy of its rows survives the buffers'
+    donation to the next sweep; a buffer of the wrong size is refused."""
+    from pomdpjax.solvers.pbvi import _perseus_sweep, _sweep_rows, _sweep_set, _zero_rows
+
+    m = linear_model(tiger)
+    p = np.linspace(0.02, 0.98, 12).astype(np.float32)
+    B = jnp.asarray(np.stack([p, 1.0 - p], axis=1))
+    al = np.asarray([[-20.0, -20.0]], np.float32)
+    ac = np.zeros((1,), np.int32)
+    args = (m, jax.random.key(3), B, jnp.ones(12, bool), jnp.asarray(al), jnp.asarray(ac))
+    ref_a, ref_u, ref_n, _ = _perseus_sweep(*args, batch=2)
+    n_rows = _sweep_rows(12, 1, 2, False)
+    assert ref_a.shape == (n_rows, 2)
+    stale = _zero_rows(n_rows, 2)
+    stale = (stale[0] + 7.0, stale[1])          # rows past the count hold anything
+    buf_a, buf_u, n, complete = _perseus_sweep(*args, batch=2, out=stale)
+    assert int(n) == int(ref_n) > 0
+    new_a, new_u = _sweep_set(buf_a, buf_u, n, complete, al, ac)
+    np.testing.assert_array_equal(new_a[:int(n)], np.asarray(ref_a)[:int(n)])
+    np.testing.assert_array_equal(new_u[:int(n)], np.asarray(ref_u)[:int(n)])
+    kept = new_a.copy()
+    _perseus_sweep(*args[:1], jax.random.key(4), *args[2:], batch=2, out=(buf_a, buf_u))
+    assert buf_a.is_deleted()                   # donated, and written over
+    np.testing.assert_array_equal(new_a, kept)
+    with pytest.raises(ValueError, match="out must be"):
+        _perseus_sweep(*args, batch=2, out=_zero_rows(n_rows + 1, 2))
+
+
 def test_initial_beliefs_are_b0s_children_and_the_corners(tiger):
     """Tiger's children of b0 by hand: listening gives (.85, .15) and (.15, .85);
     opening resets to (.5, .5) whatever is heard. Then the point masses. Fewer

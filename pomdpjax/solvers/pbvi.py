@@ -552,14 +552,20 @@ _UNROLL_OBS = 32
 _ROWS = 64
 
 
+def _sweep_rows(M: int, N: int, batch: int, mixed: bool) -> int:
+    """Rows of :func:`_perseus_sweep`'s output for ``M`` beliefs, ``N`` vectors,
+    batches of ``batch`` and (``mixed``) wide beliefs among narrow ones."""
+    return min(M, max(2 * N, 8 * batch)) + (2 * batch if mixed else batch)
+
+
 @partial(jax.jit, static_argnames=("batch", "support", "obs_support", "groups", "obs_per_state",
-                                   "wide_batch", "pending_only"))
+                                   "wide_batch", "pending_only"), donate_argnames=("out",))
 def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, support: int | None = None,
                    obs_support: int | None = None, groups: tuple | None = None,
                    obs_per_state: int | None = None, wide: jax.Array | None = None,
                    wide_idx: jax.Array | None = None, belief_support: tuple | None = None,
                    wide_batch: int | None = None, pending_only: bool = True,
-                   always: jax.Array | None = None):
+                   always: jax.Array | None = None, out: tuple | None = None):
     """One Perseus sweep, entirely on device (one ``lax.while_loop``).
 
     Repeatedly picks ``batch`` beliefs at random among those whose value has not
@@ -601,6 +607,12 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
         with the corner beliefs (:func:`_initial_beliefs`), stayed at -6.5365
         for 18 sweeps (seed 6) while one backup of ``b0`` against the vectors
         built by then gave -6.014.
+      out: ``None``, or ``(float32[C, S], int32[C])`` (``C`` as below,
+        :func:`_sweep_rows`), buffers the new set is written into, donated: the
+        caller passes the last sweep's outputs back, so no rows are zeroed or
+        allocated (rows past ``count`` keep what they held). RockSample_7_8's
+        1,056 x 12,800 output: zeroing it and the loop's copy of it had been
+        17-60 ms of each 170-290 ms sweep.
 
     Returns:
       ``(new_alphas float32[C, S], new_actions int32[C], count, complete)``,
@@ -681,9 +693,15 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     # RockSample_7_8 1.18-1.31 -> 1.00-1.08, TagAvoid 1.78-1.87 -> 1.48-1.65.
     # A sweep that fills its buffer stops with beliefs pending (``complete``
     # False) and the caller keeps the old set as well (:func:`_sweep_set`).
-    cap = min(M, max(2 * alphas.shape[0], 8 * batch)) + (2 * batch if mixed else batch)
-    buf_a = jnp.zeros((cap, S), jnp.float32)
-    buf_u = jnp.zeros((cap,), jnp.int32)
+    cap = _sweep_rows(M, alphas.shape[0], batch, mixed)
+    if out is None:
+        buf_a = jnp.zeros((cap, S), jnp.float32)
+        buf_u = jnp.zeros((cap,), jnp.int32)
+    else:
+        buf_a, buf_u = out
+        if buf_a.shape != (cap, S) or buf_u.shape != (cap,):
+            raise ValueError(f"out must be float32[{cap}, {S}] and int32[{cap}] buffers, got "
+                             f"{buf_a.shape} and {buf_u.shape}")
     v_new = jnp.full((M,), -jnp.inf, jnp.float32)
 
     always = jnp.zeros((M,), bool) if always is None else always
@@ -748,15 +766,29 @@ def _perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int, supp
     return buf_a, buf_u, n, ~jnp.any(todo(v_new, done))
 
 
+def _host_rows(x: jax.Array, n: int) -> np.ndarray:
+    """A host copy of the first ``n`` rows of ``x`` that holds no reference to
+    its buffer. On a CPU ``np.asarray(x)`` is a view of the buffer, kept with
+    ``x``, and JAX then copies a donated ``x`` instead of reusing it; the
+    DLPack view here is dropped once its rows are copied."""
+    if next(iter(x.devices())).platform == "cpu":
+        view = np.from_dlpack(x)
+        rows = np.array(view[:n])
+        del view
+        return rows
+    return np.asarray(x)[:n]
+
+
 def _sweep_set(buf_a: jax.Array, buf_u: jax.Array, count: Any, complete: Any,
                alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The new set from :func:`_perseus_sweep`'s outputs, on the host: its
     first ``count`` rows, followed by the old set ``alphas`` float32[N, S],
     ``actions`` int32[N] when the sweep stopped with beliefs pending (its
     buffer full), so that no belief's value falls. Sliced on the host: slicing
-    the device array compiles a program per count."""
+    the device array compiles a program per count. The rows are copied
+    (:func:`_host_rows`), so the buffers can be donated to the next sweep."""
     count = int(count)
-    new_a, new_u = np.asarray(buf_a)[:count], np.asarray(buf_u)[:count]
+    new_a, new_u = _host_rows(buf_a, count), _host_rows(buf_u, count)
     if not bool(complete):
         new_a = np.concatenate([new_a, np.asarray(alphas, np.float32)])
         new_u = np.concatenate([new_u, np.asarray(actions, np.int32)])
@@ -1376,6 +1408,13 @@ def _belief_buffer(buf: jax.Array | None, n_dev: int, beliefs: list, b0: np.ndar
     return _put_rows(buf, device_array(idx, idx.dtype), device_array(rows, np.float32)), M
 
 
+@partial(jax.jit, static_argnames=("n", "S"))
+def _zero_rows(n: int, S: int) -> tuple[jax.Array, jax.Array]:
+    """``(float32[n, S], int32[n])`` zeros, made on device (one program; an
+    upload from the host would copy every row)."""
+    return jnp.zeros((n, S), jnp.float32), jnp.zeros((n,), jnp.int32)
+
+
 @partial(jax.jit, static_argnames=("n",))
 def _broadcast_rows(row: jax.Array, n: int) -> jax.Array:
     """float32[n, S]: ``n`` copies of ``row``."""
@@ -1821,6 +1860,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     archive.add(alphas, actions)
     beliefs = [b0]
     B_dev, n_dev = None, 0         # the sweep's belief buffer, on device (its first n_dev rows)
+    sweep_out = None               # the sweep's output buffers (donated from sweep to sweep)
     sup_buf = None                 # its rows' top_k (:func:`_support_buffer`)
     seen = set(_keys_to_int(k0))   # the beliefs' keys (:func:`_belief_keys`)
     key = jax.random.key(seed)
@@ -2015,18 +2055,24 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         always = np.zeros(cap_m, bool)
         always[0] = True
         always[rows] = True
+        sweep_b = int(min(batch, cap_m))
+        n_out = _sweep_rows(cap_m, cap_a, sweep_b, sup is not None and wide is not None)
+        if sweep_out is None or sweep_out[0].shape[0] != n_out:
+            sweep_out = _zero_rows(n_out, S)
         buf_a, buf_u, count, complete = _perseus_sweep(model, k, B_dev, device_array(valid, bool),
                                              al_pad, ac_pad,
-                                             batch=int(min(batch, cap_m)), support=sup,
+                                             batch=sweep_b, support=sup,
                                              obs_support=obs_support, groups=groups,
                                              obs_per_state=obs_k, wide=wide,
                                              wide_idx=wide_idx, wide_batch=wide_batch,
                                              belief_support=None if sup_buf is None
                                              else sup_buf[:2],
-                                             always=device_array(always, bool))
+                                             always=device_array(always, bool),
+                                             out=sweep_out)
         # ``keep_all_vectors`` keeps the old set as an incomplete sweep does
         new_a, new_u = _sweep_set(buf_a, buf_u, count, bool(complete) and not keep_all_vectors,
                                   alphas, actions)
+        sweep_out = (buf_a, buf_u)     # the next sweep writes into them
         alphas, actions = _dedupe(new_a, new_u)
         archive.add(alphas, actions, distinct=True)
         if not np.all(np.isfinite(alphas)):
