@@ -253,14 +253,18 @@ def test_pbvi_tiger_bounds_and_monotone(tiger_pbvi, tiger):
 
 def test_pbvi_records_a_bound_raised_by_a_trajectory_backup(tiger):
     """On Tiger every trajectory backup raises the bound at b0 before its sweep
-    does: the history holds a point after each (one more per sweep), and a run
-    whose target such a point meets stops there, before that sweep. Its lower
-    bound is then the returned policy's value at b0, with the default archive
-    and with the last set alone, and never above V*."""
+    could: the history holds a point after each (one more per sweep), and a run
+    whose target such a point meets stops there, before that sweep. The pass
+    backs up b0 itself last, against the set the sweep's backup of b0 then
+    uses, so the sweeps add nothing there. The lower bound is the returned
+    policy's value at b0, with the default archive and with the last set
+    alone, and never above V*."""
     full = pbvi(tiger, 30.0, seed=0, max_sweeps=4)
     hist = np.asarray(full.history)
     assert len(hist) == 2 * full.iterations + 1
-    assert np.all(np.diff(hist[:, 1]) > 0)
+    rises = np.diff(hist[:, 1])
+    assert np.all(rises[0::2] > 0)                # the trajectory backups
+    np.testing.assert_allclose(rises[1::2], 0.0, atol=1e-5)   # the sweeps after them
     target = float(hist[3, 1])          # the second expansion's trajectory backup
     for kind in ("all", "final"):
         r = pbvi(tiger, 30.0, seed=0, target_lower=target, policy_vectors=kind)
@@ -504,6 +508,35 @@ def test_sweep_writes_into_donated_buffers_and_host_rows_outlive_them(tiger):
     np.testing.assert_array_equal(new_a, kept)
     with pytest.raises(ValueError, match="out must be"):
         _perseus_sweep(*args, batch=2, out=_zero_rows(n_rows + 1, 2))
+
+
+def test_trajectory_backup_backs_up_the_root_last(tiger):
+    """Tiger, the set {(-30, -30)}, one trajectory of one step, b1 = (.85, .15).
+    By hand: b1's backup is listen, -1 + .95 (-30) = -29.5 in both states
+    (opening the right door: .85 (10) + .15 (-100) + .95 (-30) = -35). With
+    ``root`` b0 = (.5, .5), backed up after b1 against the set and b1's
+    vector: listen, -1 + .95 (-29.5) = -29.025; without it, b0 is worth -29.5
+    under the new vectors. The trajectory's own rows do not change."""
+    from pomdpjax.solvers.pbvi import _trajectory_backup
+
+    m = linear_model(tiger)
+    tb = jnp.asarray([[[0.85, 0.15]]], jnp.float32)
+    tok = jnp.asarray([[True]])
+    al = jnp.asarray([[-30.0, -30.0]], jnp.float32)
+    ac = jnp.zeros((1,), jnp.int32)
+    b0 = jnp.asarray([0.5, 0.5], jnp.float32)
+    plain_a, plain_u = _trajectory_backup(m, tb, tok, al, ac)
+    got_a, got_u = _trajectory_backup(m, tb, tok, al, ac, root=b0)
+    assert plain_a.shape == (1, 2) and got_a.shape == (2, 2)
+    np.testing.assert_allclose(np.asarray(plain_a), [[-29.5, -29.5]], atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(got_a[:1]), np.asarray(plain_a))
+    np.testing.assert_allclose(np.asarray(got_a[1]), [-29.025, -29.025], atol=1e-5)
+    listen = int(np.asarray(plain_u)[0])
+    assert int(np.asarray(got_u)[1]) == listen
+    # the sparse path (tracked supports) gives the same root vector
+    sp_a, _ = _trajectory_backup(m, tb, tok, al, ac, support=2, root=b0,
+                                 traj_support=jnp.asarray([[[0, 1]]], jnp.int32))
+    np.testing.assert_allclose(np.asarray(sp_a), np.asarray(got_a), atol=1e-5)
 
 
 def test_initial_beliefs_are_b0s_children_and_the_corners(tiger):

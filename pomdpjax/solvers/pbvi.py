@@ -799,7 +799,8 @@ def _sweep_set(buf_a: jax.Array, buf_u: jax.Array, count: Any, complete: Any,
 def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | None = None,
                        window: int = 4, obs_support: int | None = None,
                        groups: tuple | None = None, obs_per_state: int | None = None,
-                       wide: jax.Array | None = None, traj_support: jax.Array | None = None):
+                       wide: jax.Array | None = None, traj_support: jax.Array | None = None,
+                       root: jax.Array | None = None):
     """Back up trajectory beliefs from the last step to the first (HSVI-style).
 
     Each step is backed up against the set plus the vectors of the ``window``
@@ -823,19 +824,34 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         belief's support (repeats allowed), as :func:`_simulate_beliefs` tracks
         them for one-successor models: they replace the backup's ``top_k`` of
         every step's beliefs (RockSample_7_8: 8 x 12,800 entries, 0.75 ms a step).
+      root: ``None``, or float32[S], the trajectories' first belief (``b0``,
+        within ``support``): backed up last, as one more step, against the set
+        and the first steps' new vectors, so that the value at ``b0`` rises
+        with this pass rather than with the next sweep's backup of it.
 
     Returns:
-      ``(float32[H K, S], int32[H K])``: the new vectors, step by step from the
-      last (rows that did not improve their belief are copies of row 0 of the
-      set). The set itself is not returned: the caller holds it, and joining
-      the two here had copied RockSample_7_8's 256 x 12,800 set into a new
-      buffer and back to the host in every expansion.
+      ``(float32[H' K, S], int32[H' K])``, ``H' = H`` (``H + 1`` with
+      ``root``): the new vectors, step by step from the last, the root's in
+      the first of the last ``K`` rows (rows that did not improve their belief
+      are copies of row 0 of the set). The set itself is not returned: the
+      caller holds it, and joining the two here had copied RockSample_7_8's
+      256 x 12,800 set into a new buffer and back to the host in every
+      expansion.
     """
     H, K, S = traj_b.shape
     C = alphas.shape[0]
     W = max(1, min(int(window), H))
     lists = None if obs_per_state is None else _obs_lists(model, obs_per_state)
     ok = traj_ok if (support is None or wide is None) else traj_ok & ~wide
+    if root is not None:
+        # the root as step -1: its row first, the step's other rows unused
+        traj_b = jnp.concatenate([jnp.broadcast_to(root, (1, K, S)), traj_b])
+        ok = jnp.concatenate([(jnp.arange(K) == 0)[None], ok])
+        if traj_support is not None:
+            r_sup = jnp.sort(jax.lax.top_k(root, traj_support.shape[-1])[1])
+            traj_support = jnp.concatenate(
+                [jnp.broadcast_to(r_sup, (1, K) + r_sup.shape), traj_support])
+        H = H + 1
     # working set: the set, then a ring of the last W steps' vectors
     work = jnp.concatenate([alphas, jnp.broadcast_to(alphas[:1], (W * K, S))])
     worku = jnp.concatenate([actions, jnp.broadcast_to(actions[:1], (W * K,))])
@@ -1679,7 +1695,13 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         redundant vectors).
       trajectory_backups: after each expansion, back up the new trajectories'
         beliefs from their last step to their first (carries value back along a
-        whole trajectory at once), before the Perseus sweep.
+        whole trajectory at once), then ``b0`` (unless it is wider than the
+        support), before the Perseus sweep. Backing up ``b0`` in the pass
+        rather than in the sweep after it: RockSample_7_8, seeds 0-9, four
+        alternating runs of each, time to SARSOP's 1 s bound summed over the
+        seeds 10.4-12.9 s -> 10.1-11.2 s (medians over seeds 0-4 1.07-1.45 s
+        -> 1.07-1.18 s); Hallway, Hallway2 and TagAvoid (whose ``b0`` is wide)
+        level.
       sparse_beliefs: score vectors only on the supports of the beliefs and of
         their predictions (exact, and ``S / support`` times cheaper where beliefs
         are concentrated, as in RockSample or Tag). The support is one static
@@ -1991,6 +2013,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                                   obs_support=obs_support, groups=groups,
                                                   obs_per_state=obs_k, wide=traj_wide,
                                                   traj_support=new_sup if lsup == support
+                                                  else None,
+                                                  root=b0_j if (lsup is None or widths[0] <= lsup)
                                                   else None)
                 # the set and its new vectors, joined on the host (the set is here)
                 new_a = np.asarray(buf_a)
