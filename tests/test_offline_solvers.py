@@ -539,6 +539,31 @@ def test_trajectory_backup_backs_up_the_root_last(tiger):
     np.testing.assert_allclose(np.asarray(sp_a), np.asarray(got_a), atol=1e-5)
 
 
+def test_trajectory_backup_writes_every_row_of_donated_buffers(tiger):
+    """Buffers passed as ``out`` (the last call's, donated) give the rows of
+    fresh ones, a skipped step's (every trajectory ended) included, whatever
+    they held; a buffer of the wrong size is refused."""
+    from pomdpjax.solvers.pbvi import _trajectory_backup, _zero_rows
+
+    m = linear_model(tiger)
+    tb = jnp.asarray([[[0.85, 0.15], [0.5, 0.5]], [[0.97, 0.03], [0.5, 0.5]],
+                      [[0.5, 0.5], [0.5, 0.5]]], jnp.float32)
+    tok = jnp.asarray([[True, True], [True, False], [False, False]])   # step 2 skipped
+    al = jnp.asarray([[-30.0, -30.0], [-40.0, 5.0]], jnp.float32)
+    ac = jnp.asarray([1, 2], jnp.int32)
+    b0 = jnp.asarray([0.5, 0.5], jnp.float32)
+    for kw in ({}, {"support": 2}):
+        ref_a, ref_u = _trajectory_backup(m, tb, tok, al, ac, root=b0, **kw)
+        stale = (jnp.full((8, 2), 123.0, jnp.float32), jnp.full((8,), 7, jnp.int32))
+        got_a, got_u = _trajectory_backup(m, tb, tok, al, ac, root=b0, out=stale, **kw)
+        assert stale[0].is_deleted()             # donated
+        np.testing.assert_array_equal(np.asarray(got_a), np.asarray(ref_a))
+        np.testing.assert_array_equal(np.asarray(got_u), np.asarray(ref_u))
+        np.testing.assert_array_equal(np.asarray(got_a[:2]), np.asarray(al[:1].repeat(2, 0)))
+    with pytest.raises(ValueError, match="out must be"):
+        _trajectory_backup(m, tb, tok, al, ac, out=_zero_rows(8, 2))
+
+
 def test_initial_beliefs_are_b0s_children_and_the_corners(tiger):
     """Tiger's children of b0 by hand: listening gives (.85, .15) and (.15, .85);
     opening resets to (.5, .5) whatever is heard. Then the point masses. Fewer
@@ -1411,12 +1436,15 @@ def test_support_buffer_broadcasts_the_top_k_of_copied_rows():
         r = np.zeros(S, np.float32)
         r[rng.choice(S, 5, replace=False)] = rng.dirichlet(np.ones(5))
         beliefs.append(r)
-    buf, n = _belief_buffer(None, 0, beliefs, b0, 256)
-    want = np.concatenate([np.stack(beliefs), np.repeat(b0[None], 256 - 70, 0)])
-    np.testing.assert_array_equal(np.asarray(buf), want)
-    assert n == 70
+    src = jnp.asarray(np.stack(beliefs) * 2.0)          # normalised as they are written
+    pending = [(src, np.arange(0, 70, 2)), (src, np.arange(1, 70, 2))]
+    buf, n = _belief_buffer(None, 0, pending, b0, 256)
+    order = np.concatenate([np.arange(0, 70, 2), np.arange(1, 70, 2)])
+    want = np.concatenate([b0[None], np.stack(beliefs)[order], np.repeat(b0[None], 256 - 71, 0)])
+    np.testing.assert_allclose(np.asarray(buf), want, rtol=1e-6)
+    assert n == 71 and pending == []
     sup = _support_buffer(None, buf, 0, n, 8, copies_after=True)
-    v, i = jax.lax.top_k(jnp.asarray(want), 8)
+    v, i = jax.lax.top_k(buf, 8)
     np.testing.assert_array_equal(np.asarray(sup[0]), np.asarray(v))
     np.testing.assert_array_equal(np.asarray(sup[1]), np.asarray(i))
 

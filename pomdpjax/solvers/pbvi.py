@@ -795,12 +795,13 @@ def _sweep_set(buf_a: jax.Array, buf_u: jax.Array, count: Any, complete: Any,
     return new_a, new_u
 
 
-@partial(jax.jit, static_argnames=("support", "window", "obs_support", "groups", "obs_per_state"))
+@partial(jax.jit, static_argnames=("support", "window", "obs_support", "groups", "obs_per_state"),
+         donate_argnames=("out",))
 def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | None = None,
                        window: int = 4, obs_support: int | None = None,
                        groups: tuple | None = None, obs_per_state: int | None = None,
                        wide: jax.Array | None = None, traj_support: jax.Array | None = None,
-                       root: jax.Array | None = None):
+                       root: jax.Array | None = None, out: tuple | None = None):
     """Back up trajectory beliefs from the last step to the first (HSVI-style).
 
     Each step is backed up against the set plus the vectors of the ``window``
@@ -828,6 +829,12 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         within ``support``): backed up last, as one more step, against the set
         and the first steps' new vectors, so that the value at ``b0`` rises
         with this pass rather than with the next sweep's backup of it.
+      out: ``None``, or ``(float32[H' K, S], int32[H' K])`` buffers (the last
+        call's outputs) the vectors are written into, donated: every row is
+        written, so nothing of what they held remains. Fresh output buffers,
+        and the copy of ``traj_b`` that putting the root in front of it had
+        made, were 20 ms of each 150 ms call on RockSample_7_8 (most of it
+        the first touch of new memory).
 
     Returns:
       ``(float32[H' K, S], int32[H' K])``, ``H' = H`` (``H + 1`` with
@@ -843,29 +850,46 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
     W = max(1, min(int(window), H))
     lists = None if obs_per_state is None else _obs_lists(model, obs_per_state)
     ok = traj_ok if (support is None or wide is None) else traj_ok & ~wide
+    H0 = H
     if root is not None:
-        # the root as step -1: its row first, the step's other rows unused
-        traj_b = jnp.concatenate([jnp.broadcast_to(root, (1, K, S)), traj_b])
+        # the root as step -1: its row first, the step's other rows unused (the
+        # step's beliefs are selected in the loop: putting them in front of
+        # ``traj_b`` copied it whole)
         ok = jnp.concatenate([(jnp.arange(K) == 0)[None], ok])
+        root_b = jnp.broadcast_to(root, (K, S))
         if traj_support is not None:
             r_sup = jnp.sort(jax.lax.top_k(root, traj_support.shape[-1])[1])
-            traj_support = jnp.concatenate(
-                [jnp.broadcast_to(r_sup, (1, K) + r_sup.shape), traj_support])
+            root_sup = jnp.broadcast_to(r_sup, (K,) + r_sup.shape)
         H = H + 1
+
+    def step_of(x, x_root, d):
+        """Step ``d`` of x [H0, ...] (the root's ``x_root`` where ``root`` makes
+        the steps one more)."""
+        if root is None:
+            return x[d]
+        return jnp.where(d == 0, x_root, x[jnp.maximum(d - 1, 0)])
     # working set: the set, then a ring of the last W steps' vectors
     work = jnp.concatenate([alphas, jnp.broadcast_to(alphas[:1], (W * K, S))])
     worku = jnp.concatenate([actions, jnp.broadcast_to(actions[:1], (W * K,))])
     # sparse scoring gathers rows of the transposed set: keep both layouts rather
     # than transposing the working set at every step (30 ms on RockSample)
     workt = work.T if support is not None else jnp.zeros((0, 0), jnp.float32)
-    out = jnp.broadcast_to(alphas[:1], (H * K, S))
-    outu = jnp.broadcast_to(actions[:1], (H * K,))
+    if out is None:
+        out = jnp.broadcast_to(alphas[:1], (H * K, S))
+        outu = jnp.broadcast_to(actions[:1], (H * K,))
+    else:
+        out, outu = out
+        if out.shape != (H * K, S) or outu.shape != (H * K,):
+            raise ValueError(f"out must be float32[{H * K}, {S}] and int32[{H * K}] buffers, "
+                             f"got {out.shape} and {outu.shape}")
 
     def backup(i, c):
         work, worku, workt, out, outu = c
         d = H - 1 - i
-        bsup = None if traj_support is None else _support_values(traj_b[d], traj_support[d])
-        al, ac, val, _, old_v = _point_backup(model, traj_b[d], work, worku, support,
+        bel = step_of(traj_b, None if root is None else root_b, d)
+        bsup = None if traj_support is None else _support_values(
+            bel, step_of(traj_support, None if root is None else root_sup, d))
+        al, ac, val, _, old_v = _point_backup(model, bel, work, worku, support,
                                               workt if support is not None else None,
                                               obs_support, groups, obs_per_state, lists,
                                               belief_support=bsup)
@@ -875,16 +899,35 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         slot = C + (i % W) * K
         work = jax.lax.dynamic_update_slice(work, al, (slot, 0))
         worku = jax.lax.dynamic_update_slice(worku, ac, (slot,))
-        if support is not None:
-            workt = jax.lax.dynamic_update_slice(workt, al.T, (0, slot))
         out = jax.lax.dynamic_update_slice(out, al, (i * K, 0))
         outu = jax.lax.dynamic_update_slice(outu, ac, (i * K,))
         return work, worku, workt, out, outu
 
     def body(i, c):
+        if support is not None:
+            # the last step's new vectors join the transposed layout here, read
+            # back from ``work`` (a loop carry, so a plain read): written at the
+            # end of that step, XLA:CPU fused the transposed write with a second,
+            # transposed computation of the vectors (0.44 ms of each 2 ms step on
+            # RockSample_7_8). Done at every step, skipped ones too, so that
+            # ``workt`` is ``work.T`` whenever a step begins (at the first, it
+            # rewrites the ring's initial copies).
+            work, worku, workt, out, outu = c
+            last = C + ((i + W - 1) % W) * K
+            workt = jax.lax.dynamic_update_slice(
+                workt, jax.lax.dynamic_slice_in_dim(work, last, K).T, (0, last))
+            c = work, worku, workt, out, outu
         # steps where every trajectory has ended (terminal or impossible) are
-        # skipped: their rows stay copies of row 0
-        return jax.lax.cond(jnp.any(ok[H - 1 - i]), backup, lambda i, c: c, i, c)
+        # skipped: their rows are copies of row 0
+        def skip(i, c):
+            work, worku, workt, out, outu = c
+            out = jax.lax.dynamic_update_slice(out, jnp.broadcast_to(alphas[:1], (K, S)),
+                                               (i * K, 0))
+            outu = jax.lax.dynamic_update_slice(outu, jnp.broadcast_to(actions[:1], (K,)),
+                                                (i * K,))
+            return work, worku, workt, out, outu
+
+        return jax.lax.cond(jnp.any(ok[H - 1 - i]), backup, skip, i, c)
 
     _, _, _, out, outu = jax.lax.fori_loop(0, H, body, (work, worku, workt, out, outu))
     return out, outu
@@ -1403,25 +1446,53 @@ def _put_rows(buf: jax.Array, idx: jax.Array, rows: jax.Array) -> jax.Array:
     return buf.at[idx].set(rows, mode="drop")
 
 
-def _belief_buffer(buf: jax.Array | None, n_dev: int, beliefs: list, b0: np.ndarray,
+@partial(jax.jit, donate_argnums=0)
+def _put_beliefs(buf: jax.Array, dst: jax.Array, src: jax.Array, src_idx: jax.Array) -> jax.Array:
+    """``buf`` with the rows ``src[src_idx]``, each divided by its sum, written at
+    ``dst`` (indices past the end are dropped), in place (the buffer is donated)."""
+    rows = src[src_idx]
+    return buf.at[dst].set(rows / jnp.sum(rows, axis=1, keepdims=True), mode="drop")
+
+
+def _belief_buffer(buf: jax.Array | None, n_dev: int, pending: list, b0: np.ndarray,
                    cap: int) -> tuple[jax.Array, int]:
-    """The sweep's belief buffer float32[cap, S] on device: the beliefs, then
-    copies of ``b0``. Rows added since the last call are written in place (padded
-    to a power-of-two count, at least 64, so the update compiles a few times):
-    building and uploading the whole buffer took 0.23 s per sweep on
-    RockSample_7_8 (1,600 x 12,800)."""
-    M = len(beliefs)
+    """The sweep's belief buffer float32[cap, S] on device: ``b0``, the beliefs,
+    then copies of ``b0``, and the number of beliefs in it (``b0`` counted; a
+    new buffer, ``buf`` None, holds ``b0`` alone).
+
+    ``pending``: the beliefs added since the last call, as ``(src, rows)``
+    pairs (float32[R, S] on device, int[n] rows of it), in order; each row is
+    normalised and written in place after the last, in one update per pair
+    (padded to a power-of-two count, at least 64, so the update compiles a few
+    times per run). The list is emptied. The beliefs stay on the device: the
+    expansion's float32[H, K, S] trajectories are written straight from its
+    output. Building and uploading the whole buffer had taken 0.23 s per sweep
+    on RockSample_7_8 (1,600 x 12,800); copying each expansion's new beliefs
+    to the host, one array per belief, and back (2026-12-22, seeds 0-4 warm)
+    about 40 ms of each run of 0.6-1.8 s."""
     if buf is None or buf.shape[0] != cap:
+        if buf is not None:
+            raise ValueError(f"the belief buffer has {buf.shape[0]} rows, expected {cap}")
         # copies of b0 made on device, then the beliefs written in: uploading the
         # whole buffer took 0.12 s on RockSample_7_8 (1,600 x 12,800 floats)
-        buf, n_dev = _broadcast_rows(device_array(b0, np.float32), cap), 0
-    if n_dev == M:
-        return buf, M
-    idx = _new_rows(n_dev, M, cap)
-    rows = np.empty((idx.shape[0], b0.shape[0]), np.float32)
-    rows[:M - n_dev] = np.stack(beliefs[n_dev:M])
-    rows[M - n_dev:] = b0
-    return _put_rows(buf, device_array(idx, idx.dtype), device_array(rows, np.float32)), M
+        buf, n_dev = _broadcast_rows(device_array(b0, np.float32), cap), 1
+    for src, rows in pending:
+        rows = np.asarray(rows, np.int64)
+        if rows.size == 0:
+            continue
+        dst = _new_rows(n_dev, n_dev + rows.size, cap)
+        at = np.zeros(dst.shape[0], np.int32)
+        at[:rows.size] = rows
+        buf = _put_beliefs(buf, device_array(dst, dst.dtype), src, device_array(at, np.int32))
+        n_dev += rows.size
+    pending.clear()
+    return buf, n_dev
+
+
+@jax.jit
+def _flat_rows(x: jax.Array) -> jax.Array:
+    """float32[H K, S]: the rows of float32[H, K, S] (row ``d K + k``)."""
+    return x.reshape(-1, x.shape[-1])
 
 
 @partial(jax.jit, static_argnames=("n", "S"))
@@ -1880,31 +1951,41 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     actions = np.asarray(blind.actions)
     archive = _VectorArchive()
     archive.add(alphas, actions)
-    beliefs = [b0]
+    # the beliefs live in the sweep's device buffer (:func:`_belief_buffer`): row 0
+    # is b0, and ``pending`` holds those queued since the last sweep
+    n_beliefs = 1
+    pending: list = []
     B_dev, n_dev = None, 0         # the sweep's belief buffer, on device (its first n_dev rows)
     sweep_out = None               # the sweep's output buffers (donated from sweep to sweep)
+    traj_out = None                # the trajectory backup's (donated from call to call)
     sup_buf = None                 # its rows' top_k (:func:`_support_buffer`)
     seen = set(_keys_to_int(k0))   # the beliefs' keys (:func:`_belief_keys`)
     key = jax.random.key(seed)
 
-    def add_beliefs(keys, rows, row_widths) -> tuple[int, bool]:
-        """Appends the rows (normalised) whose keys are new, until the set holds
-        ``max_b``: ``(rows added, whether the set is full)``."""
-        added = 0
-        for h, row, wd in zip(_keys_to_int(keys), rows, row_widths):
-            if len(beliefs) >= max_b:
-                return added, True
+    def add_beliefs(keys, src, rows, row_widths) -> tuple[int, bool]:
+        """Queues the rows ``rows`` of ``src`` (float32[R, S] on device) whose
+        keys are new, for the belief buffer (normalised there), until the set
+        holds ``max_b``: ``(rows added, whether the set is full)``."""
+        nonlocal n_beliefs
+        take = []
+        full = False
+        for h, r, wd in zip(_keys_to_int(keys), rows, row_widths):
+            if n_beliefs >= max_b:
+                full = True
+                break
             if h not in seen:
                 seen.add(h)
-                beliefs.append(row / row.sum())
+                take.append(int(r))
                 widths.append(int(wd))
-                added += 1
-        return added, False
+                n_beliefs += 1
+        pending.append((src, np.asarray(take, np.int64)))
+        return len(take), full
 
     init = _initial_beliefs(model, b0_j, max_b, root_children, corner_beliefs)
     if init.shape[0]:
-        iw, ik = _widths_and_keys(model, device_array(init, np.float32))
-        add_beliefs(np.asarray(ik), init, np.asarray(iw))
+        init_j = device_array(init, np.float32)
+        iw, ik = _widths_and_keys(model, init_j)
+        add_beliefs(np.asarray(ik), init_j, np.arange(init.shape[0]), np.asarray(iw))
 
     # b0's support only (RockSample_7_8: 256 of 12,800 states), in float64
     b0_nz = np.flatnonzero(b0)
@@ -2009,17 +2090,22 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 cap_a = _capacity(n_al, min_cap)
                 al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
             if trajectory_backups:
+                root = lsup is None or widths[0] <= lsup
+                rows_tb = (ok.shape[0] + root) * ok.shape[1]
+                if traj_out is not None and traj_out[0].shape[0] != rows_tb:
+                    traj_out = None
                 buf_a, buf_u = _trajectory_backup(model, new_b, ok, al_pad, ac_pad, support=lsup,
                                                   obs_support=obs_support, groups=groups,
                                                   obs_per_state=obs_k, wide=traj_wide,
                                                   traj_support=new_sup if lsup == support
                                                   else None,
-                                                  root=b0_j if (lsup is None or widths[0] <= lsup)
-                                                  else None)
-                # the set and its new vectors, joined on the host (the set is here)
-                new_a = np.asarray(buf_a)
+                                                  root=b0_j if root else None, out=traj_out)
+                # the set and its new vectors, joined on the host (the set is here);
+                # the rows are copied off the buffers, which the next call reuses
+                new_a, new_u = _host_rows(buf_a, rows_tb), _host_rows(buf_u, rows_tb)
+                traj_out = (buf_a, buf_u)
                 alphas, actions = _dedupe(np.concatenate([alphas, new_a]),
-                                          np.concatenate([actions, np.asarray(buf_u)]))
+                                          np.concatenate([actions, new_u]))
                 archive.add(alphas, actions, distinct=True)
                 # the set with its new vectors is a valid lower bound already:
                 # where they raise b0's value, it is recorded (and a target met)
@@ -2038,13 +2124,13 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 upper_s += time.perf_counter() - tu
             # trajectory by trajectory (host-side transposes: no compilation)
             ok_t = np.asarray(ok).swapaxes(0, 1).reshape(-1)
-            new_b = np.asarray(new_b).swapaxes(0, 1).reshape(-1, S)[ok_t]
+            rows_t = np.arange(ok.size).reshape(ok.shape).swapaxes(0, 1).reshape(-1)[ok_t]
             new_w = tw.swapaxes(0, 1).reshape(-1)[ok_t]
             new_k = np.asarray(tkeys).reshape(ok.shape + (2,)).swapaxes(0, 1).reshape(-1, 2)[ok_t]
-            added, full = add_beliefs(new_k, new_b, new_w)
+            added, full = add_beliefs(new_k, _flat_rows(new_b), rows_t, new_w)
             saturated = added == 0
         # --- backup
-        M = len(beliefs)
+        M = n_beliefs
         n_al = alphas.shape[0]
         # The belief buffer has its final size from the start and the vector buffer
         # doubles from min_cap: a handful of compilations per run (compilation, not
@@ -2054,7 +2140,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         cap_m = -(-max_b // 64) * 64
         cap_a = _capacity(n_al, min_cap)
         n_before = n_dev   # a rebuilt buffer has a new size: its top_k is redone whole
-        B_dev, n_dev = _belief_buffer(B_dev, n_dev, beliefs, b0, cap_m)
+        B_dev, n_dev = _belief_buffer(B_dev, n_dev, pending, b0, cap_m)
         al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
         valid = np.arange(cap_m) < M
         key, k = _split_key(key)
@@ -2125,7 +2211,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     value = float(np.max(np.asarray(pol_a, np.float32) @ b0))      # as policy.value(b0)
     return OfflineResult(policy=policy, lower=lower, upper=upper, value=value,
                          wall_s=time.perf_counter() - t0, iterations=sweeps, history=tuple(hist),
-                         info={"solver": "pbvi", "beliefs": len(beliefs),
+                         info={"solver": "pbvi", "beliefs": n_beliefs,
                                "vectors": int(alphas.shape[0]),
                                "policy_vectors": int(pol_a.shape[0]),
                                "time_to_target": time_to_target,
