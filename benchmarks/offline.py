@@ -25,7 +25,11 @@ over seeds 0-5 on one host. So ``--seeds N`` (default 5) also runs seeds 1 to
 N - 1 warm, each repeated until a run compiles nothing, and every row reports
 the median time to each bound over all N seeds (``seeds``) next to seed 0's.
 
-    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000] [--cores 1] [--warm-tries 4] [--seeds 5]
+The process runs with :func:`pomdpjax.runtime.tune_allocator` (freed memory kept
+for reuse, as ``python -m pomdpjax`` runs), recorded as ``machine.allocator``;
+``--default-allocator`` leaves glibc's settings.
+
+    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000] [--cores 1] [--warm-tries 4] [--seeds 5] [--default-allocator]
 """
 from __future__ import annotations
 
@@ -124,10 +128,16 @@ def main(argv=None) -> int:
                     help="seeds 0..N-1 run warm; medians over them (default 5)")
     ap.add_argument("--cores", type=int, default=None,
                     help="run on this many cores (pomdpjax.batch.use_cores; default: all)")
+    ap.add_argument("--default-allocator", action="store_true",
+                    help="leave malloc as it is (default: pomdpjax.runtime.tune_allocator, "
+                         "as python -m pomdpjax does)")
     args = ap.parse_args(argv)
     if not DATA.is_dir():
         print(json.dumps({"error": f"data folder {DATA} is absent"}))
         return 1
+    from pomdpjax.runtime import tune_allocator
+
+    tuned = False if args.default_allocator else tune_allocator()
     if args.cores is not None:
         from pomdpjax.batch import use_cores
 
@@ -143,7 +153,8 @@ def main(argv=None) -> int:
 
     out = {"machine": {"cpus": os.cpu_count(), "cores_used": available_cores(),
                        "jax": jax.__version__,
-                       "device": str(jax.devices()[0])},
+                       "device": str(jax.devices()[0]),
+                       "allocator": "tuned" if tuned else "default"},
            "cap_s": args.cap, "results": []}
     for name in args.files:
         if name not in SARSOP or not (DATA / name).exists():

@@ -554,6 +554,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from pomdpjax.runtime import tune_allocator
+
+    tune_allocator()        # a program's setting, not the library's (see pomdpjax.runtime)
     try:
         if args.command == "eval":
             return cmd_eval(args)
