@@ -980,17 +980,22 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
     # the sorted successors of the last one's (a belief's support never grows),
     # instead of a top_k of every step's beliefs
     track = support is not None and getattr(model, "num_successors", None) == 1
+    q_upper_t = q_upper.T if track else None                         # [S, A]
 
     def step(carry, u):
         # all trajectories at once: b float32[K, S], alive bool[K], u float32[K, 3]
         # uniforms (mode, random action, observation), drawn up front: random-bit
         # generation inside the scan body compiles far slower on CPU
         b, alive, sup = carry
+        a_up = None
         if support is None:
             a_low = actions[_argmax(b @ alphas.T)]
         elif track:
             bv, bi = _support_values(b, sup)
             a_low = actions[_argmax(_rows_dot(bv, bi, alphas_t))]
+            # the FIB's greedy action on the support as well (exact; the dense
+            # product [K, S] x [S, A] was a quarter of each step on RockSample_7_8)
+            a_up = _argmax(_rows_dot(bv, bi, q_upper_t))
         else:
             # the lower bound's greedy action from each belief's ``support``
             # largest entries (exact where they hold its support, as on
@@ -1000,7 +1005,8 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
             # against 256 vectors 125-132 -> 90-102 ms
             bv, bi = jax.lax.top_k(b, support)                        # [K, k]
             a_low = actions[_argmax(_rows_dot(bv, bi, alphas_t))]
-        a_up = _argmax(b @ q_upper.T)
+        if a_up is None:
+            a_up = _argmax(b @ q_upper.T)
         if G:
             a_hsvi = _argmax(upper_q(model, bound, b[:G], support, sequential, k))
             a_low = a_low.at[:G].set(a_hsvi)
@@ -1448,9 +1454,10 @@ def _put_rows(buf: jax.Array, idx: jax.Array, rows: jax.Array) -> jax.Array:
 
 @partial(jax.jit, donate_argnums=0)
 def _put_beliefs(buf: jax.Array, dst: jax.Array, src: jax.Array, src_idx: jax.Array) -> jax.Array:
-    """``buf`` with the rows ``src[src_idx]``, each divided by its sum, written at
+    """``buf`` with the rows ``src[src_idx]`` (``src`` float32[..., S] as rows,
+    ``d K + k`` for [H, K, S]), each divided by its sum, written at
     ``dst`` (indices past the end are dropped), in place (the buffer is donated)."""
-    rows = src[src_idx]
+    rows = src.reshape(-1, src.shape[-1])[src_idx]
     return buf.at[dst].set(rows / jnp.sum(rows, axis=1, keepdims=True), mode="drop")
 
 
@@ -1461,7 +1468,7 @@ def _belief_buffer(buf: jax.Array | None, n_dev: int, pending: list, b0: np.ndar
     new buffer, ``buf`` None, holds ``b0`` alone).
 
     ``pending``: the beliefs added since the last call, as ``(src, rows)``
-    pairs (float32[R, S] on device, int[n] rows of it), in order; each row is
+    pairs (float32[..., S] on device, int[n] of its rows), in order; each row is
     normalised and written in place after the last, in one update per pair
     (padded to a power-of-two count, at least 64, so the update compiles a few
     times per run). The list is emptied. The beliefs stay on the device: the
@@ -1487,12 +1494,6 @@ def _belief_buffer(buf: jax.Array | None, n_dev: int, pending: list, b0: np.ndar
         n_dev += rows.size
     pending.clear()
     return buf, n_dev
-
-
-@jax.jit
-def _flat_rows(x: jax.Array) -> jax.Array:
-    """float32[H K, S]: the rows of float32[H, K, S] (row ``d K + k``)."""
-    return x.reshape(-1, x.shape[-1])
 
 
 @partial(jax.jit, static_argnames=("n", "S"))
@@ -1963,7 +1964,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     key = jax.random.key(seed)
 
     def add_beliefs(keys, src, rows, row_widths) -> tuple[int, bool]:
-        """Queues the rows ``rows`` of ``src`` (float32[R, S] on device) whose
+        """Queues the rows ``rows`` of ``src`` (float32[..., S] on device) whose
         keys are new, for the belief buffer (normalised there), until the set
         holds ``max_b``: ``(rows added, whether the set is full)``."""
         nonlocal n_beliefs
@@ -2127,7 +2128,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             rows_t = np.arange(ok.size).reshape(ok.shape).swapaxes(0, 1).reshape(-1)[ok_t]
             new_w = tw.swapaxes(0, 1).reshape(-1)[ok_t]
             new_k = np.asarray(tkeys).reshape(ok.shape + (2,)).swapaxes(0, 1).reshape(-1, 2)[ok_t]
-            added, full = add_beliefs(new_k, _flat_rows(new_b), rows_t, new_w)
+            added, full = add_beliefs(new_k, new_b, rows_t, new_w)
             saturated = added == 0
         # --- backup
         M = n_beliefs
