@@ -560,6 +560,10 @@ def test_trajectory_backup_writes_every_row_of_donated_buffers(tiger):
         np.testing.assert_array_equal(np.asarray(got_a), np.asarray(ref_a))
         np.testing.assert_array_equal(np.asarray(got_u), np.asarray(ref_u))
         np.testing.assert_array_equal(np.asarray(got_a[:2]), np.asarray(al[:1].repeat(2, 0)))
+    # the caller's transposed set (the sparse path's working set is built from it)
+    t_a, t_u = _trajectory_backup(m, tb, tok, al, ac, root=b0, support=2, alphas_t=al.T)
+    np.testing.assert_array_equal(np.asarray(t_a), np.asarray(ref_a))
+    np.testing.assert_array_equal(np.asarray(t_u), np.asarray(ref_u))
     with pytest.raises(ValueError, match="out must be"):
         _trajectory_backup(m, tb, tok, al, ac, out=_zero_rows(8, 2))
 

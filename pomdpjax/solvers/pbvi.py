@@ -801,7 +801,8 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
                        window: int = 4, obs_support: int | None = None,
                        groups: tuple | None = None, obs_per_state: int | None = None,
                        wide: jax.Array | None = None, traj_support: jax.Array | None = None,
-                       root: jax.Array | None = None, out: tuple | None = None):
+                       root: jax.Array | None = None, out: tuple | None = None,
+                       alphas_t: jax.Array | None = None):
     """Back up trajectory beliefs from the last step to the first (HSVI-style).
 
     Each step is backed up against the set plus the vectors of the ``window``
@@ -835,6 +836,10 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         and the copy of ``traj_b`` that putting the root in front of it had
         made, were 20 ms of each 150 ms call on RockSample_7_8 (most of it
         the first touch of new memory).
+      alphas_t: ``None``, or ``alphas.T`` (float32[S, C]) when the caller
+        holds it (the expansion's simulation takes the same set): with
+        ``support``, the transposed working set is copied from it instead of
+        transposing the whole working set again.
 
     Returns:
       ``(float32[H' K, S], int32[H' K])``, ``H' = H`` (``H + 1`` with
@@ -873,7 +878,13 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
     worku = jnp.concatenate([actions, jnp.broadcast_to(actions[:1], (W * K,))])
     # sparse scoring gathers rows of the transposed set: keep both layouts rather
     # than transposing the working set at every step (30 ms on RockSample)
-    workt = work.T if support is not None else jnp.zeros((0, 0), jnp.float32)
+    if support is None:
+        workt = jnp.zeros((0, 0), jnp.float32)
+    elif alphas_t is None:
+        workt = work.T
+    else:       # the caller's transposed set, copied rather than transposed again
+        workt = jnp.concatenate([alphas_t, jnp.broadcast_to(alphas_t[:, :1], (S, W * K))],
+                                axis=1)
     if out is None:
         out = jnp.broadcast_to(alphas[:1], (H * K, S))
         outu = jnp.broadcast_to(actions[:1], (H * K,))
@@ -953,7 +964,7 @@ def _first_of_runs(idx: jax.Array) -> jax.Array:
 def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
                       num_traj: int, depth: int, bound: Sawtooth | None = None,
                       num_guided: int = 0, support: int | None = None, k: int | None = None,
-                      sequential: bool = False):
+                      sequential: bool = False, lower_set_t: jax.Array | None = None):
     """Step-major: float32[depth, num_traj, S] beliefs along forward-simulated
     trajectories, bool[depth, num_traj] "is a live belief" flags, and
     int32[depth, num_traj] the number of observations of non-zero probability
@@ -975,7 +986,8 @@ def _simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
     G = num_guided if bound is not None else 0
 
     alphas, actions = lower_set
-    alphas_t = None if support is None else alphas.T                 # [S, N]
+    alphas_t = (None if support is None
+                else alphas.T if lower_set_t is None else lower_set_t)   # [S, N]
     # one successor per state (RockSample): each belief's support is tracked as
     # the sorted successors of the last one's (a belief's support never grows),
     # instead of a top_k of every step's beliefs
@@ -1595,6 +1607,12 @@ def _widths_and_keys(model, beliefs):
 
 
 @jax.jit
+def _transpose(x: jax.Array) -> jax.Array:
+    """``x.T`` as one program (an eager transpose compiles one per shape too)."""
+    return x.T
+
+
+@jax.jit
 def _split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``jax.random.split(key)`` as a pair, in one program (split, then unpacking
     the result, compiled two on a cold start)."""
@@ -2052,13 +2070,18 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             tu = time.perf_counter()
             bound = saw.bound() if tighten else None
             kk = _upper_k(support, S)
+            # the set transposed once, for the simulation's and the trajectory
+            # backup's row gathers (each had transposed it: 5-11 ms a time on
+            # RockSample_7_8's 256-512 x 12,800 sets)
+            al_pad_t = _transpose(al_pad) if support is not None else None
             new_b, ok, n_obs, new_sup = _simulate_beliefs(
                 model, k, (al_pad, ac_pad), q_up, b0_j,
                 np.float32(eps_random), np.float32(p_upper),
                 num_traj=int(num_trajectories), depth=int(depth), bound=bound,
                 num_guided=n_up if tighten else 0, support=support, k=kk,
                 sequential=tighten and _sequential_upper(model, n_up, bound.num_points,
-                                                         support or kk))
+                                                         support or kk),
+                lower_set_t=al_pad_t)
             if tighten:
                 jax.block_until_ready(new_b)
                 upper_s += time.perf_counter() - tu
@@ -2090,6 +2113,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 # backup takes it already (TagAvoid: one compilation fewer, 1.3 s)
                 cap_a = _capacity(n_al, min_cap)
                 al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
+                al_pad_t = None
             if trajectory_backups:
                 root = lsup is None or widths[0] <= lsup
                 rows_tb = (ok.shape[0] + root) * ok.shape[1]
@@ -2100,7 +2124,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                                   obs_per_state=obs_k, wide=traj_wide,
                                                   traj_support=new_sup if lsup == support
                                                   else None,
-                                                  root=b0_j if root else None, out=traj_out)
+                                                  root=b0_j if root else None, out=traj_out,
+                                                  alphas_t=al_pad_t if lsup is not None
+                                                  else None)
                 # the set and its new vectors, joined on the host (the set is here);
                 # the rows are copied off the buffers, which the next call reuses
                 new_a, new_u = _host_rows(buf_a, rows_tb), _host_rows(buf_u, rows_tb)
