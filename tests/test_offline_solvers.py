@@ -1401,7 +1401,7 @@ def test_pbvi_policy_vectors_are_uniformly_improvable():
 def test_support_buffer_is_top_k_of_the_buffer_as_rows_are_added():
     """The sweep's cached top_k equals a fresh top_k of the whole buffer, after
     rows are written in place and when the support size changes."""
-    from pomdpjax.solvers.pbvi import _put_rows, _support_buffer
+    from pomdpjax.solvers.pbvi import _put_beliefs, _support_buffer
 
     rng = np.random.default_rng(0)
 
@@ -1414,7 +1414,7 @@ def test_support_buffer_is_top_k_of_the_buffer_as_rows_are_added():
     buf = jnp.asarray(rows(128))
     sup = _support_buffer(None, buf, 0, 50, 8)
     np.testing.assert_array_equal(np.asarray(sup[1]), np.asarray(jax.lax.top_k(buf, 8)[1]))
-    buf = _put_rows(buf, jnp.arange(50, 70), jnp.asarray(rows(20)))
+    buf = _put_beliefs(buf, jnp.arange(50, 70), jnp.asarray(rows(20)), jnp.arange(20))
     sup = _support_buffer(sup, buf, 50, 70, 8)
     want_v, want_i = jax.lax.top_k(buf, 8)
     np.testing.assert_array_equal(np.asarray(sup[0]), np.asarray(want_v))

@@ -855,7 +855,6 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
     W = max(1, min(int(window), H))
     lists = None if obs_per_state is None else _obs_lists(model, obs_per_state)
     ok = traj_ok if (support is None or wide is None) else traj_ok & ~wide
-    H0 = H
     if root is not None:
         # the root as step -1: its row first, the step's other rows unused (the
         # step's beliefs are selected in the loop: putting them in front of
@@ -868,8 +867,8 @@ def _trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | N
         H = H + 1
 
     def step_of(x, x_root, d):
-        """Step ``d`` of x [H0, ...] (the root's ``x_root`` where ``root`` makes
-        the steps one more)."""
+        """Step ``d`` of x [H, ...] as passed in (``x_root`` at step 0 where
+        ``root`` puts it first)."""
         if root is None:
             return x[d]
         return jnp.where(d == 0, x_root, x[jnp.maximum(d - 1, 0)])
@@ -1458,13 +1457,6 @@ class _VectorArchive:
 
 
 @partial(jax.jit, donate_argnums=0)
-def _put_rows(buf: jax.Array, idx: jax.Array, rows: jax.Array) -> jax.Array:
-    """``buf`` with ``rows`` written at ``idx`` (indices past the end are dropped),
-    in place (the buffer is donated)."""
-    return buf.at[idx].set(rows, mode="drop")
-
-
-@partial(jax.jit, donate_argnums=0)
 def _put_beliefs(buf: jax.Array, dst: jax.Array, src: jax.Array, src_idx: jax.Array) -> jax.Array:
     """``buf`` with the rows ``src[src_idx]`` (``src`` float32[..., S] as rows,
     ``d K + k`` for [H, K, S]), each divided by its sum, written at
@@ -1489,9 +1481,9 @@ def _belief_buffer(buf: jax.Array | None, n_dev: int, pending: list, b0: np.ndar
     on RockSample_7_8 (1,600 x 12,800); copying each expansion's new beliefs
     to the host, one array per belief, and back (2026-12-22, seeds 0-4 warm)
     about 40 ms of each run of 0.6-1.8 s."""
-    if buf is None or buf.shape[0] != cap:
-        if buf is not None:
-            raise ValueError(f"the belief buffer has {buf.shape[0]} rows, expected {cap}")
+    if buf is not None and buf.shape[0] != cap:
+        raise ValueError(f"the belief buffer has {buf.shape[0]} rows, expected {cap}")
+    if buf is None:
         # copies of b0 made on device, then the beliefs written in: uploading the
         # whole buffer took 0.12 s on RockSample_7_8 (1,600 x 12,800 floats)
         buf, n_dev = _broadcast_rows(device_array(b0, np.float32), cap), 1
@@ -2115,8 +2107,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                 al_pad, ac_pad = _pad_set(alphas, actions, cap_a)
                 al_pad_t = None
             if trajectory_backups:
-                root = lsup is None or widths[0] <= lsup
-                rows_tb = (ok.shape[0] + root) * ok.shape[1]
+                with_root = lsup is None or widths[0] <= lsup
+                rows_tb = (ok.shape[0] + with_root) * ok.shape[1]
                 if traj_out is not None and traj_out[0].shape[0] != rows_tb:
                     traj_out = None
                 buf_a, buf_u = _trajectory_backup(model, new_b, ok, al_pad, ac_pad, support=lsup,
@@ -2124,9 +2116,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
                                                   obs_per_state=obs_k, wide=traj_wide,
                                                   traj_support=new_sup if lsup == support
                                                   else None,
-                                                  root=b0_j if root else None, out=traj_out,
-                                                  alphas_t=al_pad_t if lsup is not None
-                                                  else None)
+                                                  root=b0_j if with_root else None,
+                                                  out=traj_out, alphas_t=al_pad_t)
                 # the set and its new vectors, joined on the host (the set is here);
                 # the rows are copied off the buffers, which the next call reuses
                 new_a, new_u = _host_rows(buf_a, rows_tb), _host_rows(buf_u, rows_tb)
