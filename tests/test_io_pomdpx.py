@@ -260,3 +260,45 @@ def test_joint_initial_belief_over_two_variables():
     end = text.index("</InitialStateBelief>")
     m = read_pomdpx(io.StringIO(text[:start] + joint + text[end:]))
     np.testing.assert_allclose(m.b0, [0.1, 0.2, 0.3, 0, 0, 0.4], rtol=1e-6)
+
+
+def test_unknown_xml_encoding_is_a_parse_error():
+    text = factored().replace('encoding="ISO-8859-1"', 'encoding="x-no-such-codec"')
+    with pytest.raises(PomdpParseError, match=r"<stream>:1: unknown encoding .*x-no-such-codec"):
+        read_pomdpx(io.BytesIO(text.encode("latin-1")))
+
+
+def _mutate(rng, data: bytes) -> bytes:
+    """One to four random edits: a byte replaced, a run deleted or duplicated, or a
+    token that readers must reject inserted."""
+    tokens = [b"-1", b"1e400", b"nan", b"\xff", b"encoding='x-bogus'", b"<", b">", b":",
+              b"\n", b"0.5", b"uniform", b"identity", b"discount: 2", b"values: cost"]
+    b = bytearray(data)
+    for _ in range(rng.integers(1, 5)):
+        op, i = int(rng.integers(4)), int(rng.integers(len(b)))
+        if op == 0:
+            b[i] = int(rng.integers(256))
+        elif op == 1:
+            del b[i:i + int(rng.integers(1, 21))]
+        elif op == 2:
+            j = int(rng.integers(len(b)))
+            b[i:i] = b[j:j + int(rng.integers(1, 21))]
+        else:
+            b[i:i] = tokens[int(rng.integers(len(tokens)))]
+    return bytes(b)
+
+
+@needs_data
+@pytest.mark.parametrize("name", ["Tiger.pomdp", "Tiger.pomdpx"])
+def test_mutated_files_raise_only_the_parse_error(name):
+    reader = read_pomdpx if name.endswith("x") else read_pomdp
+    data = (DATA / name).read_bytes()
+    rng = np.random.default_rng(38)
+    for k in range(120):
+        mutated = _mutate(rng, data)
+        try:
+            reader(io.BytesIO(mutated))
+        except PomdpParseError:
+            pass
+        except Exception as e:  # noqa: BLE001 - the point of the test
+            pytest.fail(f"mutation {k} of {name} raised {type(e).__name__}: {e}")

@@ -115,8 +115,22 @@ def build_model(path: Any, *, sparse: bool, T: np.ndarray | None, coo: tuple | N
     Dense: ``T`` [A, S, S] and ``R`` [A, S, S]. Sparse: ``coo = (next_states,
     next_probs)`` [A, S, K] and ``R`` [A, S]. ``terminal`` None: detected with
     :func:`absorbing_zero_reward` when ``detect_terminal``.
+
+    Raises:
+      PomdpParseError: naming ``path`` when the model's own checks fail (a
+        non-finite reward, a discount outside (0, 1]).
     """
-    names = dict(state_names=state_names, action_names=action_names, obs_names=obs_names)
+    try:
+        return _build_model(sparse, T, coo, O, R, b0, discount, terminal, detect_terminal,
+                            dict(state_names=state_names, action_names=action_names,
+                                 obs_names=obs_names))
+    except PomdpParseError:
+        raise
+    except ValueError as e:   # the model constructors' checks (finite rewards, discount, ...)
+        raise PomdpParseError(path, None, str(e)) from None
+
+
+def _build_model(sparse, T, coo, O, R, b0, discount, terminal, detect_terminal, names):
     if sparse:
         ns, P = coo
         if terminal is None:
@@ -208,6 +222,8 @@ def parse_xml(data: str | bytes, path: Any) -> XmlNode:
         parser.Parse(data, True)
     except expat.ExpatError as e:
         raise PomdpParseError(path, e.lineno, f"not well-formed XML: {expat.errors.messages[e.code]}") from None
+    except LookupError as e:   # the XML declaration names an encoding Python does not know
+        raise PomdpParseError(path, 1, f"unknown encoding in the XML declaration: {e}") from None
     if not root:
         raise PomdpParseError(path, None, "no XML element found")
     return root[0]
