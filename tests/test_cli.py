@@ -118,8 +118,8 @@ def test_list_and_solve_registration(capsys):
     assert "tiger" in out and "random" in out
     sub = cli.build_parser()._subparsers._group_actions[0].choices
     assert "eval" in sub
-    if cli._offline_cli() is not None:
-        assert "solve" in sub
+    assert "solve" in sub
+    assert "num_sims" in out and "exploration_const" in out   # each solver's settings table
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -140,9 +140,9 @@ def test_list_and_solve_registration(capsys):
     (["--env", "tag", "--solver", "random", "--rollout", "knowledge"],
      "--rollout applies to the tree-search solvers (pouct, pomcp, porollout), not 'random'"),
     (["--env", "tiger", "--solver", "porollout", "--reuse-tree"],
-     "--reuse-tree applies to pouct and pomcp, not 'porollout'"),
+     "--reuse-tree does not apply to porollout (its settings: num_sims, max_depth, discount)"),
     (["--env", "tiger", "--solver", "porollout", "--max-obs", "1"],
-     "--max-obs applies to pouct and pomcp, not 'porollout'"),
+     "--max-obs does not apply to porollout (its settings: num_sims, max_depth, discount)"),
     (["--env", "rocksample-7-8", "--solver", "pomcp", "--belief", "exact"],
      "--belief exact: pomcp needs the particle belief"),
     (["--env", "lightdark", "--solver", "pouct", "--belief", "exact"],
@@ -300,11 +300,11 @@ def test_run_directory_guards(tmp_path, capsys, monkeypatch):
 def test_max_obs_narrows_the_tables_and_a_full_table_is_flagged(capsys):
     # Tiger has two observations: a table one wide cannot hold both, and the
     # command says so (in its JSON and on stderr), never silently.
-    from pomdpjax.solvers.pouct import settings_to_config
+    from pomdpjax.solvers import solver_config
 
-    cfg = settings_to_config(None, {"max_obs": 2, "reuse_tree": None})
+    cfg = solver_config("pouct", {"max_obs": 2, "reuse_tree": None})
     assert cfg.max_obs == 2 and cfg.reuse_tree is False
-    job = ["eval", "--env", "tiger", "--solver", "pouct", "--sims", "16", "--max-depth", "3",
+    job = ["eval", "--env", "tiger", "--solver", "pouct", "--num-sims", "16", "--max-depth", "3",
            "--max-obs", "1", "--episodes", "2", "--max-steps", "2", "--devices", "1",
            "--json", "--quiet", "--no-cache"]
     assert cli.main(job) == 0
@@ -338,15 +338,19 @@ def test_knowledge_rollout_plans_on_the_agent_model(tmp_path, cache_dir):
     from pomdpjax.envs import rocksample as rs
 
     model = pj.make("rocksample-4-2")
-    job = {"env": "rocksample-4-2", "solver": "pomcp", "settings": {"rollout": "knowledge"}}
-    agent, settings = cli._agent_model(job, model)
+    from pomdpjax.cli import eval as eval_cmd
+    from pomdpjax.solvers import solver_config
+
+    job = {"env": "rocksample-4-2", "solver": "pomcp", "rollout": "knowledge",
+           "config": solver_config("pomcp")}
+    agent, cfg = eval_cmd.agent_and_config(job, model)
     assert isinstance(agent, rs.RockSampleKnowledge)
     assert agent.base.legal_moves_only and not model.legal_moves_only
-    assert callable(settings["rollout_policy"])
-    assert cli._agent_model({**job, "settings": {"rollout": "random"}}, model)[0] is model
+    assert callable(cfg.rollout_policy)
+    assert eval_cmd.agent_and_config({**job, "rollout": "random"}, model)[0] is model
 
     out = tmp_path / "run"
-    p = _run(["eval", "--env", "rocksample-4-2", "--solver", "pomcp", "--sims", "16",
+    p = _run(["eval", "--env", "rocksample-4-2", "--solver", "pomcp", "--num-sims", "16",
               "--rollout", "knowledge", "--reuse-tree", "--episodes", "4", "--max-steps", "8",
               "--devices", "1", "--json", "--quiet", "--out", out], cache_dir)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -362,7 +366,7 @@ def test_exact_belief_plans_from_the_closed_form_belief(cache_dir):
     """``--belief exact``: PO-UCT on RockSample plans from :class:`RockBelief`
     (per-rock probabilities), with the knowledge model as the agent."""
     p = _run(["eval", "--env", "rocksample-4-2", "--solver", "pouct", "--belief", "exact",
-              "--sims", "16", "--rollout", "knowledge", "--episodes", "4", "--max-steps", "8",
+              "--num-sims", "16", "--rollout", "knowledge", "--episodes", "4", "--max-steps", "8",
               "--devices", "1", "--json", "--quiet"], cache_dir)
     assert p.returncode == 0, p.stderr[-2000:]
     res = json.loads(p.stdout)

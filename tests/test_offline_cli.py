@@ -1,4 +1,4 @@
-"""The ``solve`` subcommand (pomdpjax.solvers.offline_cli) and ``eval --solver`` wiring."""
+"""The ``solve`` subcommand (pomdpjax.cli.solve) and ``eval --solver`` wiring."""
 from __future__ import annotations
 
 import argparse
@@ -8,14 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pomdpjax.solvers import offline_cli
+from pomdpjax import cli
+from pomdpjax.cli import solve as offline_cli
 from pomdpjax.solvers.alpha import AlphaVectorPolicy
 
 DATA = Path(__file__).parents[1] / ".." / "shared" / "data" / "pomdp"
 
 
 def _run(argv, capsys):
-    rc = offline_cli.main(argv)
+    rc = cli.main(argv)
     out = capsys.readouterr()
     return rc, out.out, out.err
 
@@ -62,7 +63,7 @@ def test_solve_bad_input_exit_2(argv, message, capsys):
                                          ("--horizon", "-2")])
 def test_solve_non_positive_limits_rejected(flag, value, capsys):
     with pytest.raises(SystemExit) as e:
-        offline_cli.main(["solve", "tiger", "--solver", "vi", flag, value])
+        cli.main(["solve", "tiger", "--solver", "vi", flag, value])
     assert e.value.code == 2
     assert "positive" in capsys.readouterr().err
 
@@ -77,10 +78,7 @@ def test_run_rejects_time_limit_set_programmatically(capsys):
 def test_solve_is_wired_into_main_cli(capsys):
     from pomdpjax import cli
 
-    try:
-        rc = cli.main(["solve", "tiger", "--solver", "qmdp", "--json"])
-    except SystemExit as e:  # the main parser does not know ``solve`` yet
-        pytest.skip(f"solve is not wired into pomdpjax.cli yet (exit {e.code})")
+    rc = cli.main(["solve", "tiger", "--solver", "qmdp", "--json"])
     assert rc == 0
     assert json.loads(capsys.readouterr().out)["upper"] == pytest.approx(189.0, abs=1e-3)
 
@@ -126,7 +124,7 @@ def test_solve_upper_bound_flag(capsys):
     assert d["upper_kind"] == "fib+lookahead" and d["upper_points"] == 0
     assert d["lower"] <= 19.3721 + 1e-3 <= d["upper"]
     with pytest.raises(SystemExit) as e:
-        offline_cli.main(["solve", "tiger", "--upper-bound", "hull"])
+        cli.main(["solve", "tiger", "--upper-bound", "hull"])
     assert e.value.code == 2
     assert "--upper-bound" in capsys.readouterr().err
 

@@ -1,6 +1,13 @@
-"""Solvers: online tree search and offline value iteration, behind one registry."""
-from pomdpjax.solvers.registry import list_solvers, make_solver, register_solver
-from pomdpjax.solvers import pomcp as _pomcp, porollout as _porollout, pouct as _pouct  # registers pouct/pomcp/porollout
-from pomdpjax.solvers import pbvi as _pbvi, qmdp as _qmdp, vi as _vi  # registers vi/qmdp/fib/pbvi
+"""Solvers: online tree search and offline value iteration, behind one registry.
 
-__all__ = ["list_solvers", "make_solver", "register_solver"]
+``make_solver(name, model, settings)`` builds any registered solver from its typed
+settings (:mod:`pomdpjax.solvers.settings`); ``describe_solvers()`` prints every
+solver's settings with their defaults. Solver modules load when first used.
+"""
+from pomdpjax.solvers.registry import (SolverSpec, describe_solvers, list_solvers, make_solver,
+                                       register_solver, solver_config, solver_spec)
+from pomdpjax.solvers.settings import Setting, SettingsError
+from pomdpjax.solvers import builtin as _builtin  # registers the built-in solvers
+
+__all__ = ["list_solvers", "make_solver", "register_solver", "solver_spec", "solver_config",
+           "describe_solvers", "SolverSpec", "Setting", "SettingsError"]

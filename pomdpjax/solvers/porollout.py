@@ -73,23 +73,3 @@ def porollout(num_sims: int = 1000, max_depth: int = 20, discount: float | None 
         return action, state, info
 
     return Planner(init, plan, belief_update, "porollout")
-
-
-def _factory(model, settings):
-    kw = {}
-    if settings.get("sims") is not None:
-        kw["num_sims"] = settings["sims"]
-    if settings.get("max_depth") is not None:
-        kw["max_depth"] = settings["max_depth"]
-    if settings.get("rollout_policy") is not None:
-        kw["rollout_policy"] = settings["rollout_policy"]
-    return porollout(**kw)
-
-
-def _register() -> None:
-    from pomdpjax.solvers.registry import register_solver
-
-    register_solver("porollout", _factory)
-
-
-_register()

@@ -214,22 +214,3 @@ def fast_informed_bound(model: Any, tol: float = 1e-4, max_iter: int = 100_000,
     q_mdp, k1, _ = _solve(model, "qmdp", tol, max_iter)
     q, k2, delta = _solve(model, "fib", tol, max_iter, q0=q_mdp)
     return _result(model, q, k1 + k2, delta, t0, "fib")
-
-
-# ----- registry: ``eval --solver qmdp|fib`` ---------------------------------------
-def _qmdp_factory(model, settings):
-    return qmdp(model, time_limit=settings.get("time_limit")).policy.as_planner("qmdp")
-
-
-def _fib_factory(model, settings):
-    return fast_informed_bound(model, time_limit=settings.get("time_limit")).policy.as_planner("fib")
-
-
-def _register() -> None:
-    from pomdpjax.solvers.registry import register_solver
-
-    register_solver("qmdp", _qmdp_factory)
-    register_solver("fib", _fib_factory)
-
-
-_register()

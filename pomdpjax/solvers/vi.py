@@ -306,26 +306,3 @@ def pruned_value_iteration(model: Any, horizon: int | None = None, tol: float = 
                          wall_s=time.perf_counter() - t0, iterations=k, history=tuple(hist),
                          info={"solver": "vi", "converged": bool(2 * width <= tol),
                                "bound_width": float(2 * width) if np.isfinite(width) else None})
-
-
-# ----- registry: ``eval --solver vi`` ---------------------------------------------
-DEFAULT_TIME_LIMIT = 60.0
-
-
-def _vi_factory(model, settings):
-    """Pruned value iteration to convergence or ``time_limit`` (default 60 s);
-    ``max_depth``, when given, is a finite horizon instead."""
-    tl = settings.get("time_limit")
-    horizon = settings.get("max_depth")
-    res = pruned_value_iteration(model, horizon=horizon,
-                                 time_limit=DEFAULT_TIME_LIMIT if tl is None else tl)
-    return res.policy.as_planner("vi")
-
-
-def _register() -> None:
-    from pomdpjax.solvers.registry import register_solver
-
-    register_solver("vi", _vi_factory)
-
-
-_register()

@@ -1,0 +1,161 @@
+"""The built-in solvers' registry entries: their settings, defaults and needs.
+
+Each solver's settings are declared once here; ``make_solver``, the command line's
+flags and ``eval --list`` read them. Factories import their solver module when they
+are called, so importing the registry loads no solver.
+
+Setting names are one per concept across solvers: ``num_sims`` (simulations per
+step), ``max_depth`` (search depth), ``time_limit`` (an offline solve's seconds),
+``horizon`` (a finite horizon), ``max_beliefs`` (PBVI's belief-set cap).
+"""
+from __future__ import annotations
+
+import math
+
+from pomdpjax.solvers.registry import register_solver
+from pomdpjax.solvers.settings import Setting
+
+__all__ = ["TREE_SETTINGS", "ROLLOUT_SETTINGS", "OFFLINE_DEFAULT_TIME_LIMITS"]
+
+_SIMS = Setting("num_sims", int, 1000, "simulations per step", minimum=1)
+_DEPTH = Setting("max_depth", int, 20, "search depth (steps below the root)", minimum=1)
+_DISCOUNT = Setting("discount", float, None, "discount of the search", minimum=0.0,
+                    maximum=1.0, exclusive_minimum=True, auto_doc="the model's")
+_ROLLOUT_POLICY = Setting("rollout_policy", callable, None,
+                          "rollout policy (key, state) -> action", cli=False,
+                          auto_doc="uniform over the legal actions")
+
+TREE_SETTINGS = (
+    _SIMS, _DEPTH,
+    Setting("exploration_const", float, math.sqrt(2.0), "UCB1 exploration constant c",
+            minimum=0.0),
+    Setting("num_visits_init", int, 0, "visit count of a new (node, action)", minimum=0),
+    Setting("value_init", float, 0.0, "value of a new (node, action)"),
+    Setting("reuse_tree", bool, False,
+            "keep the subtree under the real action and observation for the next step"),
+    Setting("max_obs", int, None, "observations kept per (node, action)", minimum=1,
+            auto_doc="the model's count when at most 64, else 16"),
+    Setting("max_nodes", int, None, "tree capacity in nodes", minimum=2,
+            auto_doc="num_sims * max_depth + 1, capped"),
+    _DISCOUNT, _ROLLOUT_POLICY,
+    Setting("action_prior", callable, None,
+            "state -> (visits[A], values[A]) prior of new nodes", cli=False,
+            auto_doc="num_visits_init, value_init"),
+)
+ROLLOUT_SETTINGS = (_SIMS, _DEPTH, _DISCOUNT, _ROLLOUT_POLICY)
+
+#: Default ``time_limit`` (seconds) of the offline solvers; ``None``: to convergence.
+OFFLINE_DEFAULT_TIME_LIMITS = {"qmdp": None, "fib": None, "vi": 60.0, "pbvi": 10.0}
+
+
+def _time_limit(solver: str) -> Setting:
+    d = OFFLINE_DEFAULT_TIME_LIMITS[solver]
+    return Setting("time_limit", float, d, "seconds for the offline solve", minimum=0.0,
+                   exclusive_minimum=True, auto_doc="until converged")
+
+
+def _tree_config(cfg):
+    from pomdpjax.solvers.tree import TreeSearchConfig
+
+    return TreeSearchConfig(
+        num_sims=cfg.num_sims, max_depth=cfg.max_depth, discount=cfg.discount,
+        exploration_const=cfg.exploration_const, num_visits_init=cfg.num_visits_init,
+        value_init=cfg.value_init, rollout_policy=cfg.rollout_policy,
+        action_prior=cfg.action_prior, max_obs=cfg.max_obs, max_nodes=cfg.max_nodes,
+        reuse_tree=cfg.reuse_tree)
+
+
+def _pouct(model, cfg):
+    from pomdpjax.solvers.pouct import pouct_from_config
+
+    return pouct_from_config(_tree_config(cfg))
+
+
+def _pomcp(model, cfg):
+    from pomdpjax.solvers.pomcp import pomcp_from_config
+
+    return pomcp_from_config(_tree_config(cfg))
+
+
+def _porollout(model, cfg):
+    from pomdpjax.solvers.porollout import porollout
+
+    return porollout(num_sims=cfg.num_sims, max_depth=cfg.max_depth, discount=cfg.discount,
+                     rollout_policy=cfg.rollout_policy)
+
+
+def _solve_qmdp(model, cfg):
+    from pomdpjax.solvers.qmdp import qmdp
+
+    return qmdp(model, tol=cfg.tol, time_limit=cfg.time_limit)
+
+
+def _solve_fib(model, cfg):
+    from pomdpjax.solvers.qmdp import fast_informed_bound
+
+    return fast_informed_bound(model, tol=cfg.tol, time_limit=cfg.time_limit)
+
+
+def _solve_vi(model, cfg):
+    from pomdpjax.solvers.vi import pruned_value_iteration
+
+    return pruned_value_iteration(model, horizon=cfg.horizon, tol=cfg.tol,
+                                  time_limit=cfg.time_limit)
+
+
+def _solve_pbvi(model, cfg):
+    from pomdpjax.solvers.pbvi import pbvi
+
+    return pbvi(model, cfg.time_limit, max_beliefs=cfg.max_beliefs, seed=cfg.seed,
+                upper_bound=cfg.upper_bound, policy_vectors=cfg.policy_vectors,
+                target_lower=cfg.target_lower)
+
+
+def _offline_factory(name, solve):
+    def factory(model, cfg):
+        return solve(model, cfg).policy.as_planner(name)
+
+    return factory
+
+
+def _tol(default: float) -> Setting:
+    return Setting("tol", float, default, "stop when the value changes by at most this",
+                   minimum=0.0, exclusive_minimum=True)
+
+
+def _register() -> None:
+    register_solver("pouct", _pouct, TREE_SETTINGS, rollout=True, tree=True,
+                    description="PO-UCT: UCT over histories from any belief")
+    register_solver("pomcp", _pomcp, TREE_SETTINGS, rollout=True, tree=True,
+                    particle_belief=True,
+                    description="POMCP: PO-UCT whose nodes keep particle beliefs")
+    register_solver("porollout", _porollout, ROLLOUT_SETTINGS, rollout=True,
+                    description="PO-rollout: each root action scored by Monte-Carlo rollouts")
+    offline = {
+        "qmdp": (_solve_qmdp, (_time_limit("qmdp"), _tol(1e-4)),
+                 "QMDP: greedy on the MDP's Q-values (an upper bound)"),
+        "fib": (_solve_fib, (_time_limit("fib"), _tol(1e-4)),
+                "the fast informed bound's greedy policy (an upper bound)"),
+        "vi": (_solve_vi, (_time_limit("vi"), _tol(1e-3),
+                           Setting("horizon", int, None, "finite horizon", minimum=1,
+                                   auto_doc="infinite (to convergence)")),
+               "exact value iteration with incremental pruning"),
+        "pbvi": (_solve_pbvi, (
+            _time_limit("pbvi"),
+            Setting("max_beliefs", int, None, "cap on the belief set", minimum=1,
+                    auto_doc="from the model's size"),
+            Setting("seed", int, 0, "seed of the belief-set expansion"),
+            Setting("upper_bound", str, "auto", "upper bound kept beside the lower bound",
+                    choices=("auto", "sawtooth", "fib")),
+            Setting("policy_vectors", str, "all", "vectors kept in the policy",
+                    choices=("all", "final")),
+            Setting("target_lower", float, None, "stop once the lower bound at b0 reaches this",
+                    auto_doc="none (run to the time limit or the bounds' gap)")),
+                 "point-based value iteration with a sawtooth / FIB upper bound"),
+    }
+    for name, (solve, settings, text) in offline.items():
+        register_solver(name, _offline_factory(name, solve), settings, kind="offline",
+                        enumerable=True, solve=solve, description=text)
+
+
+_register()
