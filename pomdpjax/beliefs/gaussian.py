@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax.beliefs.base import Belief
+from pomdpjax.models.protocol import check_model_action, check_observation, is_concrete
 from pomdpjax.pytree import pytree_dataclass
 
 __all__ = ["Gaussian", "kalman_update"]
@@ -64,6 +65,16 @@ class Gaussian(Belief):
       mean: float32[d].
       cov: float32[d, d], symmetric positive semi-definite.
       log_evidence: float32 scalar of the last update.
+
+    Build one with :meth:`create` (checked, traceable), or with the raw
+    constructor ``Gaussian(mean, cov, log_evidence)``, which checks nothing and is
+    what ``update`` returns (and what ``jit`` / ``vmap`` rebuild)::
+
+        b = Gaussian.create(jnp.zeros(2), jnp.eye(2))
+        b = Gaussian(jnp.zeros(2), jnp.eye(2), jnp.zeros(()))   # the same, unchecked
+
+    A batch of beliefs (leading axes on every field) is a valid pytree for
+    ``vmap``; ``sample`` and ``update`` act on one belief.
     """
 
     mean: jax.Array
@@ -71,18 +82,40 @@ class Gaussian(Belief):
     log_evidence: jax.Array
 
     @classmethod
-    def create(cls, mean: Any, cov: Any) -> "Gaussian":
-        m = np.asarray(mean, np.float32)
-        c = np.asarray(cov, np.float32)
-        if m.ndim != 1:
-            raise ValueError(f"mean must have shape [d], got {m.shape}")
-        if c.shape != (m.shape[0], m.shape[0]):
-            raise ValueError(f"cov must have shape [d={m.shape[0]}, d={m.shape[0]}], got {c.shape}")
-        if not np.allclose(c, c.T, atol=1e-6):
-            raise ValueError("cov must be symmetric")
-        if np.linalg.eigvalsh(c.astype(np.float64)).min() < -1e-6:
-            raise ValueError("cov must be positive semi-definite")
-        return cls(jnp.asarray(m), jnp.asarray(c), jnp.zeros((), jnp.float32))
+    def create(cls, mean: Any, cov: Any, *, atol: float = 1e-6) -> "Gaussian":
+        """A checked belief ``N(mean, cov)``, usable under ``jit``, ``vmap`` and ``grad``.
+
+        Args:
+          mean: float[..., d]; leading axes make a batch of beliefs.
+          cov: float[d, d] (shared by the batch: broadcast to it) or float[..., d, d]
+            with the mean's leading axes.
+          atol: tolerance of the symmetry and positive semi-definiteness checks.
+
+        Shapes are always checked; symmetry and positive semi-definiteness only
+        when ``cov`` is concrete (a traced covariance is used as given).
+
+        Raises:
+          ValueError: naming the argument and the expected shape or property.
+        """
+        m = jnp.asarray(mean, jnp.float32)
+        c = jnp.asarray(cov, jnp.float32)
+        if m.ndim < 1:
+            raise ValueError(f"mean must have shape [d] (or [..., d] for a batch), got {m.shape}")
+        d, batch = m.shape[-1], m.shape[:-1]
+        if c.ndim < 2 or c.shape[-2:] != (d, d) or c.shape[:-2] not in ((), batch):
+            lead = f" or [{', '.join(map(str, batch))}, d={d}, d={d}]" if batch else ""
+            raise ValueError(f"cov must have shape [d={d}, d={d}]{lead} to match mean of shape "
+                             f"{m.shape}, got {c.shape}")
+        if is_concrete(c):
+            cn = np.asarray(c, np.float64)
+            if not np.allclose(cn, np.swapaxes(cn, -1, -2), atol=atol):
+                raise ValueError("cov must be symmetric")
+            if np.linalg.eigvalsh(cn).min() < -atol:
+                raise ValueError("cov must be positive semi-definite")
+        if is_concrete(m) and not np.all(np.isfinite(np.asarray(m))):
+            raise ValueError("mean must be finite")
+        c = jnp.broadcast_to(c, batch + (d, d))
+        return cls(m, c, jnp.zeros(batch, jnp.float32))
 
     def sample(self, key: jax.Array) -> jax.Array:
         d = self.mean.shape[0]
@@ -90,7 +123,11 @@ class Gaussian(Belief):
         return self.mean + chol @ jax.random.normal(key, (d,), self.mean.dtype)
 
     def update(self, key: jax.Array, model: Any, action: jax.Array, observation: Any) -> "Gaussian":
+        """(Extended) Kalman update (:func:`kalman_update`); ``key`` unused. Concrete
+        actions and observations are range-checked against the model's specs."""
         del key
+        check_model_action(model, action)
+        check_observation(observation, model)
         mu, P, log_ev = kalman_update(self.mean, self.cov, model, action, observation)
         chex.assert_equal_shape([mu, self.mean])
         return Gaussian(mu, P, log_ev.astype(jnp.float32))

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax.beliefs.base import Belief
+from pomdpjax.models.protocol import check_model_action, check_observation, is_concrete
 from pomdpjax.models.tabular import TabularPOMDP, validate_distribution
 from pomdpjax.pytree import pytree_dataclass
 from pomdpjax import sampling
@@ -35,17 +36,24 @@ class Histogram(Belief):
 
     @classmethod
     def create(cls, probs: Any, states: Any = None) -> "Histogram":
-        """Validated constructor. ``states`` defaults to ``arange(S)``."""
-        p = np.asarray(probs, dtype=np.float64)
+        """Checked constructor. ``states`` defaults to ``arange(S)``.
+
+        Shapes are always checked; the probabilities (non-negative, summing to
+        one) only when ``probs`` is concrete, so ``create`` works under ``jit``,
+        ``vmap`` and ``grad``. The raw constructor ``Histogram(probs, states,
+        log_evidence)`` checks nothing.
+        """
+        p = jnp.asarray(probs, jnp.float32)
         if p.ndim != 1:
             raise ValueError(f"probs must have shape [S], got {p.shape}")
-        validate_distribution(p, "probs", ("s",))
+        if is_concrete(p):
+            validate_distribution(np.asarray(probs, dtype=np.float64), "probs", ("s",))
         if states is None:
             states = jnp.arange(p.shape[0], dtype=jnp.int32)
         n = jax.tree_util.tree_leaves(states)[0].shape[0]
         if n != p.shape[0]:
             raise ValueError(f"states has leading axis {n}, expected S={p.shape[0]} (len(probs))")
-        return cls(jnp.asarray(p, jnp.float32), states, jnp.zeros((), jnp.float32))
+        return cls(p, states, jnp.zeros((), jnp.float32))
 
     @classmethod
     def from_model(cls, model: Any) -> "Histogram":
@@ -68,8 +76,14 @@ class Histogram(Belief):
         return jnp.tensordot(self.probs, vals.astype(jnp.float32), axes=(0, 0))
 
     def update(self, key: jax.Array, model: Any, action: jax.Array, observation: Any) -> "Histogram":
-        """Exact Bayes update ``b'(s') ∝ O(o|s',a) Σ_s T(s'|s,a) b(s)``; ``key`` unused."""
+        """Exact Bayes update ``b'(s') ∝ O(o|s',a) Σ_s T(s'|s,a) b(s)``; ``key`` unused.
+
+        Concrete actions and observations are range-checked against the model's
+        specs (``ValueError`` naming the argument and the valid range).
+        """
         del key
+        check_model_action(model, action)
+        check_observation(observation, model)
         if hasattr(model, "predict") and hasattr(model, "O"):   # (sparse) tabular models
             log_pred = jnp.log(model.predict(self.probs, action))    # [S]
             log_lik = jnp.log(model.O[action, :, observation])       # [S]

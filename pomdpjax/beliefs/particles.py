@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from pomdpjax.beliefs.base import Belief
+from pomdpjax.models.protocol import cast_action, check_model_action, check_observation
 from pomdpjax.pytree import pytree_dataclass, static_field
 
 __all__ = ["Particles"]
@@ -77,9 +78,14 @@ class Particles(Belief):
         return _take(self.states, jax.random.randint(key, (), 0, self.num_particles))
 
     def update(self, key: jax.Array, model: Any, action: jax.Array, observation: Any) -> "Particles":
+        """Rejection update (see the class docstring). Concrete actions and
+        observations are range-checked against the model's specs; the action is
+        cast to the action spec's dtype."""
+        check_model_action(model, action)
+        check_observation(observation, model)
         n = self.num_particles
         target = model.obs_key(observation)
-        action = jnp.asarray(action, jnp.int32)
+        action = cast_action(model, action)
 
         def propose(k):
             k_idx, k_step = jax.random.split(k)

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 
 from pomdpjax.beliefs.base import Belief
 from pomdpjax.beliefs.particles import _take
+from pomdpjax.models.protocol import check_model_action, check_observation
 from pomdpjax.pytree import pytree_dataclass, static_field
 
 __all__ = ["WeightedParticles", "systematic_resample"]
@@ -79,6 +80,10 @@ class WeightedParticles(Belief):
         return jnp.tensordot(jnp.exp(self.log_weights), vals, axes=(0, 0))
 
     def update(self, key: jax.Array, model: Any, action: jax.Array, observation: Any) -> "WeightedParticles":
+        """Bootstrap-filter update (see the class docstring). Concrete actions and
+        observations are range-checked against the model's specs."""
+        check_model_action(model, action)
+        check_observation(observation, model)
         n = self.num_particles
         k_move, k_res = jax.random.split(key)
         moved = jax.vmap(model.transition, in_axes=(0, 0, None))(

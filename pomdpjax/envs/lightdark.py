@@ -1,4 +1,4 @@
-"""LightDark (Platt, Tedrake, Kaelbling & Lozano-Pérez 2010), with discrete actions.
+"""LightDark (Platt, Tedrake, Kaelbling & Lozano-Pérez 2010), with discrete or continuous actions.
 
 A point robot in the plane does not know where it is. It observes its position
 through Gaussian noise whose variance grows with the distance from a light, the
@@ -15,6 +15,15 @@ move by one unit, plus Gaussian motion noise of std ``transition_std`` per axis;
 ``4 STOP`` declares the goal reached and ends the episode: ``+goal_reward`` if the
 robot is within ``goal_radius`` of ``goal``, ``-miss_penalty`` otherwise. Each move
 costs ``step_cost``. γ = 0.95.
+
+Continuous moves (``make_lightdark(continuous=True)``): an action is
+``float32[3] = (dx, dy, stop)`` in the box ``[-max_move, max_move]^2 x [0, 1]``
+(``action_spec``, a :class:`~pomdpjax.models.specs.Box`). ``stop >= 0.5`` is the
+STOP action (no move, rewarded as above); otherwise the robot moves by ``(dx,
+dy)`` (clipped to the box inside ``jit``; outside it is an error in eager calls)
+plus the same motion noise, at a cost of ``step_cost * (dx² + dy²)`` (a unit move
+costs ``step_cost``, as in the discrete variant). The transition, the reward and
+the belief updates are differentiable in ``(dx, dy)``.
 
 State: ``float32[3] = (x, y, stopped)`` with ``stopped`` in {0, 1}. A vector state
 keeps :class:`pomdpjax.beliefs.Gaussian` (Kalman / EKF) usable: the model exposes
@@ -38,7 +47,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.models.base import POMDP, check_action
+from pomdpjax.models.protocol import POMDP, ContinuousActionsError, check_action, check_shapes
+from pomdpjax.models.specs import Box, Discrete
 from pomdpjax.models.gaussian import mvn_log_prob
 from pomdpjax.pytree import pytree_dataclass, static_field
 
@@ -56,7 +66,9 @@ class LightDark(POMDP):
 
     Attributes (float32 leaves): light_x, goal [2], goal_radius, init_mean [2],
     init_cov [2, 2], transition_std, noise_scale, min_std, step_cost, goal_reward,
-    miss_penalty. Static: discount, obs_cell, obs_bound.
+    miss_penalty. Static: discount, obs_cell, obs_bound, continuous (False: five
+    discrete actions; True: ``(dx, dy, stop)`` moves, see the module docstring),
+    max_move (the bound on ``|dx|`` and ``|dy|`` of a continuous move).
     """
 
     light_x: jax.Array
@@ -73,8 +85,47 @@ class LightDark(POMDP):
     discount: float = static_field(default=0.95)
     obs_cell: float = static_field(default=1.0)
     obs_bound: float = static_field(default=10.0)
+    continuous: bool = static_field(default=False)
+    max_move: float = static_field(default=1.0)
 
-    num_actions = 5
+    def check_arrays(self) -> None:
+        check_shapes("LightDark", {
+            "goal": (self.goal, (2,)), "init_mean": (self.init_mean, (2,)),
+            "init_cov": (self.init_cov, (2, 2))})
+        if not (isinstance(self.max_move, (int, float)) and self.max_move > 0):
+            raise ValueError(f"LightDark: max_move must be a number > 0, got {self.max_move!r}")
+
+    @property
+    def num_actions(self) -> int:
+        """5 discrete actions; a continuous LightDark has none (see ``action_spec``)."""
+        if self.continuous:
+            raise ContinuousActionsError("LightDark with continuous moves has no num_actions; "
+                                         "read action_spec")
+        return 5
+
+    @property
+    def action_spec(self) -> Discrete | Box:
+        """``Discrete(5)``, or ``Box((3,), float32, (-m, -m, 0), (m, m, 1))`` with
+        ``m = max_move`` for continuous moves."""
+        if not self.continuous:
+            return Discrete(5)
+        m = float(self.max_move)
+        return Box((3,), jnp.float32, (-m, -m, 0.0), (m, m, 1.0))
+
+    @property
+    def observation_spec(self) -> Box:
+        """``Box((2,), float32)``: a noisy position, unbounded."""
+        return Box((2,), jnp.float32)
+
+    def _move(self, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(displacement float32[2], is-STOP bool) of an action of either kind."""
+        if self.continuous:
+            a = jnp.asarray(action, jnp.float32)
+            stop = a[2] >= 0.5
+            d = jnp.clip(a[:2], -self.max_move, self.max_move)
+            return jnp.where(stop, 0.0, d), stop
+        a = jnp.asarray(action, jnp.int32)
+        return jnp.asarray(_DISP)[a], a == STOP
 
     @property
     def num_obs_keys(self) -> int:
@@ -93,10 +144,10 @@ class LightDark(POMDP):
 
     def transition_mean(self, state: jax.Array, action: jax.Array) -> jax.Array:
         """float32[3]: ``(x, y) + displacement`` unless stopped; ``stopped' = 1`` after STOP."""
-        a = jnp.asarray(action, jnp.int32)
+        disp, is_stop = self._move(action)
         stopped = state[2] > 0.5
-        xy = state[:2] + jnp.where(stopped, 0.0, jnp.asarray(_DISP)[a])
-        flag = jnp.where(a == STOP, jnp.ones_like(state[2]), state[2])
+        xy = state[:2] + jnp.where(stopped, 0.0, disp)
+        flag = jnp.where(is_stop, jnp.ones_like(state[2]), state[2])
         return jnp.concatenate([xy, flag[None]]).astype(jnp.float32)
 
     def transition_cov(self, state: jax.Array, action: jax.Array) -> jax.Array:
@@ -118,7 +169,7 @@ class LightDark(POMDP):
         return jnp.concatenate([xy, jnp.zeros((1,))]).astype(jnp.float32)
 
     def transition(self, key: jax.Array, state: jax.Array, action: jax.Array) -> jax.Array:
-        check_action(action, self.num_actions)
+        check_action(action, self.action_spec)
         mean = self.transition_mean(state, action)
         q = jnp.where(state[2] > 0.5, 0.0, self.transition_std)
         noise = q * jax.random.normal(key, (2,), jnp.float32)
@@ -131,19 +182,20 @@ class LightDark(POMDP):
     def reward(self, state: jax.Array, action: jax.Array, next_state: jax.Array) -> jax.Array:
         """``-step_cost`` per move; STOP: ``+goal_reward`` within ``goal_radius`` of
         the goal (measured before the stop's settling noise), else ``-miss_penalty``;
-        0 once stopped."""
+        0 once stopped. A continuous move costs ``step_cost * (dx² + dy²)``."""
         del next_state
-        check_action(action, self.num_actions)
-        a = jnp.asarray(action, jnp.int32)
+        check_action(action, self.action_spec)
+        disp, is_stop = self._move(action)
         near = jnp.sum((state[:2] - self.goal) ** 2) <= self.goal_radius ** 2
-        r = jnp.where(a == STOP, jnp.where(near, self.goal_reward, -self.miss_penalty), -self.step_cost)
+        cost = self.step_cost * jnp.sum(disp ** 2) if self.continuous else self.step_cost
+        r = jnp.where(is_stop, jnp.where(near, self.goal_reward, -self.miss_penalty), -cost)
         return jnp.where(state[2] > 0.5, 0.0, r).astype(jnp.float32)
 
     def is_terminal(self, state: jax.Array) -> jax.Array:
         return state[2] > 0.5
 
     def step(self, key, state, action):
-        check_action(action, self.num_actions)
+        check_action(action, self.action_spec)
         return super().step(key, state, action)
 
     def obs_key(self, observation: jax.Array) -> jax.Array:
@@ -190,16 +242,20 @@ def make_lightdark(
     discount: float = 0.95,
     obs_cell: float = 1.0,
     obs_bound: float = 10.0,
+    continuous: bool = False,
+    max_move: float = 1.0,
 ) -> LightDark:
     """Build LightDark; defaults follow Platt et al. (light at x = 5, start belief
-    N((2, 2), I), goal at the origin).
+    N((2, 2), I), goal at the origin). ``continuous=True`` gives the
+    continuous-move variant (actions ``(dx, dy, stop)``, ``|dx|, |dy| <=
+    max_move``; see the module docstring).
 
     Raises:
       ValueError: naming the argument when a scale is not positive or a shape is wrong.
     """
     for name, v in (("goal_radius", goal_radius), ("init_std", init_std),
                     ("transition_std", transition_std), ("min_std", min_std),
-                    ("obs_cell", obs_cell), ("obs_bound", obs_bound)):
+                    ("obs_cell", obs_cell), ("obs_bound", obs_bound), ("max_move", max_move)):
         if not float(v) > 0:
             raise ValueError(f"{name} must be > 0, got {v}")
     if not float(noise_scale) >= 0:
@@ -217,7 +273,8 @@ def make_lightdark(
         init_cov=f(np.eye(2) * init_std ** 2), transition_std=f(transition_std),
         noise_scale=f(noise_scale), min_std=f(min_std), step_cost=f(step_cost),
         goal_reward=f(goal_reward), miss_penalty=f(miss_penalty), discount=float(discount),
-        obs_cell=float(obs_cell), obs_bound=float(obs_bound))
+        obs_cell=float(obs_cell), obs_bound=float(obs_bound), continuous=bool(continuous),
+        max_move=float(max_move))
 
 
 def gaussian_belief(model: LightDark):

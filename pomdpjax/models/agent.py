@@ -10,7 +10,8 @@ from typing import Any
 
 import jax
 
-from pomdpjax.models.base import POMDP, Step, check_action
+from pomdpjax.models.protocol import POMDP, Step, check_model_action
+from pomdpjax.models.specs import check_compatible
 from pomdpjax.pytree import pytree_dataclass, static_field
 
 __all__ = ["Agent", "Environment", "Problem"]
@@ -28,8 +29,9 @@ class Environment:
         return cls(model, model.init_state(key))
 
     def step(self, key: jax.Array, action: Any) -> tuple["Environment", Step]:
-        """Apply ``action``: returns the new environment and ``Step(s', o, r, done)``."""
-        check_action(action, self.model.num_actions)
+        """Apply ``action``: returns the new environment and ``Step(s', o, r, done)``.
+        A concrete action is checked against the model's action spec."""
+        check_model_action(self.model, action)
         out = self.model.step(key, self.state, action)
         return Environment(self.model, out.next_state), out
 
@@ -65,7 +67,20 @@ class Agent:
 
 @pytree_dataclass
 class Problem:
-    """An agent paired with an environment."""
+    """An agent paired with an environment. :meth:`create` checks that their
+    models agree on the action and observation specs."""
 
     agent: Agent
     env: Environment
+
+    @classmethod
+    def create(cls, agent: Agent, env: Environment) -> "Problem":
+        """``Problem(agent, env)`` after
+        :func:`~pomdpjax.models.specs.check_compatible` of the two models.
+
+        Raises:
+          ValueError: the agent's model has another action count or action space,
+            or reads observations of another structure, than the environment's.
+        """
+        check_compatible(env.model, agent.model)
+        return cls(agent, env)

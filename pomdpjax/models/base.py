@@ -1,55 +1,29 @@
-"""The model protocol: a POMDP as pure functions over pytrees of arrays.
+"""The paper's parts, composed models and simulator-only models.
 
-A model is a frozen pytree dataclass (see :mod:`pomdpjax.pytree`). Its numeric
-parameters are leaves, so ``jax.vmap`` over a batch of models works (domain
-randomisation, sensitivity studies) and ``jax.grad`` flows through the parts whose
-maths is differentiable. Sizes and flags are static.
+:class:`ComposedPOMDP` assembles a model from the parts (:class:`TransitionModel`,
+:class:`ObservationModel`, :class:`RewardModel`, :class:`InitialStateModel`,
+:class:`PolicyModel`); :class:`BlackboxPOMDP` wraps a simulator (the paper's G).
+The protocol itself (:class:`POMDP`, :class:`Step`, the checks) lives in
+:mod:`pomdpjax.models.protocol` and is re-exported here.
 
-Required (generative) interface, the paper's T, O and R::
-
-    init_state(key)                     -> state            # a draw from the initial distribution
-    transition(key, state, action)      -> next_state       # s' ~ T(. | s, a)
-    observe(key, next_state, action)    -> observation      # o  ~ O(. | s', a)
-    reward(state, action, next_state)   -> float32 scalar   # R(s, a, s')
-    is_terminal(state)                  -> bool scalar
-    num_actions                         (static int)
-    discount                            (static float in (0, 1])
-
-Optional (explicit) interface, used by exact and weighted belief updates and by
-offline solvers::
-
-    legal_actions(state)                   -> bool[num_actions]
-    transition_log_prob(next_state, state, action) -> float32
-    obs_log_prob(observation, next_state, action)  -> float32
-    init_log_prob(state)                   -> float32
-    obs_key(observation)                   -> int32  (tree search branches on it)
-    enumerate_states()                     -> stacked pytree, leading axis S
-    as_tabular()                           -> TabularPOMDP
-
-``step(key, state, action) -> Step`` (the paper's blackbox G) is derived from the
-parts; a :class:`BlackboxPOMDP` gives it directly when only a simulator exists.
-Planners and the episode runner only call ``step``, ``init_state``,
-``is_terminal``, ``legal_actions`` and ``obs_key``, so they work on blackbox models.
-
-Actions are ``int32`` scalars in ``[0, num_actions)``. States and observations are
-any pytrees of arrays; a factored (object-oriented) state is a pytree whose leaves
-carry a leading object axis.
+Both classes check their static fields at construction (``discount`` in (0, 1],
+``num_actions`` a positive int, callables where functions are expected) and their
+eager ``step`` range-checks a concrete action.
 """
 from __future__ import annotations
 
-from typing import Any, Callable, NamedTuple
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.pytree import pytree_dataclass, static_field
 from pomdpjax import sampling
-
-PRNGKey = jax.Array
-State = Any
-Observation = Any
-Action = jax.Array
+from pomdpjax.models.protocol import (POMDP, Action, Observation, PRNGKey, State, Step,
+                                      check_action, check_key, is_concrete)
+from pomdpjax.models.specs import Discrete, observation_shapes
+from pomdpjax.models.tabular import tabulate
+from pomdpjax.pytree import pytree_dataclass, static_field
 
 __all__ = [
     "Step",
@@ -67,139 +41,11 @@ __all__ = [
 ]
 
 
-class Step(NamedTuple):
-    """One draw of the blackbox generative model G(s, a).
-
-    Attributes:
-      next_state: the successor state pytree.
-      observation: the observation pytree emitted on entering ``next_state``.
-      reward: float32 scalar ``R(s, a, s')``.
-      done: bool scalar, ``is_terminal(next_state)``.
-    """
-
-    next_state: State
-    observation: Observation
-    reward: jax.Array
-    done: jax.Array
-
-
-def is_concrete(x: Any) -> bool:
-    """True when ``x`` holds a value now (not a tracer inside jit/vmap/grad)."""
-    return not isinstance(x, jax.core.Tracer)
-
-
-def check_action(action: Any, num_actions: int, name: str = "action") -> None:
-    """Raise ``ValueError`` when a concrete ``action`` is outside ``[0, num_actions)``.
-
-    Traced actions cannot be checked without a host sync and are left alone; every
-    eager entry point (``Environment.step``, tabular models, the CLI) calls this.
-    """
-    if not is_concrete(action):
+def _check_callable(owner: str, name: str, fn: Any, optional: bool) -> None:
+    if fn is None and optional:
         return
-    a = np.asarray(action)
-    if not np.issubdtype(a.dtype, np.integer):
-        raise TypeError(f"{name} must be an integer action index, got dtype {a.dtype}")
-    bad = (a < 0) | (a >= num_actions)
-    if np.any(bad):
-        idx = np.argwhere(np.atleast_1d(bad))[0].tolist()
-        val = np.atleast_1d(a)[tuple(idx)] if a.ndim else a
-        where = f" at index {tuple(idx)}" if a.ndim else ""
-        raise ValueError(
-            f"{name}={int(val)}{where} is out of range: expected an integer in "
-            f"[0, {num_actions})"
-        )
-
-
-def check_key(key: Any, name: str = "key") -> None:
-    """Raise ``TypeError`` unless ``key`` is a JAX PRNG key (typed, or raw uint32[2])."""
-    if not hasattr(key, "dtype"):
-        raise TypeError(f"{name} must be a jax.random key (jax.random.key(seed)), got {type(key).__name__}")
-    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        if key.ndim != 0:
-            raise ValueError(f"{name} must be a single key, got a key array of shape {key.shape}")
-        return
-    if key.shape != (2,) or key.dtype != jnp.uint32:
-        raise TypeError(f"{name} must be a jax.random key (jax.random.key(seed) or "
-                        f"PRNGKey(seed)), got dtype {key.dtype} shape {key.shape}")
-
-
-class POMDP:
-    """Base class of every model, with the protocol's defaults.
-
-    Subclasses are pytree dataclasses that define at least ``num_actions``,
-    ``discount``, ``init_state``, ``transition``, ``observe`` and ``reward``.
-    """
-
-    num_actions: int
-    discount: float
-
-    # ----- required -----------------------------------------------------------
-    def init_state(self, key: PRNGKey) -> State:
-        raise NotImplementedError(f"{type(self).__name__} does not define init_state")
-
-    def transition(self, key: PRNGKey, state: State, action: Action) -> State:
-        raise NotImplementedError(f"{type(self).__name__} does not define transition")
-
-    def observe(self, key: PRNGKey, next_state: State, action: Action) -> Observation:
-        raise NotImplementedError(f"{type(self).__name__} does not define observe")
-
-    def reward(self, state: State, action: Action, next_state: State) -> jax.Array:
-        raise NotImplementedError(f"{type(self).__name__} does not define reward")
-
-    def is_terminal(self, state: State) -> jax.Array:
-        """bool scalar; default: no state is terminal."""
-        del state
-        return jnp.asarray(False)
-
-    # ----- optional -----------------------------------------------------------
-    def legal_actions(self, state: State) -> jax.Array:
-        """bool[num_actions] mask of the actions allowed in ``state``; default all."""
-        del state
-        return jnp.ones((self.num_actions,), dtype=bool)
-
-    def obs_key(self, observation: Observation) -> jax.Array:
-        """An int32 key that identifies ``observation`` (for tree branching and
-        rejection filtering). Default: the observation itself when it is an integer
-        scalar."""
-        obs = jnp.asarray(observation)
-        if obs.ndim != 0 or not jnp.issubdtype(obs.dtype, jnp.integer):
-            raise NotImplementedError(
-                f"{type(self).__name__}.obs_key: observations of shape {obs.shape} and "
-                f"dtype {obs.dtype} need an explicit obs_key(observation) -> int32"
-            )
-        return obs.astype(jnp.int32)
-
-    def transition_log_prob(self, next_state: State, state: State, action: Action) -> jax.Array:
-        raise NotImplementedError(
-            f"{type(self).__name__} has no explicit transition_log_prob; use a "
-            "sampling-based belief (Particles) or define it"
-        )
-
-    def obs_log_prob(self, observation: Observation, next_state: State, action: Action) -> jax.Array:
-        raise NotImplementedError(
-            f"{type(self).__name__} has no explicit obs_log_prob; use Particles "
-            "(rejection by obs_key) or define it"
-        )
-
-    def init_log_prob(self, state: State) -> jax.Array:
-        raise NotImplementedError(f"{type(self).__name__} has no explicit init_log_prob")
-
-    def enumerate_states(self) -> State:
-        raise NotImplementedError(f"{type(self).__name__} cannot enumerate its states")
-
-    def as_tabular(self):
-        raise NotImplementedError(f"{type(self).__name__} has no tabular export")
-
-    # ----- derived ------------------------------------------------------------
-    def step(self, key: PRNGKey, state: State, action: Action) -> Step:
-        """The blackbox G: ``(s', o, r, done) ~ G(s, a)`` from T, O and R (the key
-        split in two by :func:`pomdpjax.sampling.split_pair`)."""
-        check_action(action, self.num_actions)
-        k_t, k_o = sampling.split_pair(key)
-        next_state = self.transition(k_t, state, action)
-        obs = self.observe(k_o, next_state, action)
-        r = jnp.asarray(self.reward(state, action, next_state), jnp.float32)
-        return Step(next_state, obs, r, jnp.asarray(self.is_terminal(next_state)))
+    if not callable(fn):
+        raise TypeError(f"{owner}: {name} must be a function, got {type(fn).__name__}")
 
 
 # ----- the paper's parts -------------------------------------------------------
@@ -276,7 +122,9 @@ class ComposedPOMDP(POMDP):
       terminal_fn: optional static ``state -> bool``.
       states: optional stacked pytree of every state (leading axis S), which
         makes the model enumerable (exact histogram beliefs, tabular export).
-      num_obs: optional static number of observations when they are ``0..num_obs-1``.
+      num_obs: optional static number of observations when they are ``0..num_obs-1``
+        (then ``observation_spec`` is ``Discrete(num_obs)`` and belief updates
+        range-check observations).
     """
 
     initial: Any
@@ -289,6 +137,27 @@ class ComposedPOMDP(POMDP):
     terminal_fn: Callable[[State], jax.Array] | None = static_field(default=None)
     states: Any = None
     num_obs: int | None = static_field(default=None)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        name = type(self).__name__
+        if self.num_obs is not None and (isinstance(self.num_obs, bool)
+                                         or not isinstance(self.num_obs, (int, np.integer))
+                                         or self.num_obs <= 0):
+            raise ValueError(f"{name}: num_obs must be a positive int or None, got {self.num_obs!r}")
+        _check_callable(name, "terminal_fn", self.terminal_fn, optional=True)
+        pn = getattr(self.policy_model, "num_actions", None)
+        if isinstance(pn, (int, np.integer)) and not isinstance(pn, bool) and pn != self.num_actions:
+            raise ValueError(f"{name}: policy_model.num_actions={pn} but num_actions="
+                             f"{self.num_actions}: they must agree")
+
+    @property
+    def observation_spec(self) -> Any:
+        """``Discrete(num_obs)`` when ``num_obs`` is given, else the shapes and
+        dtypes of ``observe`` (``jax.eval_shape``)."""
+        if self.num_obs is not None:
+            return Discrete(self.num_obs)
+        return observation_shapes(self)
 
     def init_state(self, key):
         return self.initial.sample(key)
@@ -328,8 +197,6 @@ class ComposedPOMDP(POMDP):
         return self.states
 
     def as_tabular(self):
-        from pomdpjax.models.tabular import tabulate
-
         return tabulate(self)
 
 
@@ -358,10 +225,25 @@ class BlackboxPOMDP(POMDP):
     obs_key_fn: Callable | None = static_field(default=None)
     legal_fn: Callable | None = static_field(default=None)
 
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        name = type(self).__name__
+        _check_callable(name, "init_fn", self.init_fn, optional=False)
+        _check_callable(name, "step_fn", self.step_fn, optional=False)
+        _check_callable(name, "obs_key_fn", self.obs_key_fn, optional=True)
+        _check_callable(name, "legal_fn", self.legal_fn, optional=True)
+
+    @property
+    def observation_spec(self) -> Any:
+        """Shapes and dtypes of ``step``'s observation (``jax.eval_shape``)."""
+        return observation_shapes(self, use_step=True)
+
     def init_state(self, key):
         return self.init_fn(self.params, key)
 
     def step(self, key, state, action):
+        """``Step`` from ``step_fn``; a concrete action is range-checked."""
+        check_action(action, self.action_spec)
         s2, o, r, d = self.step_fn(self.params, key, state, action)
         return Step(s2, o, jnp.asarray(r, jnp.float32), jnp.asarray(d, bool))
 

@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.models.base import check_action
+from pomdpjax.models.protocol import check_action, check_shapes
 from pomdpjax.models.tabular import (FiniteModel, TabularPOMDP, _fmt, tabular_pomdp,
                                      validate_distribution)
 from pomdpjax.pytree import device_array, pytree_dataclass, static_field
@@ -61,8 +61,11 @@ class SparseTabularPOMDP(FiniteModel):
         reward ``R(s, a, s')`` is folded into its expectation over ``s'``).
       b0: float32[S] initial state distribution.
       terminal: bool[S] terminal states (absorbing for the runner).
-      discount: static float.
+      discount: static float in (0, 1].
       state_names, action_names, obs_names: optional static tuples of names.
+
+    The raw constructor checks the discount and the shapes of concrete arrays;
+    :func:`sparse_tabular_pomdp` also checks indices and probability rows.
     """
 
     next_states: jax.Array
@@ -87,11 +90,20 @@ class SparseTabularPOMDP(FiniteModel):
         """K, the length of every successor list."""
         return self.next_states.shape[2]
 
+    def check_arrays(self) -> None:
+        """Shapes of concrete leaves: next_states, next_probs [A, S, K], O [A, S, O],
+        R [A, S], b0 and terminal [S]."""
+        check_shapes(type(self).__name__, {
+            "next_states": (self.next_states, ("A", "S", "K")),
+            "next_probs": (self.next_probs, ("A", "S", "K")), "O": (self.O, ("A", "S", "O")),
+            "R": (self.R, ("A", "S")), "b0": (self.b0, ("S",)), "terminal": (self.terminal, ("S",))})
+
 
     # ----- generative protocol -------------------------------------------------
 
     def transition(self, key, state, action):
         check_action(action, self.num_actions)
+        self.check_state(state)
         k = sampling.categorical(key, self.next_probs[action, state])
         return self.next_states[action, state, k].astype(jnp.int32)
 
@@ -103,6 +115,7 @@ class SparseTabularPOMDP(FiniteModel):
     def reward(self, state, action, next_state):
         """``R[a, s]``: the expected reward (``next_state`` is unused, see the module doc)."""
         check_action(action, self.num_actions)
+        self.check_state(state)
         del next_state
         return self.R[action, state]
 

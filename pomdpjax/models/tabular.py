@@ -2,8 +2,11 @@
 
 States, actions and observations are ``int32`` indices. Build one with
 :func:`tabular_pomdp`, which validates its arrays and names the offending index
-when they are wrong; the :class:`TabularPOMDP` dataclass itself does no checks so
-that it can be rebuilt from traced leaves inside ``jit`` / ``vmap``.
+when they are wrong; the :class:`TabularPOMDP` dataclass itself checks only the
+discount and the shapes of concrete arrays (not the probabilities), so that it can
+be rebuilt from traced leaves inside ``jit`` / ``vmap``. Eager calls of
+``transition``, ``observe``, ``reward`` and ``step`` range-check concrete actions
+and states.
 """
 from __future__ import annotations
 
@@ -13,7 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.models.base import POMDP, check_action
+from pomdpjax.models.protocol import POMDP, check_action, check_index, check_shapes
+from pomdpjax.models.specs import Discrete
 from pomdpjax.pytree import device_array, pytree_dataclass, static_field
 from pomdpjax import sampling
 
@@ -72,6 +76,15 @@ class FiniteModel(POMDP):
     def num_obs(self) -> int:
         return self.O.shape[2]
 
+    @property
+    def observation_spec(self) -> Discrete:
+        """``Discrete(num_obs)``."""
+        return Discrete(self.num_obs)
+
+    def check_state(self, state, name: str = "state") -> None:
+        """Raise when a concrete ``state`` is not an index in ``[0, num_states)``."""
+        check_index(state, self.num_states, name)
+
     def init_state(self, key):
         return sampling.categorical(key, self.b0)
 
@@ -80,6 +93,7 @@ class FiniteModel(POMDP):
 
     def observe(self, key, next_state, action):
         check_action(action, self.num_actions)
+        self.check_state(next_state, "next_state")
         return sampling.categorical(key, self.O[action, next_state])
 
     def obs_log_prob(self, observation, next_state, action):
@@ -106,8 +120,11 @@ class TabularPOMDP(FiniteModel):
       R: float32[A, S, S] rewards ``R[a, s, s']``.
       b0: float32[S] initial state distribution.
       terminal: bool[S] terminal states (absorbing for the runner).
-      discount: static float.
+      discount: static float in (0, 1].
       state_names, action_names, obs_names: optional static tuples of names.
+
+    The raw constructor checks the discount and the shapes of concrete arrays;
+    :func:`tabular_pomdp` also checks every probability row.
     """
 
     T: jax.Array
@@ -124,8 +141,16 @@ class TabularPOMDP(FiniteModel):
     def num_actions(self) -> int:
         return self.T.shape[0]
 
+    def check_arrays(self) -> None:
+        """Shapes of concrete leaves: T, R [A, S, S], O [A, S, O], b0, terminal [S]."""
+        check_shapes(type(self).__name__, {
+            "T": (self.T, ("A", "S", "S")), "O": (self.O, ("A", "S", "O")),
+            "R": (self.R, ("A", "S", "S")), "b0": (self.b0, ("S",)),
+            "terminal": (self.terminal, ("S",))})
+
     def transition(self, key, state, action):
         check_action(action, self.num_actions)
+        self.check_state(state)
         return sampling.categorical(key, self.T[action, state])
 
     def transition_log_prob(self, next_state, state, action):
@@ -134,6 +159,8 @@ class TabularPOMDP(FiniteModel):
 
     def reward(self, state, action, next_state):
         check_action(action, self.num_actions)
+        self.check_state(state)
+        self.check_state(next_state, "next_state")
         return self.R[action, state, next_state]
 
 
