@@ -23,7 +23,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-RUNNABLE = ("own_model.md",)
+RUNNABLE = ("own_model.md", "core.md")
 _FENCE = re.compile(r"^```python[ \t]*\n(.*?)^```[ \t]*$", re.M | re.S)
 
 PAGE_LIMIT = 12 * 1024
@@ -84,6 +84,16 @@ def test_own_model_examples_run_and_give_sane_returns():
     for name in ("res_a", "res_b", "res_d"):
         assert float(ns[name].summary["mean_discounted_return"]) > -30.0, name
     assert "tabular + PBVI:" in out
+
+
+def test_core_example_runs():
+    ns, out = run_page(DOCS / "core.md")
+    s = ns["res"].summary
+    # Tiger's random policy: -1/3 + 2/3 * (10 - 100)/2 = -30.33 a step in
+    # expectation, so the mean discounted return over 100 steps is near -600.
+    m = float(s["mean_discounted_return"])
+    assert math.isfinite(m) and -700.0 < m < -500.0, m
+    assert out.strip(), "the example prints its result"
 
 
 def test_docs_pages_are_short():
