@@ -15,7 +15,7 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 demo: $(VENV)/.installed
-	$(PY) -m pomdpjax eval --env rocksample-7-8 --solver pomcp --sims 100 --max-depth 30 \
+	$(PY) -m pomdpjax eval --env rocksample-7-8 --solver pomcp --num-sims 100 --max-depth 30 \
 	    --exploration-const 5 --rollout knowledge --episodes 200 --max-steps 100
 
 test: $(VENV)/.installed

@@ -337,9 +337,10 @@ def check_job(job: dict) -> None:
 
 
 def _names(pred) -> list[str]:
-    from pomdpjax import solvers
+    """Registered solvers for which ``pred(spec)`` holds, in registration order."""
+    from pomdpjax.solvers import registry
 
-    return [n for n in solvers.list_solvers() if pred(solvers.solver_spec(n))]
+    return [s.name for s in registry._SOLVERS.values() if pred(s)]
 
 
 def _check_knowledge(job: dict, spec: Any) -> None:
