@@ -167,10 +167,10 @@ def main(argv=None) -> int:
 
     import jax
 
-    import pomdpjax as pj
+    from pomdpjax.batch import enable_compilation_cache
 
     if args.cache:
-        pj.enable_compilation_cache(args.cache)
+        enable_compilation_cache(args.cache)
     problems = args.problems.split(",")
     peer, peer_err = (None, None)
     if "tiger" in problems and args.peer_episodes > 0:
