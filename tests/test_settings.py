@@ -165,3 +165,17 @@ def test_solve_a_users_module_factory_and_its_belief(capsys, monkeypatch):
     model, belief_factory = eval_cmd.load_env("tests.cli_models:make_model_and_belief")
     b = belief_factory(None, model)
     assert [round(float(x), 3) for x in b.probs] == [0.2, 0.8]
+
+
+def test_time_per_step_plans_by_the_clock(capsys, monkeypatch):
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
+    job = ["eval", "--env", "tiger", "--solver", "pouct", "--time-per-step", "0.02",
+           "--max-depth", "3", "--episodes", "2", "--max-steps", "3", "--json", "--quiet",
+           "--no-cache"]
+    assert cli.main(job) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["episodes"] == 2 and res["total_steps"] == 6 and res["time_per_step"] == 0.02
+    assert res["total_sims"] >= 6                       # at least one chunk a step
+    assert res["settings"]["time_per_step"] == 0.02
+    assert cli.main([*job, "--reuse-tree"]) == 2
+    assert "drop --reuse-tree" in capsys.readouterr().err

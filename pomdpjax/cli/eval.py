@@ -18,6 +18,7 @@ unreachable coordinator) prints one line to stderr and exits with status 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -36,6 +37,8 @@ _DEFAULTS = {"env": "tiger", "solver": "random", "episodes": 1000, "max_steps": 
              "belief": "default", "rollout": "random"}
 _CONFIG_KEYS = {"env", "solver", "episodes", "max_steps", "seed", "chunk_size", "devices",
                 "cores", "settings", "out", "belief", "rollout", "time_per_step"}
+#: With --time-per-step and no --num-sims, the cap on one step's simulations.
+_TIMED_MAX_SIMS = 1_000_000
 _JOB_FLAGS = ("env", "solver", "episodes", "max_steps", "seed", "chunk_size", "devices", "cores",
               "out", "belief", "rollout", "time_per_step")
 
@@ -330,10 +333,21 @@ def check_job(job: dict) -> None:
         raise UsageError(f"--rollout must be one of {', '.join(_ROLLOUTS)}, got {job['rollout']!r}")
     if job["rollout"] == "knowledge":
         _check_knowledge(job, spec)
-    if job["time_per_step"] is not None and not spec.tree:
-        raise UsageError(f"--time-per-step applies to the tree-search solvers "
-                         f"({', '.join(_names(lambda s: s.tree))}), not {job['solver']!r}")
+    if job["time_per_step"] is not None:
+        _check_timed(job, spec)
     _check_belief(job, spec)
+
+
+def _check_timed(job: dict, spec: Any) -> None:
+    if spec.timed is None:
+        raise UsageError(f"--time-per-step applies to the tree-search solvers "
+                         f"({', '.join(_names(lambda s: s.timed is not None))}), not "
+                         f"{job['solver']!r}")
+    if job["config"].reuse_tree:
+        raise UsageError("--time-per-step searches a fresh tree per step: drop --reuse-tree")
+    if job["out"] is not None:
+        raise UsageError("--time-per-step runs one episode at a time without --out files: "
+                         "drop --out")
 
 
 def _names(pred) -> list[str]:
@@ -385,8 +399,6 @@ def agent_and_config(job: dict, model: Any) -> tuple[Any, Any]:
     """The agent's model and the solver config: the environment's own model, or
     with ``rollout = "knowledge"`` the agent model and rollout policy of the
     environment's domain-knowledge hook (:func:`pomdpjax.envs.make_knowledge`)."""
-    import dataclasses
-
     if job["rollout"] != "knowledge":
         return model, job["config"]
     from pomdpjax import envs
@@ -415,12 +427,10 @@ def _build(job: dict) -> tuple[Any, Any, Any, Any]:
         raise UsageError(f"--solver {job['solver']} cannot run on --env {job['env']}: "
                          f"{str(e).splitlines()[0] if str(e) else type(e).__name__}")
     if job["time_per_step"] is not None:
-        planner = _timed(agent, cfg, job)
+        if "num_sims" not in job["settings"]:           # the clock, not a count, ends a step
+            cfg = dataclasses.replace(cfg, num_sims=_TIMED_MAX_SIMS)
+        planner = spec.timed(agent, cfg, job["time_per_step"])
     return model, agent, (lambda k: belief_factory(k, agent)), planner
-
-
-def _timed(agent: Any, cfg: Any, job: dict) -> Any:
-    raise UsageError("--time-per-step is not available")
 
 
 def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None:
@@ -437,14 +447,23 @@ def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None
     settings = dict(job["settings"])
     if job["rollout"] != "random":
         settings["rollout"] = job["rollout"]
+    if job["time_per_step"] is not None:
+        settings["time_per_step"] = job["time_per_step"]
     meta = {"env": job["env"], "solver": job["solver"], "settings": settings}
     if job["belief"] != "default":
         meta["belief"] = job["belief"]
     try:
-        res = batch.run_batch(jax.random.key(job["seed"]), model, agent, belief0, planner,
-                              job["episodes"], job["max_steps"], chunk_size=job["chunk_size"],
-                              devices=job["devices"], out_dir=job["out"], resume=args.resume,
-                              meta=meta, progress=not args.quiet)
+        if job["time_per_step"] is not None:
+            from pomdpjax.realtime import evaluate_by_time
+
+            res = evaluate_by_time(jax.random.key(job["seed"]), model, agent, belief0, planner,
+                                   job["episodes"], job["max_steps"])
+        else:
+            res = batch.run_batch(jax.random.key(job["seed"]), model, agent, belief0, planner,
+                                  job["episodes"], job["max_steps"],
+                                  chunk_size=job["chunk_size"], devices=job["devices"],
+                                  out_dir=job["out"], resume=args.resume, meta=meta,
+                                  progress=not args.quiet)
     except batch.RunDirError as e:
         raise UsageError(f"--out: {e}")
     except TypeError as e:  # raised while tracing: the solver cannot use this model/belief

@@ -77,6 +77,18 @@ def _pomcp(model, cfg):
     return pomcp_from_config(_tree_config(cfg))
 
 
+def _pouct_timed(model, cfg, seconds):
+    from pomdpjax.solvers.pouct import pouct_timed_from_config
+
+    return pouct_timed_from_config(_tree_config(cfg), seconds)
+
+
+def _pomcp_timed(model, cfg, seconds):
+    from pomdpjax.solvers.pomcp import pomcp_timed_from_config
+
+    return pomcp_timed_from_config(_tree_config(cfg), seconds)
+
+
 def _porollout(model, cfg):
     from pomdpjax.solvers.porollout import porollout
 
@@ -124,10 +136,10 @@ def _tol(default: float) -> Setting:
 
 
 def _register() -> None:
-    register_solver("pouct", _pouct, TREE_SETTINGS, rollout=True, tree=True,
+    register_solver("pouct", _pouct, TREE_SETTINGS, rollout=True, tree=True, timed=_pouct_timed,
                     description="PO-UCT: UCT over histories from any belief")
     register_solver("pomcp", _pomcp, TREE_SETTINGS, rollout=True, tree=True,
-                    particle_belief=True,
+                    particle_belief=True, timed=_pomcp_timed,
                     description="POMCP: PO-UCT whose nodes keep particle beliefs")
     register_solver("porollout", _porollout, ROLLOUT_SETTINGS, rollout=True,
                     description="PO-rollout: each root action scored by Monte-Carlo rollouts")

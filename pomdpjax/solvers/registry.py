@@ -42,6 +42,8 @@ class SolverSpec:
       enumerable: needs a tabular model (``as_tabular()``).
       solve: for offline solvers, ``(model, cfg) -> OfflineResult`` (the factory
         then acts greedily on its policy).
+      timed: for solvers that can plan by wall-clock time, ``(model, cfg,
+        seconds) -> TimedPlanner`` (``cfg.num_sims`` caps a step's simulations).
     """
 
     name: str
@@ -54,6 +56,7 @@ class SolverSpec:
     tree: bool = False
     enumerable: bool = False
     solve: Callable[[Any, Any], Any] | None = None
+    timed: Callable[[Any, Any, float], Any] | None = None
 
     def config(self, given: Mapping[str, Any] | None = None) -> Any:
         """The validated, complete config from ``given`` (see :func:`solver_config`)."""
@@ -73,7 +76,7 @@ def register_solver(name: str, factory: Callable[[Any, Any], Any],
 
     ``spec`` takes the other :class:`SolverSpec` fields (``description``,
     ``kind``, ``particle_belief``, ``rollout``, ``tree``, ``enumerable``,
-    ``solve``). A user's own solver with no settings needs only a factory
+    ``solve``, ``timed``). A user's own solver with no settings needs only a factory
     ``(model, cfg) -> Planner``. Returns the entry.
     """
     if not callable(factory):
