@@ -26,8 +26,8 @@ DOCS = ROOT / "docs"
 RUNNABLE = ("own_model.md", "core.md")
 _FENCE = re.compile(r"^```python[ \t]*\n(.*?)^```[ \t]*$", re.M | re.S)
 
-PAGE_LIMIT = 12 * 1024
-BENCHMARKS_LIMIT = 30 * 1024
+PAGE_LIMIT = 12_000          # bytes: "under 12 KB" read strictly
+BENCHMARKS_LIMIT = 30_000
 
 
 def python_blocks(path: Path) -> list[str]:
