@@ -129,3 +129,15 @@ def test_bad_arguments():
         make_lightdark(transition_std=0)
     with pytest.raises(ValueError, match=r"goal must have shape \[2\]"):
         make_lightdark(goal=(0.0, 0.0, 1.0))
+
+
+def test_make_lightdark_traces_for_a_batch_of_models():
+    batch = jax.vmap(lambda x: make_lightdark(light_x=x, init_std=0.5 * x))(jnp.array([4.0, 5.0]))
+    assert batch.light_x.shape == (2,) and batch.init_cov.shape == (2, 2, 2)
+    np.testing.assert_allclose(batch.init_cov[:, 0, 0], [4.0, 6.25])
+    std = jax.vmap(lambda m: m.obs_std(jnp.float32(5.0)))(batch)
+    np.testing.assert_allclose(std, [np.sqrt(0.5 + 0.05 ** 2), 0.05], rtol=1e-5)
+    with pytest.raises(ValueError, match="min_std must be > 0"):
+        make_lightdark(min_std=0.0)
+    with pytest.raises(ValueError, match="discount must be in"):
+        pj.pytree.replace(make_lightdark(), discount=1.5)

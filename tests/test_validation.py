@@ -82,6 +82,8 @@ def test_raw_constructors_check_shapes_of_concrete_arrays():
     sp = to_sparse(m)
     with pytest.raises(ValueError, match=r"SparseTabularPOMDP: R must have shape \[A=3, S=2\]"):
         replace(sp, R=jnp.zeros((3, 3)))
+    with pytest.raises(ValueError, match=r"TabularPOMDP: T has an empty axis A"):
+        replace(m, T=m.T[:0], O=m.O[:0], R=m.R[:0])
     with pytest.raises(ValueError, match=r"LinearGaussianPOMDP: C must have shape \[m, d=2\], got \(2, 3\)"):
         lgp(C=jnp.ones((2, 3)))
 

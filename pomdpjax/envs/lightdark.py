@@ -47,7 +47,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.models.protocol import POMDP, ContinuousActionsError, check_action, check_shapes
+from pomdpjax.models.protocol import (POMDP, ContinuousActionsError, check_action, check_shapes,
+                                      is_concrete)
 from pomdpjax.models.specs import Box, Discrete
 from pomdpjax.models.gaussian import mvn_log_prob
 from pomdpjax.pytree import pytree_dataclass, static_field
@@ -250,27 +251,35 @@ def make_lightdark(
     continuous-move variant (actions ``(dx, dy, stop)``, ``|dx|, |dy| <=
     max_move``; see the module docstring).
 
+    The numeric parameters (all but ``discount``, ``obs_cell``, ``obs_bound``,
+    ``continuous`` and ``max_move``, which are static) may be traced, so a batch
+    of models comes from ``jax.vmap(lambda x: make_lightdark(light_x=x))(xs)``;
+    their range checks run on concrete values only.
+
     Raises:
       ValueError: naming the argument when a scale is not positive or a shape is wrong.
     """
-    for name, v in (("goal_radius", goal_radius), ("init_std", init_std),
-                    ("transition_std", transition_std), ("min_std", min_std),
-                    ("obs_cell", obs_cell), ("obs_bound", obs_bound), ("max_move", max_move)):
+    for name, v in (("obs_cell", obs_cell), ("obs_bound", obs_bound), ("max_move", max_move)):
         if not float(v) > 0:
             raise ValueError(f"{name} must be > 0, got {v}")
-    if not float(noise_scale) >= 0:
-        raise ValueError(f"noise_scale must be >= 0, got {noise_scale}")
+    for name, v, low in (("goal_radius", goal_radius, 0.0), ("init_std", init_std, 0.0),
+                         ("transition_std", transition_std, 0.0), ("min_std", min_std, 0.0),
+                         ("noise_scale", noise_scale, None)):
+        if is_concrete(v):
+            x = np.asarray(v, np.float64)
+            if not (np.all(x > low) if low is not None else np.all(x >= 0)):
+                raise ValueError(f"{name} must be {'> 0' if low is not None else '>= 0'}, got {v}")
     if not 0.0 < float(discount) <= 1.0:
         raise ValueError(f"discount must be in (0, 1], got {discount}")
-    g = np.asarray(goal, np.float32)
-    m0 = np.asarray(init_mean, np.float32)
+    f = lambda v: jnp.asarray(v, jnp.float32)
+    g, m0 = f(goal), f(init_mean)
     for name, v in (("goal", g), ("init_mean", m0)):
         if v.shape != (2,):
             raise ValueError(f"{name} must have shape [2] ((x, y)), got {v.shape}")
-    f = lambda v: jnp.asarray(v, jnp.float32)
     return LightDark(
-        light_x=f(light_x), goal=f(g), goal_radius=f(goal_radius), init_mean=f(m0),
-        init_cov=f(np.eye(2) * init_std ** 2), transition_std=f(transition_std),
+        light_x=f(light_x), goal=g, goal_radius=f(goal_radius), init_mean=m0,
+        init_cov=jnp.eye(2, dtype=jnp.float32) * f(init_std) ** 2,
+        transition_std=f(transition_std),
         noise_scale=f(noise_scale), min_std=f(min_std), step_cost=f(step_cost),
         goal_reward=f(goal_reward), miss_penalty=f(miss_penalty), discount=float(discount),
         obs_cell=float(obs_cell), obs_bound=float(obs_bound), continuous=bool(continuous),

@@ -220,7 +220,8 @@ def check_shapes(owner: str, arrays: dict[str, tuple[Any, tuple]], known: dict |
       The bound symbols. Values that are not concrete arrays are skipped.
 
     Raises:
-      ValueError: ``LinearGaussianPOMDP: C must have shape [m, d=2], got (3, 4)``.
+      ValueError: ``LinearGaussianPOMDP: C must have shape [m, d=2], got (3, 4)``;
+        a symbolic axis of size 0 (a model needs at least one action, state, ...).
     """
     sizes = dict(known or {})
     batch = None
@@ -238,6 +239,10 @@ def check_shapes(owner: str, arrays: dict[str, tuple[Any, tuple]], known: dict |
                 want = bound.setdefault(d, n) if isinstance(d, str) else d
                 ok = ok and want == n
         if ok:
+            empty = [d for d, n in zip(dims, shape[len(shape) - k:]) if isinstance(d, str) and n == 0]
+            if empty:
+                raise ValueError(f"{owner}: {name} has an empty axis {empty[0]} (shape {shape}): "
+                                 "expected at least one entry")
             sizes = bound
         else:
             text = ", ".join(f"{d}={sizes[d]}" if isinstance(d, str) and d in sizes else str(d)
