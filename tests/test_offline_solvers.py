@@ -15,8 +15,9 @@ from hypothesis import given, settings, strategies as st
 
 import pomdpjax
 from pomdpjax.solvers import make_solver
-from pomdpjax.solvers.alpha import AlphaVectorPolicy, belief_probs, linear_model
-from pomdpjax.solvers.pbvi import blind_lower_bound, pbvi, point_backup
+from pomdpjax.solvers.alpha import AlphaVectorPolicy, belief_probs, linear_model, masked_reward
+from pomdpjax.solvers.pbvi import (blind_lower_bound, bounds, buffers, expansion, kernels, pbvi,
+                                   point_backup, structure, sweep)
 from pomdpjax.solvers.qmdp import fast_informed_bound, qmdp
 from pomdpjax.solvers.vi import (exact_value_iteration, projections, prune,
                                  pruned_value_iteration, sup_norm_difference)
@@ -392,33 +393,31 @@ def _ring_problem(rng: np.random.Generator, S: int = 40, A: int = 3, nO: int = 4
 
 def test_support_restricted_backup_is_exact():
     """Scoring on the predicted belief's support gives the dense backup exactly."""
-    from pomdpjax.solvers.pbvi import _max_pred_support, _point_backup, _support_bucket
 
     m, B, al, ac = _ring_problem(np.random.default_rng(2))
     S = m.num_states
-    k = int(_max_pred_support(m, B))
+    k = int(expansion.max_pred_support(m, B))
     assert k <= 6
-    sup = _support_bucket(k, S)
+    sup = expansion.support_bucket(k, S)
     assert sup == 16
-    dense = _point_backup(m, B, al, ac)
-    sparse = _point_backup(m, B, al, ac, sup)
+    dense = kernels.point_backup(m, B, al, ac)
+    sparse = kernels.point_backup(m, B, al, ac, sup)
     for x, y in zip(dense, sparse):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
     # the whole sweep and the trajectory backup, which hold the transposed set
     # and the beliefs' supports, agree with their dense versions too
-    from pomdpjax.solvers.pbvi import _perseus_sweep, _trajectory_backup
 
     valid = jnp.asarray([True] * 5 + [False])
     key = jax.random.key(0)
-    d = _perseus_sweep(m, key, B, valid, al, ac, batch=2)
-    s_ = _perseus_sweep(m, key, B, valid, al, ac, batch=2, support=sup)
+    d = sweep.perseus_sweep(m, key, B, valid, al, ac, batch=2)
+    s_ = sweep.perseus_sweep(m, key, B, valid, al, ac, batch=2, support=sup)
     assert int(d[2]) == int(s_[2]) > 0
     n = int(d[2])
     np.testing.assert_allclose(np.asarray(d[0][:n]), np.asarray(s_[0][:n]), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(d[1][:n]), np.asarray(s_[1][:n]))
     tb, tok = B.reshape(3, 2, S), jnp.asarray([[True, True], [True, False], [False, False]])
-    d = _trajectory_backup(m, tb, tok, al, ac)
-    s_ = _trajectory_backup(m, tb, tok, al, ac, support=sup)
+    d = sweep.trajectory_backup(m, tb, tok, al, ac)
+    s_ = sweep.trajectory_backup(m, tb, tok, al, ac, support=sup)
     np.testing.assert_allclose(np.asarray(d[0]), np.asarray(s_[0]), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(d[1]), np.asarray(s_[1]))
 
@@ -429,7 +428,6 @@ def test_sweep_backs_up_its_always_rows_even_when_covered(tiger):
     -10.5 < -10, so b1 keeps alpha, which covers b0 at its old value -50; b0's own
     backup is listen, -1 + .95 (-50) = -48.5. Plain Perseus never backs b0 up;
     with b0 among the ``always`` rows the new set is worth -48.5 there."""
-    from pomdpjax.solvers.pbvi import _perseus_sweep
 
     m = linear_model(tiger)
     B = jnp.asarray([[0.5, 0.5], [0.9, 0.1]], jnp.float32)
@@ -439,7 +437,7 @@ def test_sweep_backs_up_its_always_rows_even_when_covered(tiger):
               wide_idx=jnp.asarray([0], jnp.int32), wide_batch=1)
 
     def values(always):
-        a_, _, n, complete = _perseus_sweep(m, jax.random.key(0), B, jnp.asarray([True, True]),
+        a_, _, n, complete = sweep.perseus_sweep(m, jax.random.key(0), B, jnp.asarray([True, True]),
                                             al, ac, always=always, **kw)
         assert bool(complete)
         return np.max(np.asarray(B) @ np.asarray(a_[:int(n)]).T, axis=1)
@@ -455,9 +453,8 @@ def test_sweep_that_fills_its_buffer_keeps_the_old_set(tiger):
     rows. Twelve Tiger beliefs, all flagged ``always`` (each backed up whatever
     covers it), one old vector and batches of one: nine rows, nine backups,
     three beliefs left, so the sweep reports itself incomplete and
-    :func:`_sweep_set` adds the old vector; with four flagged beliefs it
+    :func:`sweep.sweep_set` adds the old vector; with four flagged beliefs it
     completes and adds nothing. Either way no belief ends below its old value."""
-    from pomdpjax.solvers.pbvi import _perseus_sweep, _sweep_set
 
     m = linear_model(tiger)
     p = np.linspace(0.02, 0.98, 12).astype(np.float32)
@@ -467,14 +464,14 @@ def test_sweep_that_fills_its_buffer_keeps_the_old_set(tiger):
     old = np.max(B @ al.T, axis=1)
     for flagged, want_complete in ((12, False), (4, True)):
         always = jnp.asarray(np.arange(12) < flagged)
-        buf_a, buf_u, n, complete = _perseus_sweep(
+        buf_a, buf_u, n, complete = sweep.perseus_sweep(
             m, jax.random.key(0), jnp.asarray(B), jnp.ones(12, bool), jnp.asarray(al),
             jnp.asarray(ac), batch=1, always=always)
         assert bool(complete) is want_complete
         assert buf_a.shape == (9, 2)
         if not want_complete:
             assert int(n) == 9
-        new_a, new_u = _sweep_set(buf_a, buf_u, n, complete, al, ac)
+        new_a, new_u = sweep.sweep_set(buf_a, buf_u, n, complete, al, ac)
         assert new_a.shape[0] == int(n) + (0 if want_complete else 1)
         assert new_u.shape == new_a.shape[:1]
         assert np.all(np.max(B @ new_a.T, axis=1) >= old - 1e-5)
@@ -484,7 +481,6 @@ def test_sweep_writes_into_donated_buffers_and_host_rows_outlive_them(tiger):
     """A sweep given last sweep's outputs as ``out`` builds the same set as one
     that allocates its own; the host copy of its rows survives the buffers'
     donation to the next sweep; a buffer of the wrong size is refused."""
-    from pomdpjax.solvers.pbvi import _perseus_sweep, _sweep_rows, _sweep_set, _zero_rows
 
     m = linear_model(tiger)
     p = np.linspace(0.02, 0.98, 12).astype(np.float32)
@@ -492,22 +488,22 @@ def test_sweep_writes_into_donated_buffers_and_host_rows_outlive_them(tiger):
     al = np.asarray([[-20.0, -20.0]], np.float32)
     ac = np.zeros((1,), np.int32)
     args = (m, jax.random.key(3), B, jnp.ones(12, bool), jnp.asarray(al), jnp.asarray(ac))
-    ref_a, ref_u, ref_n, _ = _perseus_sweep(*args, batch=2)
-    n_rows = _sweep_rows(12, 1, 2, False)
+    ref_a, ref_u, ref_n, _ = sweep.perseus_sweep(*args, batch=2)
+    n_rows = sweep.sweep_rows(12, 1, 2, False)
     assert ref_a.shape == (n_rows, 2)
-    stale = _zero_rows(n_rows, 2)
+    stale = buffers.zero_rows(n_rows, 2)
     stale = (stale[0] + 7.0, stale[1])          # rows past the count hold anything
-    buf_a, buf_u, n, complete = _perseus_sweep(*args, batch=2, out=stale)
+    buf_a, buf_u, n, complete = sweep.perseus_sweep(*args, batch=2, out=stale)
     assert int(n) == int(ref_n) > 0
-    new_a, new_u = _sweep_set(buf_a, buf_u, n, complete, al, ac)
+    new_a, new_u = sweep.sweep_set(buf_a, buf_u, n, complete, al, ac)
     np.testing.assert_array_equal(new_a[:int(n)], np.asarray(ref_a)[:int(n)])
     np.testing.assert_array_equal(new_u[:int(n)], np.asarray(ref_u)[:int(n)])
     kept = new_a.copy()
-    _perseus_sweep(*args[:1], jax.random.key(4), *args[2:], batch=2, out=(buf_a, buf_u))
+    sweep.perseus_sweep(*args[:1], jax.random.key(4), *args[2:], batch=2, out=(buf_a, buf_u))
     assert buf_a.is_deleted()                   # donated, and written over
     np.testing.assert_array_equal(new_a, kept)
     with pytest.raises(ValueError, match="out must be"):
-        _perseus_sweep(*args, batch=2, out=_zero_rows(n_rows + 1, 2))
+        sweep.perseus_sweep(*args, batch=2, out=buffers.zero_rows(n_rows + 1, 2))
 
 
 def test_trajectory_backup_backs_up_the_root_last(tiger):
@@ -517,7 +513,6 @@ def test_trajectory_backup_backs_up_the_root_last(tiger):
     ``root`` b0 = (.5, .5), backed up after b1 against the set and b1's
     vector: listen, -1 + .95 (-29.5) = -29.025; without it, b0 is worth -29.5
     under the new vectors. The trajectory's own rows do not change."""
-    from pomdpjax.solvers.pbvi import _trajectory_backup
 
     m = linear_model(tiger)
     tb = jnp.asarray([[[0.85, 0.15]]], jnp.float32)
@@ -525,8 +520,8 @@ def test_trajectory_backup_backs_up_the_root_last(tiger):
     al = jnp.asarray([[-30.0, -30.0]], jnp.float32)
     ac = jnp.zeros((1,), jnp.int32)
     b0 = jnp.asarray([0.5, 0.5], jnp.float32)
-    plain_a, plain_u = _trajectory_backup(m, tb, tok, al, ac)
-    got_a, got_u = _trajectory_backup(m, tb, tok, al, ac, root=b0)
+    plain_a, plain_u = sweep.trajectory_backup(m, tb, tok, al, ac)
+    got_a, got_u = sweep.trajectory_backup(m, tb, tok, al, ac, root=b0)
     assert plain_a.shape == (1, 2) and got_a.shape == (2, 2)
     np.testing.assert_allclose(np.asarray(plain_a), [[-29.5, -29.5]], atol=1e-5)
     np.testing.assert_array_equal(np.asarray(got_a[:1]), np.asarray(plain_a))
@@ -534,7 +529,7 @@ def test_trajectory_backup_backs_up_the_root_last(tiger):
     listen = int(np.asarray(plain_u)[0])
     assert int(np.asarray(got_u)[1]) == listen
     # the sparse path (tracked supports) gives the same root vector
-    sp_a, _ = _trajectory_backup(m, tb, tok, al, ac, support=2, root=b0,
+    sp_a, _ = sweep.trajectory_backup(m, tb, tok, al, ac, support=2, root=b0,
                                  traj_support=jnp.asarray([[[0, 1]]], jnp.int32))
     np.testing.assert_allclose(np.asarray(sp_a), np.asarray(got_a), atol=1e-5)
 
@@ -543,7 +538,6 @@ def test_trajectory_backup_writes_every_row_of_donated_buffers(tiger):
     """Buffers passed as ``out`` (the last call's, donated) give the rows of
     fresh ones, a skipped step's (every trajectory ended) included, whatever
     they held; a buffer of the wrong size is refused."""
-    from pomdpjax.solvers.pbvi import _trajectory_backup, _zero_rows
 
     m = linear_model(tiger)
     tb = jnp.asarray([[[0.85, 0.15], [0.5, 0.5]], [[0.97, 0.03], [0.5, 0.5]],
@@ -553,19 +547,19 @@ def test_trajectory_backup_writes_every_row_of_donated_buffers(tiger):
     ac = jnp.asarray([1, 2], jnp.int32)
     b0 = jnp.asarray([0.5, 0.5], jnp.float32)
     for kw in ({}, {"support": 2}):
-        ref_a, ref_u = _trajectory_backup(m, tb, tok, al, ac, root=b0, **kw)
+        ref_a, ref_u = sweep.trajectory_backup(m, tb, tok, al, ac, root=b0, **kw)
         stale = (jnp.full((8, 2), 123.0, jnp.float32), jnp.full((8,), 7, jnp.int32))
-        got_a, got_u = _trajectory_backup(m, tb, tok, al, ac, root=b0, out=stale, **kw)
+        got_a, got_u = sweep.trajectory_backup(m, tb, tok, al, ac, root=b0, out=stale, **kw)
         assert stale[0].is_deleted()             # donated
         np.testing.assert_array_equal(np.asarray(got_a), np.asarray(ref_a))
         np.testing.assert_array_equal(np.asarray(got_u), np.asarray(ref_u))
         np.testing.assert_array_equal(np.asarray(got_a[:2]), np.asarray(al[:1].repeat(2, 0)))
     # the caller's transposed set (the sparse path's working set is built from it)
-    t_a, t_u = _trajectory_backup(m, tb, tok, al, ac, root=b0, support=2, alphas_t=al.T)
+    t_a, t_u = sweep.trajectory_backup(m, tb, tok, al, ac, root=b0, support=2, alphas_t=al.T)
     np.testing.assert_array_equal(np.asarray(t_a), np.asarray(ref_a))
     np.testing.assert_array_equal(np.asarray(t_u), np.asarray(ref_u))
     with pytest.raises(ValueError, match="out must be"):
-        _trajectory_backup(m, tb, tok, al, ac, out=_zero_rows(8, 2))
+        sweep.trajectory_backup(m, tb, tok, al, ac, out=buffers.zero_rows(8, 2))
 
 
 def test_initial_beliefs_are_b0s_children_and_the_corners(tiger):
@@ -573,19 +567,18 @@ def test_initial_beliefs_are_b0s_children_and_the_corners(tiger):
     opening resets to (.5, .5) whatever is heard. Then the point masses. Fewer
     than ``4 A O`` beliefs allowed: no children; corners forced where they do not
     fit: an error naming the argument."""
-    from pomdpjax.solvers.pbvi import _initial_beliefs
 
     b0 = jnp.asarray(tiger.b0, jnp.float32)
-    rows = _initial_beliefs(tiger, b0, 8192, True, None)
+    rows = expansion.initial_beliefs(tiger, b0, 8192, True, None)
     want = [[0.85, 0.15], [0.15, 0.85]] + [[0.5, 0.5]] * 4 + [[1.0, 0.0], [0.0, 1.0]]
     np.testing.assert_allclose(rows, want, atol=1e-6)
     assert rows.dtype == np.float32
-    np.testing.assert_allclose(_initial_beliefs(tiger, b0, 8192, True, False), want[:6],
+    np.testing.assert_allclose(expansion.initial_beliefs(tiger, b0, 8192, True, False), want[:6],
                                atol=1e-6)
-    np.testing.assert_allclose(_initial_beliefs(tiger, b0, 23, True, None), want[6:])
-    assert _initial_beliefs(tiger, b0, 23, False, False).shape == (0, 2)
+    np.testing.assert_allclose(expansion.initial_beliefs(tiger, b0, 23, True, None), want[6:])
+    assert expansion.initial_beliefs(tiger, b0, 23, False, False).shape == (0, 2)
     with pytest.raises(ValueError, match="corner_beliefs"):
-        _initial_beliefs(tiger, b0, 2, False, True)
+        expansion.initial_beliefs(tiger, b0, 2, False, True)
 
 
 def test_corner_beliefs_value_states_the_trajectories_never_reach():
@@ -611,8 +604,11 @@ def test_corner_beliefs_value_states_the_trajectories_never_reach():
     for _ in range(3000):
         V = np.max(R[:, :, 0] + g * T @ V, axis=0)
     eye = jnp.eye(S)
-    on = pbvi(m, 30.0, seed=0, tol=1e-3, corner_beliefs=True)
-    off = pbvi(m, 30.0, seed=0, tol=1e-3, corner_beliefs=False, root_children=False)
+    # bounded by sweeps, not seconds: with the FIB as the upper bound the run
+    # depends on the seed alone (it stops after 18 sweeps either way)
+    run = dict(seed=0, tol=1e-3, upper_bound="fib", max_sweeps=100)
+    on = pbvi(m, 1e6, corner_beliefs=True, **run)
+    off = pbvi(m, 1e6, corner_beliefs=False, root_children=False, **run)
     v_on = np.asarray(jax.vmap(on.policy.value)(eye))
     v_off = np.asarray(jax.vmap(off.policy.value)(eye))
     np.testing.assert_allclose(v_on, V, atol=0.01)
@@ -627,14 +623,13 @@ def test_sweep_covers_every_belief_over_many_blocks():
     scoring every belief (a belief scored too low would be backed up again, one
     scored too high would be left below its value). Dense and
     support-restricted scoring give the same set."""
-    from pomdpjax.solvers.pbvi import _ROWS, _perseus_sweep, _support_bucket
 
     rng = np.random.default_rng(11)
     S, A, nO = 40, 3, 4
     T = _ring_transitions(rng, S, A)
     m = pomdpjax.tabular_pomdp(T, rng.dirichlet(np.ones(nO), size=(A, S)),
                                rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.9)
-    M, n_valid = 3 * _ROWS, 2 * _ROWS + 17
+    M, n_valid = 3 * sweep.ROWS, 2 * sweep.ROWS + 17
     B = np.zeros((M, S), np.float32)
     for i in range(M):
         B[i, rng.choice(S, 3, replace=False)] = rng.dirichlet([1, 1, 1])
@@ -643,8 +638,8 @@ def test_sweep_covers_every_belief_over_many_blocks():
     ac = rng.integers(0, A, 7).astype(np.int32)
     old = np.max(B[valid].astype(np.float64) @ al.astype(np.float64).T, 1)
     outs = []
-    for sup in (None, _support_bucket(6, S)):
-        a_, u_, n, complete = _perseus_sweep(m, jax.random.key(4), jnp.asarray(B),
+    for sup in (None, expansion.support_bucket(6, S)):
+        a_, u_, n, complete = sweep.perseus_sweep(m, jax.random.key(4), jnp.asarray(B),
                                              jnp.asarray(valid), jnp.asarray(al),
                                              jnp.asarray(ac), batch=8, support=sup)
         n = int(n)
@@ -653,7 +648,7 @@ def test_sweep_covers_every_belief_over_many_blocks():
         vals = B[valid].astype(np.float64) @ np.asarray(a_[:n], np.float64).T
         assert np.all(vals.max(1) >= old - 1e-5)
         outs.append((np.asarray(a_[:n]), np.asarray(u_[:n])))
-        ref = _perseus_sweep(m, jax.random.key(4), jnp.asarray(B), jnp.asarray(valid),
+        ref = sweep.perseus_sweep(m, jax.random.key(4), jnp.asarray(B), jnp.asarray(valid),
                              jnp.asarray(al), jnp.asarray(ac), batch=8, support=sup,
                              pending_only=False)
         assert int(ref[2]) == n
@@ -667,8 +662,6 @@ def test_observation_restricted_backup_is_exact():
     """Scoring only the observations of non-zero probability gives the dense
     backup: on a batch of narrow beliefs (the restricted branch) and on a batch
     with a belief of wide observation support (the dense branch)."""
-    from pomdpjax.solvers.pbvi import (_obs_bucket, _perseus_sweep, _point_backup,
-                                       _trajectory_backup)
 
     rng = np.random.default_rng(4)
     S, A, nO = 30, 3, 12
@@ -683,23 +676,23 @@ def test_observation_restricted_backup_is_exact():
     wide = np.vstack([narrow, np.full((1, S), 1.0 / S, np.float32)])
     al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
     ac = jnp.asarray(rng.integers(0, A, 9), jnp.int32)
-    assert _obs_bucket(np.array([2, 3, 4, 4]), nO) == 4
-    assert _obs_bucket(np.array([7, 8]), nO) is None          # 8 > 12 / 2: dense
+    assert expansion.obs_bucket(np.array([2, 3, 4, 4]), nO) == 4
+    assert expansion.obs_bucket(np.array([7, 8]), nO) is None          # 8 > 12 / 2: dense
     for B in (narrow, wide):
         B = jnp.asarray(B)
-        dense = _point_backup(m, B, al, ac)
-        few = _point_backup(m, B, al, ac, obs_support=4)
+        dense = kernels.point_backup(m, B, al, ac)
+        few = kernels.point_backup(m, B, al, ac, obs_support=4)
         for x, y in zip(dense, few):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
     B = jnp.asarray(wide)
     valid = jnp.ones(5, bool)
-    d = _perseus_sweep(m, jax.random.key(1), B, valid, al, ac, batch=2)
-    f = _perseus_sweep(m, jax.random.key(1), B, valid, al, ac, batch=2, obs_support=4)
+    d = sweep.perseus_sweep(m, jax.random.key(1), B, valid, al, ac, batch=2)
+    f = sweep.perseus_sweep(m, jax.random.key(1), B, valid, al, ac, batch=2, obs_support=4)
     assert int(d[2]) == int(f[2]) > 0
     np.testing.assert_allclose(np.asarray(d[0][:int(d[2])]), np.asarray(f[0][:int(d[2])]), atol=1e-5)
     tb, tok = B[:4].reshape(2, 2, S), jnp.ones((2, 2), bool)
-    d = _trajectory_backup(m, tb, tok, al, ac)
-    f = _trajectory_backup(m, tb, tok, al, ac, obs_support=4)
+    d = sweep.trajectory_backup(m, tb, tok, al, ac)
+    f = sweep.trajectory_backup(m, tb, tok, al, ac, obs_support=4)
     np.testing.assert_allclose(np.asarray(d[0]), np.asarray(f[0]), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(d[1]), np.asarray(f[1]))
 
@@ -719,7 +712,7 @@ def _few_observation_model(seed=4, S=30, A=3, nO=12):
 def test_vectors_built_from_each_states_observations_are_exact():
     """Building the best action's vector from the observations each state can
     emit (``obs_per_state``) gives the vectors built over all observations."""
-    from pomdpjax.solvers.pbvi import _point_backup, observations_per_state
+    from pomdpjax.solvers.pbvi import observations_per_state
 
     m, rng = _few_observation_model()
     S = m.num_states
@@ -733,8 +726,8 @@ def test_vectors_built_from_each_states_observations_are_exact():
     al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
     ac = jnp.asarray(rng.integers(0, 3, 9), jnp.int32)
     for obs_support in (None, 4):
-        full = _point_backup(m, jnp.asarray(B), al, ac, obs_support=obs_support)
-        few = _point_backup(m, jnp.asarray(B), al, ac, obs_support=obs_support, obs_per_state=2)
+        full = kernels.point_backup(m, jnp.asarray(B), al, ac, obs_support=obs_support)
+        few = kernels.point_backup(m, jnp.asarray(B), al, ac, obs_support=obs_support, obs_per_state=2)
         np.testing.assert_allclose(np.asarray(full[0]), np.asarray(few[0]), atol=1e-5)
         for x, y in zip(full[1:], few[1:]):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
@@ -745,7 +738,6 @@ def test_one_successor_support_counts_merged_states_once():
     belief's; where two states move to the same one, it is counted once, so
     the support-restricted backup still equals the dense one."""
     from pomdpjax.models.sparse import to_sparse
-    from pomdpjax.solvers.pbvi import _point_backup
 
     rng = np.random.default_rng(11)
     S, A, nO = 64, 2, 2
@@ -762,20 +754,19 @@ def test_one_successor_support_counts_merged_states_once():
     B[3, 7] = 1.0
     al = jnp.asarray(rng.normal(size=(7, S)), jnp.float32)
     ac = jnp.asarray(rng.integers(0, A, 7), jnp.int32)
-    dense = _point_backup(m, jnp.asarray(B), al, ac)
-    sparse = _point_backup(m, jnp.asarray(B), al, ac, 16)
+    dense = kernels.point_backup(m, jnp.asarray(B), al, ac)
+    sparse = kernels.point_backup(m, jnp.asarray(B), al, ac, 16)
     for x, y in zip(dense, sparse):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
     # with predecessor lists the prediction is taken at the successors only
-    # (``_predict_at``), with the observations' probabilities summed from those
+    # (``structure.predict_at``), with the observations' probabilities summed from those
     # entries where ``obs_support`` needs them; and with lists of the live
     # states only, where a terminal state has too many predecessors
-    from pomdpjax.solvers.pbvi import _Predecessors, _with_predecessor_lists
 
-    mp = _with_predecessor_lists(m)
-    assert isinstance(mp, _Predecessors) and mp.prev_exact
+    mp = structure.with_predecessor_lists(m)
+    assert isinstance(mp, structure.Predecessors) and mp.prev_exact
     for obs_support in (None, nO):
-        got = _point_backup(mp, jnp.asarray(B), al, ac, 16, obs_support=obs_support)
+        got = kernels.point_backup(mp, jnp.asarray(B), al, ac, 16, obs_support=obs_support)
         for x, y in zip(dense, got):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
     T2 = T.copy()
@@ -787,27 +778,26 @@ def test_one_successor_support_counts_merged_states_once():
     term[S - 1] = True
     m2 = to_sparse(pomdpjax.tabular_pomdp(T2, np.asarray(m.O), rng.normal(size=(A, S)),
                                           np.full(S, 1.0 / S), 0.9, terminal=term))
-    mp2 = _with_predecessor_lists(m2)
-    assert isinstance(mp2, _Predecessors) and not mp2.prev_exact
+    mp2 = structure.with_predecessor_lists(m2)
+    assert isinstance(mp2, structure.Predecessors) and not mp2.prev_exact
     al2 = jnp.where(jnp.asarray(term)[None], 0.0, al)
-    want = _point_backup(m2, jnp.asarray(B), al2, ac)
+    want = kernels.point_backup(m2, jnp.asarray(B), al2, ac)
     for obs_support in (None, nO):
-        got = _point_backup(mp2, jnp.asarray(B), al2, ac, 16, obs_support=obs_support)
+        got = kernels.point_backup(mp2, jnp.asarray(B), al2, ac, 16, obs_support=obs_support)
         for x, y in zip(want, got):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
 
 
 def test_lower_support_leaves_the_few_wide_beliefs_to_dense_backups():
-    from pomdpjax.solvers.pbvi import _lower_support
 
     tag_like = np.array([870] + [28] * 639)
-    assert _lower_support(tag_like, 870, "unset") == 32       # b0 alone is wide
-    assert _lower_support(tag_like, 870, 64) == 64            # it only grows
-    assert _lower_support(tag_like, 870, None) is None        # dense stays dense
+    assert expansion.lower_support(tag_like, 870, "unset") == 32       # b0 alone is wide
+    assert expansion.lower_support(tag_like, 870, 64) == 64            # it only grows
+    assert expansion.lower_support(tag_like, 870, None) is None        # dense stays dense
     # RockSample-like: a wide belief costs S / k times a narrow one, so k covers all
-    assert _lower_support(np.array([256] * 10 + [128] * 630), 12800, "unset") == 256
-    assert _lower_support(np.array([40, 50, 60]), 60, "unset") is None
-    assert _lower_support(np.array([], int), 60, "unset") is None
+    assert expansion.lower_support(np.array([256] * 10 + [128] * 630), 12800, "unset") == 256
+    assert expansion.lower_support(np.array([40, 50, 60]), 60, "unset") is None
+    assert expansion.lower_support(np.array([], int), 60, "unset") is None
 
 
 def test_wide_beliefs_are_scored_densely_in_sweeps_and_left_out_of_trajectories():
@@ -815,7 +805,6 @@ def test_wide_beliefs_are_scored_densely_in_sweeps_and_left_out_of_trajectories(
     that belief up densely and computes its value densely: with every belief in
     one batch it gives the dense sweep's value function exactly. The trajectory
     backup leaves the wide belief out."""
-    from pomdpjax.solvers.pbvi import _perseus_sweep, _trajectory_backup, _widths_and_keys
 
     m, rng = _few_observation_model(seed=7)
     S = m.num_states
@@ -823,7 +812,7 @@ def test_wide_beliefs_are_scored_densely_in_sweeps_and_left_out_of_trajectories(
     for i in range(5):
         B[i, rng.choice(S, 3, replace=False)] = rng.dirichlet([1, 1, 1])
     B[5] = 1.0 / S
-    widths = np.asarray(_widths_and_keys(m, jnp.asarray(B))[0])
+    widths = np.asarray(expansion.widths_and_keys(m, jnp.asarray(B))[0])
     T = np.asarray(m.T)
     want = [max(int((b > 0).sum()), max(int(((b @ T[a]) > 0).sum()) for a in range(3)))
             for b in B]
@@ -835,8 +824,8 @@ def test_wide_beliefs_are_scored_densely_in_sweeps_and_left_out_of_trajectories(
     ac = jnp.asarray(rng.integers(0, 3, 9), jnp.int32)
     Bj, valid = jnp.asarray(B), jnp.ones(6, bool)
     key = jax.random.key(3)
-    d = _perseus_sweep(m, key, Bj, valid, al, ac, batch=6)
-    w = _perseus_sweep(m, key, Bj, valid, al, ac, batch=6, support=16, wide=wide,
+    d = sweep.perseus_sweep(m, key, Bj, valid, al, ac, batch=6)
+    w = sweep.perseus_sweep(m, key, Bj, valid, al, ac, batch=6, support=16, wide=wide,
                        wide_idx=wide_idx)
 
     def values(out):
@@ -847,54 +836,51 @@ def test_wide_beliefs_are_scored_densely_in_sweeps_and_left_out_of_trajectories(
     old = np.max(B.astype(np.float64) @ np.asarray(al, np.float64).T, 1)
     assert np.all(values(w) >= old - 1e-5)
     # smaller batches: the wide belief comes last, in a batch of its own
-    w2 = _perseus_sweep(m, key, Bj, valid, al, ac, batch=2, support=16, wide=wide,
+    w2 = sweep.perseus_sweep(m, key, Bj, valid, al, ac, batch=2, support=16, wide=wide,
                         wide_idx=wide_idx)
     assert np.all(values(w2) >= old - 1e-5)
     tb = Bj.reshape(3, 2, S)
     tok = jnp.ones((3, 2), bool)
-    got = _trajectory_backup(m, tb, tok, al, ac, support=16, wide=wide.reshape(3, 2))
-    ref = _trajectory_backup(m, tb, tok & ~wide.reshape(3, 2), al, ac)
+    got = sweep.trajectory_backup(m, tb, tok, al, ac, support=16, wide=wide.reshape(3, 2))
+    ref = sweep.trajectory_backup(m, tb, tok & ~wide.reshape(3, 2), al, ac)
     np.testing.assert_allclose(np.asarray(got[0]), np.asarray(ref[0]), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(ref[1]))
 
 
 def test_dense_model_with_few_successors_is_solved_as_successor_lists():
     """pbvi converts a large dense model with sparse rows of T, and only that."""
-    from pomdpjax.solvers.pbvi import _with_successor_lists
 
     rng = np.random.default_rng(6)
     S, A = 256, 2
     T = _ring_transitions(rng, S, A)
     m = pomdpjax.tabular_pomdp(T, np.full((A, S, 2), 0.5), rng.normal(size=(A, S)),
                                np.full(S, 1.0 / S), 0.9)
-    sp = _with_successor_lists(m)
+    sp = structure.with_successor_lists(m)
     assert sp.num_successors == 2
     np.testing.assert_allclose(np.asarray(sp.to_dense().T), T, atol=1e-6)
     b = jnp.asarray(rng.dirichlet(np.ones(S)), jnp.float32)
     np.testing.assert_allclose(np.asarray(sp.predict(b, 1)), np.asarray(m.predict(b, 1)), atol=1e-6)
-    assert _with_successor_lists(sp) is sp                      # already sparse
+    assert structure.with_successor_lists(sp) is sp                      # already sparse
     dense_rows = pomdpjax.tabular_pomdp(np.full((A, S, S), 1.0 / S), np.full((A, S, 2), 0.5),
                                         np.zeros((A, S)), np.full(S, 1.0 / S), 0.9)
-    assert _with_successor_lists(dense_rows) is dense_rows      # rows not sparse
+    assert structure.with_successor_lists(dense_rows) is dense_rows      # rows not sparse
 
 
 def test_fast_argmax_matches_jnp_argmax():
     """The solver's max-then-min-index argmax is jnp.argmax (first maximum on ties)."""
-    from pomdpjax.solvers.pbvi import _argmax
 
     rng = np.random.default_rng(5)
     for shape in [(7,), (4, 9), (3, 5, 16)]:
         x = rng.integers(-3, 3, size=shape).astype(np.float32)   # many ties
-        np.testing.assert_array_equal(np.asarray(_argmax(jnp.asarray(x))), np.argmax(x, axis=-1))
+        np.testing.assert_array_equal(np.asarray(kernels.argmax(jnp.asarray(x))), np.argmax(x, axis=-1))
     x = np.full((2, 4), -np.inf, np.float32)
-    np.testing.assert_array_equal(np.asarray(_argmax(jnp.asarray(x))), [0, 0])
+    np.testing.assert_array_equal(np.asarray(kernels.argmax(jnp.asarray(x))), [0, 0])
 
 
 def test_sparse_support_bound_and_dedupe():
     """The sparse model's support bound is at least the exact predicted support (and
-    equal to it for deterministic transitions); _dedupe drops exact repeats only."""
+    equal to it for deterministic transitions); buffers.dedupe drops exact repeats only."""
     from pomdpjax.models.sparse import to_sparse
-    from pomdpjax.solvers.pbvi import _dedupe, _dense_pred_support, _max_pred_support
 
     rng = np.random.default_rng(5)
     S, A, nO = 30, 3, 2
@@ -909,25 +895,24 @@ def test_sparse_support_bound_and_dedupe():
         B = np.zeros((5, S), np.float32)
         for i in range(5):
             B[i, rng.choice(S, 4, replace=False)] = rng.dirichlet(np.ones(4))
-        exact = int(_dense_pred_support(m, jnp.asarray(B)))
-        bound = int(_max_pred_support(to_sparse(m), jnp.asarray(B)))
+        exact = int(expansion.dense_pred_support(m, jnp.asarray(B)))
+        bound = int(expansion.max_pred_support(to_sparse(m), jnp.asarray(B)))
         assert bound >= exact and (bound == exact if det else bound == 8)
     al = np.array([[1.0, 0.0], [1.0, -0.0], [2.0, 3.0], [1.0, 0.0]], np.float32)
     ac = np.array([0, 1, 2, 3])
-    d_al, d_ac = _dedupe(al, ac)
+    d_al, d_ac = buffers.dedupe(al, ac)
     np.testing.assert_array_equal(d_al, [[1.0, 0.0], [2.0, 3.0]])
     np.testing.assert_array_equal(d_ac, [0, 2])
     # rows that agree on every fingerprinted entry but differ elsewhere are kept
-    from pomdpjax.solvers.pbvi import _FINGERPRINT, _VectorArchive
-    W = 4 * _FINGERPRINT
+    W = 4 * buffers.FINGERPRINT
     big = np.zeros((5, W), np.float32)
     big[1, 1] = 1.0                      # off the fingerprint's columns (0, ~4, ...)
     big[2] = -0.0                        # the same as row 0
     big[3, 1] = 1.0                      # the same as row 1
     big[4, 2] = 2.0
-    d_al, d_ac = _dedupe(big, np.arange(5))
+    d_al, d_ac = buffers.dedupe(big, np.arange(5))
     np.testing.assert_array_equal(d_ac, [0, 1, 4])
-    arch = _VectorArchive()
+    arch = buffers.VectorArchive()
     arch.add(big[:2], np.arange(2))
     arch.add(big[1:], np.arange(1, 5))
     a_al, a_ac = arch.arrays()
@@ -938,14 +923,13 @@ def test_sparse_support_bound_and_dedupe():
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 40), chunks=st.integers(1, 4))
 def test_dedupe_and_archive_match_a_pairwise_reference(seed, n, chunks):
-    """_dedupe keeps the first occurrence of each distinct row, in order, and an
+    """buffers.dedupe keeps the first occurrence of each distinct row, in order, and an
     archive fed the rows in chunks holds the same rows: checked against a plain
     pairwise comparison, on rows built from a few bases with changes on and off
     the fingerprinted columns (so keys collide while rows differ) and -0.0."""
-    from pomdpjax.solvers.pbvi import _FINGERPRINT, _VectorArchive, _dedupe
 
     rng = np.random.default_rng(seed)
-    W = 2 * _FINGERPRINT + 3
+    W = 2 * buffers.FINGERPRINT + 3
     bases = rng.choice([0.0, 1.0, 2.5], size=(3, W)).astype(np.float32)
     rows = bases[rng.integers(0, 3, n)].copy()
     for i in range(n):
@@ -959,10 +943,10 @@ def test_dedupe_and_archive_match_a_pairwise_reference(seed, n, chunks):
     for i in range(n):
         if not any(np.array_equal(rows[j], rows[i]) for j in ref):
             ref.append(i)
-    d_al, d_ac = _dedupe(rows, acts)
+    d_al, d_ac = buffers.dedupe(rows, acts)
     np.testing.assert_array_equal(d_ac, ref)
     np.testing.assert_array_equal(d_al, rows[ref])
-    arch = _VectorArchive()
+    arch = buffers.VectorArchive()
     for part in np.array_split(np.arange(n), chunks):
         arch.add(rows[part], acts[part])
     a_al, a_ac = arch.arrays()
@@ -973,7 +957,6 @@ def test_dedupe_and_archive_match_a_pairwise_reference(seed, n, chunks):
 def test_batched_sparse_prediction_matches_one_belief_at_a_time():
     """PBVI's row scatter (16 or more beliefs) gives each belief's own prediction."""
     from pomdpjax.models.sparse import to_sparse
-    from pomdpjax.solvers.pbvi import _predict_all
 
     rng = np.random.default_rng(4)
     S, A = 30, 2
@@ -986,7 +969,7 @@ def test_batched_sparse_prediction_matches_one_belief_at_a_time():
     B = jnp.asarray(rng.dirichlet(np.ones(S), size=20), jnp.float32)
     for a in range(A):
         one = jax.vmap(lambda b: m.predict(b, a))(B)
-        np.testing.assert_allclose(np.asarray(_predict_all(m, B, a)), np.asarray(one), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(kernels.predict_all(m, B, a)), np.asarray(one), atol=1e-6)
         np.testing.assert_allclose(np.asarray(one), np.asarray(B) @ T[a], atol=1e-5)
 
 
@@ -1018,10 +1001,9 @@ def test_point_backup_matches_brute_force_with_terminal_states(vectorised, monke
     """The backup builds only the best action's vector from per-observation scores;
     it must equal the explicit backup, on a model whose terminal state moves on
     (its mass must not count) and on both the batched-actions and scan paths."""
-    from pomdpjax.solvers import pbvi as pbvi_mod
 
     if not vectorised:
-        monkeypatch.setattr(pbvi_mod, "_vectorise_actions", lambda *a, **k: False)
+        monkeypatch.setattr(kernels, "vectorise_actions", lambda *a, **k: False)
     rng = np.random.default_rng(5)
     S, A, nO, gamma = 7, 3, 3, 0.9
     T = rng.dirichlet(np.ones(S), size=(A, S))
@@ -1034,9 +1016,9 @@ def test_point_backup_matches_brute_force_with_terminal_states(vectorised, monke
     B = rng.dirichlet(np.ones(S), size=8)
     al = np.where(term, 0.0, rng.normal(size=(6, S)))       # vectors are 0 on terminal states
     ac = rng.integers(0, A, 6)
-    got = pbvi_mod._point_backup(m, jnp.asarray(B, jnp.float32), jnp.asarray(al, jnp.float32),
+    got = kernels.point_backup(m, jnp.asarray(B, jnp.float32), jnp.asarray(al, jnp.float32),
                                  jnp.asarray(ac, jnp.int32))
-    want = _brute_force_backup(T, Om, np.asarray(pbvi_mod.masked_reward(m)), term, gamma, B, al)
+    want = _brute_force_backup(T, Om, np.asarray(masked_reward(m)), term, gamma, B, al)
     np.testing.assert_allclose(np.asarray(got[0]), want[0], atol=1e-4)
     np.testing.assert_array_equal(np.asarray(got[1]), want[1])
     np.testing.assert_allclose(np.asarray(got[2]), want[2], atol=1e-4)
@@ -1049,7 +1031,6 @@ def test_blind_vectors_match_the_linear_solve_from_below(sparse):
     from below: never above it, within ``tol / (1 - g)`` of it, on actions whose
     rewards differ in sign and scale (so their loops take different counts)."""
     from pomdpjax.models.sparse import to_sparse
-    from pomdpjax.solvers import pbvi as pbvi_mod
 
     rng = np.random.default_rng(11)
     S, A, nO, gamma = 9, 4, 2, 0.93
@@ -1062,10 +1043,10 @@ def test_blind_vectors_match_the_linear_solve_from_below(sparse):
                                np.full(S, 1.0 / S), gamma, terminal=term)
     if sparse:
         m = to_sparse(m)
-    r = np.asarray(pbvi_mod.masked_reward(m), np.float64)
+    r = np.asarray(masked_reward(m), np.float64)
     live = ~term
     tol = 1e-4
-    al, iters = pbvi_mod._blind(m, np.float32(tol), 10_000)
+    al, iters = bounds.blind_vectors(m, np.float32(tol), 10_000)
     for a in range(A):
         Tl = T[a][np.ix_(live, live)]                 # terminal successors are worth 0
         want = np.zeros(S)
@@ -1081,7 +1062,7 @@ def test_blind_vectors_match_the_linear_solve_from_below(sparse):
 def test_actions_with_the_same_transitions_share_their_prediction():
     """``transition_groups`` finds actions with identical transition rows, and a
     backup that predicts once per group gives the per-action backup exactly."""
-    from pomdpjax.solvers.pbvi import _point_backup, transition_groups
+    from pomdpjax.solvers.pbvi import transition_groups
 
     rng = np.random.default_rng(7)
     S, A, nO = 12, 4, 3
@@ -1099,8 +1080,8 @@ def test_actions_with_the_same_transitions_share_their_prediction():
     al = jnp.asarray(rng.normal(size=(6, S)), jnp.float32)
     ac = jnp.asarray(rng.integers(0, A, 6), jnp.int32)
     for support in (None, 8):     # dense scoring, and on each belief's 8 largest entries
-        plain = _point_backup(m, B, al, ac, support)
-        grouped = _point_backup(m, B, al, ac, support, groups=groups)
+        plain = kernels.point_backup(m, B, al, ac, support)
+        grouped = kernels.point_backup(m, B, al, ac, support, groups=groups)
         for x, y in zip(plain, grouped):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
@@ -1109,7 +1090,6 @@ def test_rows_dot_loop_and_einsum_agree_with_numpy(monkeypatch):
     """The sparse scores ``sum_k w[m, .., k] table_t[idx[m, k]]``, by one gather
     and einsum and by the loop over the support, against numpy; and the support
     backup with every score looped agrees with the dense backup."""
-    from pomdpjax.solvers import pbvi as pbvi_mod
 
     rng = np.random.default_rng(3)
     M, X, K, S, N = 5, 3, 11, 30, 7
@@ -1118,16 +1098,16 @@ def test_rows_dot_loop_and_einsum_agree_with_numpy(monkeypatch):
     tab = rng.normal(size=(S, N)).astype(np.float32)
     want = np.einsum("mxk,mkn->mxn", w, tab[idx])
     for limits in ((1 << 30, 1 << 30), (0, 0)):             # einsum, then loop
-        monkeypatch.setattr(pbvi_mod, "_LOOP_ELEMENTS", limits)
-        got = pbvi_mod._rows_dot(jnp.asarray(w), jnp.asarray(idx), jnp.asarray(tab))
+        monkeypatch.setattr(kernels, "LOOP_ELEMENTS", limits)
+        got = kernels.rows_dot(jnp.asarray(w), jnp.asarray(idx), jnp.asarray(tab))
         assert got.shape == (M, X, N)
         np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)
-        one = pbvi_mod._rows_dot(jnp.asarray(w[:, 0]), jnp.asarray(idx), jnp.asarray(tab))
+        one = kernels.rows_dot(jnp.asarray(w[:, 0]), jnp.asarray(idx), jnp.asarray(tab))
         assert one.shape == (M, N)
         np.testing.assert_allclose(np.asarray(one), want[:, 0], rtol=1e-5, atol=1e-5)
     m, B, al, ac = _ring_problem(rng)
-    dense = pbvi_mod._point_backup(m, B, al, ac)
-    looped = pbvi_mod._point_backup(m, B, al, ac, 16)
+    dense = kernels.point_backup(m, B, al, ac)
+    looped = kernels.point_backup(m, B, al, ac, 16)
     for x, y in zip(dense, looped):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
 
@@ -1152,16 +1132,16 @@ def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
     ac = jnp.asarray(rng.integers(0, A, 7), jnp.int32)
     # a budget that the grouped batches fit and all five actions at once do not
     limit = 3 * 6 * S * 7                         # the largest group's [3, M, K, N] rows
-    assert pbvi_mod._vectorise_actions(m, 6, 7, None, groups, max_elements=limit)
-    assert not pbvi_mod._vectorise_actions(m, 6, 7, None, None, max_elements=limit)
-    orig = pbvi_mod._vectorise_actions
+    assert kernels.vectorise_actions(m, 6, 7, None, groups, max_elements=limit)
+    assert not kernels.vectorise_actions(m, 6, 7, None, None, max_elements=limit)
+    orig = kernels.vectorise_actions
     for support in (None, 8):
-        monkeypatch.setattr(pbvi_mod, "_vectorise_actions",
+        monkeypatch.setattr(kernels, "vectorise_actions",
                             lambda *a, **k: orig(*a, **k, max_elements=limit))
-        grouped = pbvi_mod._point_backup(m, B, al, ac, support, groups=groups)
-        monkeypatch.setattr(pbvi_mod, "_vectorise_actions", lambda *a, **k: False)
-        looped = pbvi_mod._point_backup(m, B, al, ac, support, groups=groups)
-        plain = pbvi_mod._point_backup(m, B, al, ac, support)
+        grouped = kernels.point_backup(m, B, al, ac, support, groups=groups)
+        monkeypatch.setattr(kernels, "vectorise_actions", lambda *a, **k: False)
+        looped = kernels.point_backup(m, B, al, ac, support, groups=groups)
+        plain = kernels.point_backup(m, B, al, ac, support)
         for x, y, z in zip(grouped, looped, plain):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-6)
             np.testing.assert_allclose(np.asarray(x), np.asarray(z), rtol=1e-6, atol=1e-6)
@@ -1170,11 +1150,11 @@ def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
             # grouped batches are taken whatever their size), batched by group
             small = 3 * 6 * nO * S                # the group's [3, M, O, S] successors
             assert not orig(m, 6, 7, support, groups, max_elements=small)
-            monkeypatch.setattr(pbvi_mod, "_LOOP_ELEMENTS", (0, 0))
+            monkeypatch.setattr(kernels, "LOOP_ELEMENTS", (0, 0))
             assert orig(m, 6, 7, support, groups, max_elements=small)
-            monkeypatch.setattr(pbvi_mod, "_vectorise_actions",
+            monkeypatch.setattr(kernels, "vectorise_actions",
                                 lambda *a, **k: orig(*a, **k, max_elements=small))
-            batched = pbvi_mod._point_backup(m, B, al, ac, support, groups=groups)
+            batched = kernels.point_backup(m, B, al, ac, support, groups=groups)
             for x, y in zip(grouped, batched):
                 np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
             monkeypatch.undo()
@@ -1188,9 +1168,9 @@ def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
     g2 = pbvi_mod.transition_groups(m2)
     assert g2 == ((0, 2), (1,), (3,), (4,))
     zero = jnp.zeros((3, S), jnp.float32)
-    got = pbvi_mod._point_backup(m2, B, zero, ac[:3], None, groups=g2)
-    monkeypatch.setattr(pbvi_mod, "_vectorise_actions", orig)
-    want = pbvi_mod._point_backup(m2, B, zero, ac[:3], None)
+    got = kernels.point_backup(m2, B, zero, ac[:3], None, groups=g2)
+    monkeypatch.setattr(kernels, "vectorise_actions", orig)
+    want = kernels.point_backup(m2, B, zero, ac[:3], None)
     np.testing.assert_array_equal(np.asarray(want[1]), 0)
     np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(want[1]))
 
@@ -1198,7 +1178,6 @@ def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
 def test_belief_keys_match_rows_equal_after_rounding():
     """Rows equal to 6 decimals share a key; rows that differ do not (here, 2,000
     distinct beliefs, some of them a single entry apart)."""
-    from pomdpjax.solvers.pbvi import _belief_keys, _keys_to_int
 
     rng = np.random.default_rng(11)
     B = rng.dirichlet(np.ones(30) * 0.2, size=2000).astype(np.float32)
@@ -1207,7 +1186,7 @@ def test_belief_keys_match_rows_equal_after_rounding():
     B[1, 4] -= 1e-4                               # one entry pair apart
     grid = np.round(B[:5].astype(np.float64), 6).astype(np.float32)    # on the 1e-6 grid
     near = grid + np.float32(1e-7) * (np.arange(30) % 2)               # well within it
-    keys = _keys_to_int(_belief_keys(jnp.asarray(np.concatenate([B, B[:5], grid, near]))))
+    keys = expansion.keys_to_int(expansion.belief_keys(jnp.asarray(np.concatenate([B, B[:5], grid, near]))))
     assert len(set(keys[:2000])) == 2000
     assert keys[2000:2005] == keys[:5]
     assert keys[2010:] == keys[2005:2010]
@@ -1219,8 +1198,6 @@ def test_live_predecessor_lists_serve_the_backups():
     scatter, the backups' live predictions agree with it on every live state,
     and a backup against vectors that are 0 at terminal states is unchanged."""
     from pomdpjax.models import sparse_tabular_pomdp
-    from pomdpjax.solvers.pbvi import (_point_backup, _predict_all,
-                                       _with_predecessor_lists)
 
     rng = np.random.default_rng(4)
     S, A, K, nO = 40, 3, 2, 2
@@ -1233,7 +1210,7 @@ def test_live_predecessor_lists_serve_the_backups():
     term[S - 1] = True
     m = sparse_tabular_pomdp(ns, pr, Om, rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.95,
                              terminal=term)
-    mp = _with_predecessor_lists(m, max_in=12)
+    mp = structure.with_predecessor_lists(m, max_in=12)
     assert mp is not m and not mp.prev_exact
     B = np.zeros((20, S), np.float32)
     for r in B:
@@ -1242,11 +1219,11 @@ def test_live_predecessor_lists_serve_the_backups():
     for a in range(A):
         np.testing.assert_allclose(np.asarray(mp.predict(B[0], a)),
                                    np.asarray(m.predict(B[0], a)), atol=1e-6)
-        np.testing.assert_allclose(np.asarray(_predict_all(mp, B, a, live=True))[:, :S - 1],
-                                   np.asarray(_predict_all(m, B, a))[:, :S - 1], atol=1e-6)
+        np.testing.assert_allclose(np.asarray(kernels.predict_all(mp, B, a, live=True))[:, :S - 1],
+                                   np.asarray(kernels.predict_all(m, B, a))[:, :S - 1], atol=1e-6)
     al = jnp.asarray(np.where(term, 0.0, rng.normal(size=(9, S))), jnp.float32)
     ac = jnp.asarray(rng.integers(0, A, 9), jnp.int32)
-    for x, y in zip(_point_backup(mp, B, al, ac), _point_backup(m, B, al, ac)):
+    for x, y in zip(kernels.point_backup(mp, B, al, ac), kernels.point_backup(m, B, al, ac)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
 
 
@@ -1301,13 +1278,12 @@ def test_expansion_on_supports_matches_the_dense_expansion():
     """With one successor per state a belief's support never grows along a
     trajectory, so the lower bound's greedy action from its ``support``
     largest entries is the dense one, and the trajectories are the same."""
-    from pomdpjax.solvers.pbvi import _simulate_beliefs
 
     m, b0, al, ac, q_up = _one_successor_problem(9)
     args = (m, jax.random.key(1), (al, ac), q_up, jnp.asarray(b0, jnp.float32),
             jnp.float32(0.05), jnp.float32(0.3))
-    dense = _simulate_beliefs(*args, num_traj=8, depth=12)
-    sparse = _simulate_beliefs(*args, num_traj=8, depth=12, support=16)
+    dense = expansion.simulate_beliefs(*args, num_traj=8, depth=12)
+    sparse = expansion.simulate_beliefs(*args, num_traj=8, depth=12, support=16)
     for x, y in zip(dense[:3], sparse[:3]):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-6)
     # the tracked supports (sorted, repeats allowed) cover every belief's support
@@ -1323,16 +1299,15 @@ def test_trajectory_backup_on_tracked_supports_matches_top_k():
     """The supports the expansion tracks for a one-successor model (repeats
     allowed) give the trajectory backup the same vectors as its own top_k, and
     the sparse backup the dense one's values."""
-    from pomdpjax.solvers.pbvi import _simulate_beliefs, _trajectory_backup
 
     m, b0, al, ac, q_up = _one_successor_problem(12)   # states share successors
-    bs, ok, _, sups = _simulate_beliefs(m, jax.random.key(2), (al, ac), q_up,
+    bs, ok, _, sups = expansion.simulate_beliefs(m, jax.random.key(2), (al, ac), q_up,
                                         jnp.asarray(b0, jnp.float32), np.float32(0.2),
                                         np.float32(0.3), num_traj=6, depth=10, support=16)
     assert np.any(np.diff(np.asarray(sups), axis=-1) == 0)   # repeats occur
-    own = _trajectory_backup(m, bs, ok, al, ac, support=16)
-    tracked = _trajectory_backup(m, bs, ok, al, ac, support=16, traj_support=sups)
-    dense = _trajectory_backup(m, bs, ok, al, ac)
+    own = sweep.trajectory_backup(m, bs, ok, al, ac, support=16)
+    tracked = sweep.trajectory_backup(m, bs, ok, al, ac, support=16, traj_support=sups)
+    dense = sweep.trajectory_backup(m, bs, ok, al, ac)
     np.testing.assert_allclose(np.asarray(tracked[0]), np.asarray(own[0]), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(tracked[1]), np.asarray(own[1]))
     np.testing.assert_allclose(np.asarray(tracked[0]), np.asarray(dense[0]), atol=1e-4)
@@ -1401,7 +1376,6 @@ def test_pbvi_policy_vectors_are_uniformly_improvable():
 def test_support_buffer_is_top_k_of_the_buffer_as_rows_are_added():
     """The sweep's cached top_k equals a fresh top_k of the whole buffer, after
     rows are written in place and when the support size changes."""
-    from pomdpjax.solvers.pbvi import _put_beliefs, _support_buffer
 
     rng = np.random.default_rng(0)
 
@@ -1412,24 +1386,23 @@ def test_support_buffer_is_top_k_of_the_buffer_as_rows_are_added():
         return x
 
     buf = jnp.asarray(rows(128))
-    sup = _support_buffer(None, buf, 0, 50, 8)
+    sup = buffers.support_buffer(None, buf, 0, 50, 8)
     np.testing.assert_array_equal(np.asarray(sup[1]), np.asarray(jax.lax.top_k(buf, 8)[1]))
-    buf = _put_beliefs(buf, jnp.arange(50, 70), jnp.asarray(rows(20)), jnp.arange(20))
-    sup = _support_buffer(sup, buf, 50, 70, 8)
+    buf = buffers.put_beliefs(buf, jnp.arange(50, 70), jnp.asarray(rows(20)), jnp.arange(20))
+    sup = buffers.support_buffer(sup, buf, 50, 70, 8)
     want_v, want_i = jax.lax.top_k(buf, 8)
     np.testing.assert_array_equal(np.asarray(sup[0]), np.asarray(want_v))
     np.testing.assert_array_equal(np.asarray(sup[1]), np.asarray(want_i))
-    assert _support_buffer(sup, buf, 70, 70, 8) is sup
-    wide = _support_buffer(sup, buf, 70, 70, 16)
+    assert buffers.support_buffer(sup, buf, 70, 70, 8) is sup
+    wide = buffers.support_buffer(sup, buf, 70, 70, 16)
     np.testing.assert_array_equal(np.asarray(wide[1]), np.asarray(jax.lax.top_k(buf, 16)[1]))
-    assert _support_buffer(sup, buf, 70, 70, None) is None
+    assert buffers.support_buffer(sup, buf, 70, 70, None) is None
 
 
 def test_support_buffer_broadcasts_the_top_k_of_copied_rows():
     """With ``copies_after`` (the belief buffer's padding: copies of ``b0``), the
     first top_k of a buffer computes its leading rows only and still equals a
     fresh top_k of the whole buffer; the belief buffer is that layout."""
-    from pomdpjax.solvers.pbvi import _belief_buffer, _support_buffer
 
     rng = np.random.default_rng(1)
     S = 64
@@ -1442,12 +1415,12 @@ def test_support_buffer_broadcasts_the_top_k_of_copied_rows():
         beliefs.append(r)
     src = jnp.asarray(np.stack(beliefs) * 2.0)          # normalised as they are written
     pending = [(src, np.arange(0, 70, 2)), (src, np.arange(1, 70, 2))]
-    buf, n = _belief_buffer(None, 0, pending, b0, 256)
+    buf, n = buffers.belief_buffer(None, 0, pending, b0, 256)
     order = np.concatenate([np.arange(0, 70, 2), np.arange(1, 70, 2)])
     want = np.concatenate([b0[None], np.stack(beliefs)[order], np.repeat(b0[None], 256 - 71, 0)])
     np.testing.assert_allclose(np.asarray(buf), want, rtol=1e-6)
     assert n == 71 and pending == []
-    sup = _support_buffer(None, buf, 0, n, 8, copies_after=True)
+    sup = buffers.support_buffer(None, buf, 0, n, 8, copies_after=True)
     v, i = jax.lax.top_k(buf, 8)
     np.testing.assert_array_equal(np.asarray(sup[0]), np.asarray(v))
     np.testing.assert_array_equal(np.asarray(sup[1]), np.asarray(i))
@@ -1458,8 +1431,6 @@ def test_predecessor_lists_predict_as_the_successor_lists_do():
     supports (repeated successors merged); a state with more predecessors than
     the cap keeps the successor lists."""
     from pomdpjax.models import sparse_tabular_pomdp
-    from pomdpjax.solvers.pbvi import (_Predecessors, _predict_all, _widths_and_keys,
-                                       _with_predecessor_lists)
 
     rng = np.random.default_rng(3)
     S, A, K, O = 40, 3, 4, 2
@@ -1470,17 +1441,17 @@ def test_predecessor_lists_predict_as_the_successor_lists_do():
     pr[1] /= pr[1].sum(-1, keepdims=True)
     Om = rng.dirichlet(np.ones(O), size=(A, S))
     m = sparse_tabular_pomdp(ns, pr, Om, rng.normal(size=(A, S)), np.full(S, 1.0 / S), 0.95)
-    mp = _with_predecessor_lists(m, max_in=64)
-    assert isinstance(mp, _Predecessors)
+    mp = structure.with_predecessor_lists(m, max_in=64)
+    assert isinstance(mp, structure.Predecessors)
     B = np.zeros((24, S), np.float32)
     for r in B:
         r[rng.choice(S, 5, replace=False)] = rng.dirichlet(np.ones(5))
     B = jnp.asarray(B)
     for a in range(A):
-        np.testing.assert_allclose(np.asarray(_predict_all(mp, B, a)),
-                                   np.asarray(_predict_all(m, B, a)), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(kernels.predict_all(mp, B, a)),
+                                   np.asarray(kernels.predict_all(m, B, a)), atol=1e-6)
         np.testing.assert_allclose(np.asarray(mp.predict(B[0], a)),
                                    np.asarray(m.predict(B[0], a)), atol=1e-6)
-    np.testing.assert_array_equal(np.asarray(_widths_and_keys(mp, B)[0]),
-                                  np.asarray(_widths_and_keys(m, B)[0]))
-    assert _with_predecessor_lists(m, max_in=1) is m
+    np.testing.assert_array_equal(np.asarray(expansion.widths_and_keys(mp, B)[0]),
+                                  np.asarray(expansion.widths_and_keys(m, B)[0]))
+    assert structure.with_predecessor_lists(m, max_in=1) is m

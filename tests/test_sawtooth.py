@@ -17,6 +17,7 @@ from pomdpjax.solvers.qmdp import fast_informed_bound
 from pomdpjax.solvers.sawtooth import (UpperPoints, point_update, sawtooth_values,
                                        trajectory_update, upper_q, with_points)
 import pomdpjax.solvers.pbvi as pbvi_mod
+from pomdpjax.solvers.pbvi import kernels
 
 
 def _sparse_beliefs(rng, n, S, k):
@@ -120,9 +121,9 @@ def test_batched_and_looped_actions_back_up_the_same(monkeypatch):
     B = jnp.asarray(rng.dirichlet(np.ones(S), size=7), jnp.float32)
     al = jnp.asarray(rng.normal(size=(5, S)), jnp.float32)
     ac = jnp.asarray(rng.integers(0, A, 5), jnp.int32)
-    assert pbvi_mod._vectorise_actions(m, 7, 5, None)
-    batched = pbvi_mod._point_backup(m, B, al, ac)
-    monkeypatch.setattr(pbvi_mod, "_vectorise_actions", lambda *a, **k: False)
-    looped = pbvi_mod._point_backup(m, B, al, ac)
+    assert kernels.vectorise_actions(m, 7, 5, None)
+    batched = kernels.point_backup(m, B, al, ac)
+    monkeypatch.setattr(kernels, "vectorise_actions", lambda *a, **k: False)
+    looped = kernels.point_backup(m, B, al, ac)
     for x, y in zip(batched, looped):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-6)

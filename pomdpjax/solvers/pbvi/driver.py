@@ -1,0 +1,680 @@
+"""The PBVI driver: settings, set-up, and the loop of expansions and sweeps."""
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import jax
+import numpy as np
+
+from pomdpjax.pytree import device_array
+from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_discount,
+                                    check_time_limit, linear_model)
+from pomdpjax.solvers.pbvi.bounds import (MAX_CORNER_STATES, UPPER_K, UPPER_START_S,
+                                          blind_lower_bound, lookahead_upper, sequential_upper,
+                                          tighten_upper, upper_k)
+from pomdpjax.solvers.pbvi.buffers import (VectorArchive, belief_buffer, capacity, dedupe,
+                                           pad_set, split_key, support_buffer, transpose,
+                                           zero_rows)
+from pomdpjax.solvers.pbvi.expansion import (default_exploration, default_max_beliefs,
+                                             initial_beliefs, keys_to_int, lower_support,
+                                             max_pred_support, obs_bucket, simulate_beliefs,
+                                             support_bucket, widths_and_keys)
+from pomdpjax.solvers.pbvi.structure import (observations_per_state, transition_groups,
+                                             with_predecessor_lists, with_successor_lists)
+from pomdpjax.solvers.pbvi.sweep import (host_rows, perseus_sweep, sweep_rows, sweep_set,
+                                         trajectory_backup)
+from pomdpjax.solvers.qmdp import fast_informed_bound
+from pomdpjax.solvers.sawtooth import UpperPoints
+
+
+def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: int | None = None,
+         num_trajectories: int | None = None, depth: int | None = None,
+         sweeps_per_expansion: int | str | None = None,
+         batch: int = 32, trajectory_backups: bool = True, keep_all_vectors: bool = False,
+         policy_vectors: str = "all",
+         sparse_beliefs: bool = True, sparse_observations: bool = True,
+         sparse_transitions: bool = True,
+         eps_random: float = 0.05, p_upper: float | None = None,
+         root_children: bool = True, corner_beliefs: bool | None = None,
+         upper_bound: str = "auto",
+         upper_share: float = 0.2, upper_trajectories: int = 4,
+         target_lower: float | None = None,
+         tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
+    """Point-based value iteration within a time limit.
+
+    (Long for its docstring, the reference of every setting; the body is the
+    loop of the algorithm, its steps the methods of :class:`Run`.)
+
+    Args:
+      model: a tabular model (dense or sparse).
+      time_limit: wall-clock budget in seconds (> 0), compilation included; checked
+        between sweeps, so a run overshoots by at most one sweep.
+      seed: seeds the belief-expansion simulation (same seed, same belief set).
+      max_beliefs: cap on ``|B|`` (default :func:`default_max_beliefs`).
+      num_trajectories: trajectories per expansion (default
+        :func:`default_exploration`: 24 where every state emits few
+        observations, as in TagAvoid, 8 otherwise); depth: their length
+        (default ``min(100, 1.5 / (1 - g))`` where every state emits few
+        observations, ``min(100, 2 / (1 - g))`` otherwise).
+      sweeps_per_expansion: Perseus sweeps of the whole set per expansion (an
+        expansion is followed by one sweep; the others sweep the set alone).
+        ``"auto"``: 2, dropping to 1 for the rest of the run after the first
+        sweep alone that leaves the lower bound at ``b0`` unchanged (within
+        ``tol (1 - g)``). ``None`` (default): :func:`default_exploration`'s,
+        ``"auto"`` where every state emits few observations (TagAvoid), 1
+        otherwise. Measured, 60 s on one core: sweeps alone move
+        TagAvoid's bound (SARSOP's 1 s bound after 18.6 s with 2, 46.4 s with 1)
+        and never RockSample_7_8's (its 1 s bound after 32 s with 1, 51 s with 2).
+      batch: beliefs backed up at once inside a sweep (larger: fewer steps, more
+        redundant vectors).
+      trajectory_backups: after each expansion, back up the new trajectories'
+        beliefs from their last step to their first (carries value back along a
+        whole trajectory at once), then ``b0`` (unless it is wider than the
+        support), before the Perseus sweep. Backing up ``b0`` in the pass
+        rather than in the sweep after it: RockSample_7_8, seeds 0-9, four
+        alternating runs of each, time to SARSOP's 1 s bound summed over the
+        seeds 10.4-12.9 s -> 10.1-11.2 s (medians over seeds 0-4 1.07-1.45 s
+        -> 1.07-1.18 s); Hallway, Hallway2 and TagAvoid (whose ``b0`` is wide)
+        level.
+      sparse_beliefs: score vectors only on the supports of the beliefs and of
+        their predictions (exact, and ``S / support`` times cheaper where beliefs
+        are concentrated, as in RockSample or Tag). The support is one static
+        size, chosen from the beliefs' widths by :func:`lower_support`; the few
+        beliefs wider than it (TagAvoid's uniform ``b0``) are scored densely in
+        the sweeps and left out of the trajectory backups.
+        ``sparse_observations`` also turns on building vectors from each state's
+        own observations (:func:`observations_per_state`).
+      sparse_observations: score, for each belief and action, only the
+        observations of non-zero probability when every belief of a batch has at
+        most ``k`` of them (``k`` the 90th percentile of the counts seen along the
+        expansion trajectories, rounded up to a power of two; exact, and
+        ``O / k`` times cheaper where observations are nearly deterministic, as
+        in TagAvoid); off when ``k`` would exceed ``O / 2``.
+      sparse_transitions: solve a dense model whose rows of ``T`` have few
+        non-zero entries (at most ``S / 16``, and ``S >= 256``) as successor lists
+        (:func:`~pomdpjax.models.to_sparse`; TagAvoid: 5 of 870): the same
+        vectors up to round-off, and prediction and expectation cost ``O(S K)``
+        instead of ``O(S^2)`` (TagAvoid: an expansion and its sweep 2.5 s -> 1.2 s).
+      keep_all_vectors: back up against every vector ever built instead of only
+        the sweep's winners (a higher bound per sweep, slower sweeps: measured warm
+        on 2026-12-18, against the default's figures of the same morning,
+        RockSample_7_8's 10 s bound 8.2 s -> 15.2 s, Hallway's 1 s bound 0.53 s ->
+        8.7 s, TagAvoid's 1 s bound 5.2 s either way).
+      policy_vectors: the returned policy's vectors. ``"all"`` (default): every
+        distinct vector the run built (:class:`VectorArchive`); its value function
+        is uniformly improvable (``V <= H V`` at every belief), so the greedy policy
+        earns at least the lower bound from ``b0`` and at least ``V(b)`` from every
+        belief, on the belief set or off it. Measured, to SARSOP's 60 s bound: 514
+        vectors against 175 kept by the sweeps (RockSample_7_8), 8,956 against 516
+        (TagAvoid), 8,159 against 467 (Hallway). ``"final"``: the last sweep's set
+        alone (smaller; its greedy policy can earn less than the bound off the
+        belief set: RockSample_7_8 20.65 +- 0.15 against 21.12, 2,000 episodes).
+      eps_random, p_upper: probabilities of a random action and of the upper bound's
+        (the FIB's) greedy action during expansion (otherwise the lower
+        bound's). ``p_upper=None`` (default): :func:`default_exploration`'s, 0.3
+        where every state emits few observations (TagAvoid), 0.5 otherwise, at
+        most ``1 - eps_random``. Measured on
+        one core (seed 0, time to SARSOP's 1 s lower bound): ``eps_random`` 0.2 ->
+        0.05 took TagAvoid 12.3 s -> 9.4 s, Hallway 1.14 s -> 0.81 s, RockSample_7_8
+        over 60 s -> 24 s, Hallway2 0.26 s -> 0.43 s; with 0 RockSample_7_8 stalled
+        at 19.03.
+      root_children, corner_beliefs: beliefs in the set from the start, besides
+        ``b0``: its children (every action, every observation) and the point
+        mass of every live state (``None``: where they fill at most half of
+        ``max_beliefs``); see :func:`initial_beliefs`. With them, and with
+        ``b0`` and the wide beliefs backed up in every sweep, TagAvoid reached
+        SARSOP's 1 s bound after a median of 0.82 s against 2.36 s (seeds 0-7).
+      upper_bound: ``"sawtooth"`` (the FIB and a sawtooth bound that tightens
+        as the solver runs), ``"fib"`` (the FIB with a lookahead at ``b0`` only)
+        or ``"auto"`` (default: the sawtooth where beliefs are concentrated, a
+        predicted support of at most ``S / 2``, or ``S <= 256``; TagAvoid's spread
+        beliefs over 870 states keep the FIB, where the sawtooth's first round
+        took 25 s).
+      upper_share: the largest share of the wall time (counted from the end of
+        the first sweep, and at least 2 s from the start) spent on the
+        sawtooth's rounds: its guided trajectories, upper backups along them,
+        at the point masses and at ``b0``. Being a
+        share of seconds, it makes the schedule depend on the clock: with the
+        sawtooth on, two runs with the same seed can take different paths
+        (RockSample_7_8 took 5 or 6 sweeps to its final bound from one warm run
+        to the next). A share of backups instead was deterministic but
+        misjudged their costs (Hallway's 10 s bound 1.0 s -> 5.7 s); with
+        ``upper_bound="fib"`` the run depends on the seed alone.
+      upper_trajectories: trajectories per expansion that follow HSVI's rule
+        (upper-greedy action, observation drawn in proportion to its weighted
+        gap) and along which the upper bound is backed up; the others stay as
+        above.
+      target_lower: stop as soon as the lower bound at ``b0`` reaches this value.
+      tol: stop when ``upper - lower <= tol``, or when the belief set is full and a
+        sweep improves the lower bound by less than ``tol * (1 - g)``.
+      max_sweeps: cap on backups.
+
+    Returns:
+      :class:`OfflineResult` with the vectors of ``policy_vectors`` as the policy, ``lower``,
+      ``upper`` (the smallest upper bound at ``b0`` found), ``history`` of
+      ``(seconds, lower, upper)`` after every sweep and after every trajectory
+      backup that raised the lower bound (a run with ``target_lower`` stops
+      there when it meets the target), and ``info`` with ``beliefs``,
+      ``vectors`` (the last set), ``policy_vectors``, ``time_to_target``,
+      ``sweeps_per_expansion`` (the last used), ``trajectories`` (per
+      expansion), ``depth``, ``p_upper``,
+      ``support`` and ``obs_support`` (the static sizes of the last backups,
+      ``None``: dense), ``upper_kind`` (``"sawtooth"`` or ``"fib+lookahead"``),
+      ``upper_points`` and ``upper_s`` (the sawtooth's points and seconds).
+    """
+    tl = check_settings(time_limit, num_trajectories, sweeps_per_expansion, batch, max_sweeps,
+                        max_beliefs, upper_share, upper_trajectories, policy_vectors, upper_bound,
+                        eps_random, p_upper)
+    run = Run(model, tl, seed=seed, max_beliefs=max_beliefs, num_trajectories=num_trajectories,
+              depth=depth, sweeps_per_expansion=sweeps_per_expansion, batch=batch,
+              trajectory_backups=trajectory_backups, keep_all_vectors=keep_all_vectors,
+              sparse_beliefs=sparse_beliefs, sparse_observations=sparse_observations,
+              sparse_transitions=sparse_transitions, eps_random=eps_random, p_upper=p_upper,
+              root_children=root_children, corner_beliefs=corner_beliefs,
+              upper_bound=upper_bound, upper_share=upper_share,
+              upper_trajectories=upper_trajectories, target_lower=target_lower, tol=tol,
+              max_sweeps=max_sweeps, verbose=verbose)
+    while not run.finished():
+        run.begin_iteration()
+        if run.expansion_due():
+            if run.expand():           # a trajectory backup met ``target_lower``
+                break
+        run.sweep()
+        if run.stalled():
+            break
+    return run.result(policy_vectors)
+
+
+def check_settings(time_limit: Any, num_trajectories: Any, sweeps_per_expansion: Any, batch: Any,
+                   max_sweeps: Any, max_beliefs: Any, upper_share: float, upper_trajectories: Any,
+                   policy_vectors: str, upper_bound: str, eps_random: float,
+                   p_upper: float | None) -> float:
+    """The time limit in seconds, once :func:`pbvi`'s settings are checked (a
+    ``ValueError`` naming the first bad one otherwise)."""
+    tl = check_time_limit(time_limit, "time_limit")
+    if tl is None:
+        raise ValueError("time_limit must be a positive number of seconds, got None")
+    if isinstance(sweeps_per_expansion, str) and sweeps_per_expansion != "auto":
+        raise ValueError(f"sweeps_per_expansion must be a positive integer, 'auto' or None, "
+                         f"got {sweeps_per_expansion!r}")
+    for name, v in (("num_trajectories", 1 if num_trajectories is None else num_trajectories),
+                    ("sweeps_per_expansion", 1 if sweeps_per_expansion in (None, "auto")
+                     else sweeps_per_expansion),
+                    ("batch", batch),
+                    ("max_sweeps", max_sweeps)):
+        if int(v) <= 0:
+            raise ValueError(f"{name} must be a positive integer, got {v}")
+    if max_beliefs is not None and int(max_beliefs) <= 0:
+        raise ValueError(f"max_beliefs must be a positive integer, got {max_beliefs}")
+    if not 0.0 <= upper_share <= 1.0:
+        raise ValueError(f"upper_share must be in [0, 1], got {upper_share}")
+    if int(upper_trajectories) <= 0:
+        raise ValueError(f"upper_trajectories must be a positive integer, got {upper_trajectories}")
+    if policy_vectors not in ("all", "final"):
+        raise ValueError(f"policy_vectors must be 'all' or 'final', got {policy_vectors!r}")
+    if upper_bound not in ("auto", "sawtooth", "fib"):
+        raise ValueError(f"upper_bound must be 'auto', 'sawtooth' or 'fib', got {upper_bound!r}")
+    if not 0.0 <= eps_random <= 1.0:
+        raise ValueError(f"eps_random must be a probability, got {eps_random}")
+    if p_upper is not None and not (0.0 <= p_upper <= 1.0 and eps_random + p_upper <= 1.0):
+        raise ValueError(f"eps_random={eps_random} and p_upper={p_upper} must be probabilities "
+                         f"with sum at most 1")
+    return tl
+
+
+class Run:
+    """One PBVI run's state (host side) and its steps: the set-up
+    (:meth:`__init__`), then iterations of :meth:`expand` (forward simulation,
+    the trajectory backup, the sawtooth round, new beliefs) and :meth:`sweep`
+    (one Perseus sweep over the belief set), until :meth:`finished` or
+    :meth:`stalled`; :meth:`result` packs the outcome. :func:`pbvi` is the
+    loop; the settings are its arguments (checked by :func:`check_settings`)."""
+
+    def __init__(self, model: Any, time_limit: float, *, seed: int, max_beliefs: int | None,
+                 num_trajectories: int | None, depth: int | None,
+                 sweeps_per_expansion: int | str | None, batch: int, trajectory_backups: bool,
+                 keep_all_vectors: bool, sparse_beliefs: bool, sparse_observations: bool,
+                 sparse_transitions: bool, eps_random: float, p_upper: float | None,
+                 root_children: bool, corner_beliefs: bool | None, upper_bound: str,
+                 upper_share: float, upper_trajectories: int, target_lower: float | None,
+                 tol: float, max_sweeps: int, verbose: bool) -> None:
+        self.t0 = time.perf_counter()
+        self.tl = time_limit
+        model = linear_model(model)
+        if sparse_transitions:
+            model = with_predecessor_lists(with_successor_lists(model))
+        self.model = model
+        self.gamma = check_discount(model, "pbvi")
+        self.S = model.num_states
+        self.groups = transition_groups(model)
+        self.obs_k = observations_per_state(model) if sparse_observations else None
+        traj_default, p_default, spe_default, horizons = default_exploration(self.obs_k)
+        if depth is None:
+            depth = int(min(100, max(1, round(horizons / (1.0 - self.gamma)))))
+        if int(depth) <= 0:
+            raise ValueError(f"depth must be a positive integer, got {depth}")
+        self.depth = int(depth)
+        self.num_trajectories = int(traj_default if num_trajectories is None
+                                    else num_trajectories)
+        self.p_upper = min(p_default, 1.0 - eps_random) if p_upper is None else p_upper
+        self.eps_random = eps_random
+        self.user_max_beliefs = max_beliefs
+        self.max_b = int(max_beliefs) if max_beliefs is not None else default_max_beliefs(model)
+        self.batch = batch
+        self.trajectory_backups = trajectory_backups
+        self.keep_all_vectors = keep_all_vectors
+        self.sparse_beliefs = sparse_beliefs
+        self.upper_share = upper_share
+        self.upper_trajectories = int(upper_trajectories)
+        self.target_lower = target_lower
+        self.tol = tol
+        self.max_sweeps = max_sweeps
+        self.verbose = verbose
+        self.b0 = np.asarray(model.b0, np.float32)
+        # host arrays go to the device with ``device_array``: ``jnp.asarray`` and eager
+        # operations would each compile a small program (cold runs)
+        self.b0_j = device_array(self.b0, np.float32)
+        k0 = self.init_upper(upper_bound)
+        self.init_lower(k0, seed, root_children, corner_beliefs)
+        if sweeps_per_expansion is None:
+            sweeps_per_expansion = spe_default
+        self.spe_auto = sweeps_per_expansion == "auto"
+        self.spe = 2 if self.spe_auto else int(sweeps_per_expansion)
+        self.since_expansion = self.spe          # sweeps since the last expansion
+        self.obs_support = None    # set from the first expansion's observation counts
+        self.obs_dense = not sparse_observations
+        self.sweeps = 0
+        self.full = False
+        self.stalls = 0
+        self.upper_stalls = 0
+        self.saturated = False
+
+    def init_upper(self, upper_bound: str) -> jax.Array:
+        """The upper bound at ``b0`` (the FIB, with a one-step lookahead at
+        ``b0``), ``b0``'s width and the supports it sizes, and the sawtooth's
+        points where it is on. Returns ``b0``'s key (:func:`belief_keys`)."""
+        model, S, b0 = self.model, self.S, self.b0
+        fib = fast_informed_bound(model)
+        self.q_up = fib.policy.alphas
+        self.upper = min(float(fib.upper), float(lookahead_upper(model, self.b0_j, self.q_up)))
+        # each belief's width (:func:`widths_of`): it sizes the supports
+        w0, k0 = widths_and_keys(model, self.b0_j)
+        self.widths = [int(np.asarray(w0)[0])]   # one per belief
+        self.max_support = self.widths[0]
+        self.support = support_bucket(self.max_support, S) if self.sparse_beliefs else None
+        if upper_bound == "auto":
+            # the sawtooth's ratios cost O(U S) per successor on spread beliefs over
+            # many states: TagAvoid's first round took 25 s (its FIB stays)
+            upper_bound = "sawtooth" if (self.support is not None or S <= UPPER_K) else "fib"
+        self.saw = UpperPoints(self.q_up) if upper_bound == "sawtooth" else None
+        self.upper_s = 0.0         # seconds spent on sawtooth backups
+        self.upper_from = None     # they are budgeted from the first sweep's end (>= 2 s)
+        # the upper backups' last rows: b0, then every point mass up to MAX_CORNER_STATES
+        self.corner_support = None
+        self.upper_tail = device_array(b0[None], np.float32)
+        if self.saw is not None and S <= MAX_CORNER_STATES:
+            eye = np.eye(S, dtype=np.float32)
+            self.upper_tail = device_array(np.concatenate([b0[None], eye]), np.float32)
+            self.corner_support = support_bucket(
+                int(max_pred_support(model, device_array(eye, np.float32))), S)
+        return k0
+
+    def min_capacity(self, num_obs: int) -> int:
+        """The smallest vector capacity: as large as keeps one batch's backup near
+        3e8 flops (fewer capacities, fewer compilations)."""
+        per_vec = int(self.batch) * num_obs * self.S * self.model.num_actions
+        return int(min(512, max(64, 1 << int(math.log2(max(1.0, 3e8 / per_vec))))))
+
+    def init_lower(self, k0: jax.Array, seed: int, root_children: bool,
+                   corner_beliefs: bool | None) -> None:
+        """The vector set (the blind-policy vectors) and its archive, the belief
+        set (``b0``, its children and the corners) and the lower bound at ``b0``."""
+        model = self.model
+        self.min_cap = self.min_capacity(model.num_obs)
+        # the lower backups' support (:func:`lower_support`), set at the first
+        # expansion; beliefs wider than it (``b0`` on TagAvoid) are scored densely
+        self.lsup: int | None | str = "unset" if self.sparse_beliefs else None
+        blind = blind_lower_bound(model)
+        self.alphas = np.asarray(blind.alphas)
+        self.actions = np.asarray(blind.actions)
+        self.archive = VectorArchive()
+        self.archive.add(self.alphas, self.actions)
+        # the beliefs live in the sweep's device buffer (:func:`belief_buffer`): row 0
+        # is b0, and ``pending`` holds those queued since the last sweep
+        self.n_beliefs = 1
+        self.pending: list = []
+        self.B_dev, self.n_dev = None, 0  # the sweep's belief buffer (its first n_dev rows)
+        self.sweep_out = None      # the sweep's output buffers (donated from sweep to sweep)
+        self.traj_out = None       # the trajectory backup's (donated from call to call)
+        self.sup_buf = None        # its rows' top_k (:func:`support_buffer`)
+        self.seen = set(keys_to_int(k0))   # the beliefs' keys (:func:`belief_keys`)
+        self.key = jax.random.key(seed)
+        init = initial_beliefs(model, self.b0_j, self.max_b, root_children, corner_beliefs)
+        if init.shape[0]:
+            init_j = device_array(init, np.float32)
+            iw, ik = widths_and_keys(model, init_j)
+            self.add_beliefs(np.asarray(ik), init_j, np.arange(init.shape[0]), np.asarray(iw))
+        # b0's support only (RockSample_7_8: 256 of 12,800 states), in float64
+        self.b0_nz = np.flatnonzero(self.b0)
+        self.b0_p = self.b0[self.b0_nz].astype(np.float64)
+        self.lower = self.lower_at_b0(self.alphas)
+        self.hist = [(time.perf_counter() - self.t0, self.lower, self.upper)]
+        self.time_to_target = (0.0 if (self.target_lower is not None
+                                       and self.lower >= self.target_lower) else None)
+
+    def add_beliefs(self, keys: Any, src: jax.Array, rows: Any,
+                    row_widths: Any) -> tuple[int, bool]:
+        """Queues the rows ``rows`` of ``src`` (float32[..., S] on device) whose
+        keys are new, for the belief buffer (normalised there), until the set
+        holds ``max_b``: ``(rows added, whether the set is full)``."""
+        take = []
+        full = False
+        for h, r, wd in zip(keys_to_int(keys), rows, row_widths):
+            if self.n_beliefs >= self.max_b:
+                full = True
+                break
+            if h not in self.seen:
+                self.seen.add(h)
+                take.append(int(r))
+                self.widths.append(int(wd))
+                self.n_beliefs += 1
+        self.pending.append((src, np.asarray(take, np.int64)))
+        return len(take), full
+
+    def lower_at_b0(self, al: np.ndarray) -> float:
+        """``max_i al[i] . b0`` in float64, on ``b0``'s support."""
+        return float(np.max(al[:, self.b0_nz].astype(np.float64) @ self.b0_p))
+
+    def record(self, what: str) -> bool:
+        """Append ``(seconds, lower, upper)`` to the history; True when the lower
+        bound meets ``target_lower`` for the first time."""
+        now = time.perf_counter() - self.t0
+        self.hist.append((now, self.lower, self.upper))
+        if self.verbose:
+            print(f"[pbvi] t={now:.2f}s {what} lower={self.lower:.4f} upper={self.upper:.4f}")
+        if (self.target_lower is not None and self.lower >= self.target_lower
+                and self.time_to_target is None):
+            self.time_to_target = now
+            return True
+        return False
+
+    def finished(self) -> bool:
+        """Whether the run stops before another iteration: the time limit, the
+        sweep cap, the target met, or the bounds within ``tol``."""
+        if time.perf_counter() - self.t0 >= self.tl or self.sweeps >= self.max_sweeps:
+            return True
+        if self.time_to_target is not None and self.target_lower is not None:
+            return True
+        return self.upper - self.lower <= self.tol
+
+    def begin_iteration(self) -> None:
+        """The bounds at the iteration's start (:meth:`stalled` compares with them)."""
+        self.upper_before = self.upper
+        self.lower_start = self.lower
+        self.tighten = False
+
+    def expansion_due(self) -> bool:
+        """Whether this iteration expands the belief set (``spe`` sweeps since the
+        last expansion, and the set not full)."""
+        self.expand_now = not self.full and self.since_expansion >= self.spe
+        return self.expand_now
+
+    def expand(self) -> bool:
+        """One expansion: trajectories simulated forward from ``b0``
+        (:meth:`simulate`), the static sizes they call for (:meth:`resize`),
+        their backup last step first (:meth:`backup_trajectories`), the sawtooth
+        round along the guided ones, and their new beliefs queued for the set.
+        True when the trajectory backup met ``target_lower`` (the run stops
+        there)."""
+        self.since_expansion = 0
+        new_b, ok, n_obs, new_sup = self.simulate()
+        tw, tkeys = widths_and_keys(self.model, new_b)
+        tw = np.asarray(tw).reshape(ok.shape)
+        traj_wide = self.resize(tw, ok, n_obs)
+        if self.trajectory_backups and self.backup_trajectories(new_b, ok, new_sup, traj_wide):
+            return True
+        if self.tighten:
+            tu = time.perf_counter()
+            self.upper = min(self.upper, tighten_upper(
+                self.model, self.saw, self.bound, new_b, ok, self.n_up, self.upper_tail,
+                self.b0, self.support, self.corner_support))
+            self.upper_s += time.perf_counter() - tu
+        # trajectory by trajectory (host-side transposes: no compilation)
+        ok_t = np.asarray(ok).swapaxes(0, 1).reshape(-1)
+        rows_t = np.arange(ok.size).reshape(ok.shape).swapaxes(0, 1).reshape(-1)[ok_t]
+        new_w = tw.swapaxes(0, 1).reshape(-1)[ok_t]
+        new_k = np.asarray(tkeys).reshape(ok.shape + (2,)).swapaxes(0, 1).reshape(-1, 2)[ok_t]
+        added, self.full = self.add_beliefs(new_k, new_b, rows_t, new_w)
+        self.saturated = added == 0
+        return False
+
+    def simulate(self) -> tuple:
+        """The expansion's trajectories (:func:`simulate_beliefs`), the first
+        ``upper_trajectories`` guided by the sawtooth where its round is due
+        (``self.tighten``): ``(beliefs [H, K, S], live [H, K], observation
+        counts [H, K], tracked supports or None)``."""
+        self.key, k = split_key(self.key)
+        self.n_al = self.alphas.shape[0]
+        self.cap_a = capacity(self.n_al, self.min_cap)
+        self.al_pad, self.ac_pad = pad_set(self.alphas, self.actions, self.cap_a)
+        # upper backups (and the trajectories that guide them) take at most
+        # ``upper_share`` of the time so far, unless the lower bound has
+        # stalled (then the time would go to sweeps that change nothing)
+        self.tighten = (self.saw is not None and self.upper_from is not None
+                        and (self.stalls > 0 or self.upper_s <= self.upper_share
+                             * (time.perf_counter() - self.upper_from)))
+        self.n_up = min(self.upper_trajectories, self.num_trajectories)
+        tu = time.perf_counter()
+        self.bound = bound = self.saw.bound() if self.tighten else None
+        kk = upper_k(self.support, self.S)
+        # the set transposed once, for the simulation's and the trajectory
+        # backup's row gathers (each had transposed it: 5-11 ms a time on
+        # RockSample_7_8's 256-512 x 12,800 sets)
+        self.al_pad_t = transpose(self.al_pad) if self.support is not None else None
+        out = simulate_beliefs(
+            self.model, k, (self.al_pad, self.ac_pad), self.q_up, self.b0_j,
+            np.float32(self.eps_random), np.float32(self.p_upper),
+            num_traj=self.num_trajectories, depth=self.depth, bound=bound,
+            num_guided=self.n_up if self.tighten else 0, support=self.support, k=kk,
+            sequential=self.tighten and sequential_upper(self.model, self.n_up,
+                                                         bound.num_points, self.support or kk),
+            lower_set_t=self.al_pad_t)
+        if self.tighten:
+            jax.block_until_ready(out[0])
+            self.upper_s += time.perf_counter() - tu
+        return out
+
+    def resize(self, tw: np.ndarray, ok: jax.Array, n_obs: jax.Array) -> jax.Array | None:
+        """The static sizes after an expansion whose beliefs have widths ``tw``
+        int[H, K] (live where ``ok``) and observation counts ``n_obs``: the
+        supports, ``obs_support`` (only grows), and with the first of it the
+        belief cap and the smallest vector capacity; the padded set follows a
+        capacity raised. Returns which trajectory beliefs are wider than the
+        lower backups' support (bool[H, K] on device, or None)."""
+        model, S = self.model, self.S
+        self.max_support = max(self.max_support, int(tw.max()))
+        self.support = support_bucket(self.max_support, S) if self.sparse_beliefs else None
+        if self.sparse_beliefs:
+            self.lsup = lower_support(np.concatenate([np.asarray(self.widths),
+                                                      tw[np.asarray(ok)]]), S, self.lsup)
+        traj_wide = None if self.lsup is None else device_array(tw > self.lsup, bool)
+        if not self.obs_dense:
+            kb = obs_bucket(np.asarray(n_obs)[np.asarray(ok)], model.num_obs)
+            if kb is None:
+                self.obs_dense, self.obs_support = True, None
+            else:        # only grows: each new size is a new compilation
+                first = self.obs_support is None
+                self.obs_support = max(self.obs_support or 0, kb)
+                if first:
+                    # cheaper backups afford a larger belief set (sized once,
+                    # so the belief buffer keeps one shape) and a larger
+                    # smallest vector capacity (TagAvoid 64 -> 512: three
+                    # compilations of each kernel fewer)
+                    self.min_cap = self.min_capacity(self.obs_support)
+                    if self.user_max_beliefs is None:
+                        self.max_b = default_max_beliefs(model, num_obs=self.obs_support)
+        if capacity(self.n_al, self.min_cap) != self.cap_a:
+            # a capacity raised by the observation count above: the trajectory
+            # backup takes it already (TagAvoid: one compilation fewer, 1.3 s)
+            self.cap_a = capacity(self.n_al, self.min_cap)
+            self.al_pad, self.ac_pad = pad_set(self.alphas, self.actions, self.cap_a)
+            self.al_pad_t = None
+        return traj_wide
+
+    def backup_trajectories(self, new_b: jax.Array, ok: jax.Array, new_sup: jax.Array | None,
+                            traj_wide: jax.Array | None) -> bool:
+        """The trajectory backup (:func:`trajectory_backup`) of the expansion's
+        beliefs, then ``b0`` where it is within the support; its vectors join
+        the set and the archive. True when the lower bound it raised meets
+        ``target_lower``."""
+        lsup = self.lsup
+        with_root = lsup is None or self.widths[0] <= lsup
+        rows_tb = (ok.shape[0] + with_root) * ok.shape[1]
+        if self.traj_out is not None and self.traj_out[0].shape[0] != rows_tb:
+            self.traj_out = None
+        buf_a, buf_u = trajectory_backup(self.model, new_b, ok, self.al_pad, self.ac_pad,
+                                         support=lsup, obs_support=self.obs_support,
+                                         groups=self.groups, obs_per_state=self.obs_k,
+                                         wide=traj_wide,
+                                         traj_support=new_sup if lsup == self.support else None,
+                                         root=self.b0_j if with_root else None,
+                                         out=self.traj_out, alphas_t=self.al_pad_t)
+        # the set and its new vectors, joined on the host (the set is here);
+        # the rows are copied off the buffers, which the next call reuses
+        new_a, new_u = host_rows(buf_a, rows_tb), host_rows(buf_u, rows_tb)
+        self.traj_out = (buf_a, buf_u)
+        self.alphas, self.actions = dedupe(np.concatenate([self.alphas, new_a]),
+                                           np.concatenate([self.actions, new_u]))
+        self.archive.add(self.alphas, self.actions, distinct=True)
+        # the set with its new vectors is a valid lower bound already:
+        # where they raise b0's value, it is recorded (and a target met)
+        # now, not after the sweep. RockSample_7_8, seeds 0-9, the two
+        # alternating seed by seed in one process: 5 of 10 runs met
+        # SARSOP's 1 s bound here, sum of times 11.27 -> 10.66 s
+        traj_lower = self.lower_at_b0(new_a)
+        if traj_lower > self.lower:
+            self.lower = traj_lower
+            if self.record(f"trajectory backup |Gamma|={self.alphas.shape[0]}"):
+                return True
+        return False
+
+    def sweep(self) -> None:
+        """One Perseus sweep (:func:`perseus_sweep`) over the belief set against
+        the set padded to its capacity, ``b0`` and the wide beliefs backed up
+        whatever covers them; the new set replaces the old (the old joins it
+        when the sweep stopped with beliefs pending or ``keep_all_vectors``)."""
+        model, S = self.model, self.S
+        M = self.n_beliefs
+        n_al = self.alphas.shape[0]
+        # The belief buffer has its final size from the start and the vector buffer
+        # doubles from min_cap: a handful of compilations per run (compilation, not
+        # arithmetic, dominates small problems on a CPU).
+        # a multiple of 64 rows: with 1,550 (RockSample_7_8's cap) a sweep over 83
+        # beliefs took 1.9-3.0 s, with 1,536 or 1,600 rows 0.34-0.37 s
+        cap_m = -(-self.max_b // 64) * 64
+        cap_a = capacity(n_al, self.min_cap)
+        n_before = self.n_dev   # a rebuilt buffer has a new size: its top_k is redone whole
+        self.B_dev, self.n_dev = belief_buffer(self.B_dev, self.n_dev, self.pending, self.b0,
+                                               cap_m)
+        al_pad, ac_pad = pad_set(self.alphas, self.actions, cap_a)
+        valid = np.arange(cap_m) < M
+        self.key, k = split_key(self.key)
+        sup = None if self.lsup == "unset" else self.lsup
+        self.sup_buf = support_buffer(self.sup_buf, self.B_dev, n_before, self.n_dev, sup,
+                                      copies_after=True)
+        wide, wide_idx, wide_batch, always = self.wide_rows(sup, cap_m)
+        sweep_b = int(min(self.batch, cap_m))
+        n_out = sweep_rows(cap_m, cap_a, sweep_b, sup is not None and wide is not None)
+        if self.sweep_out is None or self.sweep_out[0].shape[0] != n_out:
+            self.sweep_out = zero_rows(n_out, S)
+        buf_a, buf_u, count, complete = perseus_sweep(
+            model, k, self.B_dev, device_array(valid, bool), al_pad, ac_pad, batch=sweep_b,
+            support=sup, obs_support=self.obs_support, groups=self.groups,
+            obs_per_state=self.obs_k, wide=wide, wide_idx=wide_idx, wide_batch=wide_batch,
+            belief_support=None if self.sup_buf is None else self.sup_buf[:2],
+            always=device_array(always, bool), out=self.sweep_out)
+        # ``keep_all_vectors`` keeps the old set as an incomplete sweep does
+        new_a, new_u = sweep_set(buf_a, buf_u, count, bool(complete) and not self.keep_all_vectors,
+                                 self.alphas, self.actions)
+        self.sweep_out = (buf_a, buf_u)     # the next sweep writes into them
+        self.alphas, self.actions = dedupe(new_a, new_u)
+        self.archive.add(self.alphas, self.actions, distinct=True)
+        if not np.all(np.isfinite(self.alphas)):
+            raise FloatingPointError("pbvi produced non-finite alpha vectors (check the model)")
+        self.sweeps += 1
+        if self.upper_from is None:
+            self.upper_from = max(time.perf_counter(), self.t0 + UPPER_START_S)
+        new_lower = self.lower_at_b0(self.alphas)
+        self.improved = new_lower - self.lower_start
+        self.lower = new_lower
+        self.record(f"sweep={self.sweeps} |B|={M} |Gamma|={self.alphas.shape[0]}")
+        self.since_expansion += 1
+
+    def wide_rows(self, sup: int | None, cap_m: int) -> tuple:
+        """The sweep's wide beliefs (wider than the support ``sup``): ``(wide
+        bool[cap_m], wide_idx int32[W], wide_batch, always bool[cap_m])`` (the
+        first three None when there are none), ``always`` flagging ``b0`` and
+        them (backed up in every sweep)."""
+        wide, wide_idx, wide_batch = None, None, None
+        rows = (np.flatnonzero(np.asarray(self.widths) > sup) if sup is not None
+                else np.zeros(0, np.int64))
+        if rows.size:
+            # without wide beliefs (RockSample_7_8) the sweep has no dense
+            # branch: 1.9 s to compile instead of 2.8 s, three times a run
+            wide = np.zeros(cap_m, bool)
+            wide[rows] = True
+            wide_idx = np.zeros(capacity(max(1, rows.size), 16), np.int32)
+            wide_idx[:rows.size] = rows
+            wide, wide_idx = device_array(wide, bool), device_array(wide_idx, np.int32)
+            # the wide beliefs' own batches: a power of two, at least 8 (TagAvoid has
+            # 2 to 4 wide beliefs: sized to their count, the sweep compiled twice,
+            # 3.3 s each on a 2-core host; a dense backup of 8 rows costs ~2 ms)
+            wide_batch = capacity(max(1, rows.size), 8)
+        always = np.zeros(cap_m, bool)
+        always[0] = True
+        always[rows] = True
+        return wide, wide_idx, wide_batch, always
+
+    def stalled(self) -> bool:
+        """After a sweep: whether the run has stalled (the set full or adding
+        nothing new and the lower bound not moving for three sweeps; with the
+        sawtooth, its last two rounds not moving the upper bound either); also
+        drops ``"auto"`` sweeps per expansion to 1 after a sweep alone that left
+        the lower bound unchanged."""
+        thr = self.tol * (1.0 - self.gamma)
+        if self.spe_auto and not self.expand_now and self.improved < thr:
+            self.spe = 1           # a sweep alone did not move the bound at b0
+        self.stalls = (self.stalls + 1 if ((self.full or self.saturated) and self.improved < thr)
+                       else 0)
+        if self.tighten:
+            self.upper_stalls = self.upper_stalls + 1 if self.upper_before - self.upper < thr else 0
+        return self.stalls >= 3 and (self.saw is None or self.full or self.upper_stalls >= 2)
+
+    def result(self, policy_vectors: str) -> OfflineResult:
+        """The run's :class:`OfflineResult` (see :func:`pbvi`)."""
+        saw = self.saw
+        pol_a, pol_u = (self.archive.arrays() if policy_vectors == "all"
+                        else (self.alphas, self.actions))
+        policy = AlphaVectorPolicy(device_array(pol_a, np.float32), device_array(pol_u, np.int32))
+        value = float(np.max(np.asarray(pol_a, np.float32) @ self.b0))      # as policy.value(b0)
+        return OfflineResult(
+            policy=policy, lower=self.lower, upper=self.upper, value=value,
+            wall_s=time.perf_counter() - self.t0, iterations=self.sweeps,
+            history=tuple(self.hist),
+            info={"solver": "pbvi", "beliefs": self.n_beliefs,
+                  "vectors": int(self.alphas.shape[0]),
+                  "policy_vectors": int(pol_a.shape[0]),
+                  "time_to_target": self.time_to_target,
+                  "sweeps_per_expansion": self.spe, "trajectories": self.num_trajectories,
+                  "depth": self.depth, "p_upper": float(self.p_upper),
+                  "support": None if self.lsup == "unset" else self.lsup,
+                  "obs_support": self.obs_support,
+                  "upper_points": 0 if saw is None else len(saw),
+                  "upper_s": self.upper_s,
+                  "upper_kind": "fib+lookahead" if saw is None else "sawtooth"})
+
+
+#: The time limit of ``eval --solver pbvi`` and ``solve --solver pbvi`` (seconds).
+DEFAULT_TIME_LIMIT = 10.0
