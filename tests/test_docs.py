@@ -83,7 +83,7 @@ def test_own_model_examples_run_and_give_sane_returns():
     # about -36 in expectation (-10 sum_t 0.9^t (1 - 0.9^t)), always feeding -43.9.
     for name in ("res_a", "res_b", "res_d"):
         assert float(ns[name].summary["mean_discounted_return"]) > -30.0, name
-    assert "tabular + PBVI:" in out
+    assert "tabular + VI:" in out
 
 
 def test_core_example_runs():
