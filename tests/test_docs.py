@@ -115,3 +115,14 @@ def test_relative_links_resolve(page):
         if "://" in target or target.startswith("mailto:"):
             continue
         assert (DOCS / target).resolve().exists(), f"{page}: broken link {target}"
+
+
+def test_benchmarks_sections_named_in_docs_exist():
+    """A page that says "BENCHMARKS.md, *Section*" names a heading of BENCHMARKS.md."""
+    headings = [h.strip() for h in re.findall(r"^## (.+)$",
+                                              (ROOT / "BENCHMARKS.md").read_text(encoding="utf-8"),
+                                              re.M)]
+    for page in sorted(DOCS.glob("*.md")):
+        text = " ".join(page.read_text(encoding="utf-8").split())
+        for name in re.findall(r"BENCHMARKS\.md, \*([^*]+)\*", text):
+            assert any(h.startswith(name) for h in headings), f"{page.name}: no section {name!r}"
