@@ -5,6 +5,7 @@
     .venv/bin/python benchmarks/tree_search.py quality --env rocksample-7-8 --legal-only --smart-rollout --num-visits-init 0 --sims 1000 --episodes 100
     .venv/bin/python benchmarks/tree_search.py budget --time-limit 1.0
     .venv/bin/python benchmarks/tree_search.py steptime --env tag --sims 3000 --steps 20
+    .venv/bin/python benchmarks/tree_search.py time --budget 0.05 --calls 5 --long 1.0
 
 ``speed`` measures planning throughput (simulations per second) of PO-UCT on Tiger
 (depth 10) and POMCP on RockSample(7,8) (depth 30, 1000 particles) at batch 1
@@ -12,8 +13,11 @@
 batch B (``vmap(plan)`` over B beliefs and keys, one program per core, as the main
 job runs), each in its own child process (``speed-part``: cores and devices are
 fixed when JAX starts), compile time apart, then runs
-``../shared/anchors/pomdp_py_bench.py`` (pomdp-py in its own virtual environment,
-``--pomdp-py-python``) on the same problems with the same simulations and depth,
+``../shared/anchors/pomdp_py_bench.py`` (pomdp-py in its own virtual environment:
+the interpreter named by ``--pomdp-py-python``, else by the environment variable
+``POMDP_PY_PYTHON``, else the first ``python3`` on ``PATH`` that imports
+``pomdp_py``; none found is an error that says how to install one, unless
+``--no-peer``) on the same problems with the same simulations and depth,
 once before pomdpjax's parts and once after, and prints ratios against the mean
 of the two (both are in the JSON: the host's speed drifts). Wall-clock and
 process-CPU rates are both reported (the machine is shared: the CPU rate is the
@@ -25,6 +29,10 @@ trees on RockSample(7,8) by wall-clock budget (chunks between clock checks) and
 reports how many simulations fit. ``steptime`` times whole steps at batch 1 (plan
 and update inside one jitted episode) with a fresh tree per step and with
 ``reuse_tree``, for the domain-knowledge POMCP settings of RockSample and Tag.
+``time`` plans Tiger (PO-UCT, depth 10) by wall-clock budget at batch 1 on one
+core with :func:`pomdpjax.solvers.pouct.pouct_plan_for_time`: the wall time of
+``--calls`` successive calls with ``--budget`` seconds each (the first one
+compiles), then the simulations that fit ``--long`` seconds.
 
 Every mode prints one JSON object on stdout.
 """
@@ -169,6 +177,27 @@ def _part(name: str, args, part: str, cores: int | None, per_device: bool = Fals
     return res
 
 
+PEER_HELP = ("pomdp-py's interpreter (a virtual environment with `pip install pomdp-py`, "
+             "e.g. `python3 -m venv DIR && DIR/bin/pip install pomdp-py`, then DIR/bin/python); "
+             "default: $POMDP_PY_PYTHON, else the first python3 on PATH that imports pomdp_py")
+
+
+def find_pomdp_py(given: str | None) -> str | None:
+    """The interpreter to run pomdp-py with: ``given``, else ``$POMDP_PY_PYTHON``,
+    else ``python3`` on ``PATH`` if it imports ``pomdp_py``; ``None`` if none."""
+    import shutil
+
+    if given:
+        return given
+    if os.environ.get("POMDP_PY_PYTHON"):
+        return os.environ["POMDP_PY_PYTHON"]
+    for name in ("python3", "python"):
+        exe = shutil.which(name)
+        if exe and subprocess.run([exe, "-c", "import pomdp_py"], capture_output=True).returncode == 0:
+            return exe
+    return None
+
+
 def pomdp_py(python: str, name: str, sims: int, episodes: int, steps: int | None) -> dict:
     if not Path(python).exists() or not ANCHOR.exists():
         return {"error": f"pomdp-py not run: {python} or {ANCHOR} missing"}
@@ -193,12 +222,18 @@ def cmd_speed(args) -> dict:
     run fastest: see :func:`pomdpjax.batch.use_cores`), each in its own process;
     ``--compare-layouts`` adds batch 1 on all cores and batch B on one device over
     all cores. Then pomdp-py on the same problems, and the ratios."""
-    out = {"machine": machine_info(), "results": []}
+    peer_python = None if args.no_peer else find_pomdp_py(args.pomdp_py_python)
+    if peer_python is None and not args.no_peer:
+        raise SystemExit("speed: no pomdp-py interpreter found; pass --pomdp-py-python "
+                         "(" + PEER_HELP + ") or --no-peer")
+    out = {"machine": machine_info(), "pomdp_py_python": peer_python, "results": []}
     for name in args.problems.split(","):
         # pomdp-py before and after pomdpjax's parts: a shared host's speed drifts
         # over minutes, and the mean of the two brackets the same stretch of time
         def peer_run():
-            return pomdp_py(args.pomdp_py_python, name, args.sims, args.peer_episodes,
+            if peer_python is None:
+                return {"error": "--no-peer"}
+            return pomdp_py(peer_python, name, args.sims, args.peer_episodes,
                             args.peer_steps if name == "rocksample" else None)
 
         before = peer_run()
@@ -357,6 +392,34 @@ def cmd_steptime(args) -> dict:
     return out
 
 
+def cmd_time(args) -> dict:
+    """Tiger PO-UCT by wall-clock budget, batch 1: per-call wall time of
+    ``--calls`` calls with ``--budget`` s (the first compiles; a planner
+    compiled once keeps the later ones near the budget), then the simulations
+    that fit ``--long`` s (median of ``--repeats``)."""
+    from pomdpjax.solvers.pouct import pouct_plan_for_time
+
+    model = pj.make("tiger")
+    belief = pj.Histogram.from_model(model)
+    kw = dict(chunk_sims=args.chunk, max_sims=args.max_sims, max_depth=10, exploration_const=50.0)
+
+    def call(seed, budget):
+        t0 = time.perf_counter()
+        a, info = pouct_plan_for_time(jax.random.key(seed), model, belief, budget, **kw)
+        int(a)
+        return {"wall_s": time.perf_counter() - t0, "num_sims": int(info["num_sims"]),
+                "elapsed_s": float(info["elapsed_s"])}
+
+    short = [call(i, args.budget) for i in range(args.calls)]
+    long = [call(100 + i, args.long) for i in range(args.repeats)]
+    later = [r["wall_s"] for r in short[1:]]
+    return {"machine": machine_info(), "problem": "tiger", "solver": "pouct", "max_depth": 10,
+            "chunk_sims": args.chunk, "max_sims": args.max_sims, "budget_s": args.budget,
+            "calls": short, "max_later_call_wall_s": max(later) if later else None,
+            "long_budget_s": args.long, "long_runs": long,
+            "median_sims_in_long_budget": float(np.median([r["num_sims"] for r in long]))}
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="mode", required=True)
@@ -365,7 +428,8 @@ def main():
     s.add_argument("--sims", type=int, default=1000)
     s.add_argument("--batch", type=int, default=1000)
     s.add_argument("--steps", type=int, default=10, help="plan calls timed at batch 1")
-    s.add_argument("--pomdp-py-python", default="/tmp/pomdp-py-venv/bin/python")
+    s.add_argument("--pomdp-py-python", default=None, help=PEER_HELP)
+    s.add_argument("--no-peer", action="store_true", help="measure pomdpjax only (no ratios)")
     s.add_argument("--peer-episodes", type=int, default=2)
     s.add_argument("--peer-steps", type=int, default=10)
     s.add_argument("--compare-layouts", action="store_true",
@@ -425,7 +489,17 @@ def main():
     st.add_argument("--repeats", type=int, default=3)
     st.add_argument("--max-obs", type=int, default=None,
                     help="width of the observation tables (default: the tree's)")
+    tm = sub.add_parser("time", help="Tiger PO-UCT by wall-clock budget: per-call wall time")
+    tm.add_argument("--budget", type=float, default=0.05, help="seconds per call")
+    tm.add_argument("--calls", type=int, default=5)
+    tm.add_argument("--long", type=float, default=1.0, help="the budget whose simulations are counted")
+    tm.add_argument("--repeats", type=int, default=3)
+    tm.add_argument("--chunk", type=int, default=256)
+    tm.add_argument("--max-sims", type=int, default=1_000_000)
+    tm.add_argument("--cores", type=int, default=1, help="cores for XLA (batch 1 runs best on one)")
     args = p.parse_args()
+    if args.mode == "time" and args.cores:
+        pj_batch.use_cores(args.cores)
     if args.mode == "speed-part":
         # before JAX creates its backend: the cores, then one device per core
         if args.cores is not None:
@@ -433,7 +507,7 @@ def main():
         if args.per_device:
             pj_batch.configure_host_devices()
     out = {"speed": cmd_speed, "speed-part": cmd_speed_part, "quality": cmd_quality, "budget": cmd_budget,
-           "steptime": cmd_steptime}[args.mode](args)
+           "steptime": cmd_steptime, "time": cmd_time}[args.mode](args)
     print(json.dumps(out))
 
 

@@ -113,7 +113,7 @@ def test_pomcp_bad_input(tiger):
 
 @pytest.mark.slow
 def test_pomcp_episodes_run_through_the_runner(tiger):
-    planner = pj.make_solver("pomcp", tiger, {"sims": 64, "max_depth": 3, "exploration_const": 100.0})
+    planner = pj.make_solver("pomcp", tiger, {"num_sims": 64, "max_depth": 3, "exploration_const": 100.0})
     res = pj.evaluate(jax.random.key(0), tiger, tiger,
                       lambda k: Particles.from_model(k, tiger, 64), planner, 4, 5)
     assert res.summary["episodes"] == 4
@@ -229,3 +229,103 @@ def test_pomcp_reuse_tree_keeps_subtree_and_same_belief(tiger):
     assert int(st_r.kept.tree.node_visits[0]) == int(t.node_visits[child])
     _, _, info2 = reuse.plan(jax.random.key(4), tiger, b_r, st_r)
     assert int(info2["tree"].node_visits[0]) == int(t.node_visits[child]) + 150
+
+
+# ----- the reservoirs as a per-step hook: results unchanged, key for key -----------
+def _checksum(tree):
+    """One int per leaf: a position-weighted sum (equal states give equal sums)."""
+    out = []
+    for x in jax.tree_util.tree_leaves(tree):
+        x = np.asarray(x).astype(np.int64).reshape(-1)
+        out.append(int((x * (np.arange(x.size) % 97 + 1)).sum()))
+    return out
+
+
+# Recorded from the search before the reservoirs moved out of the shared loop
+# into a StepHook: (seed, action, root Q, root visits, nodes, reservoir counts,
+# reservoir checksum, (action, obs key, num_invented, checksum) of the next
+# belief from the most-offered reservoir).
+_TIGER_POMCP = [
+    (0, 0, [-12.678290367126465, -181.6073760986328, -172.17625427246094], [298, 1, 1], 35,
+     [[173, 125], [1, 0], [1, 0]], [5225], [0, 1, 0, [4243]]),
+    (1, 0, [-24.729631423950195, -286.10736083984375, -182.62625122070312], [298, 1, 1], 51,
+     [[159, 139], [1, 0], [1, 0]], [5318], [0, 1, 0, [4419]]),
+]
+_TIGER_POMCP_REUSE = [
+    (2, 0, [-29.007266998291016, -106.85869598388672, -92.35101318359375], [190, 3, 7], 52,
+     [[85, 105], [2, 1], [6, 1]], [4490], [0, 1, 0, [3760]]),
+]
+_RS_POMCP = [
+    (0, 12, [0.0, -0.3902471959590912, 0.0, 0.0, 0.0, -2.3953354358673096, -2.1555323600769043,
+             0.0, 0.0, -0.48361313343048096, -0.33413267135620117, 0.0, 0.2808642089366913],
+     [22, 17, 23, 0, 0, 6, 7, 23, 23, 16, 22, 23, 29], 201,
+     [[21, 0, 0], [16, 0, 0], [22, 0, 0], [0, 0, 0], [0, 0, 0], [4, 1, 0], [4, 2, 0], [12, 10, 0],
+      [15, 7, 0], [6, 9, 0], [9, 12, 0], [11, 11, 0], [10, 18, 0]],
+     [27717, 35926, 0], [2, 0, 42, [10465, 12462, 0]]),
+]
+
+
+def _check_recorded(model, belief, planner, rows):
+    plan = jax.jit(lambda k, b, s: planner.plan(k, model, b, s))
+    update = jax.jit(lambda k, b, s, a, o: planner.update(k, model, b, s, a, o))
+    for seed, action, q, n, nodes, count, res, nxt in rows:
+        st = planner.init(jax.random.key(100 + seed), model, belief)
+        a, st, info = plan(jax.random.key(seed), belief, st)
+        assert int(a) == action
+        np.testing.assert_allclose(np.asarray(info["q_values"]), q, rtol=1e-6, atol=1e-6)
+        assert np.asarray(info["visit_counts"]).tolist() == n and int(info["num_nodes"]) == nodes
+        assert np.asarray(st.count).tolist() == count and _checksum(st.reservoir) == res
+        c = np.asarray(st.count)
+        act, slot = np.unravel_index(np.argmax(c), c.shape)
+        okey = int(st.obs_keys[act, slot])
+        nb, _ = update(jax.random.key(1000 + seed), belief, st, jnp.int32(act), jnp.int32(okey))
+        assert [int(act), okey, int(nb.num_invented), _checksum(nb.states)] == nxt
+
+
+def test_pomcp_results_equal_the_recorded_ones(tiger):
+    b = Particles.from_model(jax.random.key(1), tiger, 100)
+    _check_recorded(tiger, b, pomcp(num_sims=300, max_depth=4, exploration_const=50.0),
+                    _TIGER_POMCP)
+    _check_recorded(tiger, b, pomcp(num_sims=200, max_depth=4, exploration_const=50.0,
+                                    reuse_tree=True), _TIGER_POMCP_REUSE)
+    rs = pj.make("rocksample-7-8", legal_moves_only=True)
+    br = Particles.from_model(jax.random.key(0), rs, 64)
+    _check_recorded(rs, br, pomcp(num_sims=200, max_depth=10, exploration_const=5.0,
+                                  num_visits_init=1), _RS_POMCP)
+
+
+def test_the_reservoir_hook_changes_only_the_extra(tiger):
+    """POMCP's search is PO-UCT's plus the hook: with the same key and belief the
+    trees are equal array for array, and only POMCP's carries reservoirs."""
+    from pomdpjax.solvers.pouct import pouct
+
+    b = Particles.from_model(jax.random.key(1), tiger, 50)
+    kw = dict(num_sims=120, max_depth=5, exploration_const=50.0)
+    p, u = pomcp(**kw), pouct(**kw)
+    _, _, ip = jax.jit(lambda k: p.plan(k, tiger, b, p.init(k, tiger, b)))(jax.random.key(4))
+    _, _, iu = jax.jit(lambda k: u.plan(k, tiger, b, ()))(jax.random.key(4))
+    tp, tu = ip["tree"], iu["tree"]
+    assert tu.extra == () and int(tp.extra.count.sum()) == 120
+    for f in ("stats", "branches", "links", "num_nodes", "num_sims"):
+        np.testing.assert_array_equal(np.asarray(getattr(tp, f)), np.asarray(getattr(tu, f)))
+
+
+def test_pomcp_for_time_keeps_the_reservoir_belief(tiger):
+    """The time-budget POMCP planner's first chunk equals a count-budget search
+    of as many simulations (same key), and its state feeds the reservoir update."""
+    from pomdpjax.solvers.pomcp import pomcp_for_time
+
+    b = Particles.from_model(jax.random.key(1), tiger, 50)
+    timed = pomcp_for_time(1e-6, chunk_sims=64, max_sims=128, max_depth=3, exploration_const=50.0)
+    st0 = timed.init(jax.random.key(0), tiger, b)
+    a, st, info = timed.plan(jax.random.key(2), tiger, b, st0)
+    assert int(info["num_sims"]) == 64 and int(st.count.sum()) == 64
+    ref = pomcp(num_sims=64, max_depth=3, exploration_const=50.0, max_nodes=129)
+    a2, st2, _ = jax.jit(lambda k: ref.plan(k, tiger, b, ref.init(k, tiger, b)))(jax.random.key(2))
+    assert int(a) == int(a2)
+    np.testing.assert_array_equal(np.asarray(st.count), np.asarray(st2.count))
+    np.testing.assert_array_equal(np.asarray(st.reservoir), np.asarray(st2.reservoir))
+    nb, _ = timed.update(jax.random.key(3), tiger, b, st, jnp.int32(LISTEN), jnp.int32(0))
+    assert isinstance(nb, Particles) and nb.states.shape == b.states.shape
+    timed.plan(jax.random.key(5), tiger, nb, st)
+    assert len(timed.search._kernels) == 1

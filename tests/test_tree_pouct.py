@@ -287,15 +287,15 @@ def test_time_budget_reports_sims_and_matches_count_budget():
 
 def test_registry_and_runner_record_num_sims_and_tree_full():
     model = make_tiger()
-    planner = pj.make_solver("pouct", model, {"sims": 16, "max_depth": 3, "exploration_const": None,
-                                              "particles": None, "time_limit": None})
+    planner = pj.make_solver("pouct", model, {"num_sims": 16, "max_depth": 3, "exploration_const": None,
+                                              "max_obs": None})
     ep = jax.jit(lambda k: pj.run_episode(k, model, model, Histogram.from_model(model), planner, 4))(
         jax.random.key(0))
     assert set(["num_sims", "tree_full"]) <= set(ep.info)
     np.testing.assert_array_equal(ep.info["num_sims"][ep.active], 16.0)
     assert not np.any(np.asarray(ep.info["tree_full"]))
     with pytest.raises(ValueError, match="num_sims"):
-        pj.make_solver("pouct", model, {"sims": 0})
+        pj.make_solver("pouct", model, {"num_sims": 0})
 
 
 def test_uniform_legal_action_is_uniform_over_legal():
@@ -403,3 +403,100 @@ def test_reuse_tree_plans_on_the_kept_subtree():
     e1, e2 = run(jax.random.key(4)), run(jax.random.key(4))
     np.testing.assert_array_equal(np.asarray(e1.actions), np.asarray(e2.actions))
     np.testing.assert_array_equal(np.asarray(e1.rewards), np.asarray(e2.rewards))
+
+
+# ----- the seams of simulate: selection rule, leaf evaluation -----------------------
+def _uniform_value(horizon):
+    """V_h(s) of the uniform random policy on Tiger, h = 0..horizon (float64[h+1, 2]),
+    by enumeration from the rules (a state-based value: the policy ignores the
+    belief)."""
+    v = [np.zeros(2)]
+    for _ in range(horizon):
+        v.append(np.mean([R_[a] + GAMMA * T_[a] @ v[-1] for a in range(3)], axis=0))
+    return np.asarray(v)
+
+
+def test_exact_leaf_value_gives_the_enumerated_root_q_at_depth_one():
+    """A tree of one node (every observation is a leaf at depth 1) whose leaves are
+    valued by the exact uniform-policy value V_(H-1)(s') gives root Q-values equal
+    to the enumerated Q of "take a, then act uniformly" (horizon H = 3): from a
+    known state every return is deterministic, so equality holds to rounding."""
+    from pomdpjax.solvers.pouct import pouct_from_config
+    from pomdpjax.solvers.tree import value_leaf
+
+    v = jnp.asarray(_uniform_value(3), jnp.float32)
+    leaf = value_leaf(lambda s, steps: v[steps, s])
+    cfg = TreeSearchConfig(num_sims=30, max_depth=3, exploration_const=1e5, max_nodes=1)
+    planner = pouct_from_config(cfg, leaf=leaf)
+    for probs in ([1.0, 0.0], [0.0, 1.0]):
+        _, _, info = jax.jit(lambda k, b: planner.plan(k, make_tiger(), b, ()))(
+            jax.random.key(0), Histogram.create(probs))
+        np.testing.assert_array_equal(info["visit_counts"], [10, 10, 10])
+        np.testing.assert_allclose(info["q_values"], exact_q(probs, 3, tail="uniform"),
+                                   rtol=1e-5, atol=1e-4)
+    # the default rollouts estimate the same values with noise (random actions)
+    _, _, info = jax.jit(lambda k, b: pouct_from_config(cfg).plan(k, make_tiger(), b, ()))(
+        jax.random.key(0), Histogram.create([1.0, 0.0]))
+    assert np.abs(np.asarray(info["q_values"]) - exact_q([1.0, 0.0], 3, "uniform")).max() > 1.0
+
+
+def test_custom_selection_rule_and_leaf_value_steer_the_search():
+    """A rule that always listens puts every visit on listen at every node; a
+    constant leaf value L enters Q(listen) exactly where a new node is made (one
+    per observation at depth 1, then depth 2 ends the horizon):
+    Q = (2 (-1 + g L) + (N - 2)(-1 - g)) / N."""
+    from pomdpjax.solvers.pouct import pouct_from_config
+    from pomdpjax.solvers.tree import value_leaf
+
+    n, big = 50, 10.0
+    cfg = TreeSearchConfig(num_sims=n, max_depth=2, exploration_const=1.0)
+    listen = lambda u, row, depth: jnp.int32(LISTEN)
+    planner = pouct_from_config(cfg, select=listen, leaf=value_leaf(lambda s, steps: big * steps))
+    _, _, info = jax.jit(lambda k: planner.plan(k, make_tiger(), Histogram.create([0.5, 0.5]), ()))(
+        jax.random.key(1))
+    t = info["tree"]
+    assert int(info["num_nodes"]) == 3                  # the root and one node per growl
+    np.testing.assert_array_equal(info["visit_counts"], [n, 0, 0])
+    np.testing.assert_array_equal(np.asarray(t.action_visits[1:3, 1:]), 0)
+    want = (2 * (-1 + GAMMA * big) + (n - 2) * (-1 - GAMMA)) / n
+    np.testing.assert_allclose(float(info["q_values"][LISTEN]), want, rtol=1e-6)
+    # a rule by depth: open the right door below the root
+    by_depth = lambda u, row, depth: jnp.where(depth == 0, LISTEN, OPEN_RIGHT).astype(jnp.int32)
+    planner = pouct_from_config(cfg, select=by_depth)
+    _, _, info = jax.jit(lambda k: planner.plan(k, make_tiger(), Histogram.create([0.5, 0.5]), ()))(
+        jax.random.key(1))
+    av = np.asarray(info["tree"].action_visits[1:3])
+    assert av[:, OPEN_RIGHT].sum() == n - 2 and av[:, [LISTEN, OPEN_LEFT]].sum() == 0
+
+
+# ----- planning by time, compiled once ------------------------------------------------
+def test_timed_planner_compiles_once_per_structure():
+    """The second and later calls of a time-budget planner reuse its compiled
+    kernels (one entry per model/belief structure); its tree equals the count
+    budget planner's for the same key and number of simulations."""
+    from pomdpjax.solvers.pouct import pouct_for_time
+
+    model = make_tiger()
+    planner = pouct_for_time(1e-6, chunk_sims=16, max_sims=64, max_depth=4,
+                             exploration_const=50.0)
+    st = planner.init(jax.random.key(0), model, Histogram.from_model(model))
+    outs = [planner.plan(jax.random.key(3), model, Histogram.create(p), st)
+            for p in ([0.5, 0.5], [0.8, 0.2], [0.5, 0.5])]
+    assert len(planner.search._kernels) == 1
+    for a, s, info in outs:
+        assert int(info["num_sims"]) == 16 and s == () and info["elapsed_s"] > 0
+    np.testing.assert_array_equal(outs[0][2]["tree"].stats, outs[2][2]["tree"].stats)
+    p = pouct(num_sims=16, max_nodes=65, max_depth=4, exploration_const=50.0)
+    _, _, ref = jax.jit(lambda k: p.plan(k, model, Histogram.create([0.8, 0.2]), ()))(
+        jax.random.key(3))
+    np.testing.assert_array_equal(outs[1][2]["tree"].stats, ref["tree"].stats)
+    b, _ = planner.update(jax.random.key(4), model, Histogram.from_model(model), st,
+                          jnp.int32(LISTEN), jnp.int32(0))
+    assert float(b.probs[0]) > 0.8
+    # another belief structure compiles its own kernels
+    planner.plan(jax.random.key(3), model, pj.Particles.from_model(jax.random.key(0), model, 8), st)
+    assert len(planner.search._kernels) == 2
+    with pytest.raises(ValueError, match="time_limit_s"):
+        pouct_for_time(0.0, max_depth=4)
+    with pytest.raises(ValueError, match="reuse_tree"):
+        pouct_for_time(0.1, max_depth=4, reuse_tree=True)

@@ -36,11 +36,74 @@ from pomdpjax.beliefs.particles import Particles
 from pomdpjax.policies import Planner
 from pomdpjax import pytree
 from pomdpjax.pytree import pytree_dataclass
-from pomdpjax.solvers.tree import (KeptTree, TreeSearchConfig, best_action, check_tree_model,
-                                   init_tree, obs_width, root_info, run_simulations, search_key,
-                                   search_with_time_limit)
+from pomdpjax.solvers.timed import TimedPlanner, TimedSearch, cached_planner
+from pomdpjax.solvers.tree import (KeptTree, LeafEvaluation, SelectionRule, StepHook,
+                                   TreeSearchConfig, TreeStep, best_action, check_tree_model,
+                                   init_tree, obs_width, root_info, run_simulations, search_key)
 
-__all__ = ["pomcp", "pomcp_from_config", "PomcpState", "reservoir_belief", "pomcp_plan_for_time"]
+__all__ = ["pomcp", "pomcp_from_config", "PomcpState", "Reservoirs", "RESERVOIR_HOOK",
+           "empty_reservoirs", "reservoir_belief", "pomcp_plan_for_time", "pomcp_for_time",
+           "pomcp_timed_from_config"]
+
+
+@pytree_dataclass
+class Reservoirs:
+    """The depth-one state reservoirs of one search (the tree's ``extra``).
+
+    Attributes:
+      states: pytree of states with leading axes ``[A, K, R]``: reservoir
+        ``(a, k)`` belongs to the root's child in slot ``k`` of action ``a``.
+      count: int32[A, K], states offered to each (kept: ``min(count, R)``).
+    """
+
+    states: Any
+    count: jax.Array
+
+
+def empty_reservoirs(cfg: TreeSearchConfig, model: Any, state: Any, size: int) -> Reservoirs:
+    """Empty reservoirs of ``size`` states each, shaped like ``state``, one per
+    slot of the root's observation tables."""
+    a, k = int(model.num_actions), obs_width(cfg, model)
+    states = jax.tree_util.tree_map(
+        lambda x: jnp.zeros((a, k, int(size)) + jnp.shape(x), jnp.asarray(x).dtype), state)
+    return Reservoirs(states, jnp.zeros((a, k), jnp.int32))
+
+
+def _where_tree(c, x, y):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), x, y)
+
+
+def _hook_init(root_state):
+    z = jnp.zeros((), jnp.int32)
+    return (jnp.asarray(False), z, z, root_state)
+
+
+def _hook_step(carry, s: TreeStep):
+    """Record the first step: its (action, slot, next state), and whether that
+    state reached a depth-one node (an existing child or the new one)."""
+    reached, action, slot, state = carry
+    first = s.depth == 0
+    return (reached | (first & (s.found | s.alloc)), jnp.where(first, s.action, action),
+            jnp.where(first, s.slot, slot), _where_tree(first, s.next_state, state))
+
+
+def _hook_finish(key, res: Reservoirs, carry) -> Reservoirs:
+    """Offer the depth-one state to its node's reservoir (reservoir sampling: the
+    ``c``-th state offered replaces a uniform slot with probability ``R / c``)."""
+    reached, ra, rs, state = carry
+    n_act = res.count.shape[0]
+    r = jax.tree_util.tree_leaves(res.states)[0].shape[2]
+    cnt = res.count[ra, rs]
+    j = jnp.where(cnt < r, cnt, jax.random.randint(key, (), 0, jnp.maximum(cnt + 1, 1)))
+    ja = jnp.where(reached & (j < r), ra, n_act)
+    states = jax.tree_util.tree_map(
+        lambda buf, x: buf.at[ja, rs, j].set(x, mode="drop"), res.states, state)
+    return Reservoirs(states, res.count.at[ra, rs].add(reached.astype(jnp.int32)))
+
+
+#: POMCP's per-step extra for :func:`pomdpjax.solvers.tree.simulate`: the state
+#: each simulation carries to depth one goes to that node's reservoir.
+RESERVOIR_HOOK = StepHook(_hook_init, _hook_step, _hook_finish)
 
 
 @pytree_dataclass
@@ -69,12 +132,6 @@ def _check_belief(belief: Any) -> None:
             f"POMCP needs a pomdpjax.beliefs.Particles belief (its next belief is the "
             f"particles of a tree node), got {type(belief).__name__}; use PO-UCT "
             f"(pomdpjax.solvers.pouct.pouct) to plan from any belief")
-
-
-def _config(cfg: TreeSearchConfig, belief: Particles) -> TreeSearchConfig:
-    import dataclasses
-
-    return dataclasses.replace(cfg, reservoir_size=belief.num_particles)
 
 
 def reservoir_belief(key: jax.Array, model: Any, belief: Particles, state: PomcpState,
@@ -106,37 +163,37 @@ def reservoir_belief(key: jax.Array, model: Any, belief: Particles, state: Pomcp
                         lambda: belief.update(k_rej, model, action, observation))
 
 
-def pomcp_from_config(cfg: TreeSearchConfig, name: str = "pomcp") -> Planner:
-    """A POMCP :class:`Planner` from a :class:`TreeSearchConfig` (its
-    ``reservoir_size`` is set to the belief's particle count)."""
+def pomcp_from_config(cfg: TreeSearchConfig, name: str = "pomcp", *,
+                      select: SelectionRule | None = None,
+                      leaf: LeafEvaluation | None = None) -> Planner:
+    """A POMCP :class:`Planner` from a :class:`TreeSearchConfig` (the reservoirs
+    hold as many states as the belief has particles; ``select`` and ``leaf`` as
+    :func:`pomdpjax.solvers.pouct.pouct_from_config`)."""
 
     def init(key, model, belief):
         check_tree_model(model, "POMCP")
         _check_belief(belief)
         a, k = int(model.num_actions), obs_width(cfg, model)
-        n = belief.num_particles
         res = jax.tree_util.tree_map(lambda x: jnp.zeros((a, k) + x.shape, x.dtype), belief.states)
-        del n
         kept = ()
         if cfg.reuse_tree:
-            s0 = belief.sample(key)
-            kept = KeptTree.of(init_tree(_config(cfg, belief), model, s0, s0), False)
+            kept = KeptTree.of(init_tree(cfg, model, belief.sample(key)), False)
         return PomcpState(jnp.zeros((a, k), jnp.int32), jnp.zeros((a, k), bool), res,
                           jnp.zeros((a, k), jnp.int32), kept)
 
     def plan(key, model, belief, state):
         check_tree_model(model, "POMCP")
         _check_belief(belief)
-        c = _config(cfg, belief)
         k_init, k_sims = jax.random.split(search_key(key))
         s0 = belief.sample(k_init)
-        tree = init_tree(c, model, s0, s0)
+        tree = init_tree(cfg, model, s0, empty_reservoirs(cfg, model, s0, belief.num_particles))
         if cfg.reuse_tree:
             tree = state.kept.resume(tree)
-        tree = run_simulations(c, model, tree, k_sims, belief.sample, 0, c.num_sims)
+        tree = run_simulations(cfg, model, tree, k_sims, belief.sample, 0, cfg.num_sims,
+                               select, leaf, RESERVOIR_HOOK)
         kept = KeptTree.of(tree) if cfg.reuse_tree else ()
-        new_state = PomcpState(tree.obs_keys[0], tree.children[0] >= 0, tree.reservoir,
-                               tree.reservoir_count, kept)
+        new_state = PomcpState(tree.obs_keys[0], tree.children[0] >= 0, tree.extra.states,
+                               tree.extra.count, kept)
         return best_action(tree), new_state, root_info(tree)
 
     def update(key, model, belief, state, action, observation):
@@ -164,15 +221,48 @@ def pomcp(num_sims: int = 1000, max_depth: int = 20, discount: float | None = No
     return pomcp_from_config(cfg)
 
 
+def _tree_state(tree, state: PomcpState) -> PomcpState:
+    return PomcpState(tree.obs_keys[0], tree.children[0] >= 0, tree.extra.states,
+                      tree.extra.count, ())
+
+
+def _reservoirs_for(cfg, model, belief, root_state) -> Reservoirs:
+    return empty_reservoirs(cfg, model, root_state, belief.num_particles)
+
+
+def pomcp_timed_from_config(cfg: TreeSearchConfig, time_limit_s: float, chunk_sims: int = 256,
+                            name: str = "pomcp", *, select: SelectionRule | None = None,
+                            leaf: LeafEvaluation | None = None) -> TimedPlanner:
+    """A POMCP :class:`~pomdpjax.solvers.timed.TimedPlanner` from a config whose
+    ``num_sims`` caps one call's simulations (``reuse_tree`` is not offered: each
+    call searches a fresh tree; the reservoirs carry the belief)."""
+    if cfg.reuse_tree:
+        raise ValueError("planning by time searches a fresh tree per step: reuse_tree=False")
+    base = pomcp_from_config(cfg, name)
+    search = TimedSearch(cfg, chunk_sims, _reservoirs_for, select, leaf, RESERVOIR_HOOK)
+    return TimedPlanner(search, time_limit_s, base.init, _tree_state, base.update, name)
+
+
+def pomcp_for_time(time_limit_s: float, chunk_sims: int = 256, max_sims: int = 1_000_000,
+                   **settings) -> TimedPlanner:
+    """POMCP planning ``time_limit_s`` seconds per ``plan`` call, host side, its
+    kernels compiled once per (model, belief) structure (as
+    :func:`pomdpjax.solvers.pouct.pouct_for_time`); ``plan``'s state feeds
+    ``update``'s reservoir belief as :func:`pomcp`'s does."""
+    cfg = TreeSearchConfig(num_sims=max_sims, **settings)
+    return pomcp_timed_from_config(cfg, time_limit_s, chunk_sims)
+
+
 def pomcp_plan_for_time(key: jax.Array, model: Any, belief: Particles, time_limit_s: float,
                         chunk_sims: int = 256, max_sims: int = 1_000_000, **settings) -> tuple:
-    """Plan one step by wall-clock budget (host side); see
-    :func:`pomdpjax.solvers.tree.search_with_time_limit`. Returns ``(action, info)``
-    (the tree in ``info["tree"]`` carries the reservoirs)."""
+    """Plan one step by wall-clock budget (host side; :func:`pomcp_for_time`,
+    compiled once per settings). Returns ``(action, info)`` (``info["tree"]``
+    carries the reservoirs in its ``extra``)."""
     check_tree_model(model, "POMCP")
     _check_belief(belief)
-    cfg = TreeSearchConfig(num_sims=max_sims, reservoir_size=belief.num_particles, **settings)
-    return search_with_time_limit(cfg, key, model, belief, time_limit_s, chunk_sims, reservoir=True)
+    planner = cached_planner(pomcp_for_time, chunk_sims, max_sims, settings)
+    action, _, info = planner.plan(key, model, belief, None, time_limit_s)
+    return action, info
 
 
 def _factory(model, settings):

@@ -21,11 +21,13 @@ from typing import Any
 import jax
 
 from pomdpjax.policies import Planner, belief_update
-from pomdpjax.solvers.tree import (KeptTree, TreeSearchConfig, best_action, check_tree_model,
-                                   init_tree, root_info, run_simulations, search_key,
-                                   search_with_time_limit)
+from pomdpjax.solvers.timed import TimedPlanner, TimedSearch, cached_planner
+from pomdpjax.solvers.tree import (KeptTree, LeafEvaluation, SelectionRule, TreeSearchConfig,
+                                   best_action, check_tree_model, init_tree, root_info,
+                                   run_simulations, search_key)
 
-__all__ = ["pouct", "pouct_from_config", "pouct_plan_for_time", "settings_to_config", "KeptTree"]
+__all__ = ["pouct", "pouct_from_config", "pouct_plan_for_time", "pouct_for_time",
+           "pouct_timed_from_config", "settings_to_config", "KeptTree"]
 
 
 def _check_belief(belief: Any, name: str) -> None:
@@ -34,15 +36,16 @@ def _check_belief(belief: Any, name: str) -> None:
                         f"{type(belief).__name__}")
 
 
-def pouct_from_config(cfg: TreeSearchConfig, name: str = "pouct") -> Planner:
+def pouct_from_config(cfg: TreeSearchConfig, name: str = "pouct", *,
+                      select: SelectionRule | None = None,
+                      leaf: LeafEvaluation | None = None) -> Planner:
     """A PO-UCT :class:`Planner` from a :class:`TreeSearchConfig`.
 
     ``plan(key, model, belief, state) -> (action, state, info)`` with the info of
     :func:`pomdpjax.solvers.tree.root_info`; the planner state is ``()``.
+    ``select`` and ``leaf`` replace UCB1 and the rollout (the seams of
+    :func:`pomdpjax.solvers.tree.simulate`).
     """
-    if cfg.reservoir_size:
-        raise ValueError("PO-UCT keeps no reservoir: use pomcp() for reservoir_size > 0")
-
     def init(key, model, belief):
         check_tree_model(model, "PO-UCT")
         _check_belief(belief, "PO-UCT")
@@ -57,7 +60,8 @@ def pouct_from_config(cfg: TreeSearchConfig, name: str = "pouct") -> Planner:
         tree = init_tree(cfg, model, belief.sample(k_init))
         if cfg.reuse_tree:
             tree = state.resume(tree)
-        tree = run_simulations(cfg, model, tree, k_sims, belief.sample, 0, cfg.num_sims)
+        tree = run_simulations(cfg, model, tree, k_sims, belief.sample, 0, cfg.num_sims,
+                               select, leaf)
         new_state = KeptTree.of(tree) if cfg.reuse_tree else state
         return best_action(tree), new_state, root_info(tree)
 
@@ -85,17 +89,51 @@ def pouct(num_sims: int = 1000, max_depth: int = 20, discount: float | None = No
     return pouct_from_config(cfg)
 
 
+def pouct_timed_from_config(cfg: TreeSearchConfig, time_limit_s: float, chunk_sims: int = 256,
+                            name: str = "pouct", *, select: SelectionRule | None = None,
+                            leaf: LeafEvaluation | None = None) -> TimedPlanner:
+    """A PO-UCT :class:`~pomdpjax.solvers.timed.TimedPlanner` from a config whose
+    ``num_sims`` caps one call's simulations (``reuse_tree`` is not offered: each
+    call searches a fresh tree)."""
+    if cfg.reuse_tree:
+        raise ValueError("planning by time searches a fresh tree per step: reuse_tree=False")
+    base = pouct_from_config(cfg, name)
+
+    def init(key, model, belief):
+        check_tree_model(model, "PO-UCT")
+        _check_belief(belief, "PO-UCT")
+        return base.init(key, model, belief)
+
+    return TimedPlanner(TimedSearch(cfg, chunk_sims, select=select, leaf=leaf), time_limit_s,
+                        init, lambda tree, state: state, base.update, name)
+
+
+def pouct_for_time(time_limit_s: float, chunk_sims: int = 256, max_sims: int = 1_000_000,
+                   **settings) -> TimedPlanner:
+    """PO-UCT planning ``time_limit_s`` seconds per ``plan`` call, host side, its
+    kernels compiled once per (model, belief) structure
+    (:class:`~pomdpjax.solvers.timed.TimedPlanner`): chunks of ``chunk_sims``
+    simulations until the time passes or ``max_sims`` ran. ``settings``: those
+    of :func:`pouct` but ``num_sims`` and ``reuse_tree``."""
+    cfg = TreeSearchConfig(num_sims=max_sims, **settings)
+    return pouct_timed_from_config(cfg, time_limit_s, chunk_sims)
+
+
 def pouct_plan_for_time(key: jax.Array, model: Any, belief: Any, time_limit_s: float,
                         chunk_sims: int = 256, max_sims: int = 1_000_000, **settings) -> tuple:
     """Plan one step by wall-clock budget (host side): chunks of ``chunk_sims``
-    simulations until ``time_limit_s`` passes or ``max_sims`` ran.
+    simulations until ``time_limit_s`` passes or ``max_sims`` ran. Calls with the
+    same ``chunk_sims``, ``max_sims`` and settings reuse one compiled search
+    (:func:`pouct_for_time`).
 
-    Returns ``(action, info)``; ``info["num_sims"]`` is the number that ran.
+    Returns ``(action, info)``; ``info["num_sims"]`` is the number that ran and
+    ``info["elapsed_s"]`` the wall time.
     """
     check_tree_model(model, "PO-UCT")
     _check_belief(belief, "PO-UCT")
-    cfg = TreeSearchConfig(num_sims=max_sims, **settings)
-    return search_with_time_limit(cfg, key, model, belief, time_limit_s, chunk_sims)
+    planner = cached_planner(pouct_for_time, chunk_sims, max_sims, settings)
+    action, _, info = planner.plan(key, model, belief, (), time_limit_s)
+    return action, info
 
 
 def settings_to_config(model: Any, settings: dict, **defaults) -> TreeSearchConfig:

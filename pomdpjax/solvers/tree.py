@@ -1,4 +1,6 @@
-"""The shared fixed-capacity search tree of PO-UCT, POMCP (and PO-rollout's rollouts).
+"""The shared fixed-capacity search tree of PO-UCT, POMCP (and PO-rollout's rollouts),
+and one simulation over it with its seams: the selection rule, the leaf evaluation
+and a per-step hook.
 
 Layout (after mctx, with POMDP observation branching). A tree of capacity ``N``
 nodes over ``A`` actions with observation tables of width ``K`` is a pytree of
@@ -12,8 +14,9 @@ fixed-size arrays::
     links          int32[N, 4]         (depth, parent, parent_action, parent_obs);
                                        parent -1 at the root and for unused nodes
     num_nodes, num_sims, node_overflow, obs_overflow   int32 scalars
-    reservoir      pytree[A, K, R, ...]  POMCP's depth-one state reservoirs (or ())
-    reservoir_count int32[A, K]    states offered to each depth-one reservoir
+    extra          pytree                a search's own data, kept by its
+                                       :class:`StepHook` (POMCP: the depth-one
+                                       reservoirs), or ()
 
 and reads through properties: ``node_visits`` int32[N], ``action_visits`` int32[N, A]
 (prior counts included), ``q_values`` float32[N, A] (running mean of the return),
@@ -30,21 +33,41 @@ writes one scatter of (visits, Q) pairs; a new node is one ``stats`` row, one
 ``links`` row and one ``branches`` entry. Visit counts are stored as float32,
 exact to 2**24 visits per action.
 
-One simulation is one ``lax.while_loop`` of at most ``max_depth`` steps (no Python
-recursion): in the tree phase it picks actions by UCB1 and follows the child whose
-observation key matches; the first observation not yet in the table allocates one
-new node (at most one node per simulation, so capacity ``num_sims + 1`` never
-overflows) and the loop continues as a rollout with the rollout policy. Terminal
-states and ``max_depth`` end the loop. Rewards are recorded along a fixed-length
-path of ``max_depth`` steps; returns-to-go are one matrix-vector product, and the
-backup is a masked scatter over the recorded tree part of the path.
+One simulation (:func:`simulate`) is a descent, one ``lax.while_loop`` of at most
+``max_depth`` steps (no Python recursion): it picks actions by the selection rule
+and follows the child whose observation key matches; the first observation not
+yet in the table allocates one new node (at most one node per simulation, so
+capacity ``num_sims + 1`` never overflows). Terminal states and ``max_depth`` end
+it. The leaf evaluation then estimates the return of the steps left (0 when none
+are left). Rewards are recorded along a fixed-length path of ``max_depth`` steps;
+returns-to-go are computed by doubling, and the backup is one masked scatter over
+the recorded tree part of the path.
+
+The seams, each an argument of :func:`simulate` and :func:`run_simulations`:
+
+* ``select`` (:data:`SelectionRule`, ``(u, row, depth) -> action``): UCB1 by
+  default (:func:`ucb1`); it sees the node's ``stats`` row, the one read a step
+  makes, and a uniform number of its own for tie-breaks.
+* ``leaf`` (:data:`LeafEvaluation`, ``(key, model, state, steps_left, gamma) ->
+  value``): a rollout by default (:func:`rollout_leaf` with the config's
+  ``rollout_policy``: uniform over the legal actions, or domain knowledge), or a
+  value function (:func:`value_leaf`).
+* ``hook`` (:class:`StepHook`): per-step extras kept in ``SearchTree.extra``,
+  seeing every tree step (:class:`TreeStep`); POMCP's depth-one reservoirs are
+  one (:data:`pomdpjax.solvers.pomcp.RESERVOIR_HOOK`). No hook: no extras.
+
+Example, a custom rule and a value function::
+
+    greedy = lambda u, row, depth: jnp.argmax(jnp.where(row[:-1, 0] >= 0, row[:-1, 1], -jnp.inf))
+    tree = run_simulations(cfg, model, tree, key, belief.sample, 0, cfg.num_sims,
+                           select=greedy, leaf=value_leaf(lambda s, steps: v[s]))
 
 With ``reuse_tree``, :func:`reroot` turns the subtree under the real action and
 observation into the next step's tree (compacted to the front, same capacity).
 
 Simulation ``i`` uses ``jax.random.fold_in(key, i)``: the tree depends only on the
 key and the number of simulations, not on how they were chunked (see
-:func:`search_with_time_limit`).
+:mod:`pomdpjax.solvers.timed`).
 
 Keys. Each step of a simulation splits the carried key in two, ``(next, k)``, and
 ``k`` serves both the step's own draw (UCB1's tie-break, or the default rollout
@@ -74,9 +97,7 @@ finite-horizon solutions.)
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
-import time
 from typing import Any, Callable
 
 import jax
@@ -89,8 +110,9 @@ from pomdpjax.pytree import pytree_dataclass
 
 __all__ = ["SearchTree", "TreeSearchConfig", "init_tree", "simulate", "run_simulations",
            "best_action", "root_info", "rollout", "check_tree_model", "obs_width",
-           "preferred_actions_prior", "search_with_time_limit", "search_key",
-           "uniform_legal_action", "reroot", "KeptTree"]
+           "preferred_actions_prior", "search_key", "uniform_legal_action", "reroot",
+           "KeptTree", "SelectionRule", "LeafEvaluation", "StepHook", "TreeStep", "ucb1",
+           "rollout_leaf", "value_leaf"]
 
 RolloutPolicy = Callable[[jax.Array, Any], jax.Array]
 
@@ -110,8 +132,7 @@ class SearchTree:
     num_sims: jax.Array
     node_overflow: jax.Array
     obs_overflow: jax.Array
-    reservoir: Any
-    reservoir_count: jax.Array
+    extra: Any = ()
 
     @property
     def capacity(self) -> int:
@@ -211,7 +232,6 @@ class TreeSearchConfig:
       max_obs: width ``K`` of the per-(node, action) observation tables; ``None``
         → the model's ``num_obs`` when it is known and at most 64, else 16.
       max_nodes: tree capacity; ``None`` → ``num_sims + 1`` (never overflows).
-      reservoir_size: POMCP's depth-one state reservoir size ``R`` (0: none).
       reuse_tree: keep the subtree under the real action and observation for the
         next step (Silver & Veness's and pomdp-py's behaviour; :func:`reroot`)
         instead of searching a fresh tree; ``plan`` then adds ``num_sims``
@@ -228,7 +248,6 @@ class TreeSearchConfig:
     action_prior: Any = None
     max_obs: int | None = None
     max_nodes: int | None = None
-    reservoir_size: int = 0
     reuse_tree: bool = False
 
     def __post_init__(self):
@@ -250,8 +269,6 @@ class TreeSearchConfig:
             pos_int("max_obs", self.max_obs)
         if self.max_nodes is not None:
             pos_int("max_nodes", self.max_nodes)
-        if int(self.reservoir_size) < 0:
-            raise ValueError(f"reservoir_size must be >= 0, got {self.reservoir_size}")
         if self.rollout_policy is not None and not callable(self.rollout_policy):
             raise TypeError("rollout_policy must be a function (key, state) -> action")
         p = self.action_prior
@@ -384,15 +401,10 @@ def _empty_arrays(n: int, a: int, k: int) -> dict:
             "links": jnp.broadcast_to(jnp.asarray([0, -1, -1, -1], jnp.int32), (n, 4))}
 
 
-def _where_tree(c, x, y):
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), x, y)
-
-
 # ----------------------------------------------------------------------------------
 # construction
 # ----------------------------------------------------------------------------------
-def init_tree(cfg: TreeSearchConfig, model: Any, root_state: Any,
-              reservoir_template: Any = None) -> SearchTree:
+def init_tree(cfg: TreeSearchConfig, model: Any, root_state: Any, extra: Any = ()) -> SearchTree:
     """An empty tree holding only the root (node 0).
 
     Args:
@@ -400,25 +412,19 @@ def init_tree(cfg: TreeSearchConfig, model: Any, root_state: Any,
       model: the planning model.
       root_state: a state drawn from the root belief; it gives the root's legal
         actions and action prior.
-      reservoir_template: one state (structure and dtypes of the reservoir's
-        entries) when ``cfg.reservoir_size > 0``.
+      extra: the initial ``extra`` of a search with a :class:`StepHook`
+        (POMCP: :func:`pomdpjax.solvers.pomcp.empty_reservoirs`).
     """
     n, a, k = cfg.capacity, int(model.num_actions), obs_width(cfg, model)
     legal0 = jnp.asarray(model.legal_actions(root_state), bool).reshape((a,))
     counts0, values0 = _prior(cfg, root_state, a, legal0)
-    r = int(cfg.reservoir_size)
-    if r > 0:
-        reservoir = jax.tree_util.tree_map(
-            lambda x: jnp.zeros((a, k, r) + jnp.shape(x), jnp.asarray(x).dtype), reservoir_template)
-    else:
-        reservoir = ()
     z = jnp.zeros((), jnp.int32)
     empty = _empty_arrays(n, a, k)
     return SearchTree(
         stats=empty["stats"].at[0].set(_stats_row(counts0, values0, legal0)),
         branches=empty["branches"], links=empty["links"],
         num_nodes=jnp.ones((), jnp.int32), num_sims=z, node_overflow=z, obs_overflow=z,
-        reservoir=reservoir, reservoir_count=jnp.zeros((a, k), jnp.int32),
+        extra=extra,
     )
 
 
@@ -433,8 +439,8 @@ def reroot(tree: SearchTree, action: jax.Array, obs_key: jax.Array,
     descendants of the new root are compacted to the front in index order, and
     every index in ``parent`` and ``children`` is renumbered. Visit counts, Q-values,
     observation tables and legal actions are kept; depths drop by one;
-    ``num_sims``, the overflow counts and the reservoirs (which belong to the old
-    root's depth-one nodes) start again at zero.
+    ``num_sims``, the overflow counts and ``extra`` (POMCP's reservoirs, which
+    belong to the old root's depth-one nodes) start again at zero.
 
     Args:
       tree: a searched tree. action: int32 root action. obs_key: int32 key of the
@@ -493,8 +499,7 @@ def reroot(tree: SearchTree, action: jax.Array, obs_key: jax.Array,
         links=jnp.where(child_ok[:, None], links, fresh["links"][0]),
         branches=branches,
         num_nodes=m.astype(jnp.int32), num_sims=z, node_overflow=z, obs_overflow=z,
-        reservoir=jax.tree_util.tree_map(jnp.zeros_like, tree.reservoir),
-        reservoir_count=jnp.zeros_like(tree.reservoir_count),
+        extra=jax.tree_util.tree_map(jnp.zeros_like, tree.extra),
     )
     return new, found
 
@@ -505,8 +510,8 @@ class KeptTree:
     the next step and whether there is one (False at the start and after an
     observation the tree never saw; the next search then starts a fresh tree).
 
-    The kept tree holds no reservoir (``reservoir=()``): :func:`reroot` empties
-    it anyway, and POMCP's planner state already carries the last search's
+    The kept tree holds no ``extra`` (``extra=()``): :func:`reroot` empties it
+    anyway, and POMCP's planner state already carries the last search's
     reservoirs, so storing them here would only be a second copy.
     """
 
@@ -515,8 +520,8 @@ class KeptTree:
 
     @classmethod
     def of(cls, tree: SearchTree, valid: Any = True) -> "KeptTree":
-        """``tree`` (without its reservoir) as the state to continue from."""
-        return cls(dataclasses.replace(tree, reservoir=()), jnp.asarray(valid, bool))
+        """``tree`` (without its ``extra``) as the state to continue from."""
+        return cls(dataclasses.replace(tree, extra=()), jnp.asarray(valid, bool))
 
     @classmethod
     def subtree(cls, cfg: TreeSearchConfig, tree: SearchTree, action: jax.Array,
@@ -528,44 +533,120 @@ class KeptTree:
         return cls.of(new, found)
 
     def resume(self, fresh: SearchTree) -> SearchTree:
-        """The tree the next search grows: the kept one (with ``fresh``'s empty
-        reservoirs) when valid, else ``fresh``."""
-        kept = dataclasses.replace(self.tree, reservoir=fresh.reservoir,
-                                   reservoir_count=fresh.reservoir_count)
+        """The tree the next search grows: the kept one (with ``fresh``'s
+        ``extra``) when valid, else ``fresh``."""
+        kept = dataclasses.replace(self.tree, extra=fresh.extra)
         return jax.tree_util.tree_map(lambda k, f: jnp.where(self.valid, k, f), kept, fresh)
 
 
 # ----------------------------------------------------------------------------------
-# one simulation
+# the seams of a simulation: selection rule, leaf evaluation, per-step hook
 # ----------------------------------------------------------------------------------
 #: The rollout's draw: :func:`pomdpjax.policies.legal_uniform_action` (one uniform
 #: number per draw, not A Gumbel draws), under the name tree-search code uses.
 uniform_legal_action = legal_uniform_action
 
+#: A selection rule: ``(u, row, depth) -> int32 action``. ``u`` is float32 in
+#: [0, 1), a uniform draw of the rule's own (for tie-breaks); ``row`` is the
+#: node's ``stats`` row, float32[A+1, 2] (rows 0..A-1: each action's visits and
+#: Q, visits -1 = illegal; row A: the node's visits, 0); ``depth`` int32 (0 at the
+#: root). It must return a legal action (visits >= 0).
+SelectionRule = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
 
-def _ucb_action(tree: SearchTree, node: jax.Array, c: float,
-                key: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """UCB1 over the legal actions of ``node``; unvisited actions first; ties at
-    random, uniformly, from the bits of ``key`` (a split key): one word,
-    not a uniform draw per action (measured: 15-18% of a batched Tiger or
-    RockSample search went into ``uniform(key, (A,))``).
-
-    Returns ``(action, float32[3])``: the action and, before this simulation's
-    update, its visits and Q and the node's visits (the backup needs them; they
-    come from the row already read, so the backup reads nothing)."""
-    row = tree.stats[node]                  # one gather: [A+1, 2]
-    n, q = row[:-1, 0], row[:-1, 1]
-    legal = n >= 0
-    big_n = row[-1, 0]
-    bonus = c * jnp.sqrt(jnp.log(big_n + 1.0) / jnp.maximum(n, 1.0))
-    score = jnp.where(n > 0, q + bonus, jnp.inf)
-    score = jnp.where(legal, score, -jnp.inf)
-    cand = (score == score.max()) & legal
-    cand = jnp.where(cand.any(), cand, jnp.ones_like(cand))
-    a = pick(key_uniform(key), cand)
-    return a, jnp.stack([_at(n, a), _at(q, a), big_n])
+#: A leaf evaluation: ``(key, model, state, steps_left, gamma) -> float32``, an
+#: estimate of the discounted return of the ``steps_left`` (int32, >= 1) steps
+#: that follow ``state`` (a non-terminal leaf) in a simulation of horizon
+#: ``max_depth``; ``gamma`` is the search's discount (a Python float).
+LeafEvaluation = Callable[[jax.Array, Any, jax.Array, jax.Array, float], jax.Array]
 
 
+def ucb1(exploration_const: float) -> SelectionRule:
+    """UCB1, ``Q + c sqrt(log(N + 1) / n)`` over the legal actions, unvisited
+    ones first, ties broken uniformly by ``u`` (one word, not a draw per action:
+    measured, 15-18% of a batched Tiger or RockSample search went into
+    ``uniform(key, (A,))``). The default rule of :func:`simulate`."""
+    c = float(exploration_const)
+
+    def select(u, row, depth):
+        del depth
+        n, q = row[:-1, 0], row[:-1, 1]
+        legal = n >= 0
+        bonus = c * jnp.sqrt(jnp.log(row[-1, 0] + 1.0) / jnp.maximum(n, 1.0))
+        score = jnp.where(n > 0, q + bonus, jnp.inf)
+        score = jnp.where(legal, score, -jnp.inf)
+        cand = (score == score.max()) & legal
+        cand = jnp.where(cand.any(), cand, jnp.ones_like(cand))
+        return pick(u, cand)
+
+    return select
+
+
+def rollout_leaf(policy: RolloutPolicy | None = None) -> LeafEvaluation:
+    """The leaf evaluation by one rollout of ``steps_left`` steps (:func:`rollout`)
+    with ``policy(key, state) -> action`` (``None``: uniform over the legal
+    actions; or a domain-knowledge policy). The default of :func:`simulate`, with
+    the config's ``rollout_policy``."""
+
+    def leaf(key, model, state, steps_left, gamma):
+        return _rollout_n(key, model, state, steps_left, gamma, policy)
+
+    return leaf
+
+
+def value_leaf(value_fn: Callable[[Any, jax.Array], jax.Array]) -> LeafEvaluation:
+    """The leaf evaluation by a value function ``value_fn(state, steps_left) ->
+    float32`` (a learned or exact value; no rollout, no key)."""
+
+    def leaf(key, model, state, steps_left, gamma):
+        del key, model, gamma
+        return jnp.asarray(value_fn(state, steps_left), jnp.float32).reshape(())
+
+    return leaf
+
+
+@pytree_dataclass
+class TreeStep:
+    """What one tree step of a simulation did, as a :class:`StepHook` sees it.
+
+    Attributes (scalars): ``depth``, ``node``, ``action`` int32; ``slot`` int32,
+    the slot of the observation in the (node, action) table (the matching one,
+    else the first free one); ``found`` bool, the observation had a child there
+    (the descent goes on); ``alloc`` bool, a new node is made in that slot;
+    ``reward`` float32; ``done`` bool. ``next_state``: the state after the step.
+    """
+
+    depth: jax.Array
+    node: jax.Array
+    action: jax.Array
+    slot: jax.Array
+    found: jax.Array
+    alloc: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    next_state: Any
+
+
+@dataclasses.dataclass(frozen=True)
+class StepHook:
+    """Per-step extras of a simulation, kept in ``SearchTree.extra`` (POMCP's
+    depth-one reservoirs are one: :mod:`pomdpjax.solvers.pomcp`).
+
+    Attributes:
+      init: ``root_state -> carry``, the hook's per-simulation carry (fixed shapes).
+      step: ``(carry, TreeStep) -> carry``, after every tree step.
+      finish: ``(key, extra, carry) -> extra``, at the end of the simulation: the
+        tree's new ``extra`` from its old one and the carry; ``key`` is the
+        hook's own.
+    """
+
+    init: Callable[[Any], Any]
+    step: Callable[[Any, TreeStep], Any]
+    finish: Callable[[jax.Array, Any, Any], Any]
+
+
+# ----------------------------------------------------------------------------------
+# one simulation: descent, leaf evaluation, backup, one new node
+# ----------------------------------------------------------------------------------
 #: Up to this many actions :func:`_at` reads ``x[i]`` by unrolled selects, not a
 #: gather. (XLA's CPU backend hands small matrix products and masked sums to a
 #: library call, which cost about 420 ns per simulation and lane of a batched
@@ -584,8 +665,8 @@ def _returns_to_go(rewards: jax.Array, gamma: float) -> jax.Array:
     outputs into a kernel of its own that recomputes the chain before it, so the
     code grew as ``D^2``; at depth 30 (RockSample) those kernels were 28% of the
     machine code of a batched POMCP search and about 2 of its 13 CPU seconds of
-    compilation (measured 2026-12-18), at no gain in speed. A ``[D, D+1]`` matrix
-    product is a library call (see ``_UNROLL``)."""
+    compilation, at no gain in speed. A ``[D, D+1]`` matrix product is a library
+    call (see ``_UNROLL``)."""
     n = rewards.shape[-1] - 1
     g, s = rewards, 1
     while s < n + 1:
@@ -606,153 +687,153 @@ def _at(x: jax.Array, i: jax.Array) -> jax.Array:
     return out
 
 
-def simulate(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array,
-             root_state: Any) -> SearchTree:
-    """Run one simulation from ``root_state`` and return the updated tree.
-
-    Two loops: the descent (``lax.while_loop`` over tree steps, UCB1 and
-    observation-table lookups) stops at the first observation without a child, a
-    terminal state or ``max_depth``; the rollout (a separate, much cheaper
-    ``while_loop``) then finishes the horizon from the leaf.
-    """
+def _descend(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array,
+             root_state: Any, select: SelectionRule, hook: StepHook | None) -> dict:
+    """The tree phase of a simulation (one ``lax.while_loop``): from the root,
+    ``select`` an action, step the model, follow the child of the observation;
+    stop at the first observation without a child, a terminal state or
+    ``max_depth``. Returns the final carry: ``state`` (the leaf's), ``depth``
+    (tree steps taken), ``stop`` (ended by termination), the path (``path_i``:
+    (node, action) per step; ``path_f``: (reward, the action's visits and Q, the
+    node's visits) per step, read from the row ``select`` saw, so the backup reads
+    nothing), the new node's slot and key (``alloc*``), the overflow flags and the
+    hook's ``extra``."""
     n_cap, depth = tree.capacity, int(cfg.max_depth)
-    gamma = cfg.gamma(model)
-    c_explore = float(cfg.exploration_const)
-    k_loop, k_roll, k_res = jax.random.split(key, 3)
     i32 = lambda v: jnp.asarray(v, jnp.int32)
     false = jnp.asarray(False)
-    use_res = int(cfg.reservoir_size) > 0
-
     carry0 = dict(
-        key=k_loop, state=root_state, node=i32(0), depth=i32(0), in_tree=jnp.asarray(True),
+        key=key, state=root_state, node=i32(0), depth=i32(0), in_tree=jnp.asarray(True),
         stop=jnp.asarray(model.is_terminal(root_state), bool),
-        # per step d of the path: (node, action), and (reward, the action's visits
-        # and Q, the node's visits); entry D of path_f is the leaf's value
         path_i=jnp.zeros((depth, 2), jnp.int32).at[:, 0].set(n_cap),
         path_f=jnp.zeros((depth + 1, 4), jnp.float32),
-        alloc=false, alloc_slot=i32(0), alloc_key=i32(0),
-        obs_full=false, node_full=false,
-    )
-    if use_res:
-        carry0.update(d1=false, d1_action=i32(0), d1_slot=i32(0), d1_state=root_state)
+        alloc=false, alloc_slot=i32(0), alloc_key=i32(0), obs_full=false, node_full=false,
+        extra=() if hook is None else hook.init(root_state))
 
     def cond(c):
         return c["in_tree"] & (~c["stop"]) & (c["depth"] < depth)
 
     def body(c):
-        k, k_step = split_pair(c["key"])      # UCB and model share k_step ("Keys")
+        k, k_step = split_pair(c["key"])      # see "Keys" in the module docstring
         node, d = c["node"], c["depth"]
-        a, nqn = _ucb_action(tree, node, c_explore, k_step)
+        row = tree.stats[node]                  # one gather: [A+1, 2]
+        a = jnp.asarray(select(key_uniform(k_step), row, d), jnp.int32)
+        nqn = jnp.stack([_at(row[:-1, 0], a), _at(row[:-1, 1], a), row[-1, 0]])
         out = model.step(k_step, c["state"], a)
         done = jnp.asarray(out.done, bool)
+        reward = jnp.asarray(out.reward, jnp.float32)
         okey = jnp.asarray(model.obs_key(out.observation), jnp.int32)
-
-        br = tree.branches[node, a]         # one gather: [K, 2]
+        br = tree.branches[node, a]             # one gather: [K, 2]
         kids = br[:, 1]
         used = kids >= 0
         match = used & (br[:, 0] == okey)
-        found = match.any()
-        free = ~used
+        found, free = match.any(), ~used
         has_free = free.any()
         slot = jnp.where(found, jnp.argmax(match), jnp.argmax(free)).astype(jnp.int32)
-        room = tree.num_nodes < n_cap
         branch = (~done) & (d + 1 < depth)
-        go_down = branch & found
-        new_leaf = branch & ~found
+        go_down, new_leaf = branch & found, branch & ~found
+        room = tree.num_nodes < n_cap
         can_alloc = new_leaf & has_free & room
         # one-hot writes, not scatters: under vmap ``d`` differs per lane, and a
         # select over the short path vectorises where a per-lane scatter does not
         at_d = jnp.arange(depth, dtype=jnp.int32) == d
         at_d1 = jnp.arange(depth + 1, dtype=jnp.int32) == d
-        nc = dict(c)
-        nc.update(
+        extra = c["extra"]
+        if hook is not None:
+            extra = hook.step(extra, TreeStep(d, node, a, slot, found, can_alloc, reward, done,
+                                              out.next_state))
+        return dict(
             key=k, state=out.next_state, depth=d + 1, stop=done,
             node=jnp.where(go_down, kids[slot], node), in_tree=go_down,
             path_i=jnp.where(at_d[:, None], jnp.stack([node, a]), c["path_i"]),
-            path_f=jnp.where(at_d1[:, None], jnp.concatenate(
-                [jnp.asarray(out.reward, jnp.float32)[None], nqn]), c["path_f"]),
+            path_f=jnp.where(at_d1[:, None], jnp.concatenate([reward[None], nqn]), c["path_f"]),
             alloc=can_alloc, alloc_slot=slot, alloc_key=okey,
-            obs_full=new_leaf & ~has_free,
-            node_full=new_leaf & has_free & ~room,
-        )
-        if use_res:
-            at_d1 = (d == 0) & (found | can_alloc)
-            first = d == 0
-            nc.update(d1=c["d1"] | at_d1, d1_action=jnp.where(first, a, c["d1_action"]),
-                      d1_slot=jnp.where(first, slot, c["d1_slot"]),
-                      d1_state=_where_tree(first, out.next_state, c["d1_state"]))
-        return nc
+            obs_full=new_leaf & ~has_free, node_full=new_leaf & has_free & ~room, extra=extra)
 
-    c = jax.lax.while_loop(cond, body, carry0)
-    n_tree = c["depth"]                     # tree steps taken (each loop trip is one)
-    leaf_state = c["state"]
-    # the rollout finishes the horizon from the leaf (0 steps if it stopped for
-    # termination or depth; a terminal leaf returns 0 by itself)
-    steps_left = jnp.where(c["stop"], 0, depth - n_tree)
-    value = _rollout_n(k_roll, model, leaf_state, steps_left, gamma, cfg.rollout_policy)
-    path_i, path_f = c["path_i"], c["path_f"]
-    alloc_parent, alloc_action = path_i[jnp.maximum(n_tree - 1, 0)]
-    alloc_depth = n_tree
+    return jax.lax.while_loop(cond, body, carry0)
 
-    # ---- backup along the recorded path -----------------------------------------
+
+def _backup(tree: SearchTree, c: dict, value: jax.Array, gamma: float) -> jax.Array:
+    """The ``stats`` after backing up one simulation: its returns-to-go (the
+    path's rewards and the leaf's ``value``) update each tree step's (visits, Q)
+    and its node's visits, in one scatter of (visits, Q) pairs."""
+    path_i, path_f, n_tree = c["path_i"], c["path_f"], c["depth"]
+    depth, n_cap, a_cap = path_i.shape[0], tree.capacity, tree.num_actions
     at_leaf = jnp.arange(depth + 1, dtype=jnp.int32) == n_tree
     returns = _returns_to_go(path_f[:, 0] + jnp.where(at_leaf, value, 0.0), gamma)   # [D]
-    valid = jnp.arange(depth) < n_tree
-    idx = jnp.where(valid, path_i[:, 0], n_cap)
-    acts = path_i[:, 1]
-    a_cap = tree.num_actions
+    idx = jnp.where(jnp.arange(depth) < n_tree, path_i[:, 0], n_cap)
     n_old, q_old, nodes_old = jnp.maximum(path_f[:depth, 1], 0.0), path_f[:depth, 2], path_f[:depth, 3]
     n_new = n_old + 1.0
     q_new = q_old + (returns - q_old) / n_new
-    # one scatter of (visits, Q) pairs: each path step's (node, action), and its
-    # node's visits in column A
     rows = jnp.concatenate([idx, idx])
-    cols = jnp.concatenate([acts, jnp.full((depth,), a_cap, jnp.int32)])
+    cols = jnp.concatenate([path_i[:, 1], jnp.full((depth,), a_cap, jnp.int32)])
     upd = jnp.concatenate([jnp.stack([n_new, q_new], -1),
                            jnp.stack([nodes_old + 1.0, jnp.zeros_like(nodes_old)], -1)])
+    return tree.stats.at[rows, cols].set(upd, mode="drop")
 
-    # ---- allocation of the (at most one) new node -------------------------------
-    alloc = c["alloc"]
-    new = tree.num_nodes
+
+def _add_node(cfg: TreeSearchConfig, model: Any, tree: SearchTree, c: dict,
+              stats: jax.Array) -> SearchTree:
+    """``tree`` with backed-up ``stats`` and the simulation's (at most one) new
+    node: its ``stats`` row (prior counts and values over the leaf state's legal
+    actions), ``links`` row and parent's ``branches`` entry; counters updated."""
+    n_cap, a_cap, n_tree = tree.capacity, tree.num_actions, c["depth"]
+    alloc, new = c["alloc"], tree.num_nodes
+    parent, pa = c["path_i"][jnp.maximum(n_tree - 1, 0)]
     nidx = jnp.where(alloc, new, n_cap)
-    pidx = jnp.where(alloc, alloc_parent, n_cap)
-    pa, ps = alloc_action, c["alloc_slot"]
-    legal_new = jnp.asarray(model.legal_actions(leaf_state), bool).reshape((a_cap,))
-    counts0, values0 = _prior(cfg, leaf_state, a_cap, legal_new)
-    new_row = _stats_row(counts0, values0, legal_new)
-    stats = tree.stats.at[rows, cols].set(upd, mode="drop").at[nidx].set(new_row, mode="drop")
-    tree = dataclasses.replace(
+    pidx = jnp.where(alloc, parent, n_cap)
+    legal = jnp.asarray(model.legal_actions(c["state"]), bool).reshape((a_cap,))
+    counts0, values0 = _prior(cfg, c["state"], a_cap, legal)
+    return dataclasses.replace(
         tree,
-        stats=stats,
+        stats=stats.at[nidx].set(_stats_row(counts0, values0, legal), mode="drop"),
         links=tree.links.at[nidx].set(
-            jnp.stack([alloc_depth, alloc_parent, pa, c["alloc_key"]]).astype(jnp.int32), mode="drop"),
-        branches=tree.branches.at[pidx, pa, ps].set(
+            jnp.stack([n_tree, parent, pa, c["alloc_key"]]).astype(jnp.int32), mode="drop"),
+        branches=tree.branches.at[pidx, pa, c["alloc_slot"]].set(
             jnp.stack([c["alloc_key"], new]).astype(jnp.int32), mode="drop"),
         num_nodes=tree.num_nodes + alloc.astype(jnp.int32),
         num_sims=tree.num_sims + 1,
         node_overflow=tree.node_overflow + c["node_full"].astype(jnp.int32),
-        obs_overflow=tree.obs_overflow + c["obs_full"].astype(jnp.int32),
-    )
+        obs_overflow=tree.obs_overflow + c["obs_full"].astype(jnp.int32))
 
-    # ---- POMCP: offer the depth-one state to its node's reservoir ----------------
-    r = int(cfg.reservoir_size)
-    if use_res:
-        ra, rs = c["d1_action"], c["d1_slot"]
-        cnt = tree.reservoir_count[ra, rs]
-        j = jnp.where(cnt < r, cnt, jax.random.randint(k_res, (), 0, jnp.maximum(cnt + 1, 1)))
-        write = c["d1"] & (j < r)
-        ja = jnp.where(write, ra, tree.num_actions)
-        res = jax.tree_util.tree_map(
-            lambda buf, x: buf.at[ja, rs, j].set(x, mode="drop"), tree.reservoir, c["d1_state"])
-        tree = dataclasses.replace(
-            tree, reservoir=res,
-            reservoir_count=tree.reservoir_count.at[ra, rs].add(c["d1"].astype(jnp.int32)))
+
+def simulate(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array,
+             root_state: Any, select: SelectionRule | None = None,
+             leaf: LeafEvaluation | None = None, hook: StepHook | None = None) -> SearchTree:
+    """Run one simulation from ``root_state`` and return the updated tree.
+
+    The descent (:func:`_descend`, UCB1 or ``select``) stops at the first
+    observation without a child, a terminal state or ``max_depth``; ``leaf``
+    estimates the return of the steps left (none: 0); the returns are backed up
+    along the path; the new observation gets a node; ``hook`` (if any) updates
+    ``tree.extra``.
+
+    Args:
+      cfg: the settings; model: the planning model; tree: the tree to grow.
+      key: this simulation's key. root_state: the state it starts from.
+      select: the selection rule; ``None``: ``ucb1(cfg.exploration_const)``.
+      leaf: the leaf evaluation; ``None``: ``rollout_leaf(cfg.rollout_policy)``.
+      hook: per-step extras (:class:`StepHook`); ``None``: none.
+    """
+    select = ucb1(cfg.exploration_const) if select is None else select
+    leaf = rollout_leaf(cfg.rollout_policy) if leaf is None else leaf
+    gamma = cfg.gamma(model)
+    k_loop, k_leaf, k_hook = jax.random.split(key, 3)
+    c = _descend(cfg, model, tree, k_loop, root_state, select, hook)
+    # a terminal leaf, or one at max_depth, has no steps left and is worth 0
+    steps_left = jnp.where(c["stop"], 0, int(cfg.max_depth) - c["depth"])
+    value = jnp.where(steps_left > 0, leaf(k_leaf, model, c["state"], steps_left, gamma), 0.0)
+    tree = _add_node(cfg, model, tree, c, _backup(tree, c, value, gamma))
+    if hook is not None:
+        tree = dataclasses.replace(tree, extra=hook.finish(k_hook, tree.extra, c["extra"]))
     return tree
 
 
 def run_simulations(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array,
-                    sample_root: Callable[[jax.Array], Any], start: Any, count: int) -> SearchTree:
-    """Simulations ``start .. start+count-1`` (``lax.fori_loop``).
+                    sample_root: Callable[[jax.Array], Any], start: Any, count: int,
+                    select: SelectionRule | None = None, leaf: LeafEvaluation | None = None,
+                    hook: StepHook | None = None) -> SearchTree:
+    """Simulations ``start .. start+count-1`` (``lax.fori_loop``; ``select``,
+    ``leaf`` and ``hook`` as :func:`simulate`).
 
     Simulation ``i`` draws its root state with ``sample_root(k_i)`` and runs with
     ``k_i = fold_in(key, i)`` (split in two), so the result depends only on which
@@ -762,7 +843,7 @@ def run_simulations(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: ja
     def body(i, t):
         k = jax.random.fold_in(key, i)
         k_root, k_sim = split_pair(k)
-        return simulate(cfg, model, t, k_sim, sample_root(k_root))
+        return simulate(cfg, model, t, k_sim, sample_root(k_root), select, leaf, hook)
 
     start = jnp.asarray(start, jnp.int32)
     return jax.lax.fori_loop(start, start + int(count), body, tree)
@@ -833,54 +914,3 @@ def _rollout_n(key, model, state, steps, gamma, policy):
     c0 = (key, state, jnp.asarray(model.is_terminal(state), bool), jnp.zeros((), jnp.int32),
           jnp.ones((), jnp.float32), jnp.zeros((), jnp.float32))
     return jax.lax.while_loop(cond, body, c0)[5]
-
-
-# ----------------------------------------------------------------------------------
-# planning by wall-clock budget (host side)
-# ----------------------------------------------------------------------------------
-def search_with_time_limit(cfg: TreeSearchConfig, key: jax.Array, model: Any, belief: Any,
-                           time_limit_s: float, chunk_sims: int = 256,
-                           reservoir: bool = False) -> tuple[jax.Array, dict]:
-    """Grow one tree until ``time_limit_s`` seconds pass or ``cfg.num_sims`` ran.
-
-    Runs jit-compiled chunks of ``chunk_sims`` simulations and checks the clock
-    between chunks (outside jit). Compilation happens before the clock starts.
-    The tree equals the one :func:`run_simulations` grows with the same key and the
-    same number of simulations (simulation ``i`` always uses ``fold_in(key, i)``).
-
-    Returns:
-      ``(action, info)`` with :func:`root_info`'s entries plus ``elapsed_s``;
-      ``info["num_sims"]`` says how many simulations ran (a multiple of
-      ``chunk_sims``, capped at ``cfg.num_sims``).
-    """
-    if not (time_limit_s > 0):
-        raise ValueError(f"time_limit_s must be positive, got {time_limit_s}")
-    if int(chunk_sims) <= 0:
-        raise ValueError(f"chunk_sims must be a positive integer, got {chunk_sims}")
-    chunk = min(int(chunk_sims), int(cfg.num_sims))
-    k_init, k_sims = jax.random.split(search_key(key))
-
-    def init(k):
-        s = belief.sample(k)
-        return init_tree(cfg, model, s, s if reservoir else None)
-
-    # the tree is donated: each chunk updates it in place instead of copying all
-    # ``capacity`` rows (with 200,001 nodes, 88 MB on RockSample(7,8), the copies
-    # halved the simulations that fit 1 s)
-    @functools.partial(jax.jit, donate_argnums=0)
-    def grow(tree, start):
-        return run_simulations(cfg, model, tree, k_sims, belief.sample, start, chunk)
-
-    tree = jax.jit(init)(k_init)
-    grow_c = grow.lower(tree, jnp.zeros((), jnp.int32)).compile()
-    t0 = time.perf_counter()
-    done = 0
-    while done + chunk <= int(cfg.num_sims):
-        tree = grow_c(tree, jnp.asarray(done, jnp.int32))
-        jax.block_until_ready(tree.num_sims)
-        done += chunk
-        if time.perf_counter() - t0 >= time_limit_s:
-            break
-    info = root_info(tree)
-    info["elapsed_s"] = time.perf_counter() - t0
-    return best_action(tree), info
