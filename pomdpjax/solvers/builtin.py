@@ -36,7 +36,7 @@ TREE_SETTINGS = (
     Setting("max_obs", int, None, "observations kept per (node, action)", minimum=1,
             auto_doc="the model's count when at most 64, else 16"),
     Setting("max_nodes", int, None, "tree capacity in nodes", minimum=2,
-            auto_doc="num_sims * max_depth + 1, capped"),
+            auto_doc="num_sims + 1, or 2 num_sims + 1 with reuse_tree"),
     _DISCOUNT, _ROLLOUT_POLICY,
     Setting("action_prior", callable, None,
             "state -> (visits[A], values[A]) prior of new nodes", cli=False,
