@@ -59,7 +59,9 @@ def main(argv=None) -> int:
     import numpy as np
 
     import pomdpjax as pj
-    from pomdpjax import simulate
+    from pomdpjax import _engine, _episode, simulate
+
+    pj.runtime.xla_cpu_defaults()   # the command line's XLA:CPU settings, before any computation
 
     key = jax.random.key(args.seed, impl=args.impl) if args.impl else jax.random.key(args.seed)
     planner = pj.random_policy()
@@ -77,11 +79,11 @@ def main(argv=None) -> int:
             devices = jax.local_devices()
             devices = devices[:max(1, min(len(devices), n // simulate.MIN_EPISODES_PER_DEVICE))]
             if args.chunk_size:
-                chunk = simulate._chunking(n, args.chunk_size, len(devices))
+                chunk = _engine.eval_chunk_size(n, args.chunk_size, len(devices))
             else:
-                per_ep = max(simulate._episode_bytes(model, model, belief0, planner), 1)
+                per_ep = max(_episode.episode_bytes(model, model, belief0, planner), 1)
                 cap = max(1, min(simulate.DEFAULT_MAX_CHUNK, simulate.CHUNK_BYTES // per_ep))
-                chunk = simulate._chunking(n, None, len(devices), cap)
+                chunk = _engine.eval_chunk_size(n, None, len(devices), cap)
             runner = simulate.make_batch_runner(model, model, belief0, planner, args.max_steps,
                                                 devices)
             t0 = time.perf_counter()

@@ -73,7 +73,9 @@ def main(argv=None) -> int:
     import numpy as np
 
     import pomdpjax as pj
-    from pomdpjax import simulate
+    from pomdpjax import _episode, simulate
+
+    pj.runtime.xla_cpu_defaults()   # the command line's XLA:CPU settings, before any computation
 
     old_sim, old_pol = load_revision(args.baseline_rev)
     model = pj.make("tiger")
@@ -88,10 +90,10 @@ def main(argv=None) -> int:
 
     def scan_runner(use_cond):
         def one(k):
-            carry0, streams = simulate._episode_start(k, model, model, b0, new_pol)
-            body = lambda c, t: simulate._episode_step(  # noqa: E731
+            carry0, streams = _episode._episode_start(k, model, model, b0, new_pol)
+            body = lambda c, t: _episode._episode_step(  # noqa: E731
                 model, model, new_pol, float(model.discount), streams, c, t, use_cond)
-            (_, _, _, done, _), (a, r, _, act, info, dr) = jax.lax.scan(
+            (_, _, _, done, _), (a, r, _, act, info, dr, _) = jax.lax.scan(
                 body, carry0, jnp.arange(T, dtype=jnp.uint32))
             return dr.sum(), act.sum()
         return jax.jit(jax.vmap(one))

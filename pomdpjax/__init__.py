@@ -4,32 +4,57 @@ Models are pure functions over pytrees, beliefs are pytrees with pure ``sample``
 ``update``, planners are bundles of pure functions (``init``, ``plan``, ``update``),
 and an episode is one ``lax.scan``: ``jit`` it, ``vmap`` it over seeds.
 
-On import, unless ``POMDPJAX_XLA_DEFAULTS=0``, pomdpjax asks XLA's CPU compiler to
-compile small loops as single functions (:func:`pomdpjax.batch.compile_small_loops`:
-2.5x faster tree search at batch 1) and, on AVX-512 machines, to vectorise with
-512-bit registers (:func:`pomdpjax.batch.prefer_wide_vectors`: about 1.2x at batch
-1,000); results are the same. It takes effect only when pomdpjax is imported
-before JAX's first computation.
+Importing pomdpjax changes nothing in the process: it sets no XLA flag, starts no
+thread and pins no core. The solvers (:mod:`pomdpjax.solvers`) and the main job
+(:mod:`pomdpjax.batch`) load on first use. A program that wants the process
+settings the command line uses calls them before JAX's first computation::
+
+    import pomdpjax
+    pomdpjax.runtime.xla_cpu_defaults()      # XLA:CPU compiler settings (faster tree search)
+    pomdpjax.runtime.tune_allocator()        # glibc: keep freed buffers for reuse
+    pomdpjax.enable_compilation_cache()      # persistent compilation cache (any time)
+
+(see :mod:`pomdpjax.runtime`).
 """
-import os as _os
+import importlib as _importlib
 
-if _os.environ.get("POMDPJAX_XLA_DEFAULTS", "1") != "0":
-    from pomdpjax.batch import xla_cpu_defaults as _xla_cpu_defaults
-
-    _xla_cpu_defaults()
-from pomdpjax import beliefs, envs, models, policies, simulate, solvers
+from pomdpjax import beliefs, envs, models, policies, runtime, simulate
 from pomdpjax.beliefs import Belief, Gaussian, Histogram, Particles, WeightedParticles
 from pomdpjax.envs import list_envs, make, make_belief
 from pomdpjax.models import (POMDP, Agent, BlackboxPOMDP, ComposedPOMDP, Environment,
                              LinearGaussianPOMDP, Problem, Step, TabularPOMDP, tabular_pomdp)
 from pomdpjax.policies import (Planner, belief_policy, fixed_sequence_policy, random_policy)
+from pomdpjax.runtime import enable_compilation_cache
 from pomdpjax.simulate import EvalResult, Episode, evaluate, run_episode
-from pomdpjax.solvers import list_solvers, make_solver, register_solver
 
 __version__ = "0.1.0"
 
+#: Loaded on first use (module ``__getattr__``): name -> (module, attribute or None).
+_LAZY = {
+    "solvers": ("pomdpjax.solvers", None),
+    "batch": ("pomdpjax.batch", None),
+    "list_solvers": ("pomdpjax.solvers", "list_solvers"),
+    "make_solver": ("pomdpjax.solvers", "make_solver"),
+    "register_solver": ("pomdpjax.solvers", "register_solver"),
+}
+
+
+def __getattr__(name: str):
+    if name not in _LAZY:
+        raise AttributeError(f"module 'pomdpjax' has no attribute {name!r}")
+    module, attr = _LAZY[name]
+    mod = _importlib.import_module(module)
+    value = mod if attr is None else getattr(mod, attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
+
+
 __all__ = [
-    "beliefs", "envs", "models", "policies", "simulate", "solvers",
+    "beliefs", "envs", "models", "policies", "runtime", "simulate", "solvers", "batch",
     "Belief", "Gaussian", "Histogram", "Particles", "WeightedParticles",
     "list_envs", "make", "make_belief",
     "POMDP", "Agent", "BlackboxPOMDP", "ComposedPOMDP", "Environment", "LinearGaussianPOMDP",
@@ -37,4 +62,5 @@ __all__ = [
     "Planner", "belief_policy", "fixed_sequence_policy", "random_policy",
     "EvalResult", "Episode", "evaluate", "run_episode",
     "list_solvers", "make_solver", "register_solver",
+    "enable_compilation_cache",
 ]

@@ -20,7 +20,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pomdpjax import batch, envs
+from pomdpjax import batch, envs, runtime
 from pomdpjax.policies import Planner, belief_update, random_policy
 from pomdpjax.simulate import episode_keys, evaluate, run_episode
 
@@ -97,6 +97,27 @@ def test_matches_simulate_evaluate_with_padded_chunks(tiger):
         ref.summary["mean_discounted_return"], rel=1e-6)
     assert r.summary["episodes"] == 33 and r.summary["computed_episodes"] == 33
     assert r.summary["chunk_size"] == 10 and r.summary["devices"] == 1
+
+
+def test_main_job_and_evaluate_give_identical_episodes(tiger):
+    # one engine: the same seeds give the same episodes, info sums and summary figures
+    model, b0, _ = tiger
+    key = jax.random.key(9)
+    planner = _info_planner()
+    with pytest.warns(RuntimeWarning, match="search tree was full"):
+        ev = evaluate(key, model, model, b0, planner, 23, 6, chunk_size=8)
+    r = batch.run_batch(key, model, model, b0, planner, 23, 6, chunk_size=5, warn=False)
+    assert type(r) is type(ev) and batch.BatchResult is type(ev)
+    for f in ("discounted_returns", "returns", "steps", "terminated", "invalid_actions", "index",
+              "computed"):
+        np.testing.assert_array_equal(getattr(r, f), getattr(ev, f), err_msg=f)
+    assert sorted(r.info_sums) == sorted(ev.info_sums) == ["num_sims", "tree_full"]
+    for k in r.info_sums:
+        np.testing.assert_array_equal(r.info_sums[k], ev.info_sums[k], err_msg=k)
+    for k in ("mean_discounted_return", "stderr", "total_steps", "mean_num_sims",
+              "tree_full_steps", "invalid_action_steps", "total_sims"):
+        assert r.summary[k] == pytest.approx(ev.summary[k], rel=1e-6), k
+    assert ev.info["tree_full"].shape == (23, 6) and r.info == {}
 
 
 def test_summary_reports_planner_info(tiger):
@@ -213,7 +234,7 @@ _SHARDED_SCRIPT = textwrap.dedent("""
         from pomdpjax.beliefs import Particles
         from pomdpjax.solvers import make_solver
         b0 = lambda k: Particles.from_model(k, m, 64)
-        pl = make_solver("pomcp", m, {"sims": 16, "max_depth": 4})
+        pl = make_solver("pomcp", m, {"num_sims": 16, "max_depth": 4})
     else:
         b0 = lambda k: envs.make_belief("tiger", k, m)
         pl = random_policy(update_belief=True)
@@ -222,15 +243,16 @@ _SHARDED_SCRIPT = textwrap.dedent("""
     ref = jax.jit(jax.vmap(lambda k: run_episode(k, m, m, b0, pl, 12)))(episode_keys(key, 0, 101))
     ref = jax.tree_util.tree_map(np.asarray, ref)
     # device 1 runs a copy of device 0's compiled program (loaded, not compiled)
+    from pomdpjax import _engine
     copies = []
-    load = batch._load_copy
-    batch._load_copy = lambda c, d: copies.append(d.id) or load(c, d)
+    load = _engine._load_copy
+    _engine._load_copy = lambda c, d: copies.append(d.id) or load(c, d)
     r2 = batch.run_batch(key, m, m, b0, pl, 101, 12, chunk_size=25, devices=2)
     assert copies == [1], copies
     # and when a copy cannot be loaded, each device compiles its own
     def refuse(c, d):
         raise RuntimeError("no copy")
-    batch._load_copy = refuse
+    _engine._load_copy = refuse
     batch.clear_compiled()
     r3 = batch.run_batch(key, m, m, b0, pl, 101, 12, chunk_size=25, devices=2)
     np.testing.assert_array_equal(r3.discounted_returns, r2.discounted_returns)
@@ -275,9 +297,10 @@ _COPY_SCRIPT = textwrap.dedent("""
     f = jax.jit(lambda k, x: jnp.cumsum(jax.random.uniform(k, x.shape)) @ x)
     items = [SimpleNamespace(device=d, args=jax.device_put((jax.random.key(i), jnp.arange(64.0)), d))
              for i, d in enumerate(jax.local_devices())]
+    from pomdpjax import _engine
     copies = []
-    load = batch._load_copy
-    batch._load_copy = lambda c, d: copies.append(d.id) or load(c, d)
+    load = _engine._load_copy
+    _engine._load_copy = lambda c, d: copies.append(d.id) or load(c, d)
     cs = batch.load_on_devices(lambda it: f.lower(*it.args), items[0], items[1:])
     for c, it in zip(cs, items):   # each program runs on its own device, as f would
         np.testing.assert_array_equal(np.asarray(c(*it.args)), np.asarray(f(*it.args)))
@@ -403,7 +426,10 @@ _LOOPS_SCRIPT = textwrap.dedent("""
 import os, sys
 import pomdpjax
 from pomdpjax import batch
+before = os.environ.get("XLA_FLAGS", "")
+pomdpjax.runtime.xla_cpu_defaults()                   # what the command line calls first
 flags = os.environ.get("XLA_FLAGS", "")
+assert before == os.environ.get("XLA_FLAGS_AT_START", ""), before   # import set nothing
 print(flags)
 import jax.numpy as jnp
 float(jnp.ones(3).sum())                              # the backend now exists
@@ -424,7 +450,7 @@ def test_xla_cpu_defaults_reject_bad_arguments():
 _LOOPS = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={batch.SMALL_LOOP_BYTES}"
 # the vector-width flag is set only where the CPU has AVX-512 (and jaxlib knows it)
 _WIDE = (" --xla_cpu_prefer_vector_width=512"
-         if batch._cpu_has_avx512() and batch._jaxlib_knows_vector_flag() else "")
+         if runtime._cpu_has_avx512() and runtime._jaxlib_knows_vector_flag() else "")
 
 
 @pytest.mark.parametrize("env_extra, expect", [
@@ -435,11 +461,12 @@ _WIDE = (" --xla_cpu_prefer_vector_width=512"
     ({"XLA_FLAGS": "--xla_cpu_prefer_vector_width=256"},
      "--xla_cpu_prefer_vector_width=256 " + _LOOPS),
 ])
-def test_import_sets_xla_cpu_defaults_unless_told_not_to(env_extra, expect):
+def test_xla_cpu_defaults_set_flags_unless_told_not_to(env_extra, expect):
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     env.pop("POMDPJAX_XLA_DEFAULTS", None)
     env.update(env_extra)
+    env["XLA_FLAGS_AT_START"] = env.get("XLA_FLAGS", "")
     p = subprocess.run([sys.executable, "-c", _LOOPS_SCRIPT], env=env, capture_output=True,
                        text=True, timeout=120, cwd=REPO)
     assert p.returncode == 0, p.stderr[-2000:]
@@ -447,8 +474,9 @@ def test_import_sets_xla_cpu_defaults_unless_told_not_to(env_extra, expect):
 
 
 _SEARCH_SCRIPT = textwrap.dedent("""
-import jax, numpy as np
 import pomdpjax as pj
+pj.runtime.xla_cpu_defaults()                         # a no-op with POMDPJAX_XLA_DEFAULTS=0
+import jax, numpy as np
 from pomdpjax.envs import rocksample as rs
 from pomdpjax.solvers.pomcp import pomcp
 agent, roll = rs.knowledge(pj.make("rocksample-4-2"))

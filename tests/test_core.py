@@ -393,6 +393,80 @@ def test_bad_counts_and_keys(tiger):
         Particles.from_model(jax.random.key(0), tiger, 0)
 
 
+def test_non_integer_counts_are_named(tiger):
+    b0 = Histogram.from_model(tiger)
+    for kw, name in ((dict(num_episodes=10.5), "num_episodes"), (dict(max_steps=2.5), "max_steps"),
+                     (dict(chunk_size=1.5), "chunk_size"), (dict(num_episodes=True), "num_episodes")):
+        args = {**dict(num_episodes=4, max_steps=3), **kw}
+        with pytest.raises(ValueError, match=f"{name} must be a positive integer, got "):
+            evaluate(jax.random.key(0), tiger, tiger, b0, random_policy(), **args)
+    with pytest.raises(ValueError, match="max_steps must be a positive integer, got 3.5"):
+        run_episode(jax.random.key(0), tiger, tiger, b0, random_policy(), 3.5)
+
+
+def _constant_planner(action) -> Planner:
+    """A user's planner that always returns ``action`` as it is (no cast)."""
+    return Planner(lambda k, m, b: (), lambda k, m, b, s: (action, s, {}), belief_update, "const")
+
+
+def test_agent_model_must_match_the_environment(tiger):
+    two = tabular_pomdp(np.ones((2, 2, 2)) / 2, np.ones((2, 2, 2)) / 2, np.zeros((2, 2, 2)),
+                        [0.5, 0.5], 0.95)
+    b0 = Histogram.from_model(two)
+    msg = r"agent's model has action_spec Discrete\(n=2\) but the environment's has Discrete\(n=3\)"
+    with pytest.raises(ValueError, match=msg):
+        run_episode(jax.random.key(0), tiger, two, b0, random_policy(), 3)
+    with pytest.raises(ValueError, match=msg):
+        evaluate(jax.random.key(0), tiger, two, b0, random_policy(), 4, 3)
+    # three actions, but observations of another shape and dtype
+    bb = BlackboxPOMDP(params=(), init_fn=lambda p, k: jnp.int32(0),
+                       step_fn=lambda p, k, s, a: (s, jnp.zeros(2), jnp.float32(0.0),
+                                                   jnp.asarray(False)),
+                       num_actions=3, discount=0.95)
+    with pytest.raises(ValueError, match=r"agent's model has observation_spec .*shape=\(2,\), "
+                                         r"dtype=float32.* but the environment's has .*shape=\(\)"):
+        evaluate(jax.random.key(0), tiger, bb, Histogram.from_model(tiger), random_policy(), 4, 3)
+
+
+def test_planner_actions_inside_evaluate_are_checked(tiger):
+    b0 = Histogram.from_model(tiger)
+    key = jax.random.key(3)
+    with pytest.raises(TypeError, match=r"action of dtype float32: expected an integer action "
+                                        r"in \[0, 3\)"):
+        evaluate(key, tiger, tiger, b0, _constant_planner(jnp.float32(1.7)), 4, 3)
+    # out of range inside jit: clipped into [0, 3) (7 acts as 2), counted and warned about
+    with pytest.warns(RuntimeWarning, match="outside \\[0, num_actions\\) on 12 of 12 steps"):
+        bad = evaluate(key, tiger, tiger, b0, _constant_planner(jnp.int32(7)), 4, 3)
+    good = evaluate(key, tiger, tiger, b0, _constant_planner(jnp.int32(2)), 4, 3)
+    np.testing.assert_array_equal(bad.discounted_returns, good.discounted_returns)
+    np.testing.assert_array_equal(bad.invalid_actions, [3, 3, 3, 3])
+    assert bad.summary["invalid_action_steps"] == 12 and good.summary["invalid_action_steps"] == 0
+    ep = run_episode(key, tiger, tiger, b0, _constant_planner(jnp.int32(-1)), 3)
+    assert int(ep.invalid_actions) == 3 and np.asarray(ep.actions).tolist() == [0, 0, 0]
+
+
+def test_full_trees_and_depleted_particles_are_reported(tiger):
+    def plan(k, m, b, s):
+        return jnp.int32(LISTEN), s, {"tree_full": jnp.asarray(True)}
+
+    perfect = make_tiger(noise=0.0)
+    # every particle says "tiger left": an episode with the tiger right hears a growl
+    # that no particle can produce, and the belief is depleted
+    b0 = Particles.from_states(jnp.zeros((16,), jnp.int32))
+    with pytest.warns(RuntimeWarning) as rec:
+        res = evaluate(jax.random.key(0), perfect, perfect, b0,
+                       Planner(lambda k, m, b: (), plan, belief_update, "full"), 8, 2)
+    msgs = " ".join(str(w.message) for w in rec)
+    assert "search tree was full on 16 of 16 steps" in msgs
+    assert "particle belief was depleted" in msgs
+    assert res.summary["tree_full_steps"] == 16
+    # the tiger's side by episode: depleted on both steps when it is on the right
+    depleted = res.info_sums["belief_depleted"]
+    assert res.summary["belief_depleted_steps"] == int(depleted.sum()) > 0
+    assert set(np.unique(depleted).tolist()) <= {0.0, 2.0}
+    assert res.info["num_invented"].shape == (8, 2)
+
+
 def test_device_array_and_model_building_compile_nothing():
     """``device_array`` (and so building a tabular model from host arrays) copies
     to the device without compiling: ``jnp.asarray`` of a NumPy array compiles a

@@ -123,7 +123,7 @@ def test_evaluate_does_not_depend_on_chunking(tiger):
 
 
 def test_default_chunks_are_balanced_and_capped_by_carry_bytes():
-    from pomdpjax.simulate import _chunking
+    from pomdpjax._engine import eval_chunk_size as _chunking
 
     assert _chunking(10_000, None, 1, 8192) == 5000          # not 8192 + a padded 8192
     assert _chunking(10_000, None, 1, 16384) == 10_000
