@@ -31,8 +31,7 @@ def _process_settings() -> None:
     from pomdpjax import runtime
 
     runtime.tune_allocator()
-    if hasattr(runtime, "xla_cpu_defaults"):
-        runtime.xla_cpu_defaults()
+    runtime.xla_cpu_defaults()
 
 
 def _unknown_arguments(parser: argparse.ArgumentParser, command: str, unknown: list) -> None:

@@ -203,8 +203,6 @@ def use_compilation_cache(cache_dir: str | None) -> None:
     cannot be used is a :class:`UsageError` naming ``--cache-dir``."""
     from pomdpjax import runtime
 
-    if not hasattr(runtime, "enable_compilation_cache"):
-        from pomdpjax import batch as runtime            # noqa: F811
     try:
         runtime.enable_compilation_cache(cache_dir)
     except OSError as e:

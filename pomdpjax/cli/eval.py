@@ -27,7 +27,7 @@ from typing import Any
 
 from pomdpjax.cli.common import (UsageError, add_setting_flags, check_env_name, given_settings,
                                  int_arg, is_file_env, is_import_path, load_model,
-                                 positive_float, solver_config)
+                                 positive_float, solver_config, use_compilation_cache)
 
 __all__ = ["add_parser", "run", "load_config", "load_env"]
 
@@ -246,7 +246,7 @@ def _check_solver_name(name: str) -> None:
         raise UsageError(f"--solver: {e}")
 
 
-def _distributed(args: argparse.Namespace) -> tuple[str, int, int] | None:
+def _process_group(args: argparse.Namespace) -> tuple[str, int, int] | None:
     given = [args.coordinator is not None, args.num_processes is not None,
              args.process_id is not None]
     if not any(given):
@@ -255,10 +255,10 @@ def _distributed(args: argparse.Namespace) -> tuple[str, int, int] | None:
         raise UsageError("--coordinator, --num-processes and --process-id go together")
     if args.process_id >= args.num_processes:
         raise UsageError(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
-    from pomdpjax.batch import _split_address
+    from pomdpjax._distributed import split_address
 
     try:
-        _split_address(args.coordinator)
+        split_address(args.coordinator)
     except ValueError as e:
         raise UsageError(f"--{e}")
     return args.coordinator, args.num_processes, args.process_id
@@ -277,7 +277,7 @@ def print_list() -> None:
 def run(args: argparse.Namespace) -> int:
     """Execute ``eval``; returns the exit status."""
     t_start = time.perf_counter()
-    from pomdpjax import batch
+    from pomdpjax import _distributed, runtime
 
     if args.list:
         print_list()
@@ -285,7 +285,7 @@ def run(args: argparse.Namespace) -> int:
     job = merge(args)
     check_env_name(job["env"])
     check_job(job)
-    dist = _distributed(args)
+    dist = _process_group(args)
     if args.resume and not job["out"]:
         raise UsageError("--resume needs --out DIR (the run to continue)")
     if args.coordinator_timeout <= 0:
@@ -293,8 +293,8 @@ def run(args: argparse.Namespace) -> int:
 
     # Cores, devices and processes must be set up before JAX creates its backend.
     if job["cores"] is not None:
-        batch.use_cores(job["cores"])
-    batch.configure_host_devices(job["devices"])
+        runtime.use_cores(job["cores"])
+    runtime.configure_host_devices(job["devices"])
     saved_stdout = None
     if dist is not None:
         # The collectives library (Gloo) logs on the stdout file descriptor: send
@@ -303,7 +303,7 @@ def run(args: argparse.Namespace) -> int:
         saved_stdout = os.dup(1)
         os.dup2(2, 1)
         try:
-            batch.init_distributed(*dist, timeout_s=args.coordinator_timeout)
+            _distributed.init_distributed(*dist, timeout_s=args.coordinator_timeout)
         except (ConnectionError, ValueError) as e:
             _restore_stdout(saved_stdout)
             raise UsageError(f"--coordinator: {e}")
@@ -436,10 +436,10 @@ def _build(job: dict) -> tuple[Any, Any, Any, Any]:
 def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None:
     """Run the job; returns the text for stdout (``None`` on processes other than 0)."""
     from pomdpjax import batch
+    from pomdpjax._store import RunDirError
+    from pomdpjax.runtime import DEVICE_FLAG
 
     if not args.no_cache:
-        from pomdpjax.cli.common import use_compilation_cache
-
         use_compilation_cache(args.cache_dir)
     import jax
 
@@ -464,14 +464,14 @@ def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None
                                   chunk_size=job["chunk_size"], devices=job["devices"],
                                   out_dir=job["out"], resume=args.resume, meta=meta,
                                   progress=not args.quiet)
-    except batch.RunDirError as e:
+    except RunDirError as e:
         raise UsageError(f"--out: {e}")
     except TypeError as e:  # raised while tracing: the solver cannot use this model/belief
         raise UsageError(f"--solver {job['solver']} cannot run on --env {job['env']}: "
                          f"{str(e).splitlines()[0]}")
     except ValueError as e:
         if "devices must be" in str(e):
-            raise UsageError(f"--devices: {e} (set XLA_FLAGS={batch._DEVICE_FLAG}=N for more)")
+            raise UsageError(f"--devices: {e} (set XLA_FLAGS={DEVICE_FLAG}=N for more)")
         raise
     out = {"env": job["env"], "solver": job["solver"], "belief": job["belief"], "seed": job["seed"],
            "max_steps": job["max_steps"], "settings": settings, **res.summary,
@@ -483,7 +483,8 @@ def _report(args: argparse.Namespace, job: dict, out: dict, res: Any) -> str | N
     """Warnings on stderr, the summary file and plot; the text for stdout."""
     import jax
 
-    from pomdpjax import batch
+    from pomdpjax._report import plot_returns
+    from pomdpjax._store import write_summary
 
     if out.get("tree_full_steps", 0) > 0:
         print(f"pomdpjax: warning: the search tree was full on {out['tree_full_steps']} of "
@@ -494,11 +495,11 @@ def _report(args: argparse.Namespace, job: dict, out: dict, res: Any) -> str | N
         print(f"process {pid}: done; results gathered by process 0", file=sys.stderr)
         return None
     if job["out"]:
-        batch.write_summary(job["out"], out)
+        write_summary(job["out"], out)
     if args.plot is not None:
         path = args.plot or (os.path.join(job["out"], "returns.png") if job["out"] else "returns.png")
         try:
-            batch.plot_returns(path, res.discounted_returns,
+            plot_returns(path, res.discounted_returns,
                                title=f"{job['env']} / {job['solver']}: {res.summary['episodes']} episodes")
         except ImportError:
             raise UsageError("--plot needs matplotlib (pip install 'pomdpjax[plot]')")

@@ -94,9 +94,9 @@ def _solve_args(args: argparse.Namespace) -> tuple[str, Any, Any, float]:
                          f"{', '.join(offline_solvers())}")
     cfg = _settings(args, solver)
     if getattr(args, "cores", None) is not None:
-        from pomdpjax import batch
+        from pomdpjax import runtime
 
-        batch.use_cores(args.cores)      # before JAX creates its backend
+        runtime.use_cores(args.cores)    # before JAX creates its backend
     if not getattr(args, "no_cache", True):
         # a second solve of the same file loads the compiled programs
         use_compilation_cache(getattr(args, "cache_dir", None))
