@@ -59,12 +59,20 @@ def stdout_of(nb) -> str:
                    for o in c.get("outputs", []) if o.get("output_type") == "stream")
 
 
+def images_of(nb) -> list[bytes]:
+    """The PNG images a notebook displayed inline (``display_data`` outputs)."""
+    import base64
+
+    return [base64.b64decode(o["data"]["image/png"]) for c in nb.cells if c.cell_type == "code"
+            for o in c.get("outputs", []) if "image/png" in o.get("data", {})]
+
+
 def results_of(nb) -> dict | None:
     lines = [ln for ln in stdout_of(nb).splitlines() if ln.startswith("RESULTS_JSON ")]
     return json.loads(lines[-1][len("RESULTS_JSON "):]) if lines else None
 
 
-def check_01_tiger(res: dict) -> None:
+def check_01_tiger(res: dict, nb) -> None:
     # Hand Bayes after two growls on the left, computed here independently.
     want = 0.85**2 / (0.85**2 + 0.15**2)
     assert res["hand_two_left_growls"] == pytest.approx(want, abs=1e-12)
@@ -80,8 +88,22 @@ def check_01_tiger(res: dict) -> None:
         assert res[f"{name}_stderr"] > 0
         assert abs(res[f"{name}_mean"] - res[f"{name}_exact"]) < 4 * res[f"{name}_stderr"], name
     assert res["listen_mean"] > res["random_mean"] + 200
-    assert Path(res["plot"]).stat().st_size > 1000
+    # PO-UCT with the settings of the notebook's section 4 (reuse, depth 3,
+    # c = R_max - R_min = 110): a good policy, far above listening twice.
+    assert res["pouct_exploration_const"] == 110.0
+    assert res["pouct_episodes"] >= 200
+    assert 0 < res["pouct_stderr"] < 5
+    assert res["pouct_mean"] > POUCT_THRESHOLD, res["pouct_mean"]
+    assert res["pouct_mean"] > res["listen_mean"] + 4 * res["pouct_stderr"]
+    # The figure is shown inline, as a PNG in the cell's outputs (no file).
+    images = images_of(nb)
+    assert images and all(img[:8] == b"\x89PNG\r\n\x1a\n" for img in images)
+    assert max(len(img) for img in images) > 1000
 
+
+#: The notebook's PO-UCT mean over 30 steps must beat this: always listening gets
+#: -sum_t 0.95^t = -15.7 and listening twice then opening about -42.
+POUCT_THRESHOLD = 0.0
 
 CHECKS = {"01_tiger": check_01_tiger}
 
@@ -100,4 +122,4 @@ def test_notebook_runs_top_to_bottom(path, kernel_env):
     res = results_of(nb)
     if path.stem in CHECKS:
         assert res is not None, f"{path.name} printed no RESULTS_JSON line"
-        CHECKS[path.stem](res)
+        CHECKS[path.stem](res, nb)
