@@ -14,8 +14,11 @@ warm row, and the earlier ones are listed with their compilation counts (before
 warm-up run of 1.5 times the cap first compiles the shapes that the faster warm
 run reaches. For each of SARSOP's 1 s, 10 s and 60 s lower bounds it reports the first
 time PBVI's lower bound at ``b0`` reached it (``null``: not within the cap) and
-the ratio to SARSOP's time. Each run is capped (``--cap`` seconds) and stops early
-once the 60 s bound is reached. Then the final policy is simulated
+the ratio to SARSOP's time (history seconds: wall time, compilation included).
+Each run is capped at ``--cap`` seconds of solving (PBVI's time limit leaves
+compilation out; a row's ``solver_compile_s`` is PBVI's own count of it, next to
+``compile_s`` from JAX's backend events) and stops early once the 60 s bound is
+reached. Then the final policy is simulated
 (``pomdpjax.simulate.evaluate`` with a Histogram belief) and its mean discounted
 return is compared with the bound.
 
@@ -170,6 +173,8 @@ def main(argv=None) -> int:
                 "vectors": res.info["vectors"], "time_to": times,
                 "ratio_vs_sarsop": {k: (None if t is None else t / float(k)) for k, t in times.items()},
                 "compilations": n_comp, "compile_s": comp_s,
+                # the solver's own count (its time limit excludes it)
+                "solver_compile_s": res.info.get("compile_s"),
             }
 
         res, *rest = one_run(model, args.cap, ref[60], args.seed)

@@ -299,12 +299,46 @@ def test_pbvi_hallway_short_run(file_models):
     m = file_models.get("Hallway.pomdp")
     if m is None:
         pytest.skip("Hallway.pomdp absent")
-    r = pbvi(m, 8.0, seed=0)
+    r = pbvi(m, 1e6, seed=0, max_sweeps=4)        # bounded by sweeps, not seconds
     hist = np.asarray(r.history)
     assert np.all(np.diff(hist[:, 1]) >= -1e-5)
     assert r.lower <= r.upper
     assert r.upper >= SARSOP_LOWER["Hallway.pomdp"]
     assert r.lower > float(blind_lower_bound(m).value(m.b0))
+
+
+def test_solve_clock_counts_compilation_apart():
+    """A function compiled inside the clock's run is counted in ``compile_s``;
+    calling it again compiles nothing; ``elapsed`` is the wall time less it,
+    and a closed clock keeps its reading."""
+    from pomdpjax.solvers.alpha import SolveClock
+
+    x = jnp.ones(13)
+    with SolveClock() as clock:
+        f = jax.jit(lambda v: jnp.cumsum(v) * 3.0 + 1.0)     # a new function: compiles
+        f(x).block_until_ready()
+        c1 = clock.compile_s()
+        assert c1 > 0.0
+        f(x).block_until_ready()
+        assert clock.compile_s() == c1
+        assert 0.0 <= clock.elapsed() <= clock.wall() - c1 + 1e-6
+    assert clock.compile_s() == c1
+
+
+def test_pbvi_tiny_time_limit_stops_after_the_first_iteration(tiger):
+    """The time limit counts solving, not compiling, and is read after each
+    phase; the first iteration always runs whole. With a limit far below one
+    iteration the run returns after its first sweep with a valid bound, and
+    reports its compilation within its wall time (as the other offline solvers
+    do)."""
+    r = pbvi(tiger, 1e-9, seed=0, upper_bound="fib")
+    assert r.iterations == 1
+    assert 0.0 <= r.info["compile_s"] <= r.wall_s
+    blind = float(blind_lower_bound(tiger).value(tiger.b0))
+    assert blind - 1e-6 <= r.lower <= r.upper
+    assert r.history[-1][1] == r.lower
+    for res in (qmdp(tiger), fast_informed_bound(tiger), pruned_value_iteration(tiger, horizon=2)):
+        assert 0.0 <= res.info["compile_s"] <= res.wall_s
 
 
 # ----- alpha-vector policy --------------------------------------------------------

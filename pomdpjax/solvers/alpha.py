@@ -31,7 +31,7 @@ import numpy as np
 from pomdpjax.policies import Planner, belief_update
 from pomdpjax.pytree import pytree_dataclass
 
-__all__ = ["AlphaVectorPolicy", "alpha_policy", "belief_probs"]
+__all__ = ["AlphaVectorPolicy", "alpha_policy", "belief_probs", "SolveClock"]
 
 
 def belief_probs(belief: Any, num_states: int) -> jax.Array:
@@ -215,12 +215,15 @@ class OfflineResult:
         method gives none).
       upper: an upper bound on it (``None`` when the method gives none).
       value: the policy's value function at ``b0`` (``policy.value(b0)``).
-      wall_s: seconds spent solving (including compilation).
+      wall_s: wall seconds of the call, compilation included.
       iterations: backups / sweeps performed.
-      history: ``(seconds, lower, upper)`` after each iteration (``nan`` where a
-        bound is unknown; PBVI also adds one after each trajectory backup that
-        raised the lower bound).
-      info: solver-specific extras (belief-set size, number of vectors, ...).
+      history: ``(seconds, lower, upper)`` after each iteration, in wall seconds
+        from the start (``nan`` where a bound is unknown; PBVI also adds one
+        after each trajectory backup that raised the lower bound).
+      info: solver-specific extras (belief-set size, number of vectors, ...);
+        every offline solver gives ``compile_s``, the seconds of ``wall_s``
+        spent compiling (:class:`SolveClock`). A solver's ``time_limit``
+        counts ``wall_s - compile_s``.
     """
 
     policy: AlphaVectorPolicy
@@ -300,3 +303,100 @@ def check_time_limit(time_limit: Any, name: str = "time_limit") -> float | None:
     if not np.isfinite(t) or t <= 0:
         raise ValueError(f"{name} must be a positive number of seconds, got {time_limit!r}")
     return t
+
+
+# ----- a solver's clock: compilation counted apart --------------------------------
+import threading  # noqa: E402
+import time  # noqa: E402
+
+#: ``jax.monitoring`` events whose time spans are compilation: tracing a function,
+#: lowering it, and XLA's compilation (or a compilation-cache read).
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration",
+                  "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+
+_SPANS: list = []              # (start, end) in time.time() seconds, while a clock runs
+_LOCK = threading.Lock()
+_STATE = {"listening": False, "clocks": 0}
+
+
+def _on_span(event: str, start: float, end: float, **_: Any) -> None:
+    if _STATE["clocks"] and event in COMPILE_EVENTS:
+        with _LOCK:
+            _SPANS.append((float(start), float(end)))
+
+
+class SolveClock:
+    """A solver run's clock: wall seconds since it started, and how many of them
+    were spent compiling (tracing, lowering and XLA compilation, from JAX's
+    ``jax.monitoring`` time spans; nested spans, as a function traced inside
+    another, count once).
+
+    The offline solvers measure their time limits with :meth:`elapsed`, the
+    wall time less the compilation, so a limit buys the same work on a first
+    call as on a warm one, and report :meth:`compile_s` as
+    ``info["compile_s"]``. The first clock registers one listener with
+    ``jax.monitoring`` (for the rest of the process; it records spans only while
+    a clock runs, and importing the package registers nothing). Compilations
+    in other threads during the run count too.
+
+    Use as a context manager (``with SolveClock() as clock: ...``) or call
+    :meth:`close` at the end.
+    """
+
+    def __init__(self) -> None:
+        with _LOCK:
+            if not _STATE["listening"]:
+                jax.monitoring.register_event_time_span_listener(_on_span)
+                _STATE["listening"] = True
+            _STATE["clocks"] += 1
+            self._first = len(_SPANS)
+        self._open = True
+        self._t0 = time.perf_counter()
+        self._w0 = time.time()
+        self._seen = 0
+        self._compile = 0.0
+
+    def __enter__(self) -> "SolveClock":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def wall(self) -> float:
+        """Wall seconds since the clock started."""
+        return time.perf_counter() - self._t0
+
+    def compile_s(self) -> float:
+        """Seconds since the clock started spent compiling (the union of the
+        compilation spans, each clipped to the clock's start; after
+        :meth:`close`, as it was then)."""
+        if not self._open:
+            return self._compile
+        with _LOCK:
+            spans = _SPANS[self._first:]
+        if len(spans) != self._seen:
+            total, reach = 0.0, self._w0
+            for s, e in sorted(spans):
+                s = max(s, reach)
+                if e > s:
+                    total += e - s
+                    reach = e
+            self._seen, self._compile = len(spans), total
+        return self._compile
+
+    def elapsed(self) -> float:
+        """Wall seconds since the clock started, less those spent compiling:
+        what a solver's ``time_limit`` counts."""
+        return max(0.0, self.wall() - self.compile_s())
+
+    def close(self) -> None:
+        """Stops the clock's recording (its readings stay as they were)."""
+        if not self._open:
+            return
+        self.compile_s()
+        self._open = False
+        with _LOCK:
+            _STATE["clocks"] -= 1
+            if _STATE["clocks"] == 0:
+                _SPANS.clear()

@@ -25,7 +25,6 @@ Only the shared linear-algebra interface is used (``expected_reward``,
 """
 from __future__ import annotations
 
-import time
 from functools import partial
 from typing import Any
 
@@ -34,9 +33,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax.pytree import device_array
-from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_discount,
-                                    check_time_limit, linear_model, masked_reward,
-                                    terminal_mask)
+from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, SolveClock,
+                                    check_discount, check_time_limit, linear_model,
+                                    masked_reward, terminal_mask)
 
 __all__ = ["qmdp", "fast_informed_bound", "qmdp_backup", "fib_backup", "fib_backup_grouped",
            "fib_observation_groups", "upper_start"]
@@ -167,14 +166,15 @@ def _solve(model: Any, kind: str, tol: float, max_iter: int, q0=None) -> tuple[j
     return q, int(k), float(delta)
 
 
-def _result(model, q, iters, delta, t0, name) -> OfflineResult:
+def _result(model, q, iters, delta, clock: SolveClock, name) -> OfflineResult:
     policy = AlphaVectorPolicy(q, device_array(np.arange(model.num_actions), np.int32))
     # on the host: eager operations would each compile a small program
     v0 = float(np.max(np.asarray(q, np.float64) @ np.asarray(model.b0, np.float64)))
     return OfflineResult(policy=policy, lower=None, upper=v0, value=v0,
-                         wall_s=time.perf_counter() - t0, iterations=iters,
-                         history=((time.perf_counter() - t0, float("nan"), v0),),
-                         info={"solver": name, "residual": delta})
+                         wall_s=clock.wall(), iterations=iters,
+                         history=((clock.wall(), float("nan"), v0),),
+                         info={"solver": name, "residual": delta,
+                               "compile_s": clock.compile_s()})
 
 
 def qmdp(model: Any, tol: float = 1e-4, max_iter: int = 100_000,
@@ -193,11 +193,11 @@ def qmdp(model: Any, tol: float = 1e-4, max_iter: int = 100_000,
       Q-vectors as the policy.
     """
     check_time_limit(time_limit)
-    t0 = time.perf_counter()
-    model = linear_model(model)
-    check_discount(model, "qmdp")
-    q, k, delta = _solve(model, "qmdp", tol, max_iter)
-    return _result(model, q, k, delta, t0, "qmdp")
+    with SolveClock() as clock:
+        model = linear_model(model)
+        check_discount(model, "qmdp")
+        q, k, delta = _solve(model, "qmdp", tol, max_iter)
+        return _result(model, q, k, delta, clock, "qmdp")
 
 
 def fast_informed_bound(model: Any, tol: float = 1e-4, max_iter: int = 100_000,
@@ -208,9 +208,9 @@ def fast_informed_bound(model: Any, tol: float = 1e-4, max_iter: int = 100_000,
     elementwise at most QMDP's, see the module docstring).
     """
     check_time_limit(time_limit)
-    t0 = time.perf_counter()
-    model = linear_model(model)
-    check_discount(model, "fib")
-    q_mdp, k1, _ = _solve(model, "qmdp", tol, max_iter)
-    q, k2, delta = _solve(model, "fib", tol, max_iter, q0=q_mdp)
-    return _result(model, q, k1 + k2, delta, t0, "fib")
+    with SolveClock() as clock:
+        model = linear_model(model)
+        check_discount(model, "fib")
+        q_mdp, k1, _ = _solve(model, "qmdp", tol, max_iter)
+        q, k2, delta = _solve(model, "fib", tol, max_iter, q0=q_mdp)
+        return _result(model, q, k1 + k2, delta, clock, "fib")

@@ -25,15 +25,14 @@ Terminal states have value zero (the runner stops there).
 """
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_time_limit,
-                                    linear_model, masked_reward, terminal_mask)
+from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, SolveClock,
+                                    check_time_limit, linear_model, masked_reward, terminal_mask)
 
 __all__ = ["exact_value_iteration", "pruned_value_iteration", "projections", "prune",
            "sup_norm_difference"]
@@ -97,7 +96,12 @@ def exact_value_iteration(model: Any, horizon: int, max_vectors: int = 200_000) 
       duplicates removed) and ``value = V_h(b0)``; no bounds (finite horizon).
     """
     h = _check_horizon(horizon)
-    t0 = time.perf_counter()
+    with SolveClock() as clock:
+        return _enumerate(model, h, max_vectors, clock)
+
+
+def _enumerate(model: Any, h: int, max_vectors: int, clock: SolveClock) -> OfflineResult:
+    """:func:`exact_value_iteration`'s steps, timed by ``clock``."""
     model = linear_model(model)
     A, S, nO = model.num_actions, model.num_states, model.num_obs
     R = np.asarray(masked_reward(model), np.float64)
@@ -121,11 +125,12 @@ def exact_value_iteration(model: Any, horizon: int, max_vectors: int = 200_000) 
             acts.append(np.full(acc.shape[0], a, np.int32))
         alphas, actions = _unique(np.concatenate(new), np.concatenate(acts))
         v = float(np.max(alphas @ np.asarray(model.b0, np.float64)))
-        hist.append((time.perf_counter() - t0, float("nan"), float("nan")))
+        hist.append((clock.wall(), float("nan"), float("nan")))
     policy = AlphaVectorPolicy.create(alphas, actions)
     return OfflineResult(policy=policy, lower=None, upper=None, value=v,
-                         wall_s=time.perf_counter() - t0, iterations=h, history=tuple(hist),
-                         info={"solver": "vi-enumerate", "horizon": h})
+                         wall_s=clock.wall(), iterations=h, history=tuple(hist),
+                         info={"solver": "vi-enumerate", "horizon": h,
+                               "compile_s": clock.compile_s()})
 
 
 def _unique(alphas: np.ndarray, actions: np.ndarray, decimals: int = 9):
@@ -240,7 +245,9 @@ def pruned_value_iteration(model: Any, horizon: int | None = None, tol: float = 
       horizon: run exactly this many backups (finite-horizon ``V_h``); when ``None``
         iterate until the bound width ``2 g eps_h / (1 - g)`` is at most ``tol``.
       tol: target width of ``[lower, upper]`` at every belief (infinite horizon).
-      time_limit: stop after this many seconds (checked between backups).
+      time_limit: stop after this many seconds of solving, compilation excluded
+        (as PBVI's; ``info["compile_s"]`` reports it), checked after each
+        backup: a run overshoots by at most one backup.
       max_iter: cap on backups.
       eps: pruning tolerance.
       init: start from these vectors instead of ``V_0 = 0`` (a warm start, e.g. a
@@ -256,7 +263,14 @@ def pruned_value_iteration(model: Any, horizon: int | None = None, tol: float = 
     time_limit = check_time_limit(time_limit)
     if not float(tol) > 0:
         raise ValueError(f"tol must be positive, got {tol}")
-    t0 = time.perf_counter()
+    with SolveClock() as clock:
+        return _pruned(model, horizon, tol, time_limit, max_iter, eps, init, clock)
+
+
+def _pruned(model: Any, horizon: int | None, tol: float, time_limit: float | None,
+            max_iter: int, eps: float, init: AlphaVectorPolicy | None,
+            clock: SolveClock) -> OfflineResult:
+    """:func:`pruned_value_iteration`'s loop, timed by ``clock``."""
     model = linear_model(model)
     A, S, nO = model.num_actions, model.num_states, model.num_obs
     gamma = float(model.discount)
@@ -295,14 +309,15 @@ def pruned_value_iteration(model: Any, horizon: int | None = None, tol: float = 
             width = (gamma * diff + eta) / (1.0 - gamma)
             lower, upper = v - width, v + width
         alphas, actions = new_alphas, new_actions
-        hist.append((time.perf_counter() - t0, np.nan if lower is None else lower,
+        hist.append((clock.wall(), np.nan if lower is None else lower,
                      np.nan if upper is None else upper))
         if horizon is None and 2 * width <= tol:
             break
-        if time_limit is not None and time.perf_counter() - t0 >= time_limit:
+        if time_limit is not None and clock.elapsed() >= time_limit:
             break
     policy = AlphaVectorPolicy.create(alphas, actions)
     return OfflineResult(policy=policy, lower=lower, upper=upper, value=float(np.max(alphas @ b0)),
-                         wall_s=time.perf_counter() - t0, iterations=k, history=tuple(hist),
+                         wall_s=clock.wall(), iterations=k, history=tuple(hist),
                          info={"solver": "vi", "converged": bool(2 * width <= tol),
-                               "bound_width": float(2 * width) if np.isfinite(width) else None})
+                               "bound_width": float(2 * width) if np.isfinite(width) else None,
+                               "compile_s": clock.compile_s()})

@@ -2,15 +2,14 @@
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
 import jax
 import numpy as np
 
 from pomdpjax.pytree import device_array
-from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, check_discount,
-                                    check_time_limit, linear_model)
+from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, SolveClock,
+                                    check_discount, check_time_limit, linear_model)
 from pomdpjax.solvers.pbvi.bounds import (MAX_CORNER_STATES, UPPER_K, UPPER_START_S,
                                           blind_lower_bound, lookahead_upper, sequential_upper,
                                           tighten_upper, upper_k)
@@ -49,8 +48,17 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
 
     Args:
       model: a tabular model (dense or sparse).
-      time_limit: wall-clock budget in seconds (> 0), compilation included; checked
-        between sweeps, so a run overshoots by at most one sweep.
+      time_limit: seconds of solving (> 0), compilation excluded: the run
+        stops once its wall time less the time spent compiling
+        (:class:`~pomdpjax.solvers.alpha.SolveClock`, reported as
+        ``info["compile_s"]``) reaches it, so a limit buys the same work on a
+        first call as on a warm one. The clock is read after each phase of an
+        iteration (the expansion's simulation, the trajectory backup, the
+        sawtooth round, the sweep), so a run overshoots the limit by at most
+        one phase, less than one iteration, plus whatever that phase compiles.
+        The first iteration always runs whole: a result has at least one
+        sweep. ``wall_s`` and the history's seconds are wall time,
+        compilation included.
       seed: seeds the belief-expansion simulation (same seed, same belief set).
       max_beliefs: cap on ``|B|`` (default :func:`default_max_beliefs`).
       num_trajectories: trajectories per expansion (default
@@ -132,8 +140,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         predicted support of at most ``S / 2``, or ``S <= 256``; TagAvoid's spread
         beliefs over 870 states keep the FIB, where the sawtooth's first round
         took 25 s).
-      upper_share: the largest share of the wall time (counted from the end of
-        the first sweep, and at least 2 s from the start) spent on the
+      upper_share: the largest share of the solving time (compilation
+        excluded; counted from the end of the first sweep, and at least 2 s of
+        solving from the start) spent on the
         sawtooth's rounds: its guided trajectories, upper backups along them,
         at the point masses and at ``b0``. Being a
         share of seconds, it makes the schedule depend on the clock: with the
@@ -162,29 +171,33 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       expansion), ``depth``, ``p_upper``,
       ``support`` and ``obs_support`` (the static sizes of the last backups,
       ``None``: dense), ``upper_kind`` (``"sawtooth"`` or ``"fib+lookahead"``),
-      ``upper_points`` and ``upper_s`` (the sawtooth's points and seconds).
+      ``upper_points`` and ``upper_s`` (the sawtooth's points and solving
+      seconds), ``compile_s`` (seconds of the run spent compiling).
     """
     tl = check_settings(time_limit, num_trajectories, sweeps_per_expansion, batch, max_sweeps,
                         max_beliefs, upper_share, upper_trajectories, policy_vectors, upper_bound,
                         eps_random, p_upper)
-    run = Run(model, tl, seed=seed, max_beliefs=max_beliefs, num_trajectories=num_trajectories,
-              depth=depth, sweeps_per_expansion=sweeps_per_expansion, batch=batch,
-              trajectory_backups=trajectory_backups, keep_all_vectors=keep_all_vectors,
-              sparse_beliefs=sparse_beliefs, sparse_observations=sparse_observations,
-              sparse_transitions=sparse_transitions, eps_random=eps_random, p_upper=p_upper,
-              root_children=root_children, corner_beliefs=corner_beliefs,
-              upper_bound=upper_bound, upper_share=upper_share,
-              upper_trajectories=upper_trajectories, target_lower=target_lower, tol=tol,
-              max_sweeps=max_sweeps, verbose=verbose)
-    while not run.finished():
-        run.begin_iteration()
-        if run.expansion_due():
-            if run.expand():           # a trajectory backup met ``target_lower``
+    with SolveClock() as clock:
+        run = Run(model, tl, clock, seed=seed, max_beliefs=max_beliefs,
+                  num_trajectories=num_trajectories, depth=depth,
+                  sweeps_per_expansion=sweeps_per_expansion, batch=batch,
+                  trajectory_backups=trajectory_backups, keep_all_vectors=keep_all_vectors,
+                  sparse_beliefs=sparse_beliefs, sparse_observations=sparse_observations,
+                  sparse_transitions=sparse_transitions, eps_random=eps_random, p_upper=p_upper,
+                  root_children=root_children, corner_beliefs=corner_beliefs,
+                  upper_bound=upper_bound, upper_share=upper_share,
+                  upper_trajectories=upper_trajectories, target_lower=target_lower, tol=tol,
+                  max_sweeps=max_sweeps, verbose=verbose)
+        while not run.finished():
+            run.begin_iteration()
+            if run.expansion_due() and run.expand():   # target met, or out of time
                 break
-        run.sweep()
-        if run.stalled():
-            break
-    return run.result(policy_vectors)
+            if run.out_of_time():
+                break
+            run.sweep()
+            if run.stalled():
+                break
+        return run.result(policy_vectors)
 
 
 def check_settings(time_limit: Any, num_trajectories: Any, sweeps_per_expansion: Any, batch: Any,
@@ -232,7 +245,8 @@ class Run:
     :meth:`stalled`; :meth:`result` packs the outcome. :func:`pbvi` is the
     loop; the settings are its arguments (checked by :func:`check_settings`)."""
 
-    def __init__(self, model: Any, time_limit: float, *, seed: int, max_beliefs: int | None,
+    def __init__(self, model: Any, time_limit: float, clock: SolveClock, *, seed: int,
+                 max_beliefs: int | None,
                  num_trajectories: int | None, depth: int | None,
                  sweeps_per_expansion: int | str | None, batch: int, trajectory_backups: bool,
                  keep_all_vectors: bool, sparse_beliefs: bool, sparse_observations: bool,
@@ -240,7 +254,7 @@ class Run:
                  root_children: bool, corner_beliefs: bool | None, upper_bound: str,
                  upper_share: float, upper_trajectories: int, target_lower: float | None,
                  tol: float, max_sweeps: int, verbose: bool) -> None:
-        self.t0 = time.perf_counter()
+        self.clock = clock         # the time limit counts its ``elapsed`` (no compilation)
         self.tl = time_limit
         model = linear_model(model)
         if sparse_transitions:
@@ -360,7 +374,7 @@ class Run:
         self.b0_nz = np.flatnonzero(self.b0)
         self.b0_p = self.b0[self.b0_nz].astype(np.float64)
         self.lower = self.lower_at_b0(self.alphas)
-        self.hist = [(time.perf_counter() - self.t0, self.lower, self.upper)]
+        self.hist = [(self.clock.wall(), self.lower, self.upper)]
         self.time_to_target = (0.0 if (self.target_lower is not None
                                        and self.lower >= self.target_lower) else None)
 
@@ -390,7 +404,7 @@ class Run:
     def record(self, what: str) -> bool:
         """Append ``(seconds, lower, upper)`` to the history; True when the lower
         bound meets ``target_lower`` for the first time."""
-        now = time.perf_counter() - self.t0
+        now = self.clock.wall()
         self.hist.append((now, self.lower, self.upper))
         if self.verbose:
             print(f"[pbvi] t={now:.2f}s {what} lower={self.lower:.4f} upper={self.upper:.4f}")
@@ -400,10 +414,16 @@ class Run:
             return True
         return False
 
+    def out_of_time(self) -> bool:
+        """Whether the time limit is spent (solving time, compilation excluded:
+        :meth:`SolveClock.elapsed`); never before the first sweep, so a result
+        always has one."""
+        return self.sweeps > 0 and self.clock.elapsed() >= self.tl
+
     def finished(self) -> bool:
         """Whether the run stops before another iteration: the time limit, the
         sweep cap, the target met, or the bounds within ``tol``."""
-        if time.perf_counter() - self.t0 >= self.tl or self.sweeps >= self.max_sweeps:
+        if self.out_of_time() or self.sweeps >= self.max_sweeps:
             return True
         if self.time_to_target is not None and self.target_lower is not None:
             return True
@@ -426,21 +446,26 @@ class Run:
         (:meth:`simulate`), the static sizes they call for (:meth:`resize`),
         their backup last step first (:meth:`backup_trajectories`), the sawtooth
         round along the guided ones, and their new beliefs queued for the set.
-        True when the trajectory backup met ``target_lower`` (the run stops
-        there)."""
+        True when the run stops here: the trajectory backup met
+        ``target_lower``, or the time limit is spent (checked after each
+        phase)."""
         self.since_expansion = 0
         new_b, ok, n_obs, new_sup = self.simulate()
         tw, tkeys = widths_and_keys(self.model, new_b)
         tw = np.asarray(tw).reshape(ok.shape)
         traj_wide = self.resize(tw, ok, n_obs)
+        if self.out_of_time():
+            return True
         if self.trajectory_backups and self.backup_trajectories(new_b, ok, new_sup, traj_wide):
             return True
         if self.tighten:
-            tu = time.perf_counter()
+            if self.out_of_time():
+                return True
+            tu = self.clock.elapsed()
             self.upper = min(self.upper, tighten_upper(
                 self.model, self.saw, self.bound, new_b, ok, self.n_up, self.upper_tail,
                 self.b0, self.support, self.corner_support))
-            self.upper_s += time.perf_counter() - tu
+            self.upper_s += self.clock.elapsed() - tu
         # trajectory by trajectory (host-side transposes: no compilation)
         ok_t = np.asarray(ok).swapaxes(0, 1).reshape(-1)
         rows_t = np.arange(ok.size).reshape(ok.shape).swapaxes(0, 1).reshape(-1)[ok_t]
@@ -460,13 +485,14 @@ class Run:
         self.cap_a = capacity(self.n_al, self.min_cap)
         self.al_pad, self.ac_pad = pad_set(self.alphas, self.actions, self.cap_a)
         # upper backups (and the trajectories that guide them) take at most
-        # ``upper_share`` of the time so far, unless the lower bound has
-        # stalled (then the time would go to sweeps that change nothing)
+        # ``upper_share`` of the solving time so far (compilation excluded),
+        # unless the lower bound has stalled (then the time would go to sweeps
+        # that change nothing)
         self.tighten = (self.saw is not None and self.upper_from is not None
                         and (self.stalls > 0 or self.upper_s <= self.upper_share
-                             * (time.perf_counter() - self.upper_from)))
+                             * (self.clock.elapsed() - self.upper_from)))
         self.n_up = min(self.upper_trajectories, self.num_trajectories)
-        tu = time.perf_counter()
+        tu = self.clock.elapsed()
         self.bound = bound = self.saw.bound() if self.tighten else None
         kk = upper_k(self.support, self.S)
         # the set transposed once, for the simulation's and the trajectory
@@ -483,7 +509,7 @@ class Run:
             lower_set_t=self.al_pad_t)
         if self.tighten:
             jax.block_until_ready(out[0])
-            self.upper_s += time.perf_counter() - tu
+            self.upper_s += self.clock.elapsed() - tu
         return out
 
     def resize(self, tw: np.ndarray, ok: jax.Array, n_obs: jax.Array) -> jax.Array | None:
@@ -605,7 +631,7 @@ class Run:
             raise FloatingPointError("pbvi produced non-finite alpha vectors (check the model)")
         self.sweeps += 1
         if self.upper_from is None:
-            self.upper_from = max(time.perf_counter(), self.t0 + UPPER_START_S)
+            self.upper_from = max(self.clock.elapsed(), UPPER_START_S)
         new_lower = self.lower_at_b0(self.alphas)
         self.improved = new_lower - self.lower_start
         self.lower = new_lower
@@ -661,7 +687,7 @@ class Run:
         value = float(np.max(np.asarray(pol_a, np.float32) @ self.b0))      # as policy.value(b0)
         return OfflineResult(
             policy=policy, lower=self.lower, upper=self.upper, value=value,
-            wall_s=time.perf_counter() - self.t0, iterations=self.sweeps,
+            wall_s=self.clock.wall(), iterations=self.sweeps,
             history=tuple(self.hist),
             info={"solver": "pbvi", "beliefs": self.n_beliefs,
                   "vectors": int(self.alphas.shape[0]),
@@ -672,7 +698,7 @@ class Run:
                   "support": None if self.lsup == "unset" else self.lsup,
                   "obs_support": self.obs_support,
                   "upper_points": 0 if saw is None else len(saw),
-                  "upper_s": self.upper_s,
+                  "upper_s": self.upper_s, "compile_s": self.clock.compile_s(),
                   "upper_kind": "fib+lookahead" if saw is None else "sawtooth"})
 
 
