@@ -140,11 +140,10 @@ def load_on_devices(lower: Callable[[Any], Any], first: Any, others: Sequence[An
 
     Why: XLA:CPU compiles a program's kernels on a thread pool over every core,
     so one compilation on a 2-core machine takes about half the wall time of two
-    compiled side by side, one core each (measured: POMCP on RockSample(7,8), a
-    ``vmap`` over 500 beliefs, 7.7 s against 14-17 s; BENCHMARKS.md). The machine
-    code of a single-device program does not depend on which device it runs on, so
-    the other devices load a copy of it with their own device assignment
-    (``client.deserialize_executable``: 0.6 s for that program). Where that is not possible
+    compiled side by side, one core each (BENCHMARKS.md). The machine code of a
+    single-device program does not depend on which device it runs on, so the
+    other devices load a copy of it with their own device assignment
+    (``client.deserialize_executable``, a fraction of a compilation). Where that is not possible
     (a JAX without the private serialisation API, a program with closed-over
     constants), each device's program is compiled, in parallel threads, as
     before.
@@ -155,9 +154,7 @@ def load_on_devices(lower: Callable[[Any], Any], first: Any, others: Sequence[An
     leave the cache without the other devices' programs, and cannot be made from
     a program that was itself loaded from the cache (jaxlib 0.10.2: the copy
     loads, then fails at its first call with "Function ... not found"); so a
-    second run would compile them all over again (measured on the main job:
-    38 s of compilation in the second run, against 10 s with every program
-    cached).
+    second run would compile them all over again.
     """
     if others and compilation_cache_on():
         if not fallback:

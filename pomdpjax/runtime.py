@@ -82,11 +82,10 @@ def use_cores(count: int) -> list[int] | None:
     Why: XLA's CPU runtime hands independent operations of one program to a
     thread pool sized by the cores it sees. Tree search and PBVI run long chains of
     small operations (a simulation's descent is ~30 fused loops over a few hundred
-    bytes), and there the hand-offs cost more than the second core gives: measured
-    on this project's 2-core machine, PO-UCT on Tiger at batch 1 ran 38k
-    simulations/s on two cores and 80k on one, POMCP on RockSample(7,8) at batch
-    1,000 ran 114k as one program over two cores and 258k as one program per core
-    (BENCHMARKS.md). Programs of larger operations (PBVI's backups on TagAvoid or
+    bytes), and there the hand-offs cost more than the second core gives: PO-UCT
+    at batch 1 runs about twice as fast on one core as on two, and POMCP at batch
+    1,000 faster as one program per core than as one program over both
+    (BENCHMARKS.md has the figures). Programs of larger operations (PBVI's backups on TagAvoid or
     RockSample_7_8) do gain from the pool. To use every core, give each its own device
     (:func:`configure_host_devices`) and its own episodes, as ``run_batch`` does.
 
@@ -152,13 +151,11 @@ def compile_small_loops(threshold_bytes: int = SMALL_LOOP_BYTES) -> bool:
     chain of such trips over a few hundred bytes (a descent step is ~30 kernels),
     so at batch 1 the dispatch, not the arithmetic, sets the speed. XLA's
     small-while-loop pass compiles a small loop, body and all, into one function
-    instead. Measured on this project's 2-core machine (one core, 1,000
-    simulations per step; BENCHMARKS.md): PO-UCT on Tiger at batch 1 went from
-    78k to 195k simulations/s, POMCP on RockSample(7,8) from 75k to 112k. Why
-    10 kB: 100 kB gave the same tree-search speeds but slowed PBVI on TagAvoid by
-    about 10% (loops over its larger arrays lose XLA's thread pool), and 1 MB
-    slowed Tiger at batch 1,000 from 839k to 671k (vmapped loops are better left
-    to the thunk runtime); at 1 kB the gain is mostly gone (72k on Tiger).
+    instead: tree search at batch 1 runs about 2.5x faster on Tiger and 1.5x on
+    RockSample(7,8) (BENCHMARKS.md). Why 10 kB: 100 kB gives the same tree-search
+    speeds but slows PBVI on TagAvoid (loops over its larger arrays lose XLA's
+    thread pool), 1 MB slows Tiger at batch 1,000 (vmapped loops are better left
+    to the thunk runtime), and at 1 kB the gain is mostly gone.
 
     :func:`xla_cpu_defaults` calls it (the command line does, at its start). It
     sets ``xla_backend_extra_options`` in ``XLA_FLAGS``, read
@@ -211,11 +208,9 @@ def prefer_wide_vectors(width: int = 512) -> bool:
 
     Why: a batched search step is a few dozen element-wise kernels over
     ``[batch, ...]`` arrays (selects, compares, gathers, Philox rounds), and LLVM's
-    default on AVX-512 machines is to use half the register. Measured on this
-    project's 2-core machine (BENCHMARKS.md): PO-UCT on Tiger at batch 1,000 went
-    from about 1.0M to 1.2M simulations/s, POMCP on RockSample(7,8) by 5-10%;
-    batch 1 and PBVI are unchanged, and a POMCP search gives the same tree bit for
-    bit.
+    default on AVX-512 machines is to use half the register. Batched tree search
+    gains about 1.2x on Tiger and less on RockSample(7,8) (BENCHMARKS.md); batch 1
+    and PBVI are unchanged, and a POMCP search gives the same tree bit for bit.
 
     Set only when the CPU has AVX-512, JAX's backend does not exist yet, the user
     has not set ``--xla_cpu_prefer_vector_width`` and jaxlib is 0.10 or later (an
