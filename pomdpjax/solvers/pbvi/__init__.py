@@ -30,12 +30,13 @@ alpha vectors ``Gamma`` (``float32[N, S]``), and alternates
 
 Where beliefs are concentrated (a support of at most ``S / 2`` states), vectors
 are scored on the supports only, through the transposed set ``float32[S, N]``:
-the kernels gather its rows, which XLA:CPU does about 8x faster than gathering
-columns of ``float32[N, S]`` (RockSample_7_8: a 16-belief backup against 1,152
-vectors 380 ms -> 130 ms). The support is sized for nearly every belief, not the
-widest: the few wider ones are scored densely (:func:`lower_support`; on
-TagAvoid only ``b0``, uniform over 870 states, and a few in a thousand exceed
-28 states, which had kept every backup dense).
+the kernels gather its rows, which XLA:CPU does several times faster than
+gathering columns of ``float32[N, S]`` (on RockSample_7_8, whose beliefs hold few
+states, it decides a backup's cost). The support is sized for nearly every
+belief, not the widest: the few wider ones are scored densely
+(:func:`lower_support`). Sized for the widest, every backup on TagAvoid would be
+dense: there only ``b0``, uniform over 870 states, and a few beliefs in a
+thousand exceed 28 states.
 
 Bounds at ``b0``:
 
@@ -54,12 +55,13 @@ Bounds at ``b0``:
   point masses and at ``b0``; these rounds get at most ``upper_share`` of the
   time, after the first two seconds.
 
-Two more exact reductions, both measured on TagAvoid (870 states, 30
-observations): a backup scores only the observations of non-zero probability
-(at most 3 per belief and action there; ``obs_support`` in
-:func:`point_backup`: the trajectory backup of 640 beliefs 1.8 s -> 0.6 s), and a
-dense model whose rows of ``T`` have few successors is solved as successor lists
-(:func:`with_successor_lists`: an expansion and its sweep 2.5 s -> 1.2 s).
+Two more exact reductions pay on models with many observations and sparse
+transitions, such as TagAvoid (870 states, 30 observations): a backup scores only
+the observations of non-zero probability (``obs_support`` in :func:`point_backup`;
+at most 3 per belief and action on TagAvoid, so the trajectory backup does a
+fraction of the dense work), and a dense model whose rows of ``T`` have few
+successors is solved as successor lists (:func:`with_successor_lists`), so a
+prediction costs its successors rather than ``S``.
 
 Belief and vector arrays are padded to power-of-two capacities (padding rows are
 copies of ``b0`` and of an existing vector, harmless duplicates), so the compiled

@@ -24,10 +24,10 @@ def blind_vectors(model, tol, max_iter: int):
     Each action iterates on its own (``lax.map`` of a ``while_loop`` over one
     ``[S]`` vector), from its own floor ``min_s R(a, s) / (1 - g)`` (with 0 in
     the minimum where terminal states exist): an action's loop stops when its
-    own vector has converged. All actions in one loop from the global floor had
-    every action iterate as long as the slowest, from the lowest start
-    (RockSample_7_8: 271 iterations of all 13 actions, 32 ms, where its moves
-    take 8-9 and its checks 1; now 5 ms)."""
+    own vector has converged. One loop over all actions from the global floor
+    would make every action iterate as long as the slowest, from the lowest
+    start (on RockSample_7_8 the moves converge in a few iterations and the
+    checks in one, while the slowest action takes hundreds)."""
     r = masked_reward(model)                                          # [A, S]
     term = terminal_mask(model)
     # masked_reward is 0 at terminal states, so where they exist this minimum
@@ -74,16 +74,17 @@ def blind_lower_bound(model: Any, tol: float = 1e-4, max_iter: int = 10_000) -> 
 
 
 MAX_CORNER_STATES = 1024      # upper backups at every point mass up to this many states
-# The first sweep, and at least the first two seconds, are the lower bound's alone:
-# the sawtooth's first round, with its compilation, delayed Hallway2's 1 s bound
-# from 0.35 s to 1.4 s. Waiting a further second after the first sweep delayed
-# RockSample_7_8's guided trajectories by one expansion (60 s bound 15.4 s -> 23.7 s).
-# Two seconds from the start rather than one (2026-12-19, warm, alternating in
-# one process, nine runs each, two of them compiling 3-5 programs):
-# RockSample_7_8's 1 s bound 1.38-1.94 s against 1.73-2.68 s (median 1.71
-# against 1.75; with 1 s a guided round sometimes began just before the bound:
-# 2.6 s), its 10 s and 60 s bounds the same (medians 4.3 s); Hallway and
-# Hallway2 reach all three bounds before either start.
+# The sawtooth's rounds start at the later of the first sweep's end and two
+# seconds of solving (compilation excluded); until then the time is the lower
+# bound's alone. A round, with its compilation, before the first sweeps rarely
+# tightens the bound and delays the lower bound's early progress (on Hallway2,
+# which reaches SARSOP's bounds within its first seconds, several times over).
+# A fixed wait after the first sweep instead delays RockSample_7_8's guided
+# trajectories by an expansion, and with them its 60 s bound. Two seconds rather
+# than one keeps a guided round from starting just before RockSample_7_8 reaches
+# its 1 s bound and leaves its 10 s and 60 s bounds unchanged; Hallway and
+# Hallway2 reach all three bounds before the start either way. Chosen by
+# measurement on Hallway, Hallway2 and RockSample_7_8 (benchmarks/offline.py).
 UPPER_START_S = 2.0
 upper_trajectory = jax.jit(trajectory_update, static_argnames=(
     "support", "window", "sequential", "k", "tail_support", "tail_k"))
@@ -116,7 +117,7 @@ def tighten_upper(model: Any, saw: UpperPoints, bound: Sawtooth, traj_b: jax.Arr
     new points to ``saw`` and
     returns the bound at ``b0``. The trajectories are sliced on the host and
     copied back, and the caller builds ``tail`` once: eager slices and
-    concatenations each compiled a small program."""
+    concatenations would each compile a small program."""
     traj_h = np.asarray(traj_b)[:, :n_up]
     traj_b = device_array(traj_h, np.float32)
     traj_ok = device_array(np.asarray(traj_ok)[:, :n_up], bool)

@@ -33,8 +33,8 @@ def fingerprints(alphas: np.ndarray) -> np.ndarray:
     and sortable by ``np.unique``): the bytes of ``FINGERPRINT`` evenly spaced
     entries, ``-0.0`` folded into ``0.0``. Equal rows have equal keys; rows with
     equal keys are compared whole, so the keys only narrow the search. Keying rows
-    by all their bytes took 43 ms for 900 RockSample_7_8 vectors of 12,800 entries
-    (a copy of each row), more than the rest of the dedupe."""
+    by all their bytes copies each row, which for long rows (RockSample_7_8's
+    12,800 entries) costs more than the rest of the dedupe."""
     N, S = alphas.shape
     cols = np.unique(np.linspace(0, S - 1, min(S, FINGERPRINT)).astype(np.int64))
     fp = np.ascontiguousarray(alphas[:, cols] + np.float32(0.0))
@@ -59,13 +59,12 @@ def dedupe(alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndar
     Rows are grouped by :func:`fingerprints` (``np.unique`` of the short keys)
     and each row of a group is compared with its group's first row in one array
     comparison; only rows that differ from it while sharing its key are compared
-    one by one. A row sort by ``np.unique(axis=0)`` took 3 s on 768 RockSample
-    vectors of 12,800 entries; comparing rows pairwise in Python (a dict of keys,
-    ``np.array_equal`` per pair) made 27,000 comparisons over a TagAvoid run, whose
-    trajectory backups return hundreds of copies of row 0: 0.22 s of 4.1 s.
-    Replaying one run's dedupes and archive additions (2026-12-20, medians of
-    five replays): TagAvoid seed 2, 36 calls, 325 -> 162 ms; RockSample_7_8
-    seed 1, 7 calls, 30.6 -> 34.6 ms (its rows are few and long)."""
+    one by one. A row sort (``np.unique(axis=0)``) is far slower on long rows such
+    as RockSample_7_8's, and comparing rows pairwise in Python is slow where a
+    batch holds many copies, as on TagAvoid, whose trajectory backups return
+    hundreds of copies of row 0: grouping by key and comparing in whole arrays
+    suits both, the many short repeats of TagAvoid most (on RockSample_7_8,
+    whose rows are few and long, it is about level with the pairwise loop)."""
     N = alphas.shape[0]
     if N == 0:
         return alphas, actions
@@ -74,9 +73,9 @@ def dedupe(alphas: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray, np.ndar
     lead = first[inv]                                   # each row's group's first row
     later = np.flatnonzero(lead != np.arange(N))
     # each row against its group's first row: a large group's rows against that
-    # row broadcast (gathering a copy of it for each of 323 RockSample_7_8 rows
-    # made the comparison five times slower), the rest in one comparison (a call
-    # per group cost more for TagAvoid's hundreds of pairs)
+    # row broadcast (gathering a copy of the long first row for each member is
+    # several times slower on RockSample_7_8), the rest in one comparison (a call
+    # per group costs more for TagAvoid's hundreds of pairs)
     leads, sizes = np.unique(lead[later], return_counts=True)
     big = np.isin(lead[later], leads[sizes >= 8])
     same = np.zeros(later.size, bool)
@@ -106,13 +105,14 @@ class VectorArchive:
     such a ``V`` earns at least ``V(b)`` from every belief ``b``, and ``V`` is at
     least the sweeps' lower bound, whose set is a subset. Perseus's own set keeps
     only the vectors that win somewhere on the belief set, and off the set its
-    greedy choice can earn less than the bound (RockSample_7_8, 2,000 episodes:
-    20.65 +- 0.15 against a bound of 21.12).
+    greedy choice can earn less than the bound (on RockSample_7_8 its mean
+    return falls below the bound by more than its standard error).
 
     Rows are indexed by fingerprint; an added batch is deduplicated
     (:func:`dedupe`), looked up by key, and compared with the rows found in one
     array comparison. Each batch's new rows are kept as one block (a growing
-    array copied RockSample_7_8's 12,800-entry rows at every doubling)."""
+    array would copy every row, 12,800 entries each on RockSample_7_8, at every
+    doubling)."""
 
     def __init__(self) -> None:
         self._index: dict[bytes, list[int]] = {}
@@ -168,15 +168,15 @@ def belief_buffer(buf: jax.Array | None, n_dev: int, pending: list, b0: np.ndarr
     (padded to a power-of-two count, at least 64, so the update compiles a few
     times per run). The list is emptied. The beliefs stay on the device: the
     expansion's float32[H, K, S] trajectories are written straight from its
-    output. Building and uploading the whole buffer had taken 0.23 s per sweep
-    on RockSample_7_8 (1,600 x 12,800); copying each expansion's new beliefs
-    to the host, one array per belief, and back (2026-12-22, seeds 0-4 warm)
-    about 40 ms of each run of 0.6-1.8 s."""
+    output, so a sweep neither rebuilds and uploads the whole buffer (1,600 x
+    12,800 floats on RockSample_7_8) nor copies each expansion's new beliefs to
+    the host, one array per belief, and back; both are a visible share of a
+    short run on a model with long beliefs."""
     if buf is not None and buf.shape[0] != cap:
         raise ValueError(f"the belief buffer has {buf.shape[0]} rows, expected {cap}")
     if buf is None:
         # copies of b0 made on device, then the beliefs written in: uploading the
-        # whole buffer took 0.12 s on RockSample_7_8 (1,600 x 12,800 floats)
+        # whole buffer would copy every row (1,600 x 12,800 floats on RockSample_7_8)
         buf, n_dev = broadcast_rows(device_array(b0, np.float32), cap), 1
     for src, rows in pending:
         rows = np.asarray(rows, np.int64)
@@ -246,8 +246,8 @@ def support_buffer(sup_buf: tuple | None, buf: jax.Array, n_old: int, n_new: int
         return None
     if sup_buf is None or sup_buf[2] != k or sup_buf[0].shape[0] != buf.shape[0]:
         # every row past ``n_new`` is a copy of the last (``b0``): its top_k is
-        # broadcast, and only the rows before are computed (RockSample_7_8: the
-        # top_k of the whole 1,600 x 12,800 buffer took 56 ms)
+        # broadcast, and only the rows before are computed (the top_k of a whole
+        # buffer is costly on long beliefs: 1,600 x 12,800 on RockSample_7_8)
         if not copies_after or n_new == 0 or n_new >= buf.shape[0]:
             return (*top_k(buf, k), k)
         vals, idxs = last_row_top_k(buf, k, buf.shape[0])
@@ -269,6 +269,6 @@ def transpose(x: jax.Array) -> jax.Array:
 @jax.jit
 def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``jax.random.split(key)`` as a pair, in one program (split, then unpacking
-    the result, compiled two on a cold start)."""
+    the result eagerly, compiles two on a cold start)."""
     a, b = jax.random.split(key)
     return a, b

@@ -72,20 +72,20 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         sweep alone that leaves the lower bound at ``b0`` unchanged (within
         ``tol (1 - g)``). ``None`` (default): :func:`default_exploration`'s,
         ``"auto"`` where every state emits few observations (TagAvoid), 1
-        otherwise. Measured, 60 s on one core: sweeps alone move
-        TagAvoid's bound (SARSOP's 1 s bound after 18.6 s with 2, 46.4 s with 1)
-        and never RockSample_7_8's (its 1 s bound after 32 s with 1, 51 s with 2).
+        otherwise: sweeps alone move TagAvoid's bound, so a second sweep
+        brings its bounds sooner, and never RockSample_7_8's, where a second
+        sweep only delays the next expansion (chosen by measurement on both,
+        ``benchmarks/offline.py``).
       batch: beliefs backed up at once inside a sweep (larger: fewer steps, more
         redundant vectors).
       trajectory_backups: after each expansion, back up the new trajectories'
         beliefs from their last step to their first (carries value back along a
         whole trajectory at once), then ``b0`` (unless it is wider than the
-        support), before the Perseus sweep. Backing up ``b0`` in the pass
-        rather than in the sweep after it: RockSample_7_8, seeds 0-9, four
-        alternating runs of each, time to SARSOP's 1 s bound summed over the
-        seeds 10.4-12.9 s -> 10.1-11.2 s (medians over seeds 0-4 1.07-1.45 s
-        -> 1.07-1.18 s); Hallway, Hallway2 and TagAvoid (whose ``b0`` is wide)
-        level.
+        support), before the Perseus sweep. ``b0`` is backed up in the pass
+        rather than left to the sweep after it: its new vector raises the bound
+        at ``b0`` a sweep earlier, which brings RockSample_7_8's first bounds
+        slightly sooner and leaves Hallway, Hallway2 and TagAvoid (whose ``b0``
+        is wide) unchanged.
       sparse_beliefs: score vectors only on the supports of the beliefs and of
         their predictions (exact, and ``S / support`` times cheaper where beliefs
         are concentrated, as in RockSample or Tag). The support is one static
@@ -104,42 +104,44 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         non-zero entries (at most ``S / 16``, and ``S >= 256``) as successor lists
         (:func:`~pomdpjax.models.to_sparse`; TagAvoid: 5 of 870): the same
         vectors up to round-off, and prediction and expectation cost ``O(S K)``
-        instead of ``O(S^2)`` (TagAvoid: an expansion and its sweep 2.5 s -> 1.2 s).
+        instead of ``O(S^2)`` (on TagAvoid, a large share of an expansion and
+        its sweep).
       keep_all_vectors: back up against every vector ever built instead of only
-        the sweep's winners (a higher bound per sweep, slower sweeps: measured warm
-        on 2026-12-18, against the default's figures of the same morning,
-        RockSample_7_8's 10 s bound 8.2 s -> 15.2 s, Hallway's 1 s bound 0.53 s ->
-        8.7 s, TagAvoid's 1 s bound 5.2 s either way).
+        the sweep's winners (a higher bound per sweep, slower sweeps: the slower
+        sweeps outweigh the gain on RockSample_7_8 and, by far, on Hallway, and
+        TagAvoid reaches its bounds as soon either way; hence off by default).
       policy_vectors: the returned policy's vectors. ``"all"`` (default): every
         distinct vector the run built (:class:`VectorArchive`); its value function
         is uniformly improvable (``V <= H V`` at every belief), so the greedy policy
         earns at least the lower bound from ``b0`` and at least ``V(b)`` from every
-        belief, on the belief set or off it. Measured, to SARSOP's 60 s bound: 514
-        vectors against 175 kept by the sweeps (RockSample_7_8), 8,956 against 516
-        (TagAvoid), 8,159 against 467 (Hallway). ``"final"``: the last sweep's set
-        alone (smaller; its greedy policy can earn less than the bound off the
-        belief set: RockSample_7_8 20.65 +- 0.15 against 21.12, 2,000 episodes).
+        belief, on the belief set or off it. It holds several times the last
+        sweep's vectors (RockSample_7_8), up to more than ten times as many
+        (TagAvoid, Hallway). ``"final"``: the last sweep's set alone (smaller;
+        its greedy policy can earn less than the bound off the belief set, as
+        on RockSample_7_8).
       eps_random, p_upper: probabilities of a random action and of the upper bound's
         (the FIB's) greedy action during expansion (otherwise the lower
         bound's). ``p_upper=None`` (default): :func:`default_exploration`'s, 0.3
         where every state emits few observations (TagAvoid), 0.5 otherwise, at
-        most ``1 - eps_random``. Measured on
-        one core (seed 0, time to SARSOP's 1 s lower bound): ``eps_random`` 0.2 ->
-        0.05 took TagAvoid 12.3 s -> 9.4 s, Hallway 1.14 s -> 0.81 s, RockSample_7_8
-        over 60 s -> 24 s, Hallway2 0.26 s -> 0.43 s; with 0 RockSample_7_8 stalled
-        at 19.03.
+        most ``1 - eps_random``. ``eps_random``'s default 0.05 was chosen by
+        measurement on TagAvoid, Hallway, Hallway2 and RockSample_7_8
+        (``benchmarks/offline.py``): more random actions delay TagAvoid's and
+        Hallway's bounds and most of all RockSample_7_8's (Hallway2 alone
+        gains a little from them), and with none RockSample_7_8's lower bound
+        stalls below SARSOP's.
       root_children, corner_beliefs: beliefs in the set from the start, besides
         ``b0``: its children (every action, every observation) and the point
         mass of every live state (``None``: where they fill at most half of
         ``max_beliefs``); see :func:`initial_beliefs`. With them, and with
-        ``b0`` and the wide beliefs backed up in every sweep, TagAvoid reached
-        SARSOP's 1 s bound after a median of 0.82 s against 2.36 s (seeds 0-7).
+        ``b0`` and the wide beliefs backed up in every sweep, TagAvoid reaches
+        SARSOP's bounds much sooner: its first expansions otherwise find few
+        of the beliefs its early backups need.
       upper_bound: ``"sawtooth"`` (the FIB and a sawtooth bound that tightens
         as the solver runs), ``"fib"`` (the FIB with a lookahead at ``b0`` only)
         or ``"auto"`` (default: the sawtooth where beliefs are concentrated, a
         predicted support of at most ``S / 2``, or ``S <= 256``; TagAvoid's spread
-        beliefs over 870 states keep the FIB, where the sawtooth's first round
-        took 25 s).
+        beliefs over 870 states keep the FIB: there a sawtooth round, whose
+        ratios cost ``O(U S)`` per successor, outlasts a usual time limit).
       upper_share: the largest share of the solving time (compilation
         excluded; counted from the end of the first sweep, and at least 2 s of
         solving from the start) spent on the
@@ -147,9 +149,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         at the point masses and at ``b0``. Being a
         share of seconds, it makes the schedule depend on the clock: with the
         sawtooth on, two runs with the same seed can take different paths
-        (RockSample_7_8 took 5 or 6 sweeps to its final bound from one warm run
-        to the next). A share of backups instead was deterministic but
-        misjudged their costs (Hallway's 10 s bound 1.0 s -> 5.7 s); with
+        (on RockSample_7_8 the number of sweeps to the final bound varies by
+        one between runs). A share counted in backups would be deterministic,
+        but backups' costs differ too widely for a count to budget them (on
+        Hallway it delays the 10 s bound several times over); with
         ``upper_bound="fib"`` the run depends on the seed alone.
       upper_trajectories: trajectories per expansion that follow HSVI's rule
         (upper-greedy action, observation drawn in proportion to its weighted
@@ -320,7 +323,7 @@ class Run:
         self.support = support_bucket(self.max_support, S) if self.sparse_beliefs else None
         if upper_bound == "auto":
             # the sawtooth's ratios cost O(U S) per successor on spread beliefs over
-            # many states: TagAvoid's first round took 25 s (its FIB stays)
+            # many states: a TagAvoid round outlasts a usual time limit (its FIB stays)
             upper_bound = "sawtooth" if (self.support is not None or S <= UPPER_K) else "fib"
         self.saw = UpperPoints(self.q_up) if upper_bound == "sawtooth" else None
         self.upper_s = 0.0         # seconds spent on sawtooth backups
@@ -496,8 +499,8 @@ class Run:
         self.bound = bound = self.saw.bound() if self.tighten else None
         kk = upper_k(self.support, self.S)
         # the set transposed once, for the simulation's and the trajectory
-        # backup's row gathers (each had transposed it: 5-11 ms a time on
-        # RockSample_7_8's 256-512 x 12,800 sets)
+        # backup's row gathers (rather than by each: a transpose of
+        # RockSample_7_8's 256-512 x 12,800 sets is not negligible)
         self.al_pad_t = transpose(self.al_pad) if self.support is not None else None
         out = simulate_beliefs(
             self.model, k, (self.al_pad, self.ac_pad), self.q_up, self.b0_j,
@@ -543,7 +546,7 @@ class Run:
                         self.max_b = default_max_beliefs(model, num_obs=self.obs_support)
         if capacity(self.n_al, self.min_cap) != self.cap_a:
             # a capacity raised by the observation count above: the trajectory
-            # backup takes it already (TagAvoid: one compilation fewer, 1.3 s)
+            # backup takes it already (TagAvoid: one compilation fewer)
             self.cap_a = capacity(self.n_al, self.min_cap)
             self.al_pad, self.ac_pad = pad_set(self.alphas, self.actions, self.cap_a)
             self.al_pad_t = None
@@ -576,9 +579,8 @@ class Run:
         self.archive.add(self.alphas, self.actions, distinct=True)
         # the set with its new vectors is a valid lower bound already:
         # where they raise b0's value, it is recorded (and a target met)
-        # now, not after the sweep. RockSample_7_8, seeds 0-9, the two
-        # alternating seed by seed in one process: 5 of 10 runs met
-        # SARSOP's 1 s bound here, sum of times 11.27 -> 10.66 s
+        # now, not after the sweep (on RockSample_7_8 about half the runs meet
+        # SARSOP's 1 s bound here, a sweep earlier)
         traj_lower = self.lower_at_b0(new_a)
         if traj_lower > self.lower:
             self.lower = traj_lower
@@ -597,8 +599,8 @@ class Run:
         # The belief buffer has its final size from the start and the vector buffer
         # doubles from min_cap: a handful of compilations per run (compilation, not
         # arithmetic, dominates small problems on a CPU).
-        # a multiple of 64 rows: with 1,550 (RockSample_7_8's cap) a sweep over 83
-        # beliefs took 1.9-3.0 s, with 1,536 or 1,600 rows 0.34-0.37 s
+        # a multiple of 64 rows: XLA:CPU runs the sweep several times slower on a
+        # buffer of an odd row count such as RockSample_7_8's cap of 1,550
         cap_m = -(-self.max_b // 64) * 64
         cap_a = capacity(n_al, self.min_cap)
         n_before = self.n_dev   # a rebuilt buffer has a new size: its top_k is redone whole
@@ -648,15 +650,16 @@ class Run:
                 else np.zeros(0, np.int64))
         if rows.size:
             # without wide beliefs (RockSample_7_8) the sweep has no dense
-            # branch: 1.9 s to compile instead of 2.8 s, three times a run
+            # branch and compiles faster, a gain at each of its few compilations a run
             wide = np.zeros(cap_m, bool)
             wide[rows] = True
             wide_idx = np.zeros(capacity(max(1, rows.size), 16), np.int32)
             wide_idx[:rows.size] = rows
             wide, wide_idx = device_array(wide, bool), device_array(wide_idx, np.int32)
             # the wide beliefs' own batches: a power of two, at least 8 (TagAvoid has
-            # 2 to 4 wide beliefs: sized to their count, the sweep compiled twice,
-            # 3.3 s each on a 2-core host; a dense backup of 8 rows costs ~2 ms)
+            # 2 to 4 wide beliefs: sized to their count, the sweep would recompile
+            # as the count changes, seconds each time, while a dense backup of 8
+            # rows costs milliseconds)
             wide_batch = capacity(max(1, rows.size), 8)
         always = np.zeros(cap_m, bool)
         always[0] = True

@@ -63,15 +63,16 @@ def simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
             bv, bi = support_values(b, sup)
             a_low = actions[argmax(rows_dot(bv, bi, alphas_t))]
             # the FIB's greedy action on the support as well (exact; the dense
-            # product [K, S] x [S, A] was a quarter of each step on RockSample_7_8)
+            # product [K, S] x [S, A] would be a large share of each step on
+            # RockSample_7_8)
             a_up = argmax(rows_dot(bv, bi, q_upper_t))
         else:
             # the lower bound's greedy action from each belief's ``support``
             # largest entries (exact where they hold its support, as on
             # RockSample, whose supports never grow along a trajectory;
-            # otherwise a near-greedy choice, which only steers the expansion):
-            # RockSample_7_8's expansion against 64 vectors 87-94 -> 68-73 ms,
-            # against 256 vectors 125-132 -> 90-102 ms
+            # otherwise a near-greedy choice, which only steers the expansion),
+            # cheaper than the dense product on RockSample_7_8, the more so the
+            # more vectors
             bv, bi = jax.lax.top_k(b, support)                        # [K, k]
             a_low = actions[argmax(rows_dot(bv, bi, alphas_t))]
         if a_up is None:
@@ -88,8 +89,8 @@ def simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
             pred = jax.vmap(model.predict)(b, a)                      # [K, S']
         else:
             # dense: every action's prediction, then a select; predicting with
-            # each trajectory's own action gathered a copy of T[a] per trajectory
-            # (TagAvoid: 48 MB per step, 0.75 s -> 0.29 s per expansion)
+            # each trajectory's own action would gather a copy of T[a] per
+            # trajectory (TagAvoid: 48 MB per step)
             preds = jax.vmap(lambda ai: predict_all(model, b, ai), out_axes=1)(
                 jnp.arange(A, dtype=jnp.int32))                       # [K, A, S']
             pred = jnp.take_along_axis(preds, a[:, None, None], axis=1)[:, 0]
@@ -139,7 +140,8 @@ def max_pred_support(model, beliefs):
     Sparse models (``K`` successors per state): ``K`` times the largest support of
     a belief, which is exact for deterministic transitions (``K = 1``, RockSample)
     and costs one pass over the beliefs; predicting every belief under every action
-    instead took 15 s for 640 RockSample beliefs. Dense models: the exact count."""
+    instead costs seconds for RockSample's 640 trajectory beliefs. Dense models:
+    the exact count."""
     if hasattr(model, "num_successors"):
         return sparse_support_bound(beliefs, int(model.num_successors))
     return dense_pred_support(model, beliefs)
@@ -240,9 +242,9 @@ def default_max_beliefs(model: Any, flops: float = 8e11, num_obs: int | None = N
     Hallway2 8,192). ``num_obs``: the observations a backup scores, when fewer
     than the model's (``obs_support``; TagAvoid with 2: 8,192).
 
-    Measured on TagAvoid (60 s, 2 idle cores): the earlier budget of 1.5e11 (1,072
-    beliefs) filled the set and stalled at -6.488 after 49 s; 2,500 beliefs reached
-    -6.260 in 61 s."""
+    The budget was chosen by measurement on TagAvoid (``benchmarks/offline.py``):
+    with a budget about a fifth as large (some 1,000 beliefs) the set fills and
+    the lower bound stalls well short of the one about 2,500 beliefs reach."""
     cost = model.num_actions * (num_obs or model.num_obs) * model.num_states
     return int(min(8192, max(64, math.sqrt(flops / cost))))
 
@@ -257,10 +259,10 @@ def belief_keys(beliefs: jax.Array) -> jax.Array:
     backups); two different rows share both keys only where both projections
     of their difference vanish to float32 precision (about ``2^-23`` of the
     sum each), and such a collision only keeps a belief out of the set. On
-    device, as a matrix product: rounding and hashing RockSample_7_8's 640
-    trajectory beliefs of 12,800 entries on the host, as bytes, took 76 ms (up
-    to 135 ms within a run); this takes about 6 ms, and an integer hash
-    (``sum q_s m_s mod 2^32``) on device 37 ms."""
+    device, as a matrix product: rounding and hashing the rows on the host, as
+    bytes, and an integer hash (``sum q_s m_s mod 2^32``) on device are both
+    several times slower on long beliefs (RockSample_7_8's 640 trajectory
+    beliefs of 12,800 entries)."""
     q = jnp.round(jnp.clip(beliefs, 0.0, 1.0) * 1e6)                      # [M, S]
     r = jax.random.uniform(jax.random.key(0x5EED), (beliefs.shape[-1], 2), jnp.float32,
                            1.0, 2.0)
@@ -299,7 +301,7 @@ def initial_beliefs(model: Any, b0: jax.Array, max_beliefs: int, root_children: 
       at most ``A O``), when they fill at most a quarter of ``max_beliefs``. The
       bound at ``b0`` is its backup over them, and an expansion's trajectories
       reach only some of them (TagAvoid: 24 trajectories against 29 robot
-      cells), so the others were valued by whichever vector happened to fit.
+      cells), so the others would be valued by whichever vector happens to fit.
     - ``corner_beliefs``: the point mass of every live state. ``None`` (auto):
       where the live states fill at most half of ``max_beliefs`` (Tiger, Hallway,
       Hallway2, TagAvoid; not RockSample_7_8's 12,800 states); ``True``: always
@@ -308,12 +310,11 @@ def initial_beliefs(model: Any, b0: jax.Array, max_beliefs: int, root_children: 
       is then valued by a vector backed up there, not by the blind bound: the
       trajectory backups carry those values back to the first tagging plans.
 
-    Measured warm on TagAvoid (2026-12-20, 07:35-07:50 UTC, a slow host, seeds
-    0-7, one process per setting, alternating): to SARSOP's 1 s / 60 s bounds,
-    medians 2.36 / 4.65 s without either and without the sweeps' ``always``
-    rows (:func:`perseus_sweep`), 1.02 / 1.48 s with the corners and those rows,
-    0.82 / 1.35 s with all three (worst seeds 1.00 / 2.06 s). Hallway, Hallway2
-    and RockSample_7_8 moved within the noise (seeds 0-5 or 0-7)."""
+    With both, and with the sweeps' ``always`` rows (:func:`perseus_sweep`),
+    TagAvoid reaches SARSOP's 1 s and 60 s bounds in a fraction of the time it
+    needs without them, the corners and ``always`` rows giving most of the
+    gain; on Hallway, Hallway2 and RockSample_7_8 they make no difference
+    beyond the noise (measured with ``benchmarks/offline.py``)."""
     S = model.num_states
     t = getattr(model, "terminal", None)
     term = np.zeros(S, bool) if t is None else np.asarray(t, bool)
@@ -347,56 +348,33 @@ def default_exploration(obs_per_state: int | None) -> tuple[int, float, int | st
     that leaves the lower bound at ``b0`` unchanged; a trajectory's depth is
     ``horizons / (1 - g)`` steps): ``(24, 0.3, "auto", 1.5)`` where every state
     emits few observations (``observations_per_state`` not ``None``, as in
-    TagAvoid: backups score few observations, so more beliefs per expansion
-    cost little; an expansion and its sweep took 0.13-0.16 s with 24 against
-    0.10-0.13 s with 16), ``(8, 0.5, 1, 2.0)`` otherwise.
+    TagAvoid), ``(8, 0.5, 1, 2.0)`` otherwise.
 
-    Depth (2026-12-21, warm, seeds 0-9 or 0-7, the depths alternating seed by
-    seed in one process, each seed's faster of two runs): TagAvoid's 1 s bound
-    took a median of 0.76 s (sum over seeds 8.57 s) with 40 steps (2 / (1 -
-    g)), 0.67 s (6.67 s) with 35 and 0.65 s (6.65 s) with 30; to its 1 / 10 /
-    60 s bounds over seeds 0-7, 0.85 / 1.11 / 1.17 s (sums 7.0 / 8.9 / 10.3 s)
-    with 40 and 0.63 / 0.75 / 1.07 s (5.6 / 7.0 / 9.4 s) with 30. Its
-    trajectories' last steps carry little value (0.95^30 = 0.21) and cost a
-    quarter of each expansion and trajectory backup. RockSample_7_8, whose
-    plans walk to rocks and out, was level with 30 (median 1.05 s against 1.04
-    s) and slower with 35 (1.30 s): it keeps 40.
+    Chosen by measurement of the times to SARSOP's 1 s / 10 s / 60 s bounds on
+    TagAvoid, RockSample_7_8, Hallway and Hallway2 (``benchmarks/offline.py``,
+    several seeds per setting). The reasons, setting by setting:
 
-    Measured warm, medians of the times to SARSOP's 1 s / 10 s / 60 s bounds
-    over seeds (one process, specs alternating seed by seed):
-
-    - TagAvoid (2026-12-19, seeds 0-5): 2.57 / 3.63 / 4.29 s with 16
-      trajectories, 1.34 / 1.96 / 3.06 s with 24, 2.12 / 2.81 / 4.32 s with 32
-      (its 1 s bound over seeds 0-7: 2.35 and 2.26 s with 16 and 20, 1.31 s
-      with 24, 1.50 s with 32). With ``p_upper`` 0.5 (2026-12-20, seeds 0-7, a
-      slower host) its 1 s bound took 3.72 s against 3.78 s (mean 4.71 against
-      4.06 s), and 5.87 s with 16 trajectories as well: so 24 and 0.3.
-    - RockSample_7_8 (2026-12-20, seeds 0-7, its 1 s bound): 16 trajectories
-      and 0.3 (the settings before) 3.91 / 4.85 s in two runs, 0.5 alone 2.10 /
-      3.96 s, 8 trajectories alone 1.89 / 4.00 s, both 1.41 / 2.23 s (worst
-      seed 2.1 / 4.6 s); with 8 trajectories, ``p_upper`` 0.3 / 0.4 / 0.6
-      took 4.18 / 4.49 / 2.50 s, and with 0.5, 4 / 6 / 12 trajectories took
-      3.20 / 2.41 / 1.81 s. Over seeds 0-5 to all three bounds: 5.25 / 6.01 /
-      7.52 s before, 2.15 / 5.85 / 7.15 s with 8 and 0.5. (Earlier, with 0.3:
-      24 trajectories 2.13 / 5.16 / 5.50 s against 16's 2.16 / 3.34 / 4.35 s.)
-      Its FIB's greedy action heads for the rocks while the early lower bound
-      only knows to leave; fewer trajectories per expansion update the lower
-      bound's greedy action more often.
-    - Hallway (seeds 0-5): 0.43 / 0.92 / 1.75 s before, 0.48 / 0.94 / 1.39 s
-      with 8 and 0.5; Hallway2 0.20 / 0.43 / 0.70 s and 0.23 / 0.30 / 0.68 s.
-    - On Tag's model with the opponent moving away with probability 0.5 or
-      0.95 (also one observation per state) 24 trajectories were level with 16
-      (lower bounds at 1, 2 and 4 s within 0.1 of each other, medians over six
-      seeds).
-    - One sweep per expansion from the start, not two until a sweep alone
-      leaves the bound unchanged (2026-12-20, with 8 trajectories and 0.5):
-      RockSample_7_8, whose bound only the trajectory backups move, reached
-      its 1 s bound after a median of 2.40 s against 3.61 s over seeds 0-7,
-      and over seeds 0-5 its 1 / 10 / 60 s bounds after 1.78 / 5.24 / 7.21 s
-      against 2.30 / 6.57 / 6.94 s (a comparison on 2026-12-19, with 16
-      trajectories: 1.99 s against 3.38 s). Hallway 0.42 / 0.88 / 1.36 s
-      against 0.43 / 0.86 / 1.45 s, Hallway2 0.21 / 0.32 / 0.73 s against
-      0.24 / 0.32 / 0.70 s. TagAvoid, whose sweeps alone do move its bound,
-      4.98 s against 4.39 s (seeds 0-7, the day's slowest host): it keeps
-      the rule."""
+    - Trajectories. Where every state emits few observations the backups score
+      few of them, so more beliefs per expansion cost little: on TagAvoid 24
+      trajectories bring the bounds sooner than 16, 20 or 32 (on Tag's model
+      with the opponent moving away with probability 0.5 or 0.95, also one
+      observation per state, 24 and 16 are level). Otherwise 8: on
+      RockSample_7_8 the FIB's greedy action heads for the rocks while the
+      early lower bound only knows to leave, and fewer trajectories per
+      expansion update the lower bound's greedy action more often (4, 6, 12
+      and 16 are all slower there); Hallway and Hallway2 barely depend on it.
+    - ``p_upper``. 0.5 on RockSample_7_8, where following the FIB leads the
+      expansion to the rocks (with 8 trajectories 0.3, 0.4 and 0.6 are
+      slower; 8 trajectories and 0.5 together gain more than either alone).
+      On TagAvoid 0.5 gains nothing over 0.3 and is worse on average, so 0.3.
+    - Depth. On TagAvoid (``g = 0.95``) the last steps of a trajectory of
+      ``2 / (1 - g)`` = 40 steps carry little value (``0.95^30 = 0.21``) and
+      cost a quarter of each expansion and trajectory backup, so 30 steps
+      bring its bounds sooner (35 lies between). RockSample_7_8, whose plans
+      walk to rocks and out, gains nothing from 30 steps and loses with 35:
+      it keeps ``2 / (1 - g)``.
+    - Sweeps per expansion. One from the start where only the trajectory
+      backups move the bound, as on RockSample_7_8, which "auto" delays
+      (Hallway and Hallway2 are level either way); "auto" on TagAvoid, whose
+      sweeps alone do move its bound."""
     return (8, 0.5, 1, 2.0) if obs_per_state is None else (24, 0.3, "auto", 1.5)

@@ -24,8 +24,7 @@ def predict_all(model, beliefs, a, live: bool = False):
     0 on terminal states), so lists made for live states only serve too.
     Otherwise successor lists with at least 16 beliefs scatter rows of
     ``beliefs.T`` (``[S', M]``) rather than one belief at a time: XLA:CPU
-    scatters contiguous rows faster (32 beliefs: RockSample_7_8 1.95 -> 1.00
-    ms, TagAvoid 0.77 -> 0.23 ms)."""
+    scatters contiguous rows markedly faster (RockSample_7_8, TagAvoid)."""
     if (isinstance(model, Predecessors) and (model.prev_exact or live)
             and beliefs.shape[0] >= 16):
         return gather_predecessors(model, beliefs.T, a).T
@@ -43,8 +42,8 @@ def argmax(x: jax.Array) -> jax.Array:
     """int32 ``argmax`` over the last axis (first maximum, like ``jnp.argmax``).
 
     Written as a max and a min over indices: XLA:CPU lowers ``jnp.argmax`` to a
-    variadic reduction about 4x slower (0.56 ms vs 0.14 ms on ``[16, 21, 512]``,
-    and it is the largest cost of a Hallway backup). Rows with a NaN give the last
+    variadic reduction several times slower, which would be the largest cost of
+    a Hallway backup (``[16, 21, 512]`` scores). Rows with a NaN give the last
     index (the solver rejects non-finite vectors anyway)."""
     mx = jnp.max(x, axis=-1, keepdims=True)
     io = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1)
@@ -67,19 +66,18 @@ def rows_dot(w: jax.Array, idx: jax.Array, table_t: jax.Array) -> jax.Array:
     it is a loop over the ``K`` indices instead, each trip gathering ``M`` rows
     and adding them into the ``[M, ..., N]`` result, so the ``[M, K, N]`` gather
     is never formed: XLA:CPU writes it out whole and reads it back (64 x 256 x
-    512 floats are 33 MB). Measured on a 2-core host (one weight row, then two;
-    the loop's time first): ``K = 256``, ``N = 512``, ``M = 64``: 19.1 ->
-    1.5 ms and 14.3 -> 3.0 ms; ``N = 256``, ``M = 256``: 35.4 -> 1.8 ms and
-    34.7 -> 3.9 ms; ``N = 64``, ``M = 64``: 1.9 -> 0.29 ms, but 0.78 -> 1.1 ms
-    with two rows (each trip's small multiply costs more than the small gather
-    saves), hence the larger threshold for several rows. With every action of
-    a group batched (:func:`point_backup`'s vmap) the weights gain a leading
-    axis that this function does not see: below the thresholds the einsum
-    over rows gathered once for the group is kept (RockSample_7_8's trajectory
-    backups of 8 beliefs, with its group of eight checks, were 2.4x slower with
-    the loop); above them the batched loop, which gathers each trip's rows once
-    for the group, beats a loop over its actions (:func:`vectorise_actions`:
-    32 beliefs against 512 vectors 19.0 -> 11.3 ms). The sum runs in another order:
+    512 floats are 33 MB). On large gathers (``K = 256`` with ``N`` and ``M``
+    in the hundreds) the loop is many times faster, with one weight row or
+    two; on small ones (``K = 256``, ``N = M = 64``) it is faster with one
+    weight row but slower with two (each trip's small multiply costs more than
+    the small gather saves), hence the larger threshold for several rows. With
+    every action of a group batched (:func:`point_backup`'s vmap) the weights
+    gain a leading axis that this function does not see: below the thresholds
+    the einsum over rows gathered once for the group is kept (the loop would
+    make RockSample_7_8's trajectory backups of 8 beliefs, with its group of
+    eight checks, over twice as slow); above them the batched loop, which
+    gathers each trip's rows once for the group, beats a loop over its actions
+    (:func:`vectorise_actions`). The sum runs in another order:
     scores move by round-off, and every vector built from them is a lower bound
     either way."""
     M, K = idx.shape
@@ -133,13 +131,13 @@ def point_backup(model: Any, beliefs: jax.Array, alphas: jax.Array, actions: jax
         from the picked vectors' entries at those ``k`` observations per state
         instead of all ``O`` (exact; TagAvoid, ``k = 1`` of 30).
       obs_lists: with ``obs_per_state``, :func:`observation_lists` when the caller has
-        it (loops compute it once: inside a loop body XLA:CPU sorted ``O`` again
-        on every trip, 16% of a TagAvoid trajectory backup); computed when
-        ``None``.
+        it (loops compute it once: inside a loop body XLA:CPU sorts ``O`` again
+        on every trip, a noticeable share of a TagAvoid trajectory backup);
+        computed when ``None``.
       belief_support: with ``support``, ``jax.lax.top_k(beliefs, support)``
         when the caller has it (the sweep keeps it for its whole belief set:
-        XLA:CPU's top_k of 32 x 12,800 entries took 5.5 ms per step on
-        RockSample_7_8); computed when ``None``.
+        XLA:CPU's top_k of 32 x 12,800 entries at every step is a visible cost
+        on RockSample_7_8); computed when ``None``.
 
     Returns:
       ``(new_alphas float32[M, S], new_actions int32[M], new_values float32[M],
@@ -208,15 +206,14 @@ def predicted(ctx: BackupInputs, a: Any) -> tuple:
         # the successors of the belief's support entries, sorted, each state
         # counted once (two entries can move to one state): every non-zero
         # entry of the prediction is among them, so the scores are exact.
-        # RockSample_7_8: seven top_k over 12,800 entries per step were half
-        # of a trajectory backup (640 beliefs, one core: 705 -> 427 ms)
+        # RockSample_7_8: top_k over 12,800 entries for each of its seven
+        # predictions per step would be a large share of a trajectory backup
         idx = jnp.sort(model.next_states[a][ctx.b_idx, 0], axis=1)   # [M, K]
         first = first_of_runs(idx)
         if isinstance(model, Predecessors):
             # the prediction at those K states only, along their predecessor
             # lists (live ones serve: see predict_all), never over all S'
-            # states: RockSample_7_8, 8 beliefs, 0.15-0.18 -> 0.09-0.10 ms
-            # per action, 32 beliefs 0.37 -> 0.27-0.29 ms
+            # states (cheaper on RockSample_7_8 at 8 and at 32 beliefs)
             pred_c = predict_at(model, ctx.b_live, a, idx)
             return None, idx, jnp.where(first, pred_c, 0.0)
         pred = predict_all(model, ctx.b_live, a, live=True)          # [M, S']
@@ -251,7 +248,7 @@ def action_backup(ctx: BackupInputs, a: Any, shared: tuple | None = None) -> tup
         if oi is not None:
             o_c = jnp.take_along_axis(o_c, oi[:, None, :], axis=2)   # [M, K, k]
         # the successors on the prediction's support only, and the rows of the
-        # transposed set there (a row gather is about 8x faster than the
+        # transposed set there (a row gather is several times faster than the
         # column gather ``alphas[:, idx]`` on XLA:CPU)
         return rows_dot(jnp.swapaxes(o_c, 1, 2) * pred_c[:, None, :], idx, ctx.alphas_t)
 
@@ -291,7 +288,7 @@ def best_actions(ctx: BackupInputs, groups: tuple | None) -> tuple[jax.Array, ja
     if ctx.obs_support is None and vectorise_actions(model, M, ctx.alphas.shape[0],
                                                      ctx.support, groups):
         # small problems: all actions as one batch (a few large ops instead of a
-        # loop of many small ones; the loop's per-op overhead dominated Hallway)
+        # loop of many small ones; the loop's per-op overhead dominates Hallway)
         if groups is None or len(groups) == A:
             # [A, M, O], [A, M]
             pick_all, val_all = jax.vmap(lambda a: action_backup(ctx, a))(acts)
@@ -325,15 +322,13 @@ def best_actions(ctx: BackupInputs, groups: tuple | None) -> tuple[jax.Array, ja
     else:
         # a loop over each group's actions, sharing its prediction and support
         # (RockSample_7_8's eight checks), after one loop over the single
-        # actions. When it also shared the gathered rows ``alphas_t[idx]``
-        # (before :func:`rows_dot`), against 512 vectors, six runs each
-        # alternating in one process: its last sweep 450-612 -> 336-396 ms, a
-        # trajectory backup 369-468 -> 312-424 ms (a loop per single action
-        # instead had made the backup 10% slower). Without ``obs_support``,
-        # this path is taken where the batched one's gathers would pass 2^24
-        # floats (``M K N > 2^21`` with eight actions); from ``M K N = 2^22``
-        # :func:`rows_dot` loops over the support and never forms those rows,
-        # and between the two each action gathers its own.
+        # actions (one loop for all of them: a loop per single action makes
+        # the backup slower). The gathered rows ``alphas_t[idx]`` are not
+        # shared by a group. Without ``obs_support``, this path is taken where
+        # the batched one's gathers would pass 2^24 floats (``M K N > 2^21``
+        # with eight actions); from ``M K N = 2^22`` :func:`rows_dot` loops over
+        # the support and never forms those rows, and between the two each
+        # action gathers its own.
         singles = [g[0] for g in groups if len(g) == 1]
         if singles:
             carry, _ = jax.lax.scan(partial(per_action, None), carry,
@@ -357,12 +352,12 @@ def best_vectors(model: Any, O: jax.Array, R: jax.Array, term: jax.Array, alphas
     M, S = pick.shape[0], alphas.shape[1]
     gamma = model.discount
     # Only the best action's vector is built (A times fewer [M, O, S] gathers and
-    # expectations: a 16-belief backup on RockSample_7_8 75 -> 53 ms).
+    # expectations).
     if obs_per_state is None and O.shape[-1] <= UNROLL_OBS:
         # written out term by term, one row gather per observation: as a
-        # multiply-and-reduce over O, XLA:CPU handed it to YNNPACK (RockSample_7_8,
-        # O = 2: a trajectory backup of 640 beliefs 869 -> 705 ms, one core;
-        # Hallway, O = 21: a sweep 79 -> 67 ms)
+        # multiply-and-reduce over O, XLA:CPU hands it to YNNPACK, which is
+        # slower here (RockSample_7_8, O = 2: trajectory backups; Hallway, O = 21:
+        # sweeps)
         Ot = jnp.swapaxes(O, 1, 2)                                    # [A, O, S']
         fut = alphas[pick[:, 0]] * Ot[new_act, 0]
         for o in range(1, O.shape[-1]):
@@ -408,13 +403,12 @@ def vectorise_actions(model: Any, M: int, N: int, support: int | None,
     ``obs_support``: under ``vmap`` its ``lax.cond`` would run both branches.
 
     By groups, RockSample_7_8's eight checks (one group) predict and gather
-    their rows once instead of eight times a step, where its thirteen actions
-    had run as a loop: a trajectory backup of 640 beliefs against 256 vectors
-    224-268 ms -> 200-229 ms (2026-12-19, one process, alternating). Where
+    their rows once instead of eight times a step, which makes its trajectory
+    backups faster than a loop over its thirteen actions. Where
     :func:`rows_dot` loops over the support (``M K N`` from
     :data:`LOOP_ELEMENTS`) no rows are gathered and they are not counted: a
-    backup of 32 beliefs against 512 vectors then runs batched, 19.0 ->
-    11.3 ms."""
+    backup of 32 beliefs against 512 vectors then runs batched, faster than
+    the loop over actions."""
     A, O, S = model.num_actions, model.num_obs, model.num_states
     K = S if support is None else support
     rows = M * K * N

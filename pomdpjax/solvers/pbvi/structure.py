@@ -57,19 +57,17 @@ class Predecessors(SparseTabularPOMDP):
 
     Prediction is then a gather, ``p'[s'] = sum_j p[prev[s', j]] w[s', j]``,
     instead of a scatter-add over the successor lists. XLA:CPU's scatter is
-    slow where its output leaves the cache: the predicted supports of 640
-    TagAvoid beliefs under its five actions (:func:`widths_of`) took 44 ms
-    as a scatter and 1.3 ms as this gather (in-degree ``D = 6``). Only for
-    bounded in-degrees (:func:`with_predecessor_lists`).
+    slow where its output leaves the cache: for the predicted supports of
+    TagAvoid's trajectory beliefs under its five actions (:func:`widths_of`)
+    this gather (in-degree ``D = 6``) is over an order of magnitude faster than
+    the scatter. Only for bounded in-degrees (:func:`with_predecessor_lists`).
 
     ``prev_exact`` False: the lists hold only the transitions between live
     (non-terminal) states, and serve only the backups' predictions of live
     mass (:func:`predict_all` with ``live``); :meth:`predict` is then the
     scatter. RockSample_7_8's terminal states have thousands of predecessors
-    and its live states at most 2: the last sweep of a run to SARSOP's 1 s
-    bound (a 1,600-row buffer, 256 vectors) took 181-239 ms with the scatter
-    and 164-239 ms with these lists (medians of ten 208 and 182 ms,
-    2026-12-19, one process, alternating)."""
+    and its live states at most 2: with these lists its sweeps (a 1,600-row
+    buffer, 256 vectors) are slightly faster than with the scatter."""
 
     prev_states: Any = None
     prev_probs: Any = None

@@ -27,13 +27,13 @@ def sweep_rows(M: int, N: int, batch: int, mixed: bool) -> int:
     or eight batches, whichever is more (shapes the caller already has, so no
     new compilation), plus one batch (two with ``mixed``: a batch of narrow
     beliefs may end part-full before the wide ones): a sweep writes one batch
-    per step, and a step's vectors cover far more beliefs than its batch
-    (measured in 10 s runs: at most 0.75 times the input's rows on Tiger, the
-    Hallways and TagAvoid, 1.5 times in RockSample_7_8's first sweep, of 64).
-    With ``M + batch`` rows, RockSample_7_8's 1,632 x 12,800 floats were zeroed
-    and copied out in every sweep (warm, seeds 0-3: seconds in sweeps
-    RockSample_7_8 1.18-1.31 -> 1.00-1.08, TagAvoid 1.78-1.87 -> 1.48-1.65). A
-    sweep that fills its buffer stops with beliefs pending (``complete``
+    per step, and a step's vectors cover far more beliefs than its batch, so a
+    sweep's new set seldom outgrows its input (on Tiger, the Hallways and
+    TagAvoid it stays below the input's rows; RockSample_7_8's first sweep,
+    from 64 vectors, exceeds them, within twice). Sized ``M + batch``, the
+    output would be zeroed and copied out whole in every sweep (1,632 x 12,800
+    floats on RockSample_7_8), a visible share of RockSample_7_8's and
+    TagAvoid's sweep time. A sweep that fills its buffer stops with beliefs pending (``complete``
     False) and the caller keeps the old set as well (:func:`sweep_set`)."""
     return min(M, max(2 * N, 8 * batch)) + (2 * batch if mixed else batch)
 
@@ -72,32 +72,31 @@ def perseus_sweep(model, key, beliefs, valid, alphas, actions, batch: int,
         with any row: a dense value is right for every row). Why a batch of their
         own: TagAvoid has two wide beliefs (``b0`` among them) in thousands, and
         the dense backup of a whole batch of 32 rows (``[32 * 30, 870] x [870,
-        512]`` per action) had been the largest single cost of its sweeps.
+        512]`` per action) would be the largest single cost of its sweeps.
       belief_support: with ``support``, ``jax.lax.top_k(beliefs, support)``
         (:func:`support_buffer` keeps it up to date as rows are added); computed
-        when ``None``. XLA:CPU's top_k of RockSample_7_8's 1,600 x 12,800
-        buffer took 0.25-0.29 s per sweep, and again 5.5 ms per batch.
+        when ``None``, at the cost of a top_k of the whole buffer per sweep
+        (1,600 x 12,800 entries on RockSample_7_8) or of each batch's rows.
       pending_only: after each batch, score its vectors at the beliefs still
         pending only (default; a covered or backed-up belief stays so, so the
         sweep is the same), gathered in blocks of ``ROWS``, rather than at
-        every valid belief. TagAvoid's sweep over 3,488 beliefs (416 vectors,
-        13 batches): 87-112 ms -> 61-85 ms; RockSample_7_8's and Hallway's,
-        whose costs are their backups, unchanged (2026-12-19, one process,
-        alternating).
+        every valid belief. This speeds up sweeps over thousands of beliefs
+        in few batches, as TagAvoid's; RockSample_7_8's and Hallway's, whose
+        costs are their backups, are unchanged.
       always: ``None``, or bool[M]: beliefs backed up in every sweep, covered
         or not (the solver flags ``b0`` and the wide beliefs). In plain
         Perseus a belief covered by an old vector, which some other belief
         keeps, is never backed up again while that lasts; the wide ones, drawn
-        last, always were covered by then: TagAvoid's lower bound at ``b0``,
-        with the corner beliefs (:func:`initial_beliefs`), stayed at -6.5365
-        for 18 sweeps (seed 6) while one backup of ``b0`` against the vectors
-        built by then gave -6.014.
+        last, are always covered by then. Without ``always``, TagAvoid's lower
+        bound at ``b0``, with the corner beliefs (:func:`initial_beliefs`), can
+        stay unchanged for many sweeps while one backup of ``b0`` against the
+        vectors built by then would raise it well above.
       out: ``None``, or ``(float32[C, S], int32[C])`` (``C`` as below,
         :func:`sweep_rows`), buffers the new set is written into, donated: the
         caller passes the last sweep's outputs back, so no rows are zeroed or
-        allocated (rows past ``count`` keep what they held). RockSample_7_8's
-        1,056 x 12,800 output: zeroing it and the loop's copy of it had been
-        17-60 ms of each 170-290 ms sweep.
+        allocated (rows past ``count`` keep what they held). On RockSample_7_8's
+        1,056 x 12,800 output, zeroing it and the loop's copy of it would be a
+        sizeable share of each sweep.
 
     Returns:
       ``(new_alphas float32[C, S], new_actions int32[C], count, complete)``,
@@ -320,12 +319,12 @@ def trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | No
       support, obs_support, groups, obs_per_state: as in :func:`point_backup`.
       wide: ``None``, or bool[H, K]: beliefs wider than ``support``, left out
         (their scores would not be exact; the sweeps back them up densely). A
-        dense branch for them, as in the sweep, added compilation for a few
+        dense branch for them, as in the sweep, would add compilation for a few
         beliefs in a thousand on TagAvoid.
       traj_support: ``None``, or int32[H, K, support], sorted indices covering each
         belief's support (repeats allowed), as :func:`simulate_beliefs` tracks
         them for one-successor models: they replace the backup's ``top_k`` of
-        every step's beliefs (RockSample_7_8: 8 x 12,800 entries, 0.75 ms a step).
+        every step's beliefs (RockSample_7_8: 8 x 12,800 entries a step).
       root: ``None``, or float32[S], the trajectories' first belief (``b0``,
         within ``support``): backed up last, as one more step, against the set
         and the first steps' new vectors, so that the value at ``b0`` rises
@@ -333,9 +332,9 @@ def trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | No
       out: ``None``, or ``(float32[H' K, S], int32[H' K])`` buffers (the last
         call's outputs) the vectors are written into, donated: every row is
         written, so nothing of what they held remains. Fresh output buffers,
-        and the copy of ``traj_b`` that putting the root in front of it had
-        made, were 20 ms of each 150 ms call on RockSample_7_8 (most of it
-        the first touch of new memory).
+        like a copy of ``traj_b`` with the root put in front of it, would be
+        a visible share of each call on RockSample_7_8 (most of it the first
+        touch of new memory).
       alphas_t: ``None``, or ``alphas.T`` (float32[S, C]) when the caller
         holds it (the expansion's simulation takes the same set): with
         ``support``, the transposed working set is copied from it instead of
@@ -346,9 +345,9 @@ def trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | No
       ``root``): the new vectors, step by step from the last, the root's in
       the first of the last ``K`` rows (rows that did not improve their belief
       are copies of row 0 of the set). The set itself is not returned: the
-      caller holds it, and joining the two here had copied RockSample_7_8's
-      256 x 12,800 set into a new buffer and back to the host in every
-      expansion.
+      caller holds it, and joining the two here would copy the set (256 x
+      12,800 on RockSample_7_8) into a new buffer and back to the host in
+      every expansion.
     """
     H, K, S = traj_b.shape
     C = alphas.shape[0]
@@ -358,7 +357,7 @@ def trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | No
     if root is not None:
         # the root as step -1: its row first, the step's other rows unused (the
         # step's beliefs are selected in the loop: putting them in front of
-        # ``traj_b`` copied it whole)
+        # ``traj_b`` would copy it whole)
         ok = jnp.concatenate([(jnp.arange(K) == 0)[None], ok])
         root_b = jnp.broadcast_to(root, (K, S))
         if traj_support is not None:
@@ -376,7 +375,7 @@ def trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | No
     work = jnp.concatenate([alphas, jnp.broadcast_to(alphas[:1], (W * K, S))])
     worku = jnp.concatenate([actions, jnp.broadcast_to(actions[:1], (W * K,))])
     # sparse scoring gathers rows of the transposed set: keep both layouts rather
-    # than transposing the working set at every step (30 ms on RockSample)
+    # than transposing the working set at every step (costly on RockSample)
     if support is None:
         workt = jnp.zeros((0, 0), jnp.float32)
     elif alphas_t is None:
@@ -417,8 +416,8 @@ def trajectory_backup(model, traj_b, traj_ok, alphas, actions, support: int | No
         if support is not None:
             # the last step's new vectors join the transposed layout here, read
             # back from ``work`` (a loop carry, so a plain read): written at the
-            # end of that step, XLA:CPU fused the transposed write with a second,
-            # transposed computation of the vectors (0.44 ms of each 2 ms step on
+            # end of that step, XLA:CPU fuses the transposed write with a second,
+            # transposed computation of the vectors (a sizeable share of each step on
             # RockSample_7_8). Done at every step, skipped ones too, so that
             # ``workt`` is ``work.T`` whenever a step begins (at the first, it
             # rewrites the ring's initial copies).
