@@ -85,9 +85,9 @@ def fib_observation_groups(model: Any) -> tuple[jax.Array, ...] | None:
     J k, J k]`` (1 where two entries have the same observation), ``lead
     float32[A, S, J k]`` (1 at the first entry of each observation)). Used where
     ``J k^2 < O`` (host side, on a concrete model): the grouped backup costs
-    ``O(A S (J k)^2 A)`` against ``O(A S O J A)``. TagAvoid (``J = 5``, ``k = 1``
-    of 30 observations): its 32 FIB iterations after QMDP took 140 ms, now 11 ms
-    (2026-12-20; 0.44 ms a backup against 4.95 ms).
+    ``O(A S (J k)^2 A)`` against ``O(A S O J A)``. On TagAvoid (``J = 5``,
+    ``k = 1`` of 30 observations) a grouped backup is an order of magnitude cheaper
+    than the dense one.
     """
     if not hasattr(model, "next_states"):
         return None
@@ -120,8 +120,8 @@ def fib_backup_grouped(model: Any, q: jax.Array, groups: tuple[jax.Array, ...]) 
     and successor (the same value, up to the order of the sums)."""
     succ, w, same, lead = groups
     c = w[..., None] * q.T[succ]                                      # [A, S, E, A']
-    # a broadcast product and sum, not a batched dot: XLA:CPU ran A S tiny
-    # matrix products one by one (TagAvoid, 4,350 of 5 x 5: 4.9 ms a backup)
+    # a broadcast product and sum, not a batched dot: XLA:CPU runs A S tiny
+    # matrix products one by one (TagAvoid: 4,350 of 5 x 5 a backup)
     per_obs = jnp.sum(same[..., None] * c[..., None, :, :], axis=-2)  # [A, S, E, A']
     fut = jnp.sum(lead * jnp.max(per_obs, axis=-1), axis=-1)          # [A, S]
     out = masked_reward(model) + model.discount * fut

@@ -196,7 +196,7 @@ def trajectory_update(model: Any, bound: Sawtooth, traj_b: jax.Array, traj_ok: j
         after the pass, against the bound and the points of the pass's last
         ``window`` steps (the trajectories' first steps, which are ``b0``'s
         successors); ``tail_support``, ``tail_k``: their ``support`` and ``k``.
-        One program for the whole round: each compilation costs about a second.
+        One program for the whole round: each compilation is costly.
 
     Returns:
       ``(values float32[H, K], improved bool[H, K])``: the backed-up value at each

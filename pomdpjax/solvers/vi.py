@@ -170,7 +170,7 @@ def _witness_lp(v: np.ndarray, others: np.ndarray) -> tuple[float, np.ndarray]:
     b_ub = np.zeros(others.shape[0])
     A_eq = np.hstack([np.ones((1, S)), np.zeros((1, 1))])
     bounds = [(0, None)] * S + [(None, None)]
-    # imported here: scipy.optimize took 0.4 s of every `import pomdpjax`
+    # imported here: at module level scipy.optimize would slow every `import pomdpjax`
     from scipy.optimize import linprog
 
     res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=[1.0], bounds=bounds, method="highs")
