@@ -22,6 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.extend import core as jcore
 
+from pomdpjax.models.protocol import model_action_spec
+from pomdpjax.models.specs import Box
 from pomdpjax.sampling import pick
 
 __all__ = ["Planner", "belief_update", "random_policy", "fixed_sequence_policy",
@@ -88,8 +90,19 @@ def _zeros_like_shape(tree: Any) -> Any:
     return jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), tree)
 
 
+def _uniform_box(key: jax.Array, spec: Box) -> jax.Array:
+    """A uniform draw in a bounded :class:`Box` (``TypeError`` for an unbounded one)."""
+    low, high = np.asarray(spec.low_array), np.asarray(spec.high_array)
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise TypeError(f"random_policy needs a bounded action space, got {spec}")
+    u = jax.random.uniform(key, tuple(spec.shape), jnp.float32)
+    return (jnp.asarray(low) + u * (jnp.asarray(high) - jnp.asarray(low))).astype(spec.dtype)
+
+
 def random_policy(update_belief: bool = False) -> Planner:
-    """Uniformly random over the legal actions of a state sampled from the belief.
+    """Uniformly random over the legal actions of a state sampled from the belief;
+    for a model with continuous (:class:`~pomdpjax.models.specs.Box`) actions, a
+    uniform draw in the box.
 
     When the model's ``legal_actions`` does not depend on the state (checked once,
     at trace time, on its jaxpr: see :func:`_depends_on_state`) the belief is not
@@ -103,6 +116,9 @@ def random_policy(update_belief: bool = False) -> Planner:
     """
 
     def plan(key, model, belief, state):
+        spec = model_action_spec(model)
+        if isinstance(spec, Box):
+            return _uniform_box(key, spec), state, {}
         state_shape = jax.eval_shape(belief.sample, key)
         if _depends_on_state(model.legal_actions, state_shape):
             k_s, k_a = jax.random.split(key)
@@ -120,22 +136,32 @@ def random_policy(update_belief: bool = False) -> Planner:
     return Planner(_no_state, plan, update, "random")
 
 
-def fixed_sequence_policy(actions: Sequence[int], repeat: bool = True) -> Planner:
+def fixed_sequence_policy(actions: Any, repeat: bool = True) -> Planner:
     """Play ``actions`` in order; then start over (``repeat``) or hold the last one.
 
+    Args:
+      actions: int[T] action indices for a model with discrete actions, or
+        float[T, *shape] continuous actions for a model whose ``action_spec`` is a
+        :class:`~pomdpjax.models.specs.Box` (a jax array, possibly traced: the
+        return of an episode is then differentiable with respect to it).
+      repeat: start over after the last action (else hold it).
+
     The planner state is the step counter (int32). The belief is updated as usual.
+    ``init`` checks concrete actions against the model's action spec.
     """
-    seq = np.asarray(actions, dtype=np.int32)
-    if seq.ndim != 1 or seq.size == 0:
-        raise ValueError(f"actions must be a non-empty 1-D sequence of ints, got shape {seq.shape}")
-    table = jnp.asarray(seq)
-    n = seq.size
+    table = jnp.asarray(actions)
+    if table.ndim == 0 or table.shape[0] == 0:
+        raise ValueError(f"actions must be a non-empty sequence of actions, got shape "
+                         f"{table.shape}")
+    discrete = jnp.issubdtype(table.dtype, jnp.integer)
+    if discrete and table.ndim != 1:
+        raise ValueError(f"actions must be a 1-D sequence of ints, got shape {table.shape}")
+    n = table.shape[0]
 
     def init(key, model, belief):
-        if np.any((seq < 0) | (seq >= model.num_actions)):
-            i = int(np.argwhere((seq < 0) | (seq >= model.num_actions))[0, 0])
-            raise ValueError(f"actions[{i}]={int(seq[i])} is out of range: expected an integer "
-                             f"in [0, {model.num_actions})")
+        spec = model_action_spec(model)
+        if spec is not None and not isinstance(actions, jax.core.Tracer):
+            _check_sequence(np.asarray(table), spec)
         return jnp.zeros((), jnp.int32)
 
     def plan(key, model, belief, t):
@@ -145,10 +171,35 @@ def fixed_sequence_policy(actions: Sequence[int], repeat: bool = True) -> Planne
     return Planner(init, plan, belief_update, "fixed")
 
 
+def _check_sequence(seq: np.ndarray, spec: Any) -> None:
+    """Raise on the first action of ``seq`` (leading axis T) outside ``spec``
+    (numpy only: ``init`` may run while a program is traced)."""
+    if isinstance(spec, Box):
+        if seq.shape[1:] != tuple(spec.shape):
+            raise ValueError(f"actions must have shape [T, {', '.join(map(str, spec.shape))}] "
+                             f"for the action space {spec}, got {seq.shape}")
+        flat = seq.reshape(seq.shape[0], -1)
+        low = np.asarray(spec.low_array).reshape(-1)
+        high = np.asarray(spec.high_array).reshape(-1)
+        bad = np.flatnonzero(~np.all((flat >= low) & (flat <= high), axis=1))
+        if bad.size:
+            raise ValueError(f"actions[{int(bad[0])}] = {seq[bad[0]].tolist()} is outside the "
+                             f"action space {spec}")
+        return
+    if not np.issubdtype(seq.dtype, np.integer):
+        raise TypeError(f"actions must be integer action indices for {spec}, got dtype {seq.dtype}")
+    bad = np.flatnonzero((seq < 0) | (seq >= spec.n))
+    if bad.size:
+        i = int(bad[0])
+        raise ValueError(f"actions[{i}]={int(seq[i])} is out of range: expected an integer in "
+                         f"[0, {spec.n})")
+
+
 def belief_policy(fn: Callable[[jax.Array, Any], jax.Array], name: str = "belief_fn") -> Planner:
-    """A policy from a user function ``fn(key, belief) -> int32 action``."""
+    """A policy from a user function ``fn(key, belief) -> action`` (an integer
+    action for discrete models: the episode runner refuses any other dtype)."""
 
     def plan(key, model, belief, state):
-        return jnp.asarray(fn(key, belief), jnp.int32), state, {}
+        return jnp.asarray(fn(key, belief)), state, {}
 
     return Planner(_no_state, plan, belief_update, name)
