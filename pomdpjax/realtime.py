@@ -73,7 +73,8 @@ def _episode(key, env_model, agent_model, belief0, planner, max_steps, fns) -> d
 
 
 def evaluate_by_time(key: jax.Array, env_model: Any, agent_model: Any, belief0: Any,
-                     planner: Any, num_episodes: int, max_steps: int) -> EvalResult:
+                     planner: Any, num_episodes: int, max_steps: int,
+                     warn: bool = True) -> EvalResult:
     """Evaluate a planner that plans by wall-clock time, one episode at a time.
 
     Args:
@@ -85,6 +86,7 @@ def evaluate_by_time(key: jax.Array, env_model: Any, agent_model: Any, belief0: 
         ``init``, a host-side ``plan`` returning ``num_sims`` and ``tree_full`` in
         its info, and ``update``).
       num_episodes, max_steps: positive integers.
+      warn: a ``RuntimeWarning`` for full trees (as :func:`pomdpjax.evaluate`).
 
     Returns:
       An :class:`~pomdpjax.simulate.EvalResult` (``info`` empty; ``info_sums``
@@ -111,7 +113,8 @@ def evaluate_by_time(key: jax.Array, env_model: Any, agent_model: Any, belief0: 
                           steps_done=float(steps.sum()), sims_done=float(sums["num_sims"].sum()),
                           devices=1, processes=1, chunk_size=1,
                           time_per_step=float(getattr(planner, "time_limit_s", float("nan"))))
-    warn_flagged(summary)
+    if warn:
+        warn_flagged(summary)
     return EvalResult(col("discounted"), col("return"), steps, {}, summary,
                       terminated=col("terminated", bool), invalid_actions=np.zeros(n, np.int32),
                       info_sums=sums, index=np.arange(n), computed=np.ones(n, bool))

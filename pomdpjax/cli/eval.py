@@ -457,13 +457,13 @@ def _eval_job(args: argparse.Namespace, job: dict, t_start: float) -> str | None
             from pomdpjax.realtime import evaluate_by_time
 
             res = evaluate_by_time(jax.random.key(job["seed"]), model, agent, belief0, planner,
-                                   job["episodes"], job["max_steps"])
+                                   job["episodes"], job["max_steps"], warn=False)
         else:
             res = batch.run_batch(jax.random.key(job["seed"]), model, agent, belief0, planner,
                                   job["episodes"], job["max_steps"],
                                   chunk_size=job["chunk_size"], devices=job["devices"],
                                   out_dir=job["out"], resume=args.resume, meta=meta,
-                                  progress=not args.quiet)
+                                  progress=not args.quiet, warn=False)
     except RunDirError as e:
         raise UsageError(f"--out: {e}")
     except TypeError as e:  # raised while tracing: the solver cannot use this model/belief
@@ -490,6 +490,14 @@ def _report(args: argparse.Namespace, job: dict, out: dict, res: Any) -> str | N
         print(f"pomdpjax: warning: the search tree was full on {out['tree_full_steps']} of "
               f"{out['total_steps']} steps; some simulations' new nodes were not stored (raise "
               f"--max-nodes or --max-obs, or lower --num-sims)", file=sys.stderr)
+    if out.get("belief_depleted_steps", 0) > 0:
+        print(f"pomdpjax: warning: the particle belief was depleted on "
+              f"{out['belief_depleted_steps']} of {out['total_steps']} steps (no particle matched "
+              f"the observation)", file=sys.stderr)
+    if out.get("invalid_action_steps", 0) > 0:
+        print(f"pomdpjax: warning: the planner chose an action outside the action space on "
+              f"{out['invalid_action_steps']} of {out['total_steps']} steps (clipped into it)",
+              file=sys.stderr)
     pid = jax.process_index()
     if pid != 0:
         print(f"process {pid}: done; results gathered by process 0", file=sys.stderr)
@@ -525,8 +533,11 @@ def _table(out: dict) -> str:
     ]
     if "sims_per_s" in out:
         rows.append(("simulations / s", f"{out['sims_per_s']:,.0f}"))
-    if "tree_full_steps" in out:
-        rows.append(("steps with full tree", f"{out['tree_full_steps']} of {out['total_steps']}"))
+    for key, label in (("tree_full_steps", "steps with full tree"),
+                       ("belief_depleted_steps", "steps with depleted belief"),
+                       ("invalid_action_steps", "steps with invalid action")):
+        if key in out and (key == "tree_full_steps" or out[key] > 0):
+            rows.append((label, f"{out[key]} of {out['total_steps']}"))
     rows += [
         ("env steps / s", f"{out['env_steps_per_s']:,.0f}"),
         ("compile s", f"{out['compile_s']:.2f}"), ("run s", f"{out['run_s']:.2f}"),
