@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     import pomdpjax as pj
+    pj.runtime.xla_cpu_defaults()   # the process settings the command line uses
     from pomdpjax.envs import rocksample as rs
 
     model = pj.make(args.env)

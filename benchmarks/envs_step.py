@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 import pomdpjax as pj
+pj.runtime.xla_cpu_defaults()   # the process settings the command line uses
 
 ENVS = ["tiger", "rocksample-7-8", "rocksample-11-11", "tag", "lightdark", "loadunload"]
 

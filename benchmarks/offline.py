@@ -138,12 +138,11 @@ def main(argv=None) -> int:
     if not DATA.is_dir():
         print(json.dumps({"error": f"data folder {DATA} is absent"}))
         return 1
-    from pomdpjax.runtime import tune_allocator
+    from pomdpjax.runtime import tune_allocator, use_cores, xla_cpu_defaults
 
     tuned = False if args.default_allocator else tune_allocator()
+    xla_cpu_defaults()                   # the command line's XLA:CPU settings
     if args.cores is not None:
-        from pomdpjax.batch import use_cores
-
         use_cores(args.cores)            # before JAX creates its backend
     import jax
 
