@@ -2,7 +2,7 @@
 alternately (a shared host's speed drifts over minutes; alternating rounds in one
 process sees the same drift for every variant).
 
-    git show ee94139:pomdpjax/solvers/tree.py > /tmp/tree_old.py
+    git show 858c4c9:pomdpjax/solvers/tree.py > /tmp/tree_old.py
     taskset -c 0 .venv/bin/python benchmarks/tree_ab.py tiger 500 1000 10 /tmp/tree_old.py pomdpjax/solvers/tree.py
     taskset -c 0 .venv/bin/python benchmarks/tree_ab.py rocksample 10 1000 6 /tmp/tree_old.py pomdpjax/solvers/tree.py
 
@@ -11,8 +11,10 @@ RockSample(7,8), depth 30, 1000 particles), batch (<= 10: that many successive
 ``plan`` calls in one ``lax.scan``, the batch-1 layout; else ``vmap(plan)`` over
 that many beliefs), simulations per plan, rounds, then the variant files. Each
 variant is loaded as a module and patched into the planners before they are
-built. Prints each variant's actions and root Q-values (equal layouts give equal
-searches) and then one JSON line: best and median simulations/s (process CPU
+built; a variant must offer the API the planners call (``init_tree(cfg, model,
+state, extra)``, ``run_simulations(..., select, leaf, hook)``: a ``tree.py`` from
+858c4c9 on, where POMCP's reservoirs are a hook). Prints each variant's actions
+and root Q-values (equal layouts give equal searches) and then one JSON line: best and median simulations/s (process CPU
 time), the median's ratio to the first variant, and each variant's compile time
 (lowering included, wall).
 """

@@ -480,19 +480,31 @@ def test_timed_planner_compiles_once_per_structure():
     planner = pouct_for_time(1e-6, chunk_sims=16, max_sims=64, max_depth=4,
                              exploration_const=50.0)
     st = planner.init(jax.random.key(0), model, Histogram.from_model(model))
-    outs = [planner.plan(jax.random.key(3), model, Histogram.create(p), st)
-            for p in ([0.5, 0.5], [0.8, 0.2], [0.5, 0.5])]
-    assert len(planner.search._kernels) == 1
-    for a, s, info in outs:
+    outs = []
+    for probs in ([0.5, 0.5], [0.8, 0.2], [0.5, 0.5]):
+        # a call's tree is valid until the next call (its buffer is reused)
+        a, s, info = planner.plan(jax.random.key(3), model, Histogram.create(probs), st)
         assert int(info["num_sims"]) == 16 and s == () and info["elapsed_s"] > 0
-    np.testing.assert_array_equal(outs[0][2]["tree"].stats, outs[2][2]["tree"].stats)
+        outs.append((a, jax.tree_util.tree_map(np.asarray, info["tree"])))
+    assert len(planner.search._kernels) == 1
+    np.testing.assert_array_equal(outs[0][1].stats, outs[2][1].stats)
+    np.testing.assert_array_equal(outs[0][1].branches, outs[2][1].branches)
     p = pouct(num_sims=16, max_nodes=65, max_depth=4, exploration_const=50.0)
     _, _, ref = jax.jit(lambda k: p.plan(k, model, Histogram.create([0.8, 0.2]), ()))(
         jax.random.key(3))
-    np.testing.assert_array_equal(outs[1][2]["tree"].stats, ref["tree"].stats)
+    for f in ("stats", "branches", "links", "num_nodes"):
+        np.testing.assert_array_equal(getattr(outs[1][1], f), np.asarray(getattr(ref["tree"], f)))
     b, _ = planner.update(jax.random.key(4), model, Histogram.from_model(model), st,
                           jnp.int32(LISTEN), jnp.int32(0))
     assert float(b.probs[0]) > 0.8
+    # reset_tree over a searched tree equals a fresh init_tree
+    from pomdpjax.solvers.tree import init_tree, reset_tree
+
+    s0 = jnp.int32(1)
+    fresh = init_tree(planner.search.cfg, model, s0)
+    again = jax.jit(lambda t: reset_tree(planner.search.cfg, model, t, s0))(ref["tree"])
+    for x, y in zip(jax.tree_util.tree_leaves(fresh), jax.tree_util.tree_leaves(again)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     # another belief structure compiles its own kernels
     planner.plan(jax.random.key(3), model, pj.Particles.from_model(jax.random.key(0), model, 8), st)
     assert len(planner.search._kernels) == 2

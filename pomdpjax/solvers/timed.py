@@ -28,6 +28,12 @@ The clock covers the whole ``plan`` call (the new tree included, compilation on
 a first call excluded): a chunk is started while less than ``time_limit_s`` has
 passed, so a call overruns the budget by at most one chunk and the final
 bookkeeping.
+
+One tree buffer per structure: a later call clears the last call's tree in place
+(:func:`~pomdpjax.solvers.tree.reset_tree`, donated: the cost of the nodes it
+used, not of the capacity; a fresh 1,000,001-node tree is 96 MB to write). So the
+tree a call returns (``info["tree"]``) is valid until the next call with the same
+structure; copy what must outlive it (``jax.tree_util.tree_map(jnp.copy, tree)``).
 """
 from __future__ import annotations
 
@@ -40,8 +46,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax.solvers.tree import (LeafEvaluation, SearchTree, SelectionRule, StepHook,
-                                   TreeSearchConfig, best_action, init_tree, root_info,
-                                   run_simulations, search_key)
+                                   TreeSearchConfig, best_action, init_tree, reset_tree,
+                                   root_info, run_simulations, search_key)
 
 __all__ = ["TimedSearch", "TimedPlanner", "cached_planner"]
 
@@ -73,6 +79,7 @@ class TimedSearch:
     leaf: LeafEvaluation | None = None
     hook: StepHook | None = None
     _kernels: dict = dataclasses.field(default_factory=dict, repr=False)
+    _last: dict = dataclasses.field(default_factory=dict, repr=False)
 
     def __post_init__(self):
         c = self.chunk_sims
@@ -84,10 +91,12 @@ class TimedSearch:
         return min(int(self.chunk_sims), int(self.cfg.num_sims))
 
     def kernels(self, key: jax.Array, model: Any, belief: Any) -> tuple:
-        """``(start, grow)``, compiled for the structure of ``(key, model,
-        belief)`` on the first call and cached: ``start(key, model, belief) ->
-        (tree, sims_key)``; ``grow(tree, start, sims_key, model, belief) -> tree``
-        runs ``chunk`` simulations from ``start`` on the donated ``tree``."""
+        """``(start, restart, grow)``, compiled for the structure of ``(key,
+        model, belief)`` on the first call and cached: ``start(key, model,
+        belief) -> (tree, sims_key)``; ``restart(tree, key, model, belief)``, the
+        same on the donated last ``tree``; ``grow(tree, start, sims_key, model,
+        belief) -> tree`` runs ``chunk`` simulations from ``start`` on the
+        donated ``tree``."""
         sk = _structure_key(key, model, belief)
         if sk not in self._kernels:
             self._kernels[sk] = self._compile(key, model, belief)
@@ -96,11 +105,19 @@ class TimedSearch:
     def _compile(self, key, model, belief):
         cfg, chunk = self.cfg, self.chunk
 
-        def start(k, model, belief):
+        def root(k, model, belief):
             k_init, k_sims = jax.random.split(search_key(k))
             s = belief.sample(k_init)
             extra = () if self.extra is None else self.extra(cfg, model, belief, s)
+            return s, extra, k_sims
+
+        def start(k, model, belief):
+            s, extra, k_sims = root(k, model, belief)
             return init_tree(cfg, model, s, extra), k_sims
+
+        def restart(tree, k, model, belief):
+            s, extra, k_sims = root(k, model, belief)
+            return reset_tree(cfg, model, tree, s, extra), k_sims
 
         def grow(tree, first, k_sims, model, belief):
             return run_simulations(cfg, model, tree, k_sims, belief.sample, first, chunk,
@@ -113,7 +130,8 @@ class TimedSearch:
         # copies halved the simulations that fit 1 s)
         grow_c = jax.jit(grow, donate_argnums=0).lower(
             tree, jax.ShapeDtypeStruct((), jnp.int32), k_sims, model, belief).compile()
-        return start_c, grow_c
+        restart_c = jax.jit(restart, donate_argnums=0).lower(tree, key, model, belief).compile()
+        return start_c, restart_c, grow_c
 
     def run(self, key: jax.Array, model: Any, belief: Any,
             time_limit_s: float) -> tuple[SearchTree, float]:
@@ -122,10 +140,15 @@ class TimedSearch:
         elapsed_s)``."""
         if not (float(time_limit_s) > 0):
             raise ValueError(f"time_limit_s must be positive, got {time_limit_s}")
-        start_c, grow_c = self.kernels(key, model, belief)
+        sk = _structure_key(key, model, belief)
+        start_c, restart_c, grow_c = self.kernels(key, model, belief)
         chunk, total = self.chunk, int(self.cfg.num_sims)
         t0 = time.perf_counter()
-        tree, k_sims = start_c(key, model, belief)
+        last = self._last.pop(sk, None)
+        if last is None or last.stats.is_deleted():
+            tree, k_sims = start_c(key, model, belief)
+        else:
+            tree, k_sims = restart_c(last, key, model, belief)
         done = 0
         while done + chunk <= total:
             tree = grow_c(tree, np.int32(done), k_sims, model, belief)
@@ -133,6 +156,7 @@ class TimedSearch:
             done += chunk
             if time.perf_counter() - t0 >= time_limit_s:
                 break
+        self._last[sk] = tree
         return tree, time.perf_counter() - t0
 
 

@@ -69,18 +69,19 @@ Simulation ``i`` uses ``jax.random.fold_in(key, i)``: the tree depends only on t
 key and the number of simulations, not on how they were chunked (see
 :mod:`pomdpjax.solvers.timed`).
 
-Keys. Each step of a simulation splits the carried key in two, ``(next, k)``, and
-``k`` serves both the step's own draw (UCB1's tie-break, or the default rollout
-policy's action) and ``model.step(k, ...)``: the draw reads the first 24 bits of
-``k``'s data (:func:`pomdpjax.sampling.key_uniform`), while the model draws Philox
-outputs *keyed* by ``k`` (``split`` / ``uniform`` / ...), which are independent of
-``k``'s own bits. A model's ``step`` must therefore draw through ``jax.random``,
-not read its key's data. A user's rollout policy gets a key of its own. Measured
-(2026-12-18): two keys a step instead of three, 3.5% faster at batch 500 and 7.5%
-at batch 1 (Tiger). ``fold_in(key, depth)`` instead of a carried key was 7% faster
-at batch 500 but 26% slower at batch 1 (JAX does not inline its Philox
-``fold_in``), so the key is carried. Every split in two is
-:func:`pomdpjax.sampling.split_pair` (one Philox evaluation per split, not two).
+Keys. Each step of a simulation splits the carried key in two, ``(next, k)``
+(:func:`pomdpjax.sampling.split_pair`: one Philox evaluation, its four words
+two per key). ``k`` goes to ``model.step(k, ...)`` and to nothing else, so a
+model may use its key as it likes (draw through ``jax.random`` or read its
+bits). The step's own draw (the selection rule's tie-break number ``u``, or the
+default rollout policy's action) reads the first 24 bits of ``next``'s data
+(:func:`pomdpjax.sampling.key_uniform`); ``next`` is otherwise only the key of
+the following split, whose Philox outputs are keyed by it and independent of its
+bits. A user's rollout policy gets a key of its own (a three-way split). Two
+keys a step, not three: measured 3.5% faster at batch 500 and 7.5% at batch 1
+(Tiger). ``fold_in(key, depth)`` instead of a carried key was 7% faster at batch
+500 but 26% slower at batch 1 (JAX does not inline its Philox ``fold_in``), so
+the key is carried.
 
 When an observation table is full (more distinct observations than ``K``) or the
 node capacity is exhausted, the simulation treats the new observation as a leaf
@@ -111,8 +112,8 @@ from pomdpjax.pytree import pytree_dataclass
 __all__ = ["SearchTree", "TreeSearchConfig", "init_tree", "simulate", "run_simulations",
            "best_action", "root_info", "rollout", "check_tree_model", "obs_width",
            "preferred_actions_prior", "search_key", "uniform_legal_action", "reroot",
-           "KeptTree", "SelectionRule", "LeafEvaluation", "StepHook", "TreeStep", "ucb1",
-           "rollout_leaf", "value_leaf"]
+           "KeptTree", "reset_tree", "SelectionRule", "LeafEvaluation", "StepHook", "TreeStep",
+           "ucb1", "rollout_leaf", "value_leaf"]
 
 RolloutPolicy = Callable[[jax.Array, Any], jax.Array]
 
@@ -335,10 +336,15 @@ def search_key(key: jax.Array) -> jax.Array:
 def check_tree_model(model: Any, planner: str) -> None:
     """Raise a clear error unless ``model`` gives what tree search needs.
 
-    Needs ``num_actions`` (int > 0), ``discount`` and an ``obs_key(observation) ->
+    Needs discrete actions (a ``Box`` action spec is a ``TypeError``),
+    ``num_actions`` (int > 0), ``discount`` and an ``obs_key(observation) ->
     int32 scalar`` that traces on the model's observations. Runs at trace time
     (shape evaluation only, no computation).
     """
+    from pomdpjax.models.specs import Box, require_discrete
+
+    if isinstance(getattr(model, "action_spec", None), Box):
+        require_discrete(model, planner)                # a clear TypeError for Box actions
     na = getattr(model, "num_actions", None)
     if not isinstance(na, (int, np.integer)) or int(na) <= 0:
         raise TypeError(f"{planner}: model.num_actions must be a positive static int, got {na!r}")
@@ -426,6 +432,39 @@ def init_tree(cfg: TreeSearchConfig, model: Any, root_state: Any, extra: Any = (
         num_nodes=jnp.ones((), jnp.int32), num_sims=z, node_overflow=z, obs_overflow=z,
         extra=extra,
     )
+
+
+#: Rows a :func:`reset_tree` step clears at once.
+_RESET_ROWS = 256
+
+
+def reset_tree(cfg: TreeSearchConfig, model: Any, tree: SearchTree, root_state: Any,
+               extra: Any = ()) -> SearchTree:
+    """``init_tree(cfg, model, root_state, extra)``, written over a searched
+    ``tree`` of the same shapes: only its first ``num_nodes`` rows are cleared
+    (the rows past ``num_nodes`` of a tree grown by :func:`simulate` are still
+    empty), in blocks of ``_RESET_ROWS`` rows by ``dynamic_update_slice``, so
+    under ``jit`` with ``tree`` donated the cost is that of the nodes used, not
+    the capacity (a 1,000,001-node Tiger tree is 96 MB to write afresh)."""
+    n = tree.capacity
+    rows = min(_RESET_ROWS, n)
+    empty = _empty_arrays(rows, tree.num_actions, tree.max_obs)
+
+    def clear(i, arrays):
+        start = jnp.minimum(i * rows, n - rows)
+        return tuple(jax.lax.dynamic_update_slice(x, e, (start,) + (0,) * (x.ndim - 1))
+                     for x, e in zip(arrays, (empty["stats"], empty["branches"], empty["links"])))
+
+    blocks = (tree.num_nodes + rows - 1) // rows
+    stats, branches, links = jax.lax.fori_loop(
+        0, blocks, clear, (tree.stats, tree.branches, tree.links))
+    a = tree.num_actions
+    legal0 = jnp.asarray(model.legal_actions(root_state), bool).reshape((a,))
+    counts0, values0 = _prior(cfg, root_state, a, legal0)
+    z = jnp.zeros((), jnp.int32)
+    return SearchTree(stats=stats.at[0].set(_stats_row(counts0, values0, legal0)),
+                      branches=branches, links=links, num_nodes=jnp.ones((), jnp.int32),
+                      num_sims=z, node_overflow=z, obs_overflow=z, extra=extra)
 
 
 def reroot(tree: SearchTree, action: jax.Array, obs_key: jax.Array,
@@ -713,10 +752,10 @@ def _descend(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array
         return c["in_tree"] & (~c["stop"]) & (c["depth"] < depth)
 
     def body(c):
-        k, k_step = split_pair(c["key"])      # see "Keys" in the module docstring
+        k, k_step = split_pair(c["key"])      # k_step: the model's alone
         node, d = c["node"], c["depth"]
         row = tree.stats[node]                  # one gather: [A+1, 2]
-        a = jnp.asarray(select(key_uniform(k_step), row, d), jnp.int32)
+        a = jnp.asarray(select(key_uniform(k), row, d), jnp.int32)   # k: see "Keys"
         nqn = jnp.stack([_at(row[:-1, 0], a), _at(row[:-1, 1], a), row[-1, 0]])
         out = model.step(k_step, c["state"], a)
         done = jnp.asarray(out.done, bool)
@@ -891,9 +930,9 @@ def rollout(key: jax.Array, model: Any, state: Any, steps: int, gamma: float,
 
 
 def _rollout_n(key, model, state, steps, gamma, policy):
-    # the default policy and model.step share one key per step (see the module
-    # docstring, "Keys"); a user's policy gets a key of its own, as it may draw
-    # from it with jax.random, as the model does
+    # model.step gets a key of its own; the default policy's draw reads the bits
+    # of the carried key (see the module docstring, "Keys"); a user's policy gets
+    # a key of its own, as it may draw from it with jax.random
     legal_uniform = policy is None
 
     def cond(c):
@@ -903,7 +942,7 @@ def _rollout_n(key, model, state, steps, gamma, policy):
         k, s, _, t, g, ret = c
         if legal_uniform:
             k, k_s = split_pair(k)
-            a = pick(key_uniform(k_s), model.legal_actions(s))
+            a = pick(key_uniform(k), model.legal_actions(s))
         else:
             k, k_a, k_s = jax.random.split(k, 3)
             a = policy(k_a, s)
