@@ -68,4 +68,7 @@ def test_baseline_policies_follow_the_spec(problem):
 def test_tree_planners_refuse_box_actions(problem):
     m, b0 = problem
     with pytest.raises(TypeError, match="PO-UCT needs a model with a finite action set"):
-        pj.make_solver("pouct", m, {"num_sims": 8}).init(jax.random.key(0), m, b0)
+        pj.make_solver("pouct", m, {"num_sims": 8})
+    planner = pj.make_solver("pouct", pj.make("tiger"), {"num_sims": 8})
+    with pytest.raises(TypeError, match="PO-UCT needs a model with a finite action set"):
+        planner.init(jax.random.key(0), m, b0)          # a planner built for another model

@@ -155,7 +155,7 @@ def add_setting_flags(group: Any, specs: Sequence[Any], skip: Sequence[str] = ()
         for s in spec.settings:
             if s.cli and s.name not in names and s.name not in skip:
                 names.append(s.name)
-                kw = ({"action": "store_const", "const": True} if s.type is bool
+                kw = ({"action": argparse.BooleanOptionalAction} if s.type is bool
                       else {"type": _flag_type(s), "metavar": s.name.upper()})
                 if s.choices is not None:
                     kw.update(choices=s.choices, metavar="{" + ",".join(s.choices) + "}")

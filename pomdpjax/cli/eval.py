@@ -343,7 +343,7 @@ def _check_timed(job: dict, spec: Any) -> None:
         raise UsageError(f"--time-per-step applies to the tree-search solvers "
                          f"({', '.join(_names(lambda s: s.timed is not None))}), not "
                          f"{job['solver']!r}")
-    if job["config"].reuse_tree:
+    if job["settings"].get("reuse_tree"):
         raise UsageError("--time-per-step searches a fresh tree per step: drop --reuse-tree")
     if job["out"] is not None:
         raise UsageError("--time-per-step runs one episode at a time without --out files: "
@@ -429,6 +429,7 @@ def _build(job: dict) -> tuple[Any, Any, Any, Any]:
     if job["time_per_step"] is not None:
         if "num_sims" not in job["settings"]:           # the clock, not a count, ends a step
             cfg = dataclasses.replace(cfg, num_sims=_TIMED_MAX_SIMS)
+        cfg = dataclasses.replace(cfg, reuse_tree=False)
         planner = spec.timed(agent, cfg, job["time_per_step"])
     return model, agent, (lambda k: belief_factory(k, agent)), planner
 

@@ -4,18 +4,24 @@ Each solver's settings are declared once here; ``make_solver``, the command line
 flags and ``eval --list`` read them. Factories import their solver module when they
 are called, so importing the registry loads no solver.
 
+The tree solvers' registry defaults are chosen for a first run to be a good one
+(measured with ``benchmarks/defaults.py``; BENCHMARKS.md, *Planner defaults*): the
+subtree is kept between steps (``reuse_tree``), and UCB1's constant is on the
+rewards' scale (``R_max - R_min`` of the planning model) unless given. The
+functions ``pouct(...)`` / ``pomcp(...)`` keep :class:`TreeSearchConfig`'s own
+defaults (a fresh tree, ``c = sqrt(2)``): they are the building blocks.
+
 Setting names are one per concept across solvers: ``num_sims`` (simulations per
 step), ``max_depth`` (search depth), ``time_limit`` (an offline solve's seconds),
 ``horizon`` (a finite horizon), ``max_beliefs`` (PBVI's belief-set cap).
 """
 from __future__ import annotations
 
-import math
-
 from pomdpjax.solvers.registry import register_solver
 from pomdpjax.solvers.settings import Setting
 
-__all__ = ["TREE_SETTINGS", "ROLLOUT_SETTINGS", "OFFLINE_DEFAULT_TIME_LIMITS"]
+__all__ = ["TREE_SETTINGS", "ROLLOUT_SETTINGS", "OFFLINE_DEFAULT_TIME_LIMITS",
+           "exploration_const"]
 
 _SIMS = Setting("num_sims", int, 1000, "simulations per step", minimum=1)
 _DEPTH = Setting("max_depth", int, 20, "search depth (steps below the root)", minimum=1)
@@ -27,11 +33,11 @@ _ROLLOUT_POLICY = Setting("rollout_policy", callable, None,
 
 TREE_SETTINGS = (
     _SIMS, _DEPTH,
-    Setting("exploration_const", float, math.sqrt(2.0), "UCB1 exploration constant c",
-            minimum=0.0),
+    Setting("exploration_const", float, None, "UCB1 exploration constant c", minimum=0.0,
+            auto_doc="R_max - R_min of the planning model"),
     Setting("num_visits_init", int, 0, "visit count of a new (node, action)", minimum=0),
     Setting("value_init", float, 0.0, "value of a new (node, action)"),
-    Setting("reuse_tree", bool, False,
+    Setting("reuse_tree", bool, True,
             "keep the subtree under the real action and observation for the next step"),
     Setting("max_obs", int, None, "observations kept per (node, action)", minimum=1,
             auto_doc="the model's count when at most 64, else 16"),
@@ -54,39 +60,59 @@ def _time_limit(solver: str) -> Setting:
                    exclusive_minimum=True, auto_doc="until converged")
 
 
-def _tree_config(cfg):
+def exploration_const(model, cfg) -> float:
+    """The config's constant, or by default ``R_max - R_min`` of the planning model
+    (:func:`pomdpjax.solvers.scale.auto_exploration_const`; exact for tabular and
+    small enumerable models, else estimated from random walks seeded with
+    ``jax.random.key(0)``, so the same model always gets the same constant)."""
+    if cfg.exploration_const is not None:
+        return float(cfg.exploration_const)
+    import jax
+
+    from pomdpjax.solvers.scale import auto_exploration_const
+
+    return float(auto_exploration_const(model, jax.random.key(0)))
+
+
+def _tree_config(model, cfg):
     from pomdpjax.solvers.tree import TreeSearchConfig
 
     return TreeSearchConfig(
         num_sims=cfg.num_sims, max_depth=cfg.max_depth, discount=cfg.discount,
-        exploration_const=cfg.exploration_const, num_visits_init=cfg.num_visits_init,
+        exploration_const=exploration_const(model, cfg), num_visits_init=cfg.num_visits_init,
         value_init=cfg.value_init, rollout_policy=cfg.rollout_policy,
         action_prior=cfg.action_prior, max_obs=cfg.max_obs, max_nodes=cfg.max_nodes,
         reuse_tree=cfg.reuse_tree)
 
 
 def _pouct(model, cfg):
+    from pomdpjax.models.specs import require_discrete
     from pomdpjax.solvers.pouct import pouct_from_config
 
-    return pouct_from_config(_tree_config(cfg))
+    require_discrete(model, "PO-UCT")
+
+    return pouct_from_config(_tree_config(model, cfg))
 
 
 def _pomcp(model, cfg):
+    from pomdpjax.models.specs import require_discrete
     from pomdpjax.solvers.pomcp import pomcp_from_config
 
-    return pomcp_from_config(_tree_config(cfg))
+    require_discrete(model, "POMCP")
+
+    return pomcp_from_config(_tree_config(model, cfg))
 
 
 def _pouct_timed(model, cfg, seconds):
     from pomdpjax.solvers.pouct import pouct_timed_from_config
 
-    return pouct_timed_from_config(_tree_config(cfg), seconds)
+    return pouct_timed_from_config(_tree_config(model, cfg), seconds)
 
 
 def _pomcp_timed(model, cfg, seconds):
     from pomdpjax.solvers.pomcp import pomcp_timed_from_config
 
-    return pomcp_timed_from_config(_tree_config(cfg), seconds)
+    return pomcp_timed_from_config(_tree_config(model, cfg), seconds)
 
 
 def _porollout(model, cfg):
