@@ -498,6 +498,7 @@ def main():
     tm.add_argument("--max-sims", type=int, default=1_000_000)
     tm.add_argument("--cores", type=int, default=1, help="cores for XLA (batch 1 runs best on one)")
     args = p.parse_args()
+    pj.runtime.xla_cpu_defaults()        # the command line's XLA:CPU settings (import sets none)
     if args.mode == "time" and args.cores:
         pj_batch.use_cores(args.cores)
     if args.mode == "speed-part":
