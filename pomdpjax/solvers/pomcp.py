@@ -263,18 +263,3 @@ def pomcp_plan_for_time(key: jax.Array, model: Any, belief: Particles, time_limi
     planner = cached_planner(pomcp_for_time, chunk_sims, max_sims, settings)
     action, _, info = planner.plan(key, model, belief, None, time_limit_s)
     return action, info
-
-
-def _factory(model, settings):
-    from pomdpjax.solvers.pouct import settings_to_config
-
-    return pomcp_from_config(settings_to_config(model, settings))
-
-
-def _register() -> None:
-    from pomdpjax.solvers.registry import register_solver
-
-    register_solver("pomcp", _factory)
-
-
-_register()

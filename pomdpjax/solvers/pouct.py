@@ -27,7 +27,7 @@ from pomdpjax.solvers.tree import (KeptTree, LeafEvaluation, SelectionRule, Tree
                                    run_simulations, search_key)
 
 __all__ = ["pouct", "pouct_from_config", "pouct_plan_for_time", "pouct_for_time",
-           "pouct_timed_from_config", "settings_to_config", "KeptTree"]
+           "pouct_timed_from_config", "KeptTree"]
 
 
 def _check_belief(belief: Any, name: str) -> None:
@@ -134,34 +134,3 @@ def pouct_plan_for_time(key: jax.Array, model: Any, belief: Any, time_limit_s: f
     planner = cached_planner(pouct_for_time, chunk_sims, max_sims, settings)
     action, _, info = planner.plan(key, model, belief, (), time_limit_s)
     return action, info
-
-
-def settings_to_config(model: Any, settings: dict, **defaults) -> TreeSearchConfig:
-    """A :class:`TreeSearchConfig` from the command line's solver settings
-    (``sims``, ``max_depth``, ``exploration_const``, ``num_visits_init``,
-    ``reuse_tree``, ``max_obs`` and ``rollout_policy``, a function the command
-    line takes from the environment's domain-knowledge hook; ``None`` →
-    ``defaults`` or the library defaults)."""
-    del model
-    kw = dict(num_sims=1000, max_depth=20, exploration_const=math.sqrt(2.0))
-    kw.update(defaults)
-    for src, dst in (("sims", "num_sims"), ("max_depth", "max_depth"),
-                     ("exploration_const", "exploration_const"),
-                     ("num_visits_init", "num_visits_init"), ("rollout_policy", "rollout_policy"),
-                     ("reuse_tree", "reuse_tree"), ("max_obs", "max_obs")):
-        if settings.get(src) is not None:
-            kw[dst] = settings[src]
-    return TreeSearchConfig(**kw)
-
-
-def _factory(model, settings):
-    return pouct_from_config(settings_to_config(model, settings))
-
-
-def _register() -> None:
-    from pomdpjax.solvers.registry import register_solver
-
-    register_solver("pouct", _factory)
-
-
-_register()
