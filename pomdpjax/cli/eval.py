@@ -37,8 +37,9 @@ _DEFAULTS = {"env": "tiger", "solver": "random", "episodes": 1000, "max_steps": 
              "belief": "default", "rollout": "random"}
 _CONFIG_KEYS = {"env", "solver", "episodes", "max_steps", "seed", "chunk_size", "devices",
                 "cores", "settings", "out", "belief", "rollout", "time_per_step"}
-#: With --time-per-step and no --num-sims, the cap on one step's simulations.
-_TIMED_MAX_SIMS = 1_000_000
+#: With --time-per-step and no --num-sims, the cap on one step's simulations (it also
+#: sizes the tree: 200,001 nodes).
+_TIMED_MAX_SIMS = 200_000
 _JOB_FLAGS = ("env", "solver", "episodes", "max_steps", "seed", "chunk_size", "devices", "cores",
               "out", "belief", "rollout", "time_per_step")
 
@@ -154,8 +155,9 @@ def add_parser(sub: Any) -> argparse.ArgumentParser:
                         "RockSample's preferred actions, Tag's chase)")
     s.add_argument("--time-per-step", type=positive_float("--time-per-step"), default=None,
                    metavar="S", help="pouct / pomcp: plan each step for S seconds of wall "
-                                     "time (one episode per device at a time) instead of "
-                                     "--num-sims simulations")
+                                     "time, one episode at a time, with a fresh tree per "
+                                     "step; --num-sims then caps a step's simulations "
+                                     "(default 200000)")
     _add_execution_flags(p.add_argument_group("execution"))
     _add_output_flags(p.add_argument_group("output"))
     p.set_defaults(func=run)
@@ -429,7 +431,6 @@ def _build(job: dict) -> tuple[Any, Any, Any, Any]:
     if job["time_per_step"] is not None:
         if "num_sims" not in job["settings"]:           # the clock, not a count, ends a step
             cfg = dataclasses.replace(cfg, num_sims=_TIMED_MAX_SIMS)
-        cfg = dataclasses.replace(cfg, reuse_tree=False)
         planner = spec.timed(agent, cfg, job["time_per_step"])
     return model, agent, (lambda k: belief_factory(k, agent)), planner
 

@@ -103,16 +103,23 @@ def _pomcp(model, cfg):
     return pomcp_from_config(_tree_config(model, cfg))
 
 
+def _timed_config(model, cfg):
+    """A timed search's config: a fresh tree per step, ``num_sims`` its cap."""
+    import dataclasses
+
+    return dataclasses.replace(_tree_config(model, cfg), reuse_tree=False)
+
+
 def _pouct_timed(model, cfg, seconds):
     from pomdpjax.solvers.pouct import pouct_timed_from_config
 
-    return pouct_timed_from_config(_tree_config(model, cfg), seconds)
+    return pouct_timed_from_config(_timed_config(model, cfg), seconds)
 
 
 def _pomcp_timed(model, cfg, seconds):
     from pomdpjax.solvers.pomcp import pomcp_timed_from_config
 
-    return pomcp_timed_from_config(_tree_config(model, cfg), seconds)
+    return pomcp_timed_from_config(_timed_config(model, cfg), seconds)
 
 
 def _porollout(model, cfg):
