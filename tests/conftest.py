@@ -10,3 +10,9 @@ if "POMDPJAX_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="pomdpjax-test-cache-")
     os.environ["POMDPJAX_CACHE_DIR"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
+
+# The suite is a program: it applies the process settings that `python -m pomdpjax`
+# applies (importing pomdpjax sets none), before JAX's first computation.
+import pomdpjax.runtime as _runtime  # noqa: E402
+
+_runtime.xla_cpu_defaults()

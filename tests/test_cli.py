@@ -303,7 +303,7 @@ def test_max_obs_narrows_the_tables_and_a_full_table_is_flagged(capsys):
     from pomdpjax.solvers import solver_config
 
     cfg = solver_config("pouct", {"max_obs": 2, "reuse_tree": None})
-    assert cfg.max_obs == 2 and cfg.reuse_tree is False
+    assert cfg.max_obs == 2 and cfg.reuse_tree is True      # the registry keeps the subtree
     job = ["eval", "--env", "tiger", "--solver", "pouct", "--num-sims", "16", "--max-depth", "3",
            "--max-obs", "1", "--episodes", "2", "--max-steps", "2", "--devices", "1",
            "--json", "--quiet", "--no-cache"]
