@@ -74,10 +74,9 @@ def _pick_word(u: jax.Array, mask: jax.Array) -> jax.Array:
     so XLA computes the index once and stores it: an element-wise result is fused
     into each consumer and recomputed for every element it writes (the search's
     ``[depth, 4]`` path record recomputed it 124 times per simulation step, and
-    the batched search ran 3x slower). Measured 2026-12-19, POMCP on
-    RockSample(7,8), 1,000 simulations, batch 1,000 over 2 devices, alternating
-    with the running count: 447k / 487k -> 562k / 521k simulations per second,
-    compile 4.8-4.9 s both; Tiger (3 actions) and batch 1 unchanged.
+    the batched search ran several times slower). With many actions
+    (RockSample's 13) the batched search is faster this way than with a running
+    count; with few (Tiger's 3) and at batch 1 the two are level.
     """
     a = mask.shape[-1]
     m = jnp.uint32(0)
@@ -162,10 +161,8 @@ def split_pair(key: jax.Array) -> tuple[jax.Array, jax.Array]:
     ``jax.random.split`` evaluates it once per child and keeps two words of each,
     so this is half the work; any other key (Threefry, a raw ``uint32[2]``, an
     array of keys) goes to ``jax.random.split`` unchanged. Why: a tree-search step
-    splits its key and the model's ``step`` splits it again; measured (2026-12-19,
-    one process, alternating, batch 500 on one device, 1,000 simulations):
-    Tiger PO-UCT 761k -> 841k simulations per second, RockSample(7,8) POMCP
-    351k -> 391k. The words are the same as ``jax.random.split``'s first child
+    splits its key and the model's ``step`` splits it again, so halving the
+    split's work speeds the batched search by about a tenth. The words are the same as ``jax.random.split``'s first child
     (words 0, 1 at counter 0) and two more: independent of each other, and of
     any draw keyed by either child.
     """
