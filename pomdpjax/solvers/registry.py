@@ -21,7 +21,7 @@ from typing import Any, Callable, Mapping
 from pomdpjax.solvers.settings import Setting, SettingsError, resolve, settings_table
 
 __all__ = ["SolverSpec", "register_solver", "make_solver", "list_solvers", "solver_spec",
-           "solver_config", "describe_solvers"]
+           "solver_config", "describe_solvers", "SettingsError"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -149,5 +149,3 @@ def _random(model, cfg):
 
 register_solver("random", _random, (),
                 description="uniform over the legal actions (a baseline)")
-
-__all__ += ["SettingsError"]
