@@ -270,6 +270,27 @@ class _Reader:
 
     # ----- model ---------------------------------------------------------------------
     def read(self, sparse_opt, dense_limit, detect_terminal):
+        """Read the whole file into a model: discount, variables, then the four parts."""
+        discount = self._read_discount()
+        self.read_variables()
+        b0 = self._read_initial_belief()
+        ns, P, trans = self._read_transitions()
+        O, extra, oar = self._read_observations(trans, b0)
+        sparse = use_sparse(self.A, self.S, sparse_opt, dense_limit)
+        R = self._read_rewards(ns, O, oar, sparse)
+        names = self._names(extra)
+        if sparse:
+            R = fold_expectation(R, P)
+            return build_model(self.path, sparse=True, T=None, coo=(ns, P), O=O, R=R, b0=b0,
+                               discount=discount, terminal=None, detect_terminal=detect_terminal, **names)
+        T = np.zeros((self.A, self.S, self.S))
+        ia, is_, _ = np.indices(ns.shape)
+        np.add.at(T, (ia, is_, ns), P)
+        return build_model(self.path, sparse=False, T=T, coo=None, O=O, R=R + 0.0, b0=b0,
+                           discount=discount, terminal=None, detect_terminal=detect_terminal, **names)
+
+    def _read_discount(self) -> float:
+        """<Discount>: a number in (0, 1]."""
         disc_el = _child(self.root, "Discount")
         if disc_el is None:
             raise PomdpParseError(self.path, None, "missing <Discount>")
@@ -279,11 +300,11 @@ class _Reader:
             raise self.err(disc_el, "<Discount> expects a number in (0, 1]") from None
         if not (0.0 < discount <= 1.0):
             raise self.err(disc_el, f"<Discount> {discount} is out of range: expected (0, 1]")
-        self.read_variables()
-        A, S = self.A, self.S
-        ar = np.arange(A)
+        return discount
 
-        # initial belief -------------------------------------------------------------
+    def _read_initial_belief(self) -> np.ndarray:
+        """<InitialStateBelief>: the product of its factors over the joint states, [S]."""
+        S = self.S
         isb = _child(self.root, "InitialStateBelief")
         if isb is None:
             raise PomdpParseError(self.path, None, "missing <InitialStateBelief>")
@@ -302,8 +323,16 @@ class _Reader:
         missing = [v.prev for v in self.state_vars if v.name not in covered]
         if missing:
             raise self.err(isb, f"<InitialStateBelief> gives no distribution for {', '.join(missing)}")
+        return b0
 
-        # transitions, one state variable at a time ------------------------------------
+    def _read_transitions(self):
+        """<StateTransitionFunction>, one state variable at a time.
+
+        Returns (ns [A, S, K] successor indices, P [A, S, K] their probabilities,
+        the per-variable factors by name).
+        """
+        A, S = self.A, self.S
+        ar = np.arange(A)
         stf = _child(self.root, "StateTransitionFunction")
         if stf is None:
             raise PomdpParseError(self.path, None, "missing <StateTransitionFunction>")
@@ -346,8 +375,15 @@ class _Reader:
         # row needs (padding times padding); this also orders successors by index
         ia, is_, ik = np.nonzero(P > 0)
         ns, P = sparse_from_triples(A, S, ia, is_, ns[ia, is_, ik], P[ia, is_, ik])
+        return ns, P, trans
 
-        # observations -------------------------------------------------------------------
+    def _read_observations(self, trans, b0):
+        """<ObsFunction>, plus the fully observable state variables the file implies.
+
+        Returns (O [A, S', Ob], the extra observed state variables, arange(Ob)).
+        """
+        A, S = self.A, self.S
+        ar = np.arange(A)
         implied = self._implied(trans, b0)
         extra = [v for v in self.state_vars if v.fully_obs and v.name not in implied]
         obs_sizes = [v.n for v in self.obs_vars] + [v.n for v in extra]
@@ -380,11 +416,17 @@ class _Reader:
             O = O * cond[:, :, self.obs_vals[v.name]]
         for v, st in zip(extra, ostr[len(self.obs_vars):]):
             O = O * (self.state_vals[v.name][s2] == (oar // st) % v.n)
+        return O, extra, oar
 
-        # rewards --------------------------------------------------------------------------
+    def _read_rewards(self, ns, O, oar, sparse: bool) -> np.ndarray:
+        """<RewardFunction>: the sum of its <Func> tables, expected over observations.
+
+        Returns R over (a, s, successor slot) when sparse, else over (a, s, s').
+        """
+        A, S = self.A, self.S
+        ar = np.arange(A)
         rf = _child(self.root, "RewardFunction")
         funcs = [] if rf is None else [self.read_table(fn, False)[1:] for fn in _children(rf, "Func")]
-        sparse = use_sparse(A, S, sparse_opt, dense_limit)
         qa, qs = ar[:, None, None], np.arange(S)[None, :, None]
         qt = ns if sparse else np.arange(S)[None, None, :]
         R = np.zeros(np.broadcast_shapes(qa.shape, qs.shape, qt.shape))
@@ -397,16 +439,7 @@ class _Reader:
                 R = R + fold_expectation(*np.broadcast_arrays(val, Oq))
             else:
                 R = R + self.gather(F, parents, a=qa, s=qs, s2=qt)
-        names = self._names(extra)
-        if sparse:
-            R = fold_expectation(R, P)
-            return build_model(self.path, sparse=True, T=None, coo=(ns, P), O=O, R=R, b0=b0,
-                               discount=discount, terminal=None, detect_terminal=detect_terminal, **names)
-        T = np.zeros((A, S, S))
-        ia, is_, _ = np.indices(ns.shape)
-        np.add.at(T, (ia, is_, ns), P)
-        return build_model(self.path, sparse=False, T=T, coo=None, O=O, R=R + 0.0, b0=b0,
-                           discount=discount, terminal=None, detect_terminal=detect_terminal, **names)
+        return R
 
     def _check(self, F, what, parents, nvar):
         """Validate a CondProb factor: rows over its variable axes sum to 1."""
