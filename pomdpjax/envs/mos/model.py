@@ -46,7 +46,7 @@ from jax.scipy.special import ndtr
 
 from pomdpjax.envs.mos.sensors import (DEFAULT_SENSOR, Fan, SensorConfig, build_fan,
                                        cells_in_view, parse_sensor, view_mask)
-from pomdpjax.envs.mos.world import EXAMPLE_WORLDS, World, parse_world, random_world
+from pomdpjax.envs.mos.world import World, parse_world, random_world, world_from_name
 from pomdpjax.models.objects import ObjectObservation, ObjectPOMDP, ObjectState
 from pomdpjax.models.protocol import check_shapes
 from pomdpjax.pytree import device_array, pytree_dataclass, static_field
@@ -291,8 +291,8 @@ def true_state(model: MosPOMDP) -> ObjectState:
 def _world(world: World | str) -> World:
     if isinstance(world, World):
         return world
-    if isinstance(world, str) and world.strip() in EXAMPLE_WORLDS:
-        return parse_world(EXAMPLE_WORLDS[world.strip()])
+    if isinstance(world, str) and "\n" not in world.strip() and world.strip().startswith("world"):
+        return world_from_name(world.strip())
     return parse_world(world)
 
 
