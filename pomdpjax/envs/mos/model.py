@@ -48,7 +48,7 @@ from pomdpjax.envs.mos.sensors import (DEFAULT_SENSOR, Fan, SensorConfig, build_
                                        cells_in_view, parse_sensor, view_mask)
 from pomdpjax.envs.mos.world import World, parse_world, random_world, world_from_name
 from pomdpjax.models.objects import ObjectObservation, ObjectPOMDP, ObjectState
-from pomdpjax.models.protocol import check_shapes
+from pomdpjax.models.protocol import check_action, check_shapes
 from pomdpjax.pytree import device_array, pytree_dataclass, static_field
 
 __all__ = ["MosPOMDP", "MosRobot", "MosObject", "MosObjectObs", "make_mos", "make_random_mos",
@@ -158,6 +158,7 @@ class MosPOMDP(ObjectPOMDP):
 
     def robot_transition(self, key: jax.Array, robot: MosRobot, action: jax.Array) -> MosRobot:
         del key
+        check_action(action, self.num_actions)
         a = jnp.asarray(action, jnp.int32)
         pose = jnp.asarray(robot.pose, jnp.int32)
         poses, _ = self.move_targets(pose)
@@ -255,6 +256,7 @@ class MosPOMDP(ObjectPOMDP):
     def reward(self, state: ObjectState, action: jax.Array, next_state: ObjectState) -> jax.Array:
         """pomdp-py's GoalRewardModel: move -2, LOOK -1, FIND +1000 when it finds a
         new target right after a LOOK, else -1000; 0 once every target was found."""
+        check_action(action, self.num_actions)
         a = jnp.asarray(action, jnp.int32)
         found, found2 = state.objects.found, next_state.objects.found
         new = jnp.any(found2 & ~found)
