@@ -91,7 +91,8 @@ class Particles(Belief):
             k_idx, k_step = jax.random.split(k)
             src = _take(self.states, jax.random.randint(k_idx, (n,), 0, n))
             out = jax.vmap(model.step, in_axes=(0, 0, None))(jax.random.split(k_step, n), src, action)
-            match = jax.vmap(model.obs_key)(out.observation) == target
+            keys = jax.vmap(model.obs_key)(out.observation)           # [n] or [n, W]
+            match = jnp.all(keys.reshape(n, -1) == jnp.reshape(target, (-1,)), axis=-1)
             return out.next_state, match
 
         def cond(c):

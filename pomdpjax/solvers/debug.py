@@ -57,7 +57,7 @@ class TreeDebugger:
             return f"o{o}"
         try:
             return str(self.obs_names[o])
-        except (KeyError, IndexError):
+        except (KeyError, IndexError, TypeError):
             return f"o{o}"
 
     # ----- queries ----------------------------------------------------------------
@@ -75,10 +75,10 @@ class TreeDebugger:
         return np.bincount(d).tolist()
 
     def children(self, node: int, action: int) -> list[tuple[int, int]]:
-        """``[(obs_key, child), ...]`` of (node, action)."""
+        """``[(obs_key, child), ...]`` of (node, action); a vector key is a tuple."""
         kids = self.t.children[node, action]
         keys = self.t.obs_keys[node, action]
-        return [(int(k), int(c)) for k, c in zip(keys, kids) if c >= 0]
+        return [(_key(k), int(c)) for k, c in zip(keys, kids) if c >= 0]
 
     def table(self, node: int = 0) -> list[dict]:
         """Per-action rows of ``node``: action, legal, visits, Q, children."""
@@ -122,7 +122,7 @@ class TreeDebugger:
         """``[(action, obs_key), ...]`` from the root to ``node``."""
         path = []
         while node > 0:
-            path.append((int(self.t.parent_action[node]), int(self.t.parent_obs[node])))
+            path.append((int(self.t.parent_action[node]), _key(self.t.parent_obs[node])))
             node = int(self.t.parent[node])
         return path[::-1]
 
@@ -150,3 +150,9 @@ class TreeDebugger:
 
     def __repr__(self) -> str:
         return f"TreeDebugger({self.num_nodes} nodes, {self.num_sims} sims, per depth {self.nodes_per_depth()})"
+
+
+def _key(k) -> int | tuple[int, ...]:
+    """An observation key as an int (scalar keys) or a tuple of ints (vector keys)."""
+    k = np.asarray(k)
+    return int(k) if k.ndim == 0 else tuple(int(v) for v in k)

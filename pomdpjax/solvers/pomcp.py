@@ -37,7 +37,7 @@ from pomdpjax.policies import Planner
 from pomdpjax import pytree
 from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.solvers.timed import TimedPlanner, TimedSearch, cached_planner
-from pomdpjax.solvers.tree import (KeptTree, LeafEvaluation, SelectionRule, StepHook,
+from pomdpjax.solvers.tree import (keys_equal, KeptTree, LeafEvaluation, SelectionRule, StepHook,
                                    TreeSearchConfig, TreeStep, best_action, check_tree_model,
                                    init_tree, obs_width, root_info, run_simulations, search_key)
 
@@ -111,7 +111,8 @@ class PomcpState:
     """POMCP's planner state: what ``update`` needs from the last search.
 
     Attributes:
-      obs_keys: int32[A, K], the root's observation keys per action.
+      obs_keys: int32[A, K] (int32[A, K, W] for vector keys), the root's
+        observation keys per action.
       used: bool[A, K], which of those slots hold a child.
       reservoir: pytree of states with leading axes ``[A, K, N]``.
       count: int32[A, K], states offered to each reservoir (kept: ``min(count, N)``).
@@ -139,8 +140,9 @@ def reservoir_belief(key: jax.Array, model: Any, belief: Particles, state: Pomcp
     """The next belief from the depth-one reservoirs (see the module docstring)."""
     n = belief.num_particles
     action = jnp.asarray(action, jnp.int32)
-    okey = jnp.asarray(model.obs_key(observation), jnp.int32)
-    match = state.used[action] & (state.obs_keys[action] == okey)
+    stored = state.obs_keys[action]                       # [K] or [K, W]
+    match = state.used[action] & keys_equal(stored.reshape(stored.shape[0], -1),
+                                            model.obs_key(observation))
     found = match.any()
     slot = jnp.argmax(match)
     m = jnp.where(found, jnp.minimum(state.count[action, slot], n), 0).astype(jnp.int32)

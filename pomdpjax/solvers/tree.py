@@ -9,9 +9,9 @@ fixed-size arrays::
     stats          float32[N, A+1, 2]  per node: rows 0..A-1 are (visits, Q) of each
                                        action, visits -1 = illegal; row A is
                                        (node visits, 0)
-    branches       int32[N, A, K, 2]   per (node, action): (obs_key, child) of each
+    branches       int32[N, A, K, W+1] per (node, action): (obs_key, child) of each
                                        observation seen, child -1 = "no child"
-    links          int32[N, 4]         (depth, parent, parent_action, parent_obs);
+    links          int32[N, 3+W]       (depth, parent, parent_action, parent_obs);
                                        parent -1 at the root and for unused nodes
     num_nodes, num_sims, node_overflow, obs_overflow   int32 scalars
     extra          pytree                a search's own data, kept by its
@@ -22,6 +22,14 @@ and reads through properties: ``node_visits`` int32[N], ``action_visits`` int32[
 (prior counts included), ``q_values`` float32[N, A] (running mean of the return),
 ``legal`` bool[N, A], ``obs_keys`` / ``children`` int32[N, A, K], ``node_depth``,
 ``parent``, ``parent_action``, ``parent_obs`` int32[N].
+
+Observation keys are exact. ``W`` is the width of ``model.obs_key``: 1 for an
+int32 scalar key (every classic domain), ``W`` for an int32[W] vector (an
+object-factored model's joint observation: the robot's part and one key per
+object, :meth:`pomdpjax.models.objects.ObjectPOMDP.obs_key`). Children are
+matched on the whole vector, so two joint observations share a branch only when
+they are equal: no hashing, no collisions. For ``W > 1`` ``obs_keys`` is
+int32[N, A, K, W] and ``parent_obs`` int32[N, W].
 
 Why packed: under ``vmap`` every read at a per-lane index is an XLA gather and
 every write a scatter, and at batch 1,000 their fixed cost per lane, not the
@@ -113,7 +121,7 @@ __all__ = ["SearchTree", "TreeSearchConfig", "init_tree", "simulate", "run_simul
            "best_action", "root_info", "rollout", "check_tree_model", "obs_width",
            "preferred_actions_prior", "search_key", "uniform_legal_action", "reroot",
            "KeptTree", "reset_tree", "SelectionRule", "LeafEvaluation", "StepHook", "TreeStep",
-           "ucb1", "rollout_leaf", "value_leaf"]
+           "ucb1", "rollout_leaf", "value_leaf", "obs_key_width", "key_vector", "keys_equal"]
 
 RolloutPolicy = Callable[[jax.Array, Any], jax.Array]
 
@@ -169,14 +177,20 @@ class SearchTree:
         return self.stats[..., :-1, 0] >= 0
 
     @property
+    def key_width(self) -> int:
+        """``W``: the length of an observation key (1 for scalar keys)."""
+        return self.branches.shape[-1] - 1
+
+    @property
     def obs_keys(self) -> jax.Array:
-        """int32[N, A, K]: observation keys of each (node, action)'s children."""
-        return self.branches[..., 0]
+        """int32[N, A, K] (scalar keys) or int32[N, A, K, W]: observation keys of
+        each (node, action)'s children."""
+        return self.branches[..., 0] if self.key_width == 1 else self.branches[..., :-1]
 
     @property
     def children(self) -> jax.Array:
         """int32[N, A, K]: child node indices, -1 = no child."""
-        return self.branches[..., 1]
+        return self.branches[..., -1]
 
     @property
     def node_depth(self) -> jax.Array:
@@ -195,8 +209,9 @@ class SearchTree:
 
     @property
     def parent_obs(self) -> jax.Array:
-        """int32[N]: the observation key that led to the node (-1 at the root)."""
-        return self.links[..., 3]
+        """int32[N] (or int32[N, W]): the observation key that led to the node
+        (-1 at the root)."""
+        return self.links[..., 3] if self.key_width == 1 else self.links[..., 3:]
 
     @property
     def tree_full(self) -> jax.Array:
@@ -338,8 +353,8 @@ def check_tree_model(model: Any, planner: str) -> None:
 
     Needs discrete actions (a ``Box`` action spec is a ``TypeError``),
     ``num_actions`` (int > 0), ``discount`` and an ``obs_key(observation) ->
-    int32 scalar`` that traces on the model's observations. Runs at trace time
-    (shape evaluation only, no computation).
+    int32`` scalar or vector that traces on the model's observations. Runs at
+    trace time (shape evaluation only, no computation).
     """
     from pomdpjax.models.specs import Box, require_discrete
 
@@ -351,19 +366,40 @@ def check_tree_model(model: Any, planner: str) -> None:
     if not hasattr(model, "step") or not hasattr(model, "init_state"):
         raise TypeError(f"{planner}: model must provide step(key, state, action) and init_state(key)")
 
+    try:
+        k = _probe_key(model)
+    except NotImplementedError as e:
+        raise ValueError(f"{planner} branches on observation keys, but the model has no usable "
+                         f"obs_key(observation) -> int32: {e}") from None
+    if k.ndim > 1 or (k.ndim == 1 and k.shape[0] == 0) or not jnp.issubdtype(k.dtype, jnp.integer):
+        raise ValueError(f"{planner}: model.obs_key(observation) must return an int32 scalar or "
+                         f"int32[W] vector, got dtype {k.dtype} shape {k.shape}")
+
+
+def _probe_key(model: Any) -> jax.ShapeDtypeStruct:
+    """The shape and dtype of ``model.obs_key`` of a stepped observation (no computation)."""
     def probe(key):
         s = model.init_state(key)
         out = model.step(key, s, jnp.zeros((), jnp.int32))
         return model.obs_key(out.observation)
 
-    try:
-        k = jax.eval_shape(probe, jax.random.key(0))
-    except NotImplementedError as e:
-        raise ValueError(f"{planner} branches on observation keys, but the model has no usable "
-                         f"obs_key(observation) -> int32: {e}") from None
-    if k.shape != () or not jnp.issubdtype(k.dtype, jnp.integer):
-        raise ValueError(f"{planner}: model.obs_key(observation) must return an int32 scalar, "
-                         f"got dtype {k.dtype} shape {k.shape}")
+    return jax.eval_shape(probe, jax.random.key(0))
+
+
+def obs_key_width(model: Any) -> int:
+    """``W``: 1 for a model whose ``obs_key`` is a scalar, else the vector's length."""
+    k = _probe_key(model)
+    return 1 if k.ndim == 0 else int(k.shape[0])
+
+
+def key_vector(key: Any) -> jax.Array:
+    """An observation key as int32[W] (a scalar key becomes int32[1])."""
+    return jnp.reshape(jnp.asarray(key, jnp.int32), (-1,))
+
+
+def keys_equal(stored: jax.Array, key: Any) -> jax.Array:
+    """bool[...]: which of ``stored`` (int32[..., W]) equal ``key`` (scalar or [W])."""
+    return jnp.all(stored == key_vector(key), axis=-1)
 
 
 def obs_width(cfg: TreeSearchConfig, model: Any) -> int:
@@ -391,7 +427,7 @@ def _prior(cfg: TreeSearchConfig, state: Any, num_actions: int,
     return jnp.where(legal, counts, 0), jnp.where(legal, values, 0.0)
 
 
-def _empty_arrays(n: int, a: int, k: int) -> dict:
+def _empty_arrays(n: int, a: int, k: int, w: int = 1) -> dict:
     """``stats``, ``branches`` and ``links`` of ``n`` unused nodes: every action
     illegal (visits -1), no children, no parent, depth 0.
 
@@ -403,8 +439,8 @@ def _empty_arrays(n: int, a: int, k: int) -> dict:
     stats = np.zeros((a + 1, 2), np.float32)
     stats[:a, 0] = -1.0
     return {"stats": jnp.broadcast_to(jnp.asarray(stats), (n, a + 1, 2)),
-            "branches": jnp.broadcast_to(jnp.asarray([0, -1], jnp.int32), (n, a, k, 2)),
-            "links": jnp.broadcast_to(jnp.asarray([0, -1, -1, -1], jnp.int32), (n, 4))}
+            "branches": jnp.broadcast_to(jnp.asarray([0] * w + [-1], jnp.int32), (n, a, k, w + 1)),
+            "links": jnp.broadcast_to(jnp.asarray([0, -1, -1] + [-1] * w, jnp.int32), (n, 3 + w))}
 
 
 # ----------------------------------------------------------------------------------
@@ -422,10 +458,11 @@ def init_tree(cfg: TreeSearchConfig, model: Any, root_state: Any, extra: Any = (
         (POMCP: :func:`pomdpjax.solvers.pomcp.empty_reservoirs`).
     """
     n, a, k = cfg.capacity, int(model.num_actions), obs_width(cfg, model)
+    w = obs_key_width(model)
     legal0 = jnp.asarray(model.legal_actions(root_state), bool).reshape((a,))
     counts0, values0 = _prior(cfg, root_state, a, legal0)
     z = jnp.zeros((), jnp.int32)
-    empty = _empty_arrays(n, a, k)
+    empty = _empty_arrays(n, a, k, w)
     return SearchTree(
         stats=empty["stats"].at[0].set(_stats_row(counts0, values0, legal0)),
         branches=empty["branches"], links=empty["links"],
@@ -448,7 +485,7 @@ def reset_tree(cfg: TreeSearchConfig, model: Any, tree: SearchTree, root_state: 
     the capacity (a 1,000,001-node Tiger tree is 96 MB to write afresh)."""
     n = tree.capacity
     rows = min(_RESET_ROWS, n)
-    empty = _empty_arrays(rows, tree.num_actions, tree.max_obs)
+    empty = _empty_arrays(rows, tree.num_actions, tree.max_obs, tree.key_width)
 
     def clear(i, arrays):
         start = jnp.minimum(i * rows, n - rows)
@@ -482,8 +519,8 @@ def reroot(tree: SearchTree, action: jax.Array, obs_key: jax.Array,
     belong to the old root's depth-one nodes) start again at zero.
 
     Args:
-      tree: a searched tree. action: int32 root action. obs_key: int32 key of the
-        observation (``model.obs_key(observation)``).
+      tree: a searched tree. action: int32 root action. obs_key: the observation's
+        key (``model.obs_key(observation)``, int32 scalar or int32[W]).
       max_keep: keep at most this many nodes (static): the first ones in index
         order, which is a subtree because parents come first; the planners pass
         ``capacity - num_sims`` so that every step has room for a node per
@@ -496,7 +533,7 @@ def reroot(tree: SearchTree, action: jax.Array, obs_key: jax.Array,
     n_cap = tree.capacity
     a = jnp.asarray(action, jnp.int32)
     kids = tree.children[0, a]
-    match = (kids >= 0) & (tree.obs_keys[0, a] == jnp.asarray(obs_key, jnp.int32))
+    match = (kids >= 0) & keys_equal(tree.branches[0, a, :, :-1], obs_key)
     found = match.any()
     new_root = jnp.where(found, kids[jnp.argmax(match)], -1)
     idx = jnp.arange(n_cap, dtype=jnp.int32)
@@ -527,11 +564,12 @@ def reroot(tree: SearchTree, action: jax.Array, obs_key: jax.Array,
         return jnp.where(ok.reshape((n_cap,) + (1,) * (v.ndim - 1)), v, fill)
 
     z = jnp.zeros((), jnp.int32)
-    fresh = _empty_arrays(n_cap, tree.num_actions, tree.max_obs)
+    fresh = _empty_arrays(n_cap, tree.num_actions, tree.max_obs, tree.key_width)
     links = tree.links[old]
-    links = jnp.stack([links[:, 0] - 1, renum(links[:, 1]), links[:, 2], links[:, 3]], -1)
+    links = jnp.concatenate([jnp.stack([links[:, 0] - 1, renum(links[:, 1]), links[:, 2]], -1),
+                             links[:, 3:]], -1)
     branches = take(tree.branches, fresh["branches"][0])
-    branches = jnp.stack([branches[..., 0], renum(branches[..., 1])], -1)
+    branches = jnp.concatenate([branches[..., :-1], renum(branches[..., -1:])], -1)
     new = dataclasses.replace(
         tree,
         stats=take(tree.stats, fresh["stats"][0]),
@@ -745,7 +783,8 @@ def _descend(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array
         stop=jnp.asarray(model.is_terminal(root_state), bool),
         path_i=jnp.zeros((depth, 2), jnp.int32).at[:, 0].set(n_cap),
         path_f=jnp.zeros((depth + 1, 4), jnp.float32),
-        alloc=false, alloc_slot=i32(0), alloc_key=i32(0), obs_full=false, node_full=false,
+        alloc=false, alloc_slot=i32(0), alloc_key=jnp.zeros((tree.key_width,), jnp.int32),
+        obs_full=false, node_full=false,
         extra=() if hook is None else hook.init(root_state))
 
     def cond(c):
@@ -760,11 +799,11 @@ def _descend(cfg: TreeSearchConfig, model: Any, tree: SearchTree, key: jax.Array
         out = model.step(k_step, c["state"], a)
         done = jnp.asarray(out.done, bool)
         reward = jnp.asarray(out.reward, jnp.float32)
-        okey = jnp.asarray(model.obs_key(out.observation), jnp.int32)
-        br = tree.branches[node, a]             # one gather: [K, 2]
-        kids = br[:, 1]
+        okey = key_vector(model.obs_key(out.observation))       # [W]
+        br = tree.branches[node, a]             # one gather: [K, W+1]
+        kids = br[:, -1]
         used = kids >= 0
-        match = used & (br[:, 0] == okey)
+        match = used & jnp.all(br[:, :-1] == okey, axis=-1)
         found, free = match.any(), ~used
         has_free = free.any()
         slot = jnp.where(found, jnp.argmax(match), jnp.argmax(free)).astype(jnp.int32)
@@ -825,10 +864,10 @@ def _add_node(cfg: TreeSearchConfig, model: Any, tree: SearchTree, c: dict,
     return dataclasses.replace(
         tree,
         stats=stats.at[nidx].set(_stats_row(counts0, values0, legal), mode="drop"),
-        links=tree.links.at[nidx].set(
-            jnp.stack([n_tree, parent, pa, c["alloc_key"]]).astype(jnp.int32), mode="drop"),
+        links=tree.links.at[nidx].set(jnp.concatenate(
+            [jnp.stack([n_tree, parent, pa]).astype(jnp.int32), c["alloc_key"]]), mode="drop"),
         branches=tree.branches.at[pidx, pa, c["alloc_slot"]].set(
-            jnp.stack([c["alloc_key"], new]).astype(jnp.int32), mode="drop"),
+            jnp.concatenate([c["alloc_key"], new[None].astype(jnp.int32)]), mode="drop"),
         num_nodes=tree.num_nodes + alloc.astype(jnp.int32),
         num_sims=tree.num_sims + 1,
         node_overflow=tree.node_overflow + c["node_full"].astype(jnp.int32),
