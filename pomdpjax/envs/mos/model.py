@@ -213,15 +213,19 @@ class MosPOMDP(ObjectPOMDP):
 
     def observe_object(self, key: jax.Array, next_obj: MosObject, next_robot: MosRobot,
                        action: jax.Array) -> MosObjectObs:
-        k_e, k_g, k_u = jax.random.split(key, 3)
+        """One draw of the observation (see the module docstring) from four uniforms
+        of one ``jax.random.uniform`` call: the event, the uniform cell, and the
+        Gaussian noise by the Box-Muller transform (one random call keeps the
+        compiled step small)."""
         a, b, _ = self.event_probs(next_obj, next_robot)
-        u = jax.random.uniform(k_e)
-        noise = jax.random.normal(k_g, (2,)) * self.sigma
+        u = jax.random.uniform(key, (4,))
+        radius = jnp.sqrt(-2.0 * jnp.log1p(-u[2])) * self.sigma
+        angle = 2.0 * jnp.pi * u[3]
         x, y = next_obj.cell % self.width, next_obj.cell // self.width
-        zx = jnp.clip(jnp.round(x + noise[0]), 0, self.width - 1).astype(jnp.int32)
-        zy = jnp.clip(jnp.round(y + noise[1]), 0, self.length - 1).astype(jnp.int32)
-        uniform = jax.random.randint(k_u, (), 0, self.num_cells, jnp.int32)
-        z = jnp.where(u < a, zy * self.width + zx, jnp.where(u < a + b, uniform, NULL))
+        zx = jnp.clip(jnp.round(x + radius * jnp.cos(angle)), 0, self.width - 1).astype(jnp.int32)
+        zy = jnp.clip(jnp.round(y + radius * jnp.sin(angle)), 0, self.length - 1).astype(jnp.int32)
+        uniform = jnp.minimum(jnp.floor(u[1] * self.num_cells), self.num_cells - 1).astype(jnp.int32)
+        z = jnp.where(u[0] < a, zy * self.width + zx, jnp.where(u[0] < a + b, uniform, NULL))
         z = jnp.where(jnp.asarray(action, jnp.int32) == LOOK, z, NULL)
         return MosObjectObs(z.astype(jnp.int32), jnp.asarray(next_obj.found, bool))
 
