@@ -18,7 +18,8 @@ from pomdpjax.policies import random_policy
 from pomdpjax.simulate import run_episode
 
 #: concrete instances of the registry's patterns (any other pattern gets 3 per field).
-CONCRETE = {"rocksample-{n}-{k}": "rocksample-7-8"}
+CONCRETE = {"rocksample-{n}-{k}": "rocksample-7-8", "mos-{w}x{l}-{t}t-{o}o": "mos-5x5-2t-3o",
+            "mos-world{n}": "mos-world0"}
 MAX_STEPS = 15
 BATCH = 8
 
@@ -125,7 +126,8 @@ def test_step_compiles_once_and_keeps_its_types(env):
         assert out.reward.shape == () and out.reward.dtype == jnp.float32
         assert out.done.shape == () and out.done.dtype == jnp.bool_
         key = model.obs_key(out.observation)
-        assert key.shape == () and key.dtype == jnp.int32
+        # an int32 scalar, or an exact int32[W] vector (object-factored models)
+        assert key.ndim in (0, 1) and key.dtype == jnp.int32
         s = jax.tree_util.tree_map(lambda x: x, out.next_state)
         if bool(out.done):
             s = model.init_state(k)

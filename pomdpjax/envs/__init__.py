@@ -34,17 +34,30 @@ register("loadunload", loadunload.make_loadunload, belief=_hist,
          description="Load/Unload (Meuleau et al. 1999), corridor of n=5 cells",
          exact_belief=_exact)
 
-# --- multi-object search (see docs/mos.md); default belief: the registry's particles for now ---
-import functools as _functools  # noqa: E402
-
+# --- multi-object search (see docs/mos.md): the environment starts at the world's
+# true placements; the agent's belief is uniform over each target's cell ---
 from pomdpjax.envs import mos  # noqa: E402
 
-register("mos-{w}x{l}-{t}t-{o}o", mos.make_random_mos,
+
+def _mos_belief(key, model):
+    from pomdpjax.beliefs.objects import ObjectHistograms
+
+    return ObjectHistograms.from_model(mos.agent(model))
+
+
+def _mos_random(w, l, t, o, **kw):
+    return mos.environment(mos.make_random_mos(w, l, t, o, **kw))
+
+
+def _mos_example(n, **kw):
+    return mos.environment(mos.make_mos(f"world{n}", **kw))
+
+
+register("mos-{w}x{l}-{t}t-{o}o", _mos_random, belief=_mos_belief,
          description="pomdp-py's 2D multi-object search on its random_world(w, l, t, o) "
                      "after random.seed(seed) (seed=0)")
-for _name in sorted(mos.EXAMPLE_WORLDS):
-    register(f"mos-{_name}", _functools.partial(mos.make_mos, _name),
-             description=f"pomdp-py's 2D multi-object search, its example {_name}")
+register("mos-world{n}", _mos_example, belief=_mos_belief,
+         description="pomdp-py's 2D multi-object search, its example worlds world0..world3")
 
 __all__ = ["list_envs", "list_exact_belief_envs", "list_knowledge_envs", "make", "make_belief",
            "make_exact_belief", "make_knowledge", "register", "make_tiger"]

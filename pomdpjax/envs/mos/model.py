@@ -37,6 +37,7 @@ bool)``; ``cell = -1`` is "not observed". Only Look observes (other actions give
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import jax
@@ -52,7 +53,7 @@ from pomdpjax.models.protocol import check_action, check_shapes
 from pomdpjax.pytree import device_array, pytree_dataclass, static_field
 
 __all__ = ["MosPOMDP", "MosRobot", "MosObject", "MosObjectObs", "make_mos", "make_random_mos",
-           "true_state", "NORTH", "SOUTH", "EAST", "WEST", "LOOK", "FIND", "ACTIONS", "NULL"]
+           "true_state", "environment", "agent", "NORTH", "SOUTH", "EAST", "WEST", "LOOK", "FIND", "ACTIONS", "NULL"]
 
 NORTH, SOUTH, EAST, WEST, LOOK, FIND = 0, 1, 2, 3, 4, 5
 ACTIONS = ("north", "south", "east", "west", "look", "find")
@@ -97,7 +98,10 @@ class MosPOMDP(ObjectPOMDP):
     (:class:`~pomdpjax.envs.mos.sensors.Fan`), sigma, epsilon, move_cost (2),
     look_cost (1), find_reward (1000). Static: width, length, n_targets, discount
     (0.99), stop_after_finds (True: terminal after ``n_targets`` FINDs, pomdp-py's
-    demo stop), world (the :class:`~pomdpjax.envs.mos.world.World`, or None).
+    demo stop), world (the :class:`~pomdpjax.envs.mos.world.World`, or None:
+    drawing only; a batch of worlds stacked with ``vmap`` sets it to None),
+    prior (``"uniform"``: the agent's prior, every cell; ``"world"``: the
+    environment's start, each target at its true cell; see :func:`environment`).
     """
 
     obstacle_mask: jax.Array
@@ -116,10 +120,13 @@ class MosPOMDP(ObjectPOMDP):
     discount: float = static_field(default=0.99)
     stop_after_finds: bool = static_field(default=True)
     world: Any = static_field(default=None)
+    prior: str = static_field(default="uniform")
 
     num_actions = 6
 
     def check_arrays(self) -> None:
+        if self.prior not in ("uniform", "world"):
+            raise ValueError(f"MosPOMDP: prior must be 'uniform' or 'world', got {self.prior!r}")
         check_shapes(type(self).__name__, {
             "obstacle_mask": (self.obstacle_mask, (self.width * self.length,)),
             "target_cells": (self.target_cells, (self.n_targets,)),
@@ -167,15 +174,20 @@ class MosPOMDP(ObjectPOMDP):
 
     # ----- objects ----------------------------------------------------------------
     def init_object(self, key: jax.Array, index: jax.Array) -> MosObject:
-        """Uniform over every cell (obstacles and the robot's cell included, as
-        pomdp-py's uniform prior), not found."""
-        del index
-        return MosObject(jax.random.randint(key, (), 0, self.num_cells, jnp.int32),
-                         jnp.asarray(False))
+        """``prior="uniform"``: uniform over every cell (obstacles and the robot's
+        cell included, as pomdp-py's uniform prior); ``"world"``: the target's true
+        cell. Not found."""
+        if self.prior == "world":
+            cell = jnp.asarray(self.target_cells, jnp.int32)[index]
+        else:
+            cell = jax.random.randint(key, (), 0, self.num_cells, jnp.int32)
+        return MosObject(cell, jnp.asarray(False))
 
     def init_object_log_prob(self, obj: MosObject, index: jax.Array) -> jax.Array:
-        del index
         ok = (obj.cell >= 0) & (obj.cell < self.num_cells) & ~jnp.asarray(obj.found, bool)
+        if self.prior == "world":
+            hit = obj.cell == jnp.asarray(self.target_cells, jnp.int32)[index]
+            return jnp.where(ok & hit, 0.0, -jnp.inf).astype(jnp.float32)
         return jnp.where(ok, -jnp.log(float(self.num_cells)), -jnp.inf).astype(jnp.float32)
 
     def in_view(self, pose: jax.Array, cells: jax.Array, region: str = "in_range") -> jax.Array:
@@ -292,6 +304,16 @@ def true_state(model: MosPOMDP) -> ObjectState:
     prior is :meth:`MosPOMDP.init_state`)."""
     cells = jnp.asarray(model.target_cells, jnp.int32)
     return ObjectState(model.init_robot(), MosObject(cells, jnp.zeros(cells.shape, bool)))
+
+
+def environment(model: MosPOMDP) -> MosPOMDP:
+    """The model as the environment: ``init_state`` is the world's true state."""
+    return dataclasses.replace(model, prior="world")
+
+
+def agent(model: MosPOMDP) -> MosPOMDP:
+    """The model as the agent knows it: a uniform prior over each target's cell."""
+    return dataclasses.replace(model, prior="uniform")
 
 
 def _world(world: World | str) -> World:
