@@ -200,3 +200,48 @@ def test_pouct_episode_with_factored_belief_is_reproducible():
     np.testing.assert_array_equal(np.asarray(e1.rewards), np.asarray(e2.rewards))
     np.testing.assert_array_equal(np.asarray(e1.actions), np.asarray(e2.actions))
     assert e1.rewards.shape == (6,)
+
+
+def test_mos_factored_belief_equals_joint_bayes_on_3x3_with_2_targets():
+    """MOS on a 3x3 world with 2 targets: the factored histogram after looks, moves
+    and finds equals exact Bayes over the 18 x 18 enumerated joint object states."""
+    from pomdpjax.envs import mos
+
+    world = "r..\n.T.\n..T"
+    model = mos.make_mos(world, sensor="proximity radius=1.5 occlusion_enabled=False",
+                         sigma=0.3, epsilon=0.8, stop_after_finds=False)
+    env = mos.environment(model)
+    states = model.enumerate_object_states()                      # V = 18
+    v = int(states.cell.shape[0])
+    pairs = np.array(list(itertools.product(range(v), range(v))))
+    joint_objs = jax.tree_util.tree_map(lambda x: jnp.stack([x[pairs[:, 0]], x[pairs[:, 1]]], 1),
+                                        states)                   # leaves [V*V, 2]
+    prior = jax.vmap(lambda o: model.init_log_prob(ObjectState(model.init_robot(), o)))(joint_objs)
+    log_joint = np.asarray(prior, np.float64)
+    belief = ObjectHistograms.from_model(model)
+    state = env.init_state(jax.random.key(0))
+
+    @jax.jit
+    def successors(robot, a):           # int32[V*V]: each joint state's successor's index
+        nxt = jax.vmap(lambda o: model.transition(jax.random.key(0), ObjectState(robot, o), a))(joint_objs)
+        idx = jax.vmap(jax.vmap(model.object_index))(nxt.objects)
+        return idx[:, 0] * v + idx[:, 1]
+
+    @jax.jit
+    def likelihood(obs, a):             # float32[V*V]: the joint log-likelihood
+        return jax.vmap(lambda o: model.obs_log_prob(obs, ObjectState(obs.robot, o), a))(joint_objs)
+
+    update = jax.jit(lambda b, a, o: b.update(None, model, a, o))
+    actions = [mos.LOOK, mos.EAST, mos.LOOK, mos.FIND, mos.SOUTH, mos.LOOK, mos.FIND]
+    for t, a in enumerate(actions):
+        a = jnp.int32(a)
+        out = env.step(jax.random.key(100 + t), state, a)
+        moved = np.full(len(pairs), -np.inf)
+        np.logaddexp.at(moved, np.asarray(successors(belief.robot, a)), log_joint)
+        post = moved + np.asarray(likelihood(out.observation, a), np.float64)
+        log_joint = post - np.logaddexp.reduce(post)
+        belief = update(belief, a, out.observation)
+        state = out.next_state
+    joint = np.exp(log_joint).reshape(v, v)
+    np.testing.assert_allclose(np.outer(belief.probs[0], belief.probs[1]), joint, atol=1e-5)
+    assert bool(np.all(np.asarray(state.objects.found)))         # both finds found a target
