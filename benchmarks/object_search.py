@@ -32,7 +32,17 @@ Modes (``--modes``, comma-separated):
 * ``peer``: pomdp-py's runs, by ``../shared/anchors/pomdp_py_mos.py`` in the
   interpreter ``--pomdp-py-python`` (equal simulations, then equal time), or
   read from ``--peer-results DIR`` (``sims{N}.jsonl`` and ``time{T}s.jsonl``:
-  the anchor's own output lines; each must end with its summary line).
+  the anchor's own output lines; each must end with its summary line, unless
+  ``--allow-partial-peer``: then the worlds recorded so far, marked
+  ``complete: false``, and a missing file is skipped).
+
+``--ours-results FILE`` reuses pomdpjax's measurements from an earlier output of
+this script and adds the peer and the comparisons (for a peer run that finishes
+later). Comparisons are on the worlds both ran: the difference of mean
+discounted returns with the standard error of the difference (and the paired
+one); speed ratios are ours over the peer's mean rate over its worlds (the
+anchor's summary) and over its fastest world's (the peer's rate falls on a
+loaded host).
 
 The process runs on ``--cores`` cores (default 1: pomdp-py runs on one, and
 PO-UCT at batch 1 is fastest on one). Prints one JSON object (per-world rows,
@@ -331,6 +341,9 @@ def peer_results(args) -> dict:
         if args.peer_results:
             path = Path(args.peer_results) / fname
             if not path.exists():
+                if args.allow_partial_peer:
+                    out[name] = {"missing": str(path)}
+                    continue
                 raise SystemExit(f"--peer-results: {path} not found")
             res = parse_peer(path.read_text().splitlines(), str(path), args.allow_partial_peer)
             res["source"] = str(path)
@@ -388,8 +401,11 @@ def targets(out: dict) -> dict:
         None if not t or "diff" not in t else bool(t["diff"] > 2 * t["se_diff"]))
     r = out.get("ratios", {})
     res["sims_per_s_batch1_ge_30x"] = None if "batch1" not in r else bool(r["batch1"] >= 30)
-    rb = [v for k, v in r.items() if k.startswith("batch") and k != "batch1"]
+    rb = [v for k, v in r.items() if k.startswith("batch") and k[5:].isdigit() and k != "batch1"]
     res["sims_per_s_batchB_ge_300x"] = None if not rb else bool(rb[0] >= 300)
+    fb = [v for k, v in r.items() if k.endswith("_vs_peer_fastest_world")]
+    res["same_vs_peer_fastest_world"] = None if len(fb) < 2 else {
+        "batch1_ge_30x": bool(fb[0] >= 30), "batchB_ge_300x": bool(fb[1] >= 300)}
     res["rules"] = ("quality: ours - peer >= -se_diff (se of the difference of the two means); "
                     "equal time: ours - peer > 2 se_diff; speed: ratio ours / peer sims_per_s")
     return res
@@ -490,18 +506,27 @@ def main(argv=None):
         first = first or time.perf_counter() - _T0
     if "peer" in args.modes:
         out["pomdp_py"] = peer_results(args)
-        if "equal_sims" in out:
+        peer = out["pomdp_py"]
+        if "equal_sims" in out and "rows" in peer["sims"]:
             out["compare_sims"] = compare(out["equal_sims"], out["pomdp_py"]["sims"])
-        if "equal_time" in out:
+        if "equal_time" in out and "rows" in peer["time"]:
             out["compare_time"] = compare(out["equal_time"], out["pomdp_py"]["time"])
             out["compare_time"]["ours_mean_sims_per_step"] = out["equal_time"]["summary"]["mean_sims_per_step"]
             out["compare_time"]["peer_approx_sims_per_step"] = (
                 out["pomdp_py"]["time"]["summary"]["sims_per_s"] * args.time_per_step)
-        if "speed" in out:
+        if "speed" in out and "rows" in peer["sims"]:
             p = out["pomdp_py"]["sims"]["summary"]["sims_per_s"]
             out["ratios"] = {k: v["sims_per_s"] / p for k, v in out["speed"].items()
                              if isinstance(v, dict)}
-            out["ratios"]["peer_sims_per_s_from"] = "the peer's equal-simulations run"
+            fast = max(r["sims_per_s"] for r in out["pomdp_py"]["sims"]["rows"])
+            for k, v in out["speed"].items():
+                if isinstance(v, dict):
+                    out["ratios"][f"{k}_vs_peer_fastest_world"] = v["sims_per_s"] / fast
+            out["ratios"]["peer_sims_per_s"] = p
+            out["ratios"]["peer_fastest_world_sims_per_s"] = fast
+            out["ratios"]["peer_sims_per_s_from"] = ("the peer's equal-simulations run: the mean "
+                                                     "of its worlds' rates (the anchor's summary), "
+                                                     "and its fastest world's")
         out["targets"] = targets(out)
     out["cold_s_to_first_result"] = first
     out["wall_s"] = time.perf_counter() - _T0
