@@ -157,6 +157,10 @@ def test_greedy_action_rules(env):
     act = lambda probs, last: int(decide(tables, probs, pose, jnp.asarray(last)))  # noqa: E731
     assert act(in_view, False) == mos.LOOK
     assert act(in_view, True) == mos.FIND
+    # Not sure enough after the LOOK: LOOK again (FIND with find_threshold = 0).
+    unsure = in_view.at[0].set(in_view[0] * 0.9 + 0.1 / env.num_cells * (jnp.arange(50) < 25))
+    assert act(unsure, True) == mos.LOOK
+    assert int(decide(tables, unsure, pose, jnp.asarray(True), 1e-3, 0.0)) == mos.FIND
     # Target 1 sure at (0, 4), south: the first move of a shortest path (SOUTH).
     south = _probs(env, {1: 20})
     assert act(south, False) == mos.SOUTH
@@ -204,6 +208,8 @@ def test_greedy_refuses_bad_input(env):
         baselines.greedy_policy(pj.make("tiger"))
     with pytest.raises(ValueError, match="tie_tol"):
         baselines.greedy_policy(env, tie_tol=1.5)
+    with pytest.raises(ValueError, match="find_threshold"):
+        baselines.greedy_policy(env, find_threshold=-0.1)
     other = mos.make_random_mos(4, 4, 1, 0)
     with pytest.raises(ValueError, match="4x4"):
         baselines.greedy_policy(other).init(jax.random.key(0), env,

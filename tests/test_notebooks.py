@@ -105,7 +105,20 @@ def check_01_tiger(res: dict, nb) -> None:
 #: -sum_t 0.95^t = -15.7 and listening twice then opening about -42.
 POUCT_THRESHOLD = 0.0
 
-CHECKS = {"01_tiger": check_01_tiger}
+
+def check_02_object_search(res: dict, nb) -> None:
+    # The settings of the notebook's section 3, and normalised beliefs throughout.
+    assert (res["episodes"], res["pouct_sims"], res["pouct_depth"]) == (16, 200, 10)
+    assert res["pouct_exploration_const"] == 1000.0 and res["belief_sum_err"] < 1e-4
+    # No policy earns more than one +1000 per target; searching beats random.
+    for name in ("pouct", "greedy", "random"):
+        assert res[f"{name}_mean"] <= 1000.0 * res["n_targets"], name
+    assert res["greedy_found_frac"] >= 0.9 and res["pouct_found_frac"] >= 0.5
+    assert min(res["pouct_mean"], res["greedy_mean"]) > res["random_mean"] + 4 * res["random_stderr"]
+    assert len(images_of(nb)) >= 4
+
+
+CHECKS = {"01_tiger": check_01_tiger, "02_object_search": check_02_object_search}
 
 
 def test_notebooks_exist():

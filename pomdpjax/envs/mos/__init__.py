@@ -14,3 +14,8 @@ __all__ = ["ACTIONS", "EAST", "FIND", "LOOK", "NORTH", "NULL", "SOUTH", "WEST", 
            "DEFAULT_SENSOR", "Fan", "SensorConfig", "build_fan", "cells_in_view", "laser_sensor",
            "parse_sensor", "proximity_sensor", "view_mask", "EXAMPLE_WORLDS", "World",
            "parse_world", "random_world", "world_from_name", "world_text"]
+from pomdpjax.envs.mos.baselines import greedy_policy, random_legal_policy  # noqa: E402
+from pomdpjax.envs.mos.render import animate_episode, draw_episode, draw_world, replay  # noqa: E402
+
+__all__ += ["greedy_policy", "random_legal_policy", "animate_episode", "draw_episode",
+            "draw_world", "replay"]

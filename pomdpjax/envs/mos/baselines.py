@@ -10,7 +10,10 @@
    ``tie_tol`` go to the cell whose viewing pose is nearest);
 3. if the goal is on a beam of the sensor from the robot's pose
    (``model.in_view(pose, goal, "on_beam")``, the cells Find marks): FIND when the
-   last action was LOOK, else LOOK;
+   last action was LOOK and the goal's probability is at least
+   ``find_threshold``, else LOOK (again: a second LOOK confirms a detection, so a
+   false one rarely costs a FIND's -1000; ``find_threshold=0`` FINDs after any
+   LOOK);
 4. else takes the first move of a shortest path to the nearest pose
    ``(x, y, direction)`` from which the goal is on a beam (a move sets the
    direction, so a turn costs a move).
@@ -128,7 +131,8 @@ def greedy_tables(model: MosPOMDP) -> GreedyTables:
 
 
 def greedy_action(tables: GreedyTables, probs: jax.Array, pose: jax.Array,
-                  last_look: jax.Array, tie_tol: float = 1e-3) -> jax.Array:
+                  last_look: jax.Array, tie_tol: float = 1e-3,
+                  find_threshold: float = 0.99) -> jax.Array:
     """The greedy-coverage action (int32 in 0..5; see the module docstring).
 
     Args:
@@ -138,6 +142,7 @@ def greedy_action(tables: GreedyTables, probs: jax.Array, pose: jax.Array,
       pose: int32[3] ``(x, y, direction)``; last_look: bool, the last action was LOOK.
       tie_tol: cells whose probability is within this relative tolerance of the
         best are ties, broken by distance.
+      find_threshold: the goal's probability needed to FIND after a LOOK.
     """
     c = tables.width * tables.length
     pose = jnp.asarray(pose, jnp.int32)
@@ -151,12 +156,14 @@ def greedy_action(tables: GreedyTables, probs: jax.Array, pose: jax.Array,
     near = m >= (1.0 - tie_tol) * m.max()
     goal = jnp.argmin(jnp.where(near, d, UNREACHABLE))
     seen = tables.view[p, goal]
-    act = jnp.where(seen, jnp.where(last_look, FIND, LOOK), tables.step[goal, p])
+    sure = jnp.asarray(last_look, bool) & (m[goal] >= find_threshold)
+    act = jnp.where(seen, jnp.where(sure, FIND, LOOK), tables.step[goal, p])
     nothing = (peak.max() <= 0.0) | (~seen & (act < 0))
     return jnp.where(nothing, LOOK, act).astype(jnp.int32)
 
 
-def greedy_policy(model: MosPOMDP, tie_tol: float = 1e-3) -> Planner:
+def greedy_policy(model: MosPOMDP, tie_tol: float = 1e-3,
+                  find_threshold: float = 0.99) -> Planner:
     """The greedy-coverage :class:`~pomdpjax.policies.Planner` for ``model``'s map.
 
     The belief must be an :class:`~pomdpjax.beliefs.objects.ObjectHistograms`;
@@ -164,14 +171,20 @@ def greedy_policy(model: MosPOMDP, tie_tol: float = 1e-3) -> Planner:
     The tables are built here, once (:func:`greedy_tables`); ``plan`` refuses an
     agent model of another grid size (``ValueError``).
 
+    With a weak sensor (``epsilon`` near 0.5) a goal's probability may hover
+    below ``find_threshold``: the policy then LOOKs until it leaves the goal.
+
     Raises:
       TypeError: ``model`` is not a :class:`MosPOMDP`.
-      ValueError: ``model`` is traced or a stacked batch, or ``tie_tol`` is not
-        in [0, 1).
+      ValueError: ``model`` is traced or a stacked batch, ``tie_tol`` is not in
+        [0, 1), or ``find_threshold`` not in [0, 1].
     """
-    tables = greedy_tables(model)
     if not 0.0 <= float(tie_tol) < 1.0:
         raise ValueError(f"greedy_policy: tie_tol must be in [0, 1), got {tie_tol!r}")
+    if not 0.0 <= float(find_threshold) <= 1.0:
+        raise ValueError(f"greedy_policy: find_threshold must be in [0, 1], got "
+                         f"{find_threshold!r}")
+    tables = greedy_tables(model)
     size = (model.width, model.length)
 
     def init(key, agent_model, belief):
@@ -183,7 +196,7 @@ def greedy_policy(model: MosPOMDP, tie_tol: float = 1e-3) -> Planner:
         del key
         _check_plan_args(agent_model, belief, size)
         a = greedy_action(tables, belief.probs, belief.robot.pose, belief.robot.last_look,
-                          float(tie_tol))
+                          float(tie_tol), float(find_threshold))
         return a, state, {}
 
     return Planner(init, plan, belief_update, "greedy")

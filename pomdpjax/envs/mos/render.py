@@ -10,12 +10,15 @@ shown). An :class:`~pomdpjax.Episode` keeps observations, not states; to draw on
 Layouts (``layout=``):
 
 * ``"panels"`` (default with a belief): one panel per object, its marginal
-  ``probs[i, :C] + probs[i, C:]`` as the heat map (colour scale ``[0, peak]``),
-  titled with its ``P(found)`` and peak;
+  ``probs[i, :C] + probs[i, C:]`` as the heat map, titled with its ``P(found)``
+  and peak;
 * ``"overlay"``: one panel, the heat map the cell-wise maximum of the objects'
   marginals (what any target's belief highlights).
 
-Without a belief there is one panel and no heat map. Each artist carries a gid,
+The heat map's colour scale is the same in every panel and frame: probability
+0 to 1 through a square root (``PowerNorm(0.5)``), so that a uniform prior over
+100 cells is visibly tinted and a sure cell is dark. Without a belief there is
+one panel and no heat map. Each artist carries a gid,
 for tests and for restyling: ``belief`` (heat map image), ``fov`` (field of
 view, an RGBA image), ``obstacles`` (RGBA image), ``robot`` (circle),
 ``heading`` (arrow), ``targets`` and ``found_targets`` (scatter collections).
@@ -108,12 +111,13 @@ def _rgba(mask: np.ndarray, color: tuple[float, float, float, float]) -> np.ndar
 def _draw_panel(ax: Any, model: MosPOMDP, pose: np.ndarray, cells: np.ndarray,
                 found: np.ndarray, heat: np.ndarray | None, region: str, cmap: str) -> None:
     """Draw one state (and a heat map over cells, float[C]) on ``ax``."""
+    from matplotlib.colors import PowerNorm
     from matplotlib.patches import Circle
 
     w, l = model.width, model.length
     extent = (-0.5, w - 0.5, l - 0.5, -0.5)
     if heat is not None:
-        ax.imshow(heat.reshape(l, w), cmap=cmap, vmin=0.0, vmax=max(float(heat.max()), 1e-12),
+        ax.imshow(heat.reshape(l, w), cmap=cmap, norm=PowerNorm(0.5, vmin=0.0, vmax=1.0),
                   extent=extent, interpolation="nearest", gid="belief")
     fov = np.asarray(_view_mask(model, jnp.asarray(pose, jnp.int32), region)).reshape(l, w)
     ax.imshow(_rgba(fov, (1.0, 0.75, 0.0, 0.4)), extent=extent, interpolation="nearest",
@@ -122,11 +126,11 @@ def _draw_panel(ax: Any, model: MosPOMDP, pose: np.ndarray, cells: np.ndarray,
     ax.imshow(_rgba(obst, (0.15, 0.15, 0.15, 1.0)), extent=extent, interpolation="nearest",
               gid="obstacles")
     x, y, d = (int(v) for v in pose)
-    ax.add_patch(Circle((x, y), 0.3, facecolor="tab:purple", edgecolor="white", gid="robot"))
+    ax.add_patch(Circle((x, y), 0.28, facecolor="tab:purple", edgecolor="white", gid="robot"))
     ang = d * math.pi / 2
-    ax.arrow(x, y, 0.45 * math.cos(ang), 0.45 * math.sin(ang), width=0.06,
-             head_width=0.22, head_length=0.15, color="white", length_includes_head=True,
-             gid="heading")
+    ax.arrow(x, y, 0.48 * math.cos(ang), 0.48 * math.sin(ang), width=0.07, head_width=0.24,
+             head_length=0.16, facecolor="black", edgecolor="white", linewidth=0.6,
+             length_includes_head=True, gid="heading")
     tx, ty = cells % w, cells // w
     ax.scatter(tx[~found], ty[~found], marker="*", s=160, c="tab:red", edgecolors="white",
                gid="targets", zorder=3)
