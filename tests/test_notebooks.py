@@ -114,7 +114,8 @@ def check_02_object_search(res: dict, nb) -> None:
     for name in ("pouct", "greedy", "random"):
         assert res[f"{name}_mean"] <= 1000.0 * res["n_targets"], name
     assert res["greedy_found_frac"] >= 0.9 and res["pouct_found_frac"] >= 0.5
-    assert min(res["pouct_mean"], res["greedy_mean"]) > res["random_mean"] + 4 * res["random_stderr"]
+    floor = res["random_mean"] + 4 * res["random_stderr"]
+    assert min(res["pouct_mean"], res["greedy_mean"]) > floor
     assert len(images_of(nb)) >= 4
 
 
