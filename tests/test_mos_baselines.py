@@ -263,3 +263,13 @@ def test_draw_and_animate_episode(env, random_play):
     assert html.count("data:image/png;base64") == 3
     with pytest.raises(ValueError, match="steps"):
         render.draw_episode(env, played.states, steps=[13])
+
+
+def test_registry_baselines_need_a_mos_model():
+    m = pj.make("mos-5x5-2t-3o")
+    assert pj.make_solver("mos-greedy", m, {"find_threshold": 0.5}).name
+    assert pj.make_solver("mos-random", m, {}).name
+    with pytest.raises((TypeError, ValueError), match="MosPOMDP"):
+        pj.make_solver("mos-greedy", pj.make("tiger"), {})
+    with pytest.raises(ValueError, match="find_threshold"):
+        pj.make_solver("mos-greedy", m, {"find_threshold": 2.0})

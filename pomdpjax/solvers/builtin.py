@@ -168,6 +168,19 @@ def _tol(default: float) -> Setting:
                    minimum=0.0, exclusive_minimum=True)
 
 
+def _mos_greedy(model, cfg):
+    from pomdpjax.envs.mos import agent
+    from pomdpjax.envs.mos.baselines import greedy_policy
+
+    return greedy_policy(agent(model), find_threshold=cfg.find_threshold)
+
+
+def _mos_random(model, cfg):
+    from pomdpjax.envs.mos.baselines import random_legal_policy
+
+    return random_legal_policy()
+
+
 def _register() -> None:
     register_solver("pouct", _pouct, TREE_SETTINGS, rollout=True, tree=True, timed=_pouct_timed,
                     description="PO-UCT: UCT over histories from any belief")
@@ -176,6 +189,14 @@ def _register() -> None:
                     description="POMCP: PO-UCT whose nodes keep particle beliefs")
     register_solver("porollout", _porollout, ROLLOUT_SETTINGS, rollout=True,
                     description="PO-rollout: each root action scored by Monte-Carlo rollouts")
+    register_solver("mos-greedy", _mos_greedy, (
+        Setting("find_threshold", float, 0.99, "the goal's probability needed to Find after a "
+                "Look", minimum=0.0, maximum=1.0),),
+                    description="multi-object search only: go to the most likely unfound "
+                                "target's cell, Look, Find (greedy coverage)")
+    register_solver("mos-random", _mos_random, (),
+                    description="multi-object search only: uniform over the legal actions "
+                                "of the last observed robot pose")
     offline = {
         "qmdp": (_solve_qmdp, (_time_limit("qmdp"), _tol(1e-4)),
                  "QMDP: greedy on the MDP's Q-values (an upper bound)"),

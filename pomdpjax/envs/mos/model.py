@@ -308,12 +308,19 @@ def true_state(model: MosPOMDP) -> ObjectState:
 
 def environment(model: MosPOMDP) -> MosPOMDP:
     """The model as the environment: ``init_state`` is the world's true state."""
-    return dataclasses.replace(model, prior="world")
+    return dataclasses.replace(_require_mos(model, "environment"), prior="world")
 
 
 def agent(model: MosPOMDP) -> MosPOMDP:
     """The model as the agent knows it: a uniform prior over each target's cell."""
-    return dataclasses.replace(model, prior="uniform")
+    return dataclasses.replace(_require_mos(model, "agent"), prior="uniform")
+
+
+def _require_mos(model: Any, what: str) -> MosPOMDP:
+    if not isinstance(model, MosPOMDP):
+        raise TypeError(f"mos.{what}: expected a MosPOMDP (a multi-object search model), "
+                        f"got {type(model).__name__}")
+    return model
 
 
 def _world(world: World | str) -> World:
