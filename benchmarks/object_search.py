@@ -322,7 +322,9 @@ def parse_peer(lines: list[str], what: str, partial: bool = False) -> dict:
     recs = [json.loads(x) for x in lines if x.strip().startswith("{")]
     complete = bool(recs) and "success_rate" in recs[-1]
     rows = [r for r in recs if "world" in r]
-    if not complete and not (partial and rows):
+    if not complete and partial and not rows:
+        return {"complete": False, "no_worlds_yet": what}
+    if not complete and not partial:
         raise SystemExit(f"peer {what}: no summary line (the run is incomplete; "
                          "--allow-partial-peer compares on the worlds done so far)")
     s = summary(rows)
