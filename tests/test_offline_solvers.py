@@ -1344,7 +1344,11 @@ def test_trajectory_backup_on_tracked_supports_matches_top_k():
     dense = sweep.trajectory_backup(m, bs, ok, al, ac)
     np.testing.assert_allclose(np.asarray(tracked[0]), np.asarray(own[0]), atol=1e-5)
     np.testing.assert_array_equal(np.asarray(tracked[1]), np.asarray(own[1]))
-    np.testing.assert_allclose(np.asarray(tracked[0]), np.asarray(dense[0]), atol=1e-4)
+    # the dense backup's values (not its vectors: where two candidates tie at a
+    # belief, either is the backup, and float rounding picks one)
+    B = np.asarray(bs).reshape(-1, np.asarray(bs).shape[-1])[np.asarray(ok).reshape(-1)]
+    np.testing.assert_allclose((B @ np.asarray(tracked[0]).T).max(1),
+                               (B @ np.asarray(dense[0]).T).max(1), atol=1e-4)
 
 
 def test_pbvi_same_seed_same_vectors_without_the_time_share(tiger):
