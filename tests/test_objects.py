@@ -245,3 +245,21 @@ def test_mos_factored_belief_equals_joint_bayes_on_3x3_with_2_targets():
     joint = np.exp(log_joint).reshape(v, v)
     np.testing.assert_allclose(np.outer(belief.probs[0], belief.probs[1]), joint, atol=1e-5)
     assert bool(np.all(np.asarray(state.objects.found)))         # both finds found a target
+
+
+def test_mos_packed_keys_are_exact():
+    """Two MOS joint observations have the same key exactly when they are equal."""
+    from pomdpjax.envs import mos
+
+    m = pj.make("mos-5x5-2t-3o")
+    n, c = 4000, m.num_cells
+    k = jax.random.split(jax.random.key(0), 6)
+    robot = mos.MosRobot(jnp.stack([jax.random.randint(k[0], (n,), 0, 2), jax.random.randint(k[1], (n,), 0, 2),
+                                    jax.random.randint(k[2], (n,), 0, 4)], 1),
+                         jax.random.bernoulli(k[3], 0.5, (n,)), jax.random.randint(k[4], (n,), 0, 3))
+    cells = jax.random.randint(k[5], (n, 2), -1, 2)
+    obs = ObjectObservation(robot, mos.MosObjectObs(cells, cells > 0))
+    keys = np.asarray(jax.vmap(m.obs_key)(obs))
+    raw = np.concatenate([np.asarray(robot.pose), np.asarray(robot.last_look)[:, None],
+                          np.asarray(robot.finds)[:, None], np.asarray(cells), np.asarray(cells > 0)], 1)
+    assert len({tuple(r) for r in keys}) == len({tuple(r) for r in raw}) > 100

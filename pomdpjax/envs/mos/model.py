@@ -268,6 +268,19 @@ class MosPOMDP(ObjectPOMDP):
         p = jnp.where(jnp.asarray(z.found, bool) == jnp.asarray(next_obj.found, bool), p, 0.0)
         return jnp.log(p).astype(jnp.float32)
 
+    # ----- exact observation keys, packed ------------------------------------------------
+    def robot_obs_key(self, robot: MosRobot) -> jax.Array:
+        """int32[1]: ``(((y * W + x) * 4 + direction) * 2 + last_look) * (n + 1) + finds``
+        (exact: every field is bounded; a tree row is then 4 + n ints, not 5 + 2n)."""
+        p = jnp.asarray(robot.pose, jnp.int32)
+        finds = jnp.clip(jnp.asarray(robot.finds, jnp.int32), 0, self.n_targets)
+        k = ((p[1] * self.width + p[0]) * 4 + p[2]) * 2 + jnp.asarray(robot.last_look, jnp.int32)
+        return (k * (self.n_targets + 1) + finds)[None]
+
+    def object_obs_key(self, z: MosObjectObs) -> jax.Array:
+        """int32[1]: ``(cell + 1) * 2 + found`` (exact)."""
+        return ((jnp.asarray(z.cell, jnp.int32) + 1) * 2 + jnp.asarray(z.found, jnp.int32))[None]
+
     # ----- reward, termination, legality ----------------------------------------------
     def reward(self, state: ObjectState, action: jax.Array, next_state: ObjectState) -> jax.Array:
         """pomdp-py's GoalRewardModel: move -2, LOOK -1, FIND +1000 when it finds a
