@@ -316,7 +316,7 @@ def test_enumeration_prior_and_likelihood_helpers():
     assert float(trans_lp_fn(m, s, s, jnp.int32(SOUTH))) == -np.inf
     o = step_fn(m, jax.random.key(2), s, jnp.int32(SOUTH)).observation
     assert float(obs_lp_fn(m, o, s1, jnp.int32(SOUTH))) == 0.0
-    assert m.obs_key(o).dtype == jnp.int32 and m.obs_key(o).shape == (5 + 2,)
+    assert m.obs_key(o).dtype == jnp.int32 and m.obs_key(o).shape == (1 + 1,)   # robot, one target
 
 
 def test_jit_vmap_and_determinism():
