@@ -150,6 +150,9 @@ def run_batch(
     local devices, split over ``jax.distributed`` processes, resumable from
     ``out_dir``.
 
+    (Long for its docstring, the reference of the main job's settings; the body
+    is the set-up and one loop over chunks.)
+
     Args:
       key: base PRNG key; episode ``i`` uses ``fold_in(key, i)`` (as
         :func:`pomdpjax.simulate.evaluate`, which gives the same episodes), so
