@@ -17,6 +17,16 @@ from pomdpjax import sampling
 __all__ = ["Histogram"]
 
 
+def normalise_posterior(log_post: jax.Array, log_pred: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(probs float32[S], log_evidence float32)`` from unnormalised log
+    posteriors; where the observation was impossible (evidence ``-inf``) the
+    probabilities are the prediction ``exp(log_pred)``, never NaN."""
+    log_z = jax.nn.logsumexp(log_post)
+    ok = jnp.isfinite(log_z)
+    post = jnp.where(ok, jnp.exp(log_post - jnp.where(ok, log_z, 0.0)), jnp.exp(log_pred))
+    return post.astype(jnp.float32), log_z.astype(jnp.float32)
+
+
 @pytree_dataclass
 class Histogram(Belief):
     """An exact belief over ``S`` enumerated states, updated by Bayes' rule.
@@ -92,9 +102,6 @@ class Histogram(Belief):
                 lambda s2: model.transition_log_prob(s2, s, action))(self.states))(self.states)  # [S, S']
             log_pred = jax.nn.logsumexp(jnp.log(self.probs)[:, None] + log_t, axis=0)
             log_lik = jax.vmap(lambda s2: model.obs_log_prob(observation, s2, action))(self.states)
-        log_post = log_pred + log_lik
-        log_z = jax.nn.logsumexp(log_post)
-        ok = jnp.isfinite(log_z)
-        post = jnp.where(ok, jnp.exp(log_post - jnp.where(ok, log_z, 0.0)), jnp.exp(log_pred))
+        post, log_z = normalise_posterior(log_pred + log_lik, log_pred)
         chex.assert_shape(post, self.probs.shape)
-        return Histogram(post.astype(jnp.float32), self.states, log_z.astype(jnp.float32))
+        return Histogram(post, self.states, log_z)

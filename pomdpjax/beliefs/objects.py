@@ -20,6 +20,7 @@ import jax.numpy as jnp
 
 from pomdpjax import sampling
 from pomdpjax.beliefs.base import Belief
+from pomdpjax.beliefs.histogram import normalise_posterior
 from pomdpjax.beliefs.weighted import systematic_resample
 from pomdpjax.models.objects import ObjectObservation, ObjectState, num_objects_of
 from pomdpjax.models.protocol import check_model_action, is_concrete
@@ -30,15 +31,6 @@ __all__ = ["ObjectHistograms", "ObjectParticles"]
 
 def _take(tree: Any, idx: jax.Array) -> Any:
     return jax.tree_util.tree_map(lambda x: x[idx], tree)
-
-
-def _normalise(log_post: jax.Array, log_pred: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(probs [V], log evidence): the posterior, or the prediction where the
-    observation was impossible (never NaN)."""
-    log_z = jax.nn.logsumexp(log_post)
-    ok = jnp.isfinite(log_z)
-    post = jnp.where(ok, jnp.exp(log_post - jnp.where(ok, log_z, 0.0)), jnp.exp(log_pred))
-    return post.astype(jnp.float32), log_z.astype(jnp.float32)
 
 
 def _check_objects_model(model: Any, what: str) -> None:
@@ -128,7 +120,7 @@ class ObjectHistograms(Belief):
         robot2 = observation.robot
         log_lik = jax.vmap(lambda z: jax.vmap(lambda s: model.object_obs_log_prob(
             z, s, robot2, action))(self.states))(observation.objects)      # [n, V]
-        post, log_z = jax.vmap(_normalise)(log_pred + log_lik, log_pred)
+        post, log_z = jax.vmap(normalise_posterior)(log_pred + log_lik, log_pred)
         chex.assert_equal_shape([post, self.probs])
         return ObjectHistograms(robot2, post, self.states, log_z)
 

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 
 from pomdpjax.models.protocol import POMDP, Action, PRNGKey
 
-__all__ = ["ObjectState", "ObjectObservation", "ObjectPOMDP", "num_objects_of", "int_key"]
+__all__ = ["ObjectState", "ObjectObservation", "ObjectPOMDP", "num_objects_of", "int_key", "trees_equal"]
 
 
 class ObjectState(NamedTuple):
@@ -69,6 +69,12 @@ def num_objects_of(objects: Any) -> int:
     if not leaves:
         raise ValueError("objects: expected a pytree with at least one array leaf")
     return int(leaves[0].shape[0])
+
+
+def trees_equal(a: Any, b: Any) -> jax.Array:
+    """bool scalar: every leaf of ``a`` equals the matching leaf of ``b``."""
+    same = jax.tree_util.tree_map(lambda x, y: jnp.all(x == y), a, b)
+    return jnp.all(jnp.stack(jax.tree_util.tree_leaves(same)))
 
 
 def int_key(tree: Any, what: str) -> jax.Array:
@@ -128,9 +134,7 @@ class ObjectPOMDP(POMDP):
         """Default: 0 where ``next_obj`` is the deterministic successor, else -inf
         (the default ``object_transition`` ignores its key)."""
         succ = self.object_transition(jax.random.key(0), obj, robot, action)
-        same = jax.tree_util.tree_map(lambda a, b: jnp.all(a == b), succ, next_obj)
-        ok = jnp.all(jnp.stack(jax.tree_util.tree_leaves(same)))
-        return jnp.where(ok, 0.0, -jnp.inf).astype(jnp.float32)
+        return jnp.where(trees_equal(succ, next_obj), 0.0, -jnp.inf).astype(jnp.float32)
 
     def observe_object(self, key: PRNGKey, next_obj: Any, next_robot: Any, action: Action) -> Any:
         raise NotImplementedError(f"{type(self).__name__} does not define observe_object")
@@ -196,9 +200,7 @@ class ObjectPOMDP(POMDP):
     def obs_log_prob(self, observation: ObjectObservation, next_state: ObjectState,
                      action: Action) -> jax.Array:
         """Sum over objects, and -inf where the observed robot differs from the state's."""
-        same = jax.tree_util.tree_map(lambda a, b: jnp.all(a == b), observation.robot,
-                                      next_state.robot)
-        robot_ok = jnp.all(jnp.stack(jax.tree_util.tree_leaves(same)))
+        robot_ok = trees_equal(observation.robot, next_state.robot)
         total = jnp.sum(self.object_obs_log_probs(observation, next_state, action))
         return jnp.where(robot_ok, total, -jnp.inf).astype(jnp.float32)
 
@@ -207,8 +209,7 @@ class ObjectPOMDP(POMDP):
         """Objects' transition log-probabilities summed; -inf where the robot's next
         state is not the deterministic successor (``robot_transition`` with key 0)."""
         robot2 = self.robot_transition(jax.random.key(0), state.robot, action)
-        same = jax.tree_util.tree_map(lambda a, b: jnp.all(a == b), robot2, next_state.robot)
-        robot_ok = jnp.all(jnp.stack(jax.tree_util.tree_leaves(same)))
+        robot_ok = trees_equal(robot2, next_state.robot)
         lp = jax.vmap(self.object_transition_log_prob, in_axes=(0, 0, None, None))(
             next_state.objects, state.objects, state.robot, action)
         return jnp.where(robot_ok, jnp.sum(lp), -jnp.inf).astype(jnp.float32)
