@@ -27,8 +27,11 @@ Modes (``--modes``, comma-separated):
   searches a fresh tree each step (it does not keep the tree, pomdp-py does).
 * ``batch``: simulations per second of ``plan`` calls (run time, no compile):
   batch 1 (``--batch1-calls`` successive calls on one world's initial belief in
-  one jitted scan) and batch B (``vmap(plan)`` over the initial beliefs of worlds
-  ``0 .. B-1``), ``--sims`` simulations a call.
+  one jitted scan, on the first device) and batch B (``vmap(plan)`` over the
+  initial beliefs of worlds ``0 .. B-1``, split evenly over the process's
+  devices, one per core: one program compiled once and loaded on each device,
+  dispatched together, as the main job runs), ``--sims`` simulations a call.
+  Take batch 1 from a ``--cores 1`` run: one program runs fastest on one core.
 * ``peer``: pomdp-py's runs, by ``../shared/anchors/pomdp_py_mos.py`` in the
   interpreter ``--pomdp-py-python`` (equal simulations, then equal time), or
   read from ``--peer-results DIR`` (``sims{N}.jsonl`` and ``time{T}s.jsonl``:
@@ -62,6 +65,7 @@ import json  # noqa: E402
 import os  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
+from types import SimpleNamespace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -255,6 +259,7 @@ def equal_time(args, envs, agents) -> dict:
 # ----- ours: simulations per second ------------------------------------------------------
 
 def _timed(fn, *xs, repeats: int = 3) -> float:
+    """Best of ``repeats`` wall times of ``fn(*xs)``, waited to completion."""
     import jax
 
     best = float("inf")
@@ -268,6 +273,8 @@ def _timed(fn, *xs, repeats: int = 3) -> float:
 def speed(args) -> dict:
     """Simulations per second of plan calls at batch 1 and batch B (run time)."""
     import jax
+
+    from pomdpjax.batch import load_on_devices
     import jax.numpy as jnp
 
     pl = planner(args.sims, args.max_obs, reuse_tree=False)
@@ -292,7 +299,13 @@ def speed(args) -> dict:
     w1 = _timed(f1, keys, ag, b)
     out["batch1"] = {"plan_calls": args.batch1_calls, "sims_per_s": n1 / w1,
                      "s_per_plan_call": w1 / args.batch1_calls, "compile_s": c1}
-    # batch B: vmap(plan) over B worlds' priors
+    # batch B: vmap(plan) over B worlds' priors, one program per device (one device
+    # per core with --cores N): compiled once, loaded on the other devices, as the
+    # main job does (pomdpjax.batch.compile_per_device)
+    devices = jax.local_devices()
+    if args.batch % len(devices):
+        raise SystemExit(f"--batch {args.batch} must be a multiple of the {len(devices)} devices")
+    per = args.batch // len(devices)
     t0 = time.perf_counter()
     _, agents = worlds(args.batch, args.size, args.targets, args.obstacles)
     ag_s = stack(agents)
@@ -304,13 +317,23 @@ def speed(args) -> dict:
         return a, info["num_sims"]
 
     keys = jax.random.split(jax.random.key(2), args.batch)
+    part = lambda x, i: x[i * per:(i + 1) * per]          # noqa: E731
+    place = [SimpleNamespace(device=d, args=jax.device_put(
+        jax.tree_util.tree_map(lambda x: part(x, i), (keys, ag_s, bs)), d))
+        for i, d in enumerate(devices)]
     t0 = time.perf_counter()
-    fb = jax.jit(jax.vmap(one)).lower(keys, ag_s, bs).compile()
+    compiled = load_on_devices(lambda it: jax.jit(jax.vmap(one)).lower(*it.args),
+                               place[0], place[1:], fallback=False)
     cb = time.perf_counter() - t0
-    nb = int(np.asarray(fb(keys, ag_s, bs)[1]).sum())
-    wb = _timed(fb, keys, ag_s, bs, repeats=2)
-    out[f"batch{args.batch}"] = {"batch": args.batch, "sims_per_s": nb / wb,
-                                 "s_per_call": wb, "compile_s": cb, "build_worlds_s": build_s}
+
+    def run():
+        return [f(*it.args) for f, it in zip(compiled, place)]     # asynchronous dispatch
+
+    nb = int(sum(np.asarray(o[1]).sum() for o in run()))
+    wb = _timed(run, repeats=2)
+    out[f"batch{args.batch}"] = {"batch": args.batch, "devices": len(devices),
+                                 "sims_per_s": nb / wb, "s_per_call": wb, "compile_s": cb,
+                                 "build_worlds_s": build_s}
     return out
 
 
@@ -474,6 +497,7 @@ def main(argv=None):
     import pomdpjax as pj
 
     pj.runtime.use_cores(args.cores)      # before JAX creates its backend
+    pj.runtime.configure_host_devices(args.cores)  # one device per core (batch B)
     pj.runtime.xla_cpu_defaults()
     from _machine import machine_info
 
