@@ -10,6 +10,12 @@
   compile-bound (about a quarter less CPU time on the tree-search tests), and
   results agree with optimised programs to float rounding. Set
   ``JAX_DISABLE_MOST_OPTIMIZATIONS=0`` to run the suite on optimised programs.
+* XLA:CPU's older loop emitters (``--xla_cpu_use_fusion_emitters=false`` added to
+  ``XLA_FLAGS`` unless it names the flag already): a small program compiles in
+  about half the time, the suite in about two thirds; every test passes on both.
+  ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=true`` runs it on the default emitters.
+* Tests marked ``slow`` are collected first (see
+  :func:`pytest_collection_modifyitems`).
 """
 import atexit
 import os
@@ -17,6 +23,9 @@ import shutil
 import tempfile
 
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")   # before JAX is imported
+if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + " --xla_cpu_use_fusion_emitters=false").strip()
 
 if "POMDPJAX_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="pomdpjax-test-cache-")
@@ -29,3 +38,10 @@ import pomdpjax.runtime as _runtime  # noqa: E402
 
 _runtime.xla_cpu_defaults()
 _runtime.enable_compilation_cache(os.environ["POMDPJAX_CACHE_DIR"])
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``slow`` run first (the sort is stable): with ``-n 2`` the
+    workers then finish together, not one idle while the other runs a long test
+    collected last."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

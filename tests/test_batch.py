@@ -249,13 +249,15 @@ _SHARDED_SCRIPT = textwrap.dedent("""
     _engine._load_copy = lambda c, d: copies.append(d.id) or load(c, d)
     r2 = batch.run_batch(key, m, m, b0, pl, 101, 12, chunk_size=25, devices=2)
     assert copies == [1], copies
-    # and when a copy cannot be loaded, each device compiles its own
-    def refuse(c, d):
-        raise RuntimeError("no copy")
-    _engine._load_copy = refuse
-    batch.clear_compiled()
-    r3 = batch.run_batch(key, m, m, b0, pl, 101, 12, chunk_size=25, devices=2)
-    np.testing.assert_array_equal(r3.discounted_returns, r2.discounted_returns)
+    # and when a copy cannot be loaded, each device compiles its own (the
+    # fallback does not depend on the planner: checked once, on the cheap one)
+    if sys.argv[2] != "pomcp":
+        def refuse(c, d):
+            raise RuntimeError("no copy")
+        _engine._load_copy = refuse
+        batch.clear_compiled()
+        r3 = batch.run_batch(key, m, m, b0, pl, 101, 12, chunk_size=25, devices=2)
+        np.testing.assert_array_equal(r3.discounted_returns, r2.discounted_returns)
     np.savez(sys.argv[1], ref_d=ref.discounted_return, ref_r=ref.undiscounted_return,
              ref_s=ref.steps,
              d2=r2.discounted_returns, r2=r2.returns, s2=r2.steps, dev2=r2.summary["devices"])
@@ -309,6 +311,7 @@ _COPY_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_device_copies_and_the_persistent_cache(tmp_path):
     # without the cache, device 1 loads a copy of device 0's executable; with it,
     # each device compiles (then loads from the cache) its own: a copy of a program
@@ -489,6 +492,7 @@ print(int(a), np.asarray(info["visit_counts"]).tolist(),
 """)
 
 
+@pytest.mark.slow
 def test_xla_cpu_defaults_give_the_same_search():
     outs = []
     for flag in ("1", "0"):

@@ -78,6 +78,7 @@ def test_json_contract_out_dir_and_plot(tmp_path, cache_dir):
 
 
 
+@pytest.mark.slow
 def test_cores_flag_sets_one_device_per_core(tmp_path, cache_dir):
     p = _run(["eval", "--env", "tiger", "--solver", "random", "--episodes", "8", "--max-steps",
               "5", "--cores", "1", "--json", "--quiet"], cache_dir)
@@ -210,6 +211,7 @@ def test_bad_input_from_a_shell_has_no_traceback(argv, needle, cache_dir):
 
 # ----------------------------------------------------------------------------- processes
 
+@pytest.mark.slow
 def test_two_processes_equal_one_process_episode_by_episode(tmp_path, cache_dir):
     common = ["eval", "--env", "tiger", "--solver", "random", "--episodes", "150",
               "--max-steps", "12", "--seed", "9", "--chunk-size", "20", "--quiet", "--json"]
@@ -244,6 +246,7 @@ def test_two_processes_equal_one_process_episode_by_episode(tmp_path, cache_dir)
     assert res["mean_discounted_return"] == one["mean_discounted_return"]
 
 
+@pytest.mark.slow
 def test_kill_and_resume_gives_the_same_results(tmp_path, cache_dir):
     common = ["eval", "--env", "tiger", "--solver", "random", "--episodes", "240",
               "--max-steps", "1500", "--chunk-size", "6", "--devices", "1", "--quiet",
@@ -330,6 +333,7 @@ def test_eval_on_a_model_file(cache_dir):
     assert res["env"] == str(path)
 
 
+@pytest.mark.slow
 def test_knowledge_rollout_plans_on_the_agent_model(tmp_path, cache_dir):
     """``--rollout knowledge``: the agent plans on the environment's knowledge model
     (RockSample: history statistics, legal moves only) and rolls out with its
@@ -362,6 +366,7 @@ def test_knowledge_rollout_plans_on_the_agent_model(tmp_path, cache_dir):
     assert min(e["return"] for e in batch.load_episodes(out / "episodes.jsonl")) > -100
 
 
+@pytest.mark.slow
 def test_exact_belief_plans_from_the_closed_form_belief(cache_dir):
     """``--belief exact``: PO-UCT on RockSample plans from :class:`RockBelief`
     (per-rock probabilities), with the knowledge model as the agent."""

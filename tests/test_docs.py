@@ -66,6 +66,7 @@ def test_every_python_block_compiles():
             compile(block, f"{page.name}[block {i}]", "exec", dont_inherit=True)
 
 
+@pytest.mark.slow
 def test_own_model_examples_run_and_give_sane_returns():
     ns, out = run_page(DOCS / "own_model.md")
     # Rewards are -10 (hungry) and -5 (feed) at most each step, gamma = 0.9:

@@ -126,6 +126,7 @@ def test_notebooks_exist():
     assert (NOTEBOOKS / "01_tiger.ipynb") in ALL
 
 
+@pytest.mark.slow
 @pytest.mark.notebook
 @pytest.mark.parametrize("path", ALL, ids=[p.stem for p in ALL])
 def test_notebook_runs_top_to_bottom(path, kernel_env):

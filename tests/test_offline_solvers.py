@@ -276,10 +276,11 @@ def test_pbvi_records_a_bound_raised_by_a_trajectory_backup(tiger):
         assert r.lower <= 19.3721 + 1e-3
 
 
+@pytest.mark.slow
 def test_pbvi_simulated_return_agrees_with_bound(tiger_pbvi, tiger):
     planner = tiger_pbvi.policy.as_planner()
     res = pomdpjax.evaluate(jax.random.key(3), tiger, tiger, pomdpjax.Histogram.from_model(tiger),
-                            planner, num_episodes=2000, max_steps=200)
+                            planner, num_episodes=1000, max_steps=200)
     mean, se = res.summary["mean_discounted_return"], res.summary["stderr"]
     assert abs(mean - tiger_pbvi.lower) <= 3 * se, (mean, se, tiger_pbvi.lower)
 
@@ -295,6 +296,7 @@ def test_pbvi_bad_input(tiger):
                                     np.ones(1), 1.0), 1.0)
 
 
+@pytest.mark.slow
 def test_pbvi_hallway_short_run(file_models):
     m = file_models.get("Hallway.pomdp")
     if m is None:

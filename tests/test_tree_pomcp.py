@@ -203,6 +203,7 @@ def test_illegal_actions_get_no_prior_counts_and_are_never_chosen():
     assert not t.legal[m:].any() and np.all(t.children[m:] == -1) and np.all(t.parent[m:] == -1)
 
 
+@pytest.mark.slow
 def test_pomcp_reuse_tree_keeps_subtree_and_same_belief(tiger):
     """POMCP with reuse_tree: the first step's search and next belief equal the
     fresh-tree planner's (same key); the next search starts from the kept subtree."""
@@ -285,6 +286,7 @@ def _check_recorded(model, belief, planner, rows):
         assert [int(act), okey, int(nb.num_invented), _checksum(nb.states)] == nxt
 
 
+@pytest.mark.slow
 def test_pomcp_results_equal_the_recorded_ones(tiger):
     b = Particles.from_model(jax.random.key(1), tiger, 100)
     _check_recorded(tiger, b, pomcp(num_sims=300, max_depth=4, exploration_const=50.0),

@@ -379,6 +379,7 @@ def test_reroot_keeps_exactly_the_subtree():
     assert not bool(found)
 
 
+@pytest.mark.slow
 def test_reuse_tree_plans_on_the_kept_subtree():
     """With reuse_tree, the next plan starts from the kept subtree (its root visits
     are the child's plus this step's simulations), episodes are deterministic, and
