@@ -19,7 +19,7 @@ from pomdpjax.simulate import run_episode
 
 #: concrete instances of the registry's patterns (any other pattern gets 3 per field).
 CONCRETE = {"rocksample-{n}-{k}": "rocksample-7-8", "mos-{w}x{l}-{t}t-{o}o": "mos-5x5-2t-3o",
-            "mos-world{n}": "mos-world0"}
+            "mos-world{n}": "mos-world0", "search3d-{n}n-{k}k": "search3d-4n-2k"}
 MAX_STEPS = 15
 BATCH = 8
 

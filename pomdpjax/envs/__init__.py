@@ -59,5 +59,24 @@ register("mos-{w}x{l}-{t}t-{o}o", _mos_random, belief=_mos_belief,
 register("mos-world{n}", _mos_example, belief=_mos_belief,
          description="pomdp-py's 2D multi-object search, its example worlds world0..world3")
 
+# --- 3D multi-object search (see docs/search3d.md): the environment starts at the world's
+# true placements; the agent's belief is uniform over the free voxels for each target ---
+from pomdpjax.envs import search3d  # noqa: E402
+
+
+def _search3d_belief(key, model):
+    from pomdpjax.beliefs.objects import ObjectHistograms
+
+    return ObjectHistograms.from_model(search3d.agent(model))
+
+
+def _search3d(n, k, **kw):
+    return search3d.environment(search3d.make_search3d(n, k, **kw))
+
+
+register("search3d-{n}n-{k}k", _search3d, belief=_search3d_belief,
+         description="3D multi-object search (Zheng et al., IROS 2021): n^3 voxels, k targets, "
+                     "frustum camera (far plane 3 / 4 / 7 for n = 4 / 8 / 16), seeded (seed=0)")
+
 __all__ = ["list_envs", "list_exact_belief_envs", "list_knowledge_envs", "make", "make_belief",
            "make_exact_belief", "make_knowledge", "register", "make_tiger"]

@@ -181,6 +181,19 @@ def _mos_random(model, cfg):
     return random_legal_policy()
 
 
+def _search3d_greedy(model, cfg):
+    from pomdpjax.envs.search3d import agent
+    from pomdpjax.envs.search3d.baselines import greedy_policy
+
+    return greedy_policy(agent(model), find_threshold=cfg.find_threshold)
+
+
+def _search3d_random(model, cfg):
+    from pomdpjax.envs.search3d.baselines import random_legal_policy
+
+    return random_legal_policy()
+
+
 def _register() -> None:
     register_solver("pouct", _pouct, TREE_SETTINGS, rollout=True, tree=True, timed=_pouct_timed,
                     description="PO-UCT: UCT over histories from any belief")
@@ -197,6 +210,14 @@ def _register() -> None:
     register_solver("mos-random", _mos_random, (),
                     description="multi-object search only: uniform over the legal actions "
                                 "of the last observed robot pose")
+    register_solver("search3d-greedy", _search3d_greedy, (
+        Setting("find_threshold", float, 0.99, "the in-view probability of an unfound target "
+                "needed to Detect", minimum=0.0, maximum=1.0),),
+                    description="3D object search only: go look at the most likely unfound "
+                                "target's voxel, Detect when one is in view (greedy coverage)")
+    register_solver("search3d-random", _search3d_random, (),
+                    description="3D object search only: uniform over the legal actions of "
+                                "the last observed robot")
     offline = {
         "qmdp": (_solve_qmdp, (_time_limit("qmdp"), _tol(1e-4)),
                  "QMDP: greedy on the MDP's Q-values (an upper bound)"),

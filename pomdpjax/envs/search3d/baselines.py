@@ -1,0 +1,171 @@
+"""Baseline policies for 3D object search: greedy coverage and random.
+
+:func:`greedy_policy` reads an :class:`~pomdpjax.beliefs.objects.ObjectHistograms`
+belief. Each step it
+
+1. DETECTs when some probably-unfound target (found-probability < 0.5) has at
+   least ``find_threshold`` of its voxel marginal in view of the robot's camera;
+2. else keeps its goal while that is still among the voxels of highest marginal over
+   the unfound targets (ties within a relative ``1e-3``; voxels marked unreachable
+   skipped), or takes the one of those nearest the robot in Manhattan distance (its
+   own voxel counting as 2: step off, look back);
+3. finds the goal's straight viewing poses: the free voxels ``goal - s * DIRECTIONS[d]``
+   (``s >= 1``) from which camera direction ``d`` has the goal in view (frustum and
+   occlusion: the model's own test);
+4. at such a voxel: LOOKs along ``d`` (the current direction first); elsewhere:
+   takes the first move of a shortest path (a breadth-first distance field over the
+   free voxels, ``lax.while_loop``) to the nearest one. A goal none of whose viewing
+   voxels is reachable is marked unreachable (the planner state, bool[C]) and the
+   step LOOKs along the current direction.
+
+Every step is ``jnp`` (jit- and vmap-able): no host tables, so it works for any
+grid size. Its actions are always legal.
+
+:func:`random_legal_policy` is :func:`pomdpjax.envs.mos.baselines.random_legal_policy`
+(uniform over the legal actions of the robot as last observed; model-agnostic).
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pomdpjax.envs.mos.baselines import random_legal_policy
+from pomdpjax.envs.search3d import camera
+from pomdpjax.envs.search3d.model import DETECT, Search3DPOMDP, Search3DRobot
+from pomdpjax.models.specs import is_concrete
+from pomdpjax.policies import Planner, belief_update
+
+__all__ = ["greedy_action", "greedy_policy", "distance_field", "random_legal_policy"]
+
+
+def distance_field(free: jax.Array, sources: jax.Array, n: int) -> jax.Array:
+    """int32[C]: moves (6-neighbour, through free voxels) from each voxel to the
+    nearest source voxel; ``C + 1`` where none is reachable (and on obstacles).
+
+    Args:
+      free, sources: bool[C] by flat index.  n: static grid size.
+    """
+    big = n ** 3 + 1
+    free3 = free.reshape(n, n, n)
+    d0 = jnp.where(sources.reshape(n, n, n) & free3, 0, big).astype(jnp.int32)
+
+    def body(carry):
+        d, _ = carry
+        p = jnp.pad(d, 1, constant_values=big)
+        nb = jnp.minimum(jnp.minimum(jnp.minimum(p[2:, 1:-1, 1:-1], p[:-2, 1:-1, 1:-1]),
+                                     jnp.minimum(p[1:-1, 2:, 1:-1], p[1:-1, :-2, 1:-1])),
+                         jnp.minimum(p[1:-1, 1:-1, 2:], p[1:-1, 1:-1, :-2]))
+        d2 = jnp.where(free3, jnp.minimum(d, jnp.minimum(nb, big - 1) + 1), big)
+        return d2, jnp.any(d2 != d)
+
+    d, _ = jax.lax.while_loop(lambda c: c[1], body, (d0, jnp.asarray(True)))
+    return d.reshape(-1)
+
+
+def _viewing_poses(model: Search3DPOMDP, goal: jax.Array, reach: int):
+    """(int32[6, S, 3] positions, bool[6, S] valid) of the goal's straight views."""
+    g = camera.voxel_coords(goal, model.n)
+    s = jnp.arange(1, reach + 1, dtype=jnp.int32)
+    dirs = jnp.asarray(camera.DIRECTIONS)
+    pos = g[None, None, :] - s[None, :, None] * dirs[:, None, :]          # [6, S, 3]
+    inside = jnp.all((pos >= 0) & (pos < model.n), axis=-1)
+    pc = jnp.clip(pos, 0, model.n - 1)
+    free = ~model.obstacle_mask[camera.voxel_index(pc, model.n)]
+    d = jnp.broadcast_to(jnp.arange(6, dtype=jnp.int32)[:, None], (6, reach))
+    sees = jax.vmap(jax.vmap(lambda p, di: model.visible(p, di, goal)))(pc, d)
+    return pc, inside & free & sees
+
+
+def greedy_action(model: Search3DPOMDP, probs: jax.Array, robot: Search3DRobot,
+                  state: tuple[jax.Array, jax.Array], reach: int, find_threshold: float = 0.99,
+                  tie_tol: float = 1e-3) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+    """(int32 action, the next planner state); see the module docstring.
+
+    Args:
+      model: the agent's model.  probs: float32[k, 2C] (index ``found * C + voxel``).
+      robot: the robot as last observed.  state: ``(goal int32, unreachable bool[C])``,
+        the goal being pursued (-1: none) and the goals given up.
+      reach: static, the longest straight view tried (voxels).
+      find_threshold: the in-view probability needed to DETECT.
+      tie_tol: goals within this relative tolerance of the best are ties, broken by
+        the Manhattan distance from the robot.
+    """
+    c = model.num_voxels
+    goal, unreachable = state
+    marg = probs[:, :c] + probs[:, c:]
+    unfound = jnp.sum(probs[:, c:], axis=1) < 0.5
+    seen = jnp.sum(marg * model.view_mask(robot)[None, :], axis=1)
+    detect = jnp.any(unfound & (seen >= find_threshold))
+    score = jnp.max(jnp.where(unfound[:, None] & ~unreachable[None, :], marg, -1.0), axis=0)
+    best = jnp.max(score)
+    near = (score >= (1.0 - tie_tol) * best) & (score > 0.0)
+    manhattan = jnp.sum(jnp.abs(camera.voxel_coords(jnp.arange(c), model.n) - robot.pos), axis=-1)
+    manhattan = jnp.where(manhattan == 0, 2, manhattan)       # its own voxel: step off, look back
+    keep = (goal >= 0) & near[jnp.clip(goal, 0, c - 1)]
+    goal = jnp.where(keep, goal, jnp.argmin(jnp.where(near, manhattan, 3 * model.n))).astype(jnp.int32)
+    has_goal = best > 0.0
+    pos, ok = _viewing_poses(model, goal, reach)
+    src = jnp.zeros((c,), jnp.int32).at[camera.voxel_index(pos, model.n).reshape(-1)].max(
+        ok.reshape(-1).astype(jnp.int32)) > 0
+    dist = distance_field(~model.obstacle_mask, src, model.n)
+    here = camera.voxel_index(robot.pos, model.n)
+    at_view = ok & jnp.all(pos == robot.pos, axis=-1)                     # [6, S]
+    dirs_here = jnp.any(at_view, axis=1)
+    look_d = jnp.where(dirs_here[robot.direction], robot.direction, jnp.argmax(dirs_here))
+    moved, move_ok = model.move_targets(robot.pos)
+    step = jnp.argmin(jnp.where(move_ok, dist[camera.voxel_index(moved, model.n)], c + 2))
+    lost = has_goal & (dist[here] > c)
+    act = jnp.where(dist[here] == 0, 6 + look_d, step)
+    act = jnp.where(lost | ~has_goal, 6 + robot.direction, act)
+    act = jnp.where(detect, DETECT, act)
+    unreachable = unreachable | (jnp.arange(c) == goal) & lost & ~detect
+    return act.astype(jnp.int32), (jnp.where(lost, -1, goal).astype(jnp.int32), unreachable)
+
+
+def greedy_policy(model: Search3DPOMDP, find_threshold: float = 0.99) -> Planner:
+    """The greedy-coverage :class:`~pomdpjax.policies.Planner` (see the module
+    docstring). The belief must be an :class:`~pomdpjax.beliefs.objects.ObjectHistograms`
+    of ``model``'s grid; the planner state is ``(goal int32, unreachable bool[C])``.
+
+    Raises:
+      TypeError: ``model`` is not a :class:`Search3DPOMDP`.
+      ValueError: ``model`` is traced, or ``find_threshold`` is not in [0, 1].
+    """
+    if not isinstance(model, Search3DPOMDP):
+        raise TypeError(f"greedy_policy: model must be a Search3DPOMDP, got {type(model).__name__}")
+    if not is_concrete(model.far):
+        raise ValueError("greedy_policy: model must be concrete (its far plane sets the view length)")
+    if not 0.0 <= float(find_threshold) <= 1.0:
+        raise ValueError(f"greedy_policy: find_threshold must be in [0, 1], got {find_threshold!r}")
+    reach = max(1, min(model.n - 1, math.ceil(float(np.asarray(model.far)))))
+    n, thr = model.n, float(find_threshold)
+
+    def init(key, agent_model, belief):
+        del key
+        _check_plan_args(agent_model, belief, n)
+        return jnp.int32(-1), jnp.zeros((n ** 3,), bool)
+
+    def plan(key, agent_model, belief, state):
+        del key
+        _check_plan_args(agent_model, belief, n)
+        a, state = greedy_action(agent_model, belief.probs, belief.robot, state, reach, thr)
+        return a, state, {}
+
+    return Planner(init, plan, belief_update, "search3d-greedy")
+
+
+def _check_plan_args(agent_model: Any, belief: Any, n: int) -> None:
+    from pomdpjax.beliefs.objects import ObjectHistograms
+
+    if not isinstance(belief, ObjectHistograms):
+        raise TypeError(f"greedy_policy: belief must be an ObjectHistograms, got {type(belief).__name__}")
+    if getattr(agent_model, "n", None) != n:
+        raise ValueError(f"greedy_policy: the agent model's grid is {getattr(agent_model, 'n', None)}, "
+                         f"but the policy was built for n={n}")
+    if belief.probs.shape[-1] != 2 * n ** 3:
+        raise ValueError(f"greedy_policy: belief.probs must have {2 * n ** 3} columns (2 * voxels), "
+                         f"got shape {belief.probs.shape}")

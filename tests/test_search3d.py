@@ -1,0 +1,255 @@
+"""3D multi-object search (pomdpjax.envs.search3d): camera geometry against hand-made and
+brute-force geometry, the factored belief against exact joint Bayes, episodes, errors."""
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pomdpjax as pj
+from pomdpjax.beliefs.objects import ObjectHistograms
+from pomdpjax.envs import search3d as s3
+from pomdpjax.envs.search3d import baselines, camera
+from pomdpjax.models.objects import ObjectObservation, ObjectState
+from pomdpjax.solvers.pouct import pouct
+
+LOOK_PX, LOOK_NX, LOOK_PY, LOOK_NZ = 6, 7, 8, 11
+MOVE_PX, MOVE_PY, MOVE_NZ = 0, 2, 5
+
+
+def world(n, targets, robot, obstacles=(), direction=0):
+    return s3.Search3DWorld(n, tuple(targets), robot, tuple(obstacles), direction)
+
+
+view_fn = jax.jit(lambda m, r: m.view_mask(r))
+
+
+def view_set(model, pos, d):
+    mask = view_fn(model, s3.Search3DRobot(jnp.asarray(pos, jnp.int32), jnp.int32(d)))
+    return {tuple(int(c) for c in np.asarray(camera.voxel_coords(v, model.n)))
+            for v in np.flatnonzero(np.asarray(mask))}
+
+
+# ----- camera ------------------------------------------------------------------------
+def test_frustum_and_occlusion_hand_geometry():
+    free = s3.search3d_model(world(5, [(4, 4, 4)], (0, 2, 2)), far=4.0)
+    depth3 = {(3, y, z) for y in (1, 2, 3) for z in (1, 2, 3)}     # |lateral| < 3 tan 22.5 = 1.24
+    assert view_set(free, (0, 2, 2), 0) == {(1, 2, 2), (2, 2, 2)} | depth3
+    assert view_set(free, (0, 2, 2), 1) == set()                    # looking out of the world
+    assert (4, 2, 2) not in view_set(free, (0, 2, 2), 0)            # depth 4: beyond the far plane
+    assert (2, 3, 2) not in view_set(free, (0, 2, 2), 0)            # 45 deg off the axis: outside
+    wall = s3.search3d_model(world(5, [(4, 4, 4)], (0, 2, 2), [(2, 2, 2)]), far=4.0)
+    seen = view_set(wall, (0, 2, 2), 0)
+    assert (3, 2, 2) not in seen                                    # right behind the obstacle
+    assert seen == ({(1, 2, 2), (2, 2, 2)} | depth3) - {(3, 2, 2)}  # the rest passes beside it
+    up = view_set(free, (2, 2, 0), 4)                               # looking +z
+    assert (2, 2, 1) in up and (2, 2, 3) in up and (3, 3, 3) in up and (2, 2, 4) not in up
+
+
+def test_grazing_a_corner_does_not_occlude():
+    """The ray (0,0,0) -> (2,2,0) passes exactly through the corner between (1,0,0) and
+    (0,1,0): those do not hide (2,2,0); (1,1,0), on the ray, does."""
+    base = dict(fov=120.0, far=4.0)
+    graze = s3.search3d_model(world(4, [(3, 3, 3)], (0, 0, 0), [(1, 0, 0), (0, 1, 0)]), **base)
+    assert (2, 2, 0) in view_set(graze, (0, 0, 0), 0)
+    block = s3.search3d_model(world(4, [(3, 3, 3)], (0, 0, 0), [(1, 1, 0)]), **base)
+    assert (2, 2, 0) not in view_set(block, (0, 0, 0), 0)
+
+
+def _slab_meets(o, c):
+    """Independent float64 test: the open segment (0, o) meets the open cube at c."""
+    lo, hi = 0.0, 1.0
+    for oi, ci in zip(o, c):
+        if oi == 0:
+            if ci != 0:
+                return False
+            continue
+        a, b = sorted(((ci - 0.5) / oi, (ci + 0.5) / oi))
+        lo, hi = max(lo, a), min(hi, b)
+    return lo < hi
+
+
+def test_occlusion_equals_brute_force():
+    """``occluded`` (the march) equals a brute force over every voxel of random maps."""
+    rng = np.random.default_rng(0)
+    n = 6
+    meets = jax.jit(jax.vmap(camera.segment_meets_voxel, in_axes=(None, 0)))
+    occl = jax.jit(jax.vmap(lambda m, p, o: camera.occluded(m, n, n - 2, p, o),
+                            in_axes=(None, None, 0)))
+    cells = np.array(list(itertools.product(range(n), repeat=3)))  # (x, y, z)
+    for trial in range(4):
+        mask3 = rng.random((n, n, n)) < 0.2                         # [x, y, z]
+        pos = rng.integers(0, n, 3)
+        mask3[tuple(pos)] = False
+        flat = np.zeros(n ** 3, bool)
+        flat[np.asarray(camera.voxel_index(cells, n))] = mask3[tuple(cells.T)]
+        offs = cells - pos
+        got = np.asarray(occl(jnp.asarray(flat), jnp.asarray(pos, jnp.int32), jnp.asarray(offs, jnp.int32)))
+        obst = cells[mask3[tuple(cells.T)]] - pos
+        for o, g in zip(offs, got):
+            want = any(_slab_meets(o, c) for c in obst if tuple(c) != tuple(o))
+            assert g == want, (trial, pos, o)
+        o = offs[rng.integers(len(offs))]
+        np.testing.assert_array_equal(np.asarray(meets(jnp.asarray(o), jnp.asarray(offs))),
+                                      [_slab_meets(o, c) for c in offs])
+
+
+# ----- the model ---------------------------------------------------------------------
+def test_transition_reward_and_observation_rules():
+    m = s3.search3d_model(world(4, [(2, 1, 1), (0, 3, 3)], (0, 1, 1), [(0, 2, 1)]), far=3.0)
+    env = s3.environment(m)
+    s = env.init_state(jax.random.key(0))
+    jstep = jax.jit(env.step)
+    step = lambda st, a, k: jstep(jax.random.key(k), st, jnp.int32(a))  # noqa: E731
+    out = step(s, MOVE_PY, 0)                                        # into the obstacle: no move
+    assert list(np.asarray(out.next_state.robot.pos)) == [0, 1, 1] and float(out.reward) == -2.0
+    assert list(np.asarray(out.observation.objects.voxel)) == [-1, -1]
+    out = step(s, 12, 0)                                             # detect along +x: target 0
+    assert float(out.reward) == 1000.0 and list(np.asarray(out.next_state.objects.found)) == [True, False]
+    out2 = step(out.next_state, 12, 1)                               # nothing new
+    assert float(out2.reward) == -1000.0
+    out = step(s, LOOK_PX, 0)
+    assert float(out.reward) == -1.0 and int(out.observation.objects.voxel[0]) == m.world.index((2, 1, 1))
+    assert int(out.next_state.robot.direction) == 0 and int(out.observation.objects.voxel[1]) == -1
+    done = ObjectState(s.robot, s3.Search3DObject(s.objects.voxel, jnp.array([True, True])))
+    assert bool(m.is_terminal(done)) and float(m.reward(done, jnp.int32(12), done)) == 0.0
+    assert list(np.asarray(m.legal_actions(s))) == [True, False, False, True, True, True] + [True] * 7
+
+
+def test_observation_sampling_matches_log_prob():
+    m = s3.search3d_model(world(4, [(2, 1, 1)], (0, 1, 1)), far=3.0, alpha=3.0, beta=1.0)
+    obj = s3.Search3DObject(jnp.int32(m.world.index((2, 1, 1))), jnp.asarray(False))
+    robot = s3.Search3DRobot(jnp.array([0, 1, 1], jnp.int32), jnp.int32(0))
+    zs = jax.jit(jax.vmap(m.observe_object, in_axes=(0, None, None, None)))(
+        jax.random.split(jax.random.key(0), 4000), obj, robot, jnp.int32(LOOK_PX))
+    log_prob = jax.jit(m.object_obs_log_prob)
+    assert abs(float(jnp.mean(zs.voxel == obj.voxel)) - 0.75) < 0.03
+    def lp(v, a, r=robot):
+        z = s3.Search3DObjectObs(jnp.int32(v), jnp.asarray(False))
+        return float(log_prob(z, obj, r, jnp.int32(a)))
+
+    assert np.isclose(np.exp(lp(-1, LOOK_PX)), 0.25) and np.isclose(np.exp(lp(int(obj.voxel), LOOK_PX)), 0.75)
+    assert lp(int(obj.voxel) + 1, LOOK_PX) == -np.inf and lp(-1, MOVE_PX) == 0.0
+    back = s3.Search3DRobot(robot.pos, jnp.int32(1))
+    assert lp(-1, LOOK_NX, back) == 0.0 and lp(int(obj.voxel), LOOK_NX, back) == -np.inf  # out of view
+
+
+def test_factored_belief_equals_joint_bayes_n3_k2():
+    """n = 3, k = 2, one obstacle: the factored histogram after looks, moves and detects
+    equals exact Bayes over the 54 x 54 enumerated joint object states."""
+    m = s3.search3d_model(world(3, [(2, 1, 1), (2, 1, 2)], (0, 1, 1), [(1, 1, 2)]),
+                          far=3.0, fov=100.0, alpha=4.0, beta=1.0)
+    env = s3.environment(m)
+    states = m.enumerate_object_states()
+    v = int(states.voxel.shape[0])
+    pairs = np.array(list(itertools.product(range(v), range(v))))
+    joint = jax.tree_util.tree_map(lambda x: jnp.stack([x[pairs[:, 0]], x[pairs[:, 1]]], 1), states)
+    log_joint = np.asarray(jax.vmap(lambda o: m.init_log_prob(ObjectState(m.init_robot(), o)))(joint),
+                           np.float64)
+
+    @jax.jit
+    def successors(robot, a):
+        nxt = jax.vmap(lambda o: m.transition(jax.random.key(0), ObjectState(robot, o), a))(joint)
+        idx = jax.vmap(jax.vmap(m.object_index))(nxt.objects)
+        return idx[:, 0] * v + idx[:, 1]
+
+    likelihood = jax.jit(lambda obs, a: jax.vmap(
+        lambda o: m.obs_log_prob(obs, ObjectState(obs.robot, o), a))(joint))
+    update = jax.jit(lambda b, a, o: b.update(None, m, a, o))
+    step = jax.jit(env.step)
+    belief, state = ObjectHistograms.from_model(m), env.init_state(jax.random.key(0))
+    for t, a in enumerate([LOOK_PX, 12, MOVE_PY, LOOK_PX, LOOK_NZ, 6 + 4, 12, LOOK_NX]):
+        a = jnp.int32(a)
+        out = step(jax.random.key(10 + t), state, a)
+        moved = np.full(len(pairs), -np.inf)
+        np.logaddexp.at(moved, np.asarray(successors(belief.robot, a)), log_joint)
+        post = moved + np.asarray(likelihood(out.observation, a), np.float64)
+        log_joint = post - np.logaddexp.reduce(post)
+        belief, state = update(belief, a, out.observation), out.next_state
+    np.testing.assert_allclose(np.outer(belief.probs[0], belief.probs[1]),
+                               np.exp(log_joint).reshape(v, v), atol=1e-5)
+    assert bool(state.objects.found[0])                               # the first Detect found it
+    assert np.isclose(float(jnp.sum(belief.probs[0, v // 2:])), 1.0)
+
+
+def test_obs_keys_are_exact():
+    m = pj.make("search3d-4n-2k")
+    k = jax.random.split(jax.random.key(0), 4)
+    n = 3000
+    robot = s3.Search3DRobot(jax.random.randint(k[0], (n, 3), 0, 2), jax.random.randint(k[1], (n,), 0, 6))
+    vox = jax.random.randint(k[2], (n, 2), -1, 2)
+    found = jax.random.bernoulli(k[3], 0.5, (n, 2))
+    keys = np.asarray(jax.vmap(m.obs_key)(ObjectObservation(robot, s3.Search3DObjectObs(vox, found))))
+    raw = np.concatenate([np.asarray(robot.pos), np.asarray(robot.direction)[:, None], np.asarray(vox),
+                          np.asarray(found)], 1)
+    assert keys.shape == (n, 3) and len({tuple(r) for r in keys}) == len({tuple(r) for r in raw}) > 100
+
+
+# ----- episodes, planners, registry ----------------------------------------------------
+def test_same_key_same_episode_and_batch_equals_loop():
+    env = pj.make("search3d-4n-2k", seed=1)
+    b0 = pj.make_belief("search3d-4n-2k", jax.random.key(0), env)
+    planner = pj.make_solver("search3d-random", env)
+    run = jax.jit(lambda k: pj.run_episode(k, env, s3.agent(env), b0, planner, 30))
+    keys = jax.random.split(jax.random.key(3), 3)
+    batch = jax.jit(jax.vmap(run))(keys)
+    for i in range(3):
+        one = run(keys[i])
+        np.testing.assert_array_equal(np.asarray(one.actions), np.asarray(batch.actions[i]))
+        np.testing.assert_array_equal(np.asarray(one.rewards), np.asarray(batch.rewards[i]))
+    again = run(keys[0])
+    np.testing.assert_array_equal(np.asarray(again.actions), np.asarray(batch.actions[0]))
+
+
+def test_greedy_finds_every_target():
+    """Greedy coverage on a 4^3 world with the near-perfect default sensor: both found."""
+    env = pj.make("search3d-4n-2k", seed=1)
+    b0 = pj.make_belief("search3d-4n-2k", jax.random.key(0), env)
+    planner = pj.make_solver("search3d-greedy", env)
+    ep = jax.jit(lambda k: pj.run_episode(k, env, s3.agent(env), b0, planner, 70))(jax.random.key(0))
+    assert bool(ep.terminated) and int(np.sum(np.asarray(ep.rewards) == 1000.0)) >= 1
+    assert float(np.sum(np.asarray(ep.rewards) == -1000.0)) == 0 and int(ep.steps) < 70
+
+
+def test_pouct_finds_an_object_on_a_tiny_world():
+    """PO-UCT (200 simulations, depth 10, c = 1000) on 3^3 voxels, the target out of the
+    first view: a failed Detect rules the view out, the next ones find it."""
+    m = s3.search3d_model(world(3, [(0, 2, 2)], (0, 1, 1)), far=3.0, fov=100.0)
+    env = s3.environment(m)
+    b0 = ObjectHistograms.from_model(m)
+    planner = pouct(num_sims=200, max_depth=10, exploration_const=1000.0)
+    ep = jax.jit(lambda k: pj.run_episode(k, env, m, b0, planner, 10))(jax.random.key(0))
+    assert bool(ep.terminated) and 1000.0 in np.asarray(ep.rewards).tolist()
+
+
+def test_registry_names_and_settings():
+    assert float(pj.make("search3d-4n-2k").far) == 3.0
+    assert float(pj.make("search3d-8n-3k").far) == 4.0 and float(pj.make("search3d-16n-1k").far) == 7.0
+    m = pj.make("search3d-5n-2k", far=2.5, seed=4, num_obstacles=6, alpha=10.0)
+    assert float(m.far) == 2.5 and float(m.alpha) == 10.0 and len(m.world.obstacles) == 6
+    assert m.prior == "world" and pj.make_belief("search3d-5n-2k", jax.random.key(0), m).probs.shape == (2, 250)
+    assert m.world == s3.random_world(5, 2, 6, 4)
+    assert {"search3d-random", "search3d-greedy"} <= set(pj.list_solvers())
+
+
+@pytest.mark.parametrize("build, message", [
+    (lambda: world(4, [(1, 1, 1)], (0, 0, 0), [(1, 1, 1)]), r"targets\[0\] at \(1, 1, 1\) is inside an obstacle"),
+    (lambda: world(4, [(4, 0, 0)], (0, 0, 0)), r"targets\[0\] at \(4, 0, 0\) is outside the 4x4x4 world"),
+    (lambda: world(4, [(1, 0, 0), (1, 0, 0)], (0, 0, 0)), r"targets\[0\] and targets\[1\] share"),
+    (lambda: world(0, [(0, 0, 0)], (0, 0, 0)), "n must be an int >= 1"),
+    (lambda: world(4, [(1, 0, 0)], (0, 0, 0), [(0, 0, 0)]), "robot at .* is inside an obstacle"),
+    (lambda: s3.make_search3d(4, 1, far=0.0), "far must be a finite number > 0"),
+    (lambda: s3.make_search3d(4, 1, far=-1.0), "far must be"),
+    (lambda: s3.make_search3d(4, 1, fov=180.0), r"fov must be in \(0, 180\)"),
+    (lambda: s3.make_search3d(4, 1, fov=0.0), r"fov must be in \(0, 180\)"),
+    (lambda: s3.make_search3d(4, 1, alpha=0.0), "alpha must be"),
+    (lambda: s3.make_search3d(4, 1, beta=-1.0), "beta must be"),
+    (lambda: s3.make_search3d(0, 1), "n must be an int >= 1"),
+    (lambda: s3.make_search3d(2, 8), "do not fit"),
+])
+def test_construction_errors(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
