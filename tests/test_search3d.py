@@ -214,6 +214,22 @@ def test_greedy_finds_every_target():
     assert float(np.sum(np.asarray(ep.rewards) == -1000.0)) == 0 and int(ep.steps) < 70
 
 
+def test_greedy_gives_up_an_enclosed_voxel():
+    """The centre of a 3^3 world walled in on all six sides can never be seen: the
+    greedy policy marks it unreachable and still finds the target."""
+    walls = [(1, 1, 0), (1, 1, 2), (1, 0, 1), (1, 2, 1), (0, 1, 1), (2, 1, 1)]
+    m = s3.search3d_model(world(3, [(2, 2, 2)], (0, 0, 0), walls), far=3.0)
+    env, b0 = s3.environment(m), ObjectHistograms.from_model(m)
+    planner = baselines.greedy_policy(m)
+    ep = jax.jit(lambda k: pj.run_episode(k, env, m, b0, planner, 60))(jax.random.key(0))
+    assert bool(ep.terminated) and 1000.0 in np.asarray(ep.rewards).tolist()
+    centre = m.world.index((1, 1, 1))
+    probs = jnp.zeros((1, 54)).at[0, centre].set(1.0)                 # all belief on the centre
+    act = jax.jit(baselines.greedy_action, static_argnums=4)
+    a, (goal, banned) = act(m, probs, m.init_robot(), (jnp.int32(-1), jnp.zeros(27, bool)), 2)
+    assert int(a) == 6 and int(goal) == -1 and np.flatnonzero(np.asarray(banned)).tolist() == [centre]
+
+
 def test_pouct_finds_an_object_on_a_tiny_world():
     """PO-UCT (200 simulations, depth 10, c = 1000) on 3^3 voxels, the target out of the
     first view: a failed Detect rules the view out, the next ones find it."""
@@ -232,6 +248,7 @@ def test_registry_names_and_settings():
     assert float(m.far) == 2.5 and float(m.alpha) == 10.0 and len(m.world.obstacles) == 6
     assert m.prior == "world" and pj.make_belief("search3d-5n-2k", jax.random.key(0), m).probs.shape == (2, 250)
     assert m.world == s3.random_world(5, 2, 6, 4)
+    assert (s3.default_far(5), s3.default_far(6), s3.default_far(12), s3.default_far(32)) == (3.0, 3.0, 4.0, 7.0)
     assert {"search3d-random", "search3d-greedy"} <= set(pj.list_solvers())
 
 

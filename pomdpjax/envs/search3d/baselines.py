@@ -29,6 +29,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -95,6 +96,8 @@ def greedy_action(model: Search3DPOMDP, probs: jax.Array, robot: Search3DRobot,
         the Manhattan distance from the robot.
     """
     c = model.num_voxels
+    chex.assert_rank(probs, 2)
+    chex.assert_axis_dimension(probs, 1, 2 * c)
     goal, unreachable = state
     marg = probs[:, :c] + probs[:, c:]
     unfound = jnp.sum(probs[:, c:], axis=1) < 0.5

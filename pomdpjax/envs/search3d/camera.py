@@ -22,6 +22,7 @@ vmap-able with no loop over voxels.
 """
 from __future__ import annotations
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -130,6 +131,9 @@ def visible(obstacle_mask: jax.Array, n: int, layers: int, tan_half: jax.Array,
             voxel: jax.Array) -> jax.Array:
     """bool: voxel ``voxel`` (int32 flat index) is in the frustum of the camera at
     ``pos`` (int32[3]) looking along ``direction`` and not occluded."""
+    chex.assert_shape(obstacle_mask, (n ** 3,))
+    chex.assert_shape(pos, (3,))
+    chex.assert_rank(voxel, 0)
     off = voxel_coords(voxel, n) - jnp.asarray(pos, jnp.int32)
     return (in_frustum(off, direction, tan_half, near, far)
             & ~occluded(obstacle_mask, n, layers, pos, off))
