@@ -59,6 +59,43 @@ def test_grazing_a_corner_does_not_occlude():
     assert (2, 2, 0) not in view_set(block, (0, 0, 0), 0)
 
 
+def _pyramid_inside(p, d, fov, near, far):
+    """Independent float64 frustum: mos3d-style planes from the corners of the near and
+    far rectangles (camera at the origin), a point inside when behind all six."""
+    axis = camera.DIRECTIONS[d].astype(float)
+    u, v = np.eye(3)[[i for i in range(3) if axis[i] == 0]]
+    t = np.tan(np.radians(fov) / 2)
+    corners = {(z, su, sv): z * (axis + t * (su * u + sv * v)) for z in (near, far)
+               for su in (-1, 1) for sv in (-1, 1)}
+    faces = [((near, 1, 1), (near, -1, 1), (near, 1, -1)), ((far, 1, 1), (far, 1, -1), (far, -1, 1))]
+    for su, sv in ((1, 0), (-1, 0), (0, 1), (0, -1)):          # the four sides, through the apex
+        a = corners[(far, su or 1, sv or 1)]
+        b = corners[(far, su or -1, sv or -1)]
+        faces.append((a, b, "apex"))
+    centre = (near + far) / 2 * axis
+    for f in faces:
+        if f[2] == "apex":
+            a, b, c = f[0], f[1], np.zeros(3)
+        else:
+            a, b, c = (corners[k] for k in f)
+        nrm = np.cross(b - a, c - a)
+        nrm = nrm if np.dot(centre - a, nrm) < 0 else -nrm     # pointing out of the frustum
+        if np.dot(np.asarray(p, float) - a, nrm) >= 0:
+            return False
+    return True
+
+
+def test_frustum_equals_an_independent_plane_test():
+    offs = np.array(list(itertools.product(range(-4, 5), repeat=3)), np.int32)
+    test = jax.jit(jax.vmap(camera.in_frustum, in_axes=(0, None, None, None, None)))
+    for fov, near, far in ((45.0, 0.1, 3.5), (30.0, 1.5, 4.5), (150.0, 0.5, 2.5)):
+        t = np.float32(np.tan(np.radians(fov) / 2))
+        for d in range(6):
+            got = np.asarray(test(jnp.asarray(offs), jnp.int32(d), t, jnp.float32(near), jnp.float32(far)))
+            want = [_pyramid_inside(o, d, fov, near, far) for o in offs]
+            np.testing.assert_array_equal(got, want, err_msg=f"fov {fov} direction {d}")
+
+
 def _slab_meets(o, c):
     """Independent float64 test: the open segment (0, o) meets the open cube at c."""
     lo, hi = 0.0, 1.0
