@@ -1,0 +1,215 @@
+"""The MJX 3D search environment: scene, physics, visibility, episodes.
+
+Skipped when ``mujoco.mjx`` cannot be imported (the ``mjx`` extra). Compiled
+functions are shared through module fixtures: compile time dominates.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+mjx = pytest.importorskip("mujoco.mjx", reason="mujoco-mjx is not installed (pip install -e '.[mjx]')")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from pomdpjax.envs.search3d_mjx import physics, scene  # noqa: E402
+
+V = 0.5   # voxel of the test scenes, metres
+
+
+@pytest.fixture(scope="module")
+def wall_scene():
+    """A 2 m room with one wall box across the line y = 0.25 at x = 1."""
+    spec = scene.SceneSpec(room=2.0, voxel=V, num_targets=1,
+                           furniture=(scene.Box("wall", (1.0, 0.25, 0.75), (0.05, 0.2, 0.2)),))
+    mj = scene.build_model(spec)
+    return mj, mjx.put_model(mj)
+
+
+def _data(m, qpos, target=(0.25, 1.75, 1.75)):
+    d = mjx.make_data(m)
+    d = d.replace(qpos=jnp.asarray(qpos, jnp.float32),
+                  mocap_pos=jnp.asarray(target, jnp.float32).reshape(1, 3))
+    return physics.refresh(m, d)
+
+
+@pytest.fixture(scope="module")
+def seen_fn(wall_scene):
+    """jit of ``visible`` from a qpos, a target position, points, far, own ids."""
+    _, m = wall_scene
+
+    @jax.jit
+    def f(qpos, target, points, far, ids):
+        return physics.visible(m, _data(m, qpos, target), points, far, ids)
+    return f
+
+
+def test_frustum_and_occlusion_against_hand_geometry(wall_scene, seen_fn):
+    mj, _ = wall_scene
+    gid = mj.geom("target0").id
+    q = [0.25, 0.25, 0.0, 0.75, 0.0, 0.0]       # camera at (0.25, 0.25, 0.75) looking +x
+    pts = jnp.asarray([[1.75, 0.25, 0.75],      # straight ahead, behind the wall
+                       [1.75, 0.75, 0.75],      # 18.4 deg left of the axis, line clears the wall
+                       [1.25, 1.25, 0.75],      # 45 deg left: outside the 22.5 deg half-angle
+                       [1.25, 0.25, 1.75],      # 45 deg up: outside
+                       [0.05, 0.25, 0.75]],     # behind the camera
+                      jnp.float32)
+    far_target = jnp.asarray([1.0, 1.75, 1.75])    # the target out of the way
+    none = jnp.full((5,), -1, jnp.int32)
+    got = np.asarray(seen_fn(jnp.asarray(q), far_target, pts, 3.0, none))
+    np.testing.assert_array_equal(got, [False, True, False, False, False])
+    # the far plane: depth 1.5 is seen with far 2, not with far 1.4
+    got = np.asarray(seen_fn(jnp.asarray(q), far_target, pts[1:2], 1.4, none[:1]))
+    assert not got[0]
+    # a target box around the point: seen as its own geom, hidden when not named
+    tgt = jnp.asarray([1.75, 0.75, 0.75])
+    own = np.asarray(seen_fn(jnp.asarray(q), tgt, pts[1:2], 3.0, jnp.asarray([gid], jnp.int32)))
+    anon = np.asarray(seen_fn(jnp.asarray(q), tgt, pts[1:2], 3.0, none[:1]))
+    assert own[0] and not anon[0]
+    # turn the camera to +y (pan pi/2): the point at 45 deg now lies 45 deg right: out;
+    # one straight along +y is in
+    q2 = [0.25, 0.25, 0.0, 0.75, math.pi / 2, 0.0]
+    got = np.asarray(seen_fn(jnp.asarray(q2), far_target,
+                             jnp.asarray([[1.25, 1.25, 0.75], [0.25, 1.75, 0.75]]), 3.0, none[:2]))
+    np.testing.assert_array_equal(got, [False, True])
+
+
+def test_in_frustum_matches_angles():
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-3, 3, size=(400, 3)).astype(np.float32)
+    rot = np.eye(3, dtype=np.float32)               # looks along -z
+    got = np.asarray(physics.in_frustum(jnp.zeros(3), jnp.asarray(rot), jnp.asarray(pts), 2.0))
+    depth = -pts[:, 2]
+    t = math.tan(math.radians(22.5))
+    want = ((depth >= 0.1) & (depth <= 2.0) & (np.abs(pts[:, 0]) <= t * depth)
+            & (np.abs(pts[:, 1]) <= t * depth))
+    np.testing.assert_array_equal(got, want)
+
+
+# ----- the environment ---------------------------------------------------------------
+from pomdpjax.beliefs.objects import ObjectHistograms  # noqa: E402
+from pomdpjax.envs import search3d  # noqa: E402
+from pomdpjax.envs.search3d.baselines import random_legal_policy  # noqa: E402
+from pomdpjax.envs.search3d_mjx import env as menv  # noqa: E402
+from pomdpjax.simulate import make_batch_runner, run_episode  # noqa: E402
+
+#: The batch size this file runs (and docs/search3d_mjx.md advertises).
+BATCH = 1024
+STEPS = 3
+
+
+@pytest.fixture(scope="module")
+def env():
+    return menv.make_search3d_mjx("small", seed=0, targets=((0, 0, 1), (2, 0, 2)),
+                                  robot=(0, 2, 1), direction=3)
+
+
+@pytest.fixture(scope="module")
+def step_fn(env):
+    return jax.jit(env.step)
+
+
+@pytest.fixture(scope="module")
+def pose_fn(env):
+    """jit: camera (position, rotation) of a state's qpos."""
+    m = env.scene.m
+
+    @jax.jit
+    def f(qpos):
+        d = physics.refresh(m, mjx.make_data(m).replace(qpos=qpos))
+        return physics.camera_pose(m, d, env.scene.camera)
+    return f
+
+
+POSE_TOL_M = 2e-3        # metres, after the default 25 substeps
+POSE_TOL_RAD = 5e-3
+
+
+def test_torso_and_tilt_actions_reach_the_commanded_pose(env, step_fn, pose_fn):
+    s = env.init_state(jax.random.key(0))
+    pos0 = np.asarray(s.robot.pos)
+    # torso up one voxel (MOVE_PZ = 4), then look up (LOOK_PZ = 10), then look along +x
+    out = step_fn(jax.random.key(1), s, jnp.int32(4))
+    p, rot = pose_fn(out.next_state.robot.qpos)
+    want = (pos0 + [0, 0, 1] + 0.5) * V
+    np.testing.assert_allclose(np.asarray(p), want, atol=POSE_TOL_M)
+    np.testing.assert_array_equal(np.asarray(out.observation.robot.pos), pos0 + [0, 0, 1])
+    out = step_fn(jax.random.key(2), out.next_state, jnp.int32(10))
+    p, rot = pose_fn(out.next_state.robot.qpos)
+    np.testing.assert_allclose(-np.asarray(rot)[:, 2], [0, 0, 1], atol=POSE_TOL_RAD)
+    np.testing.assert_allclose(np.asarray(p), want, atol=POSE_TOL_M)
+    assert int(out.observation.robot.direction) == 4
+    out = step_fn(jax.random.key(3), out.next_state, jnp.int32(6))
+    _, rot = pose_fn(out.next_state.robot.qpos)
+    np.testing.assert_allclose(-np.asarray(rot)[:, 2], [1, 0, 0], atol=POSE_TOL_RAD)
+
+
+def test_observation_format_and_look_detects_a_visible_target(env, step_fn):
+    ab = menv.agent(env)
+    assert isinstance(ab, search3d.Search3DPOMDP) and ab.prior == "uniform"
+    # the robot at (0, 2, 1) looks along -y (direction 3): target 0 at (0, 0, 1) is in view
+    s = env.init_state(jax.random.key(0))
+    assert bool(s.robot.seen[0]) and not bool(s.robot.seen[1])
+    out = step_fn(jax.random.key(0), s, jnp.int32(6 + 3))
+    o = out.observation
+    assert isinstance(o.robot, search3d.Search3DRobot)
+    assert isinstance(o.objects, search3d.Search3DObjectObs)
+    assert o.objects.voxel.dtype == jnp.int32 and o.objects.found.dtype == jnp.bool_
+    np.testing.assert_array_equal(np.asarray(o.objects.voxel), [16, -1])   # (0,0,1): (1*4+0)*4+0
+    ref = jax.eval_shape(lambda k: ab.observe(k, ab.init_state(k), jnp.int32(9)), jax.random.key(0))
+    got = jax.eval_shape(lambda: o)
+    assert jax.tree_util.tree_structure(ref) == jax.tree_util.tree_structure(got)
+    # detect finds it (+1000), and the agent's likelihood of the observation is finite
+    out2 = step_fn(jax.random.key(1), out.next_state, jnp.int32(search3d.DETECT))
+    assert float(out2.reward) == 1000.0
+    np.testing.assert_array_equal(np.asarray(out2.next_state.objects.found), [True, False])
+    lp = ab.obs_log_prob(o, search3d.environment(ab).true_state()._replace(
+        robot=o.robot), jnp.int32(9))
+    assert np.isfinite(float(lp))
+
+
+@pytest.fixture(scope="module")
+def episodes(env):
+    """The single-episode function and the batch runner (random legal actions)."""
+    ab = menv.agent(env)
+    b0 = ObjectHistograms.from_model(ab)
+    planner = random_legal_policy()
+    single = jax.jit(lambda k: run_episode(k, env, ab, b0, planner, STEPS))
+    batch = make_batch_runner(env, ab, b0, planner, STEPS, devices=jax.local_devices()[:1],
+                              per_step=True)
+    return single, batch
+
+
+def test_same_key_same_episode_and_batch_equals_loop(episodes):
+    single, batch = episodes
+    key = jax.random.key(7)
+    e0 = single(jax.random.fold_in(key, 0))
+    e0b = single(jax.random.fold_in(key, 0))
+    jax.tree_util.tree_map(np.testing.assert_array_equal, e0, e0b)
+    keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(BATCH, dtype=jnp.uint32))
+    eb = jax.block_until_ready(batch(keys))                # the advertised batch size runs
+    assert eb.actions.shape == (BATCH, STEPS)
+    for i in (0, 1, BATCH - 1):
+        ei = single(jax.random.fold_in(key, i))
+        np.testing.assert_array_equal(np.asarray(eb.actions[i]), np.asarray(ei.actions))
+        np.testing.assert_array_equal(np.asarray(eb.rewards[i]), np.asarray(ei.rewards))
+        assert float(eb.discounted_return[i]) == float(ei.discounted_return)
+    assert len({tuple(np.asarray(a)) for a in eb.actions[:16]}) > 1   # episodes differ
+
+
+def test_construction_errors():
+    with pytest.raises(ValueError, match="does not divide"):
+        scene.check_spec(scene.SceneSpec(room=2.0, voxel=0.3))
+    with pytest.raises(ValueError, match="far"):
+        menv.make_search3d_mjx("small", far=0.0)
+    xml = scene.scene_xml(scene.small_scene())
+    with pytest.raises(ValueError, match="no joint 'tilt'"):
+        menv.make_search3d_mjx("small", mjcf=xml.replace('name="tilt" type="hinge"', 'name="tlt" type="hinge"')
+                               .replace('joint="tilt"', 'joint="tlt"'))
+    with pytest.raises(ValueError, match="no camera 'eye'"):
+        menv.make_search3d_mjx("small", mjcf=xml.replace('camera name="eye"', 'camera name="cam"'))
+    with pytest.raises(ValueError, match="inside an obstacle"):
+        menv.make_search3d_mjx("small", targets=((3, 3, 0), (0, 0, 0)))   # the cabinet's voxel
