@@ -4,16 +4,18 @@ For each batch size: ``jit(vmap(...))`` of a ``lax.scan`` of ``--steps``
 ``mjx.step`` calls (physics steps/s), and of one ``mjx.ray`` per target per scene
 towards ``--rays`` points (ray casts/s), on the small scene
 (``pomdpjax.envs.search3d_mjx.scene.small_scene``). Compile time is measured apart
-(``lower().compile()``); run time is the best of ``--repeats`` calls. Batches
-above ``--chunk`` run as ``lax.map(..., batch_size=chunk)`` (see
-docs/search3d_mjx.md: the MJX hang). Prints one JSON object.
+(``lower().compile()``); run time is the best of ``--repeats`` calls. With
+``--chunk C``, batches above ``C`` run as ``lax.map(..., batch_size=C)`` (see
+docs/search3d_mjx.md: the MJX hang); default one ``vmap``. Prints one JSON object.
 
     .venv/bin/python benchmarks/mjx_speed.py [--batches 1 64 256 1024] [--steps 50]
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import sys
 import time
 
 import jax
@@ -38,7 +40,8 @@ def _timed(fn, *args, repeats: int) -> tuple[float, float]:
 
 
 def bench(batch: int, steps: int, rays: int, chunk: int, repeats: int) -> dict:
-    from mujoco import mjx
+    with contextlib.redirect_stdout(sys.stderr):   # MJX prints "Failed to import warp"
+        from mujoco import mjx
 
     from pomdpjax.envs.search3d_mjx import physics, scene
 
@@ -59,7 +62,7 @@ def bench(batch: int, steps: int, rays: int, chunk: int, repeats: int) -> dict:
         return physics.visible(m, d, pts, far=3.0)
 
     def batched(f):
-        if batch > chunk:
+        if chunk and batch > chunk:
             return lambda cs: jax.lax.map(f, cs, batch_size=chunk)
         return jax.vmap(f)
 
@@ -67,7 +70,7 @@ def bench(batch: int, steps: int, rays: int, chunk: int, repeats: int) -> dict:
     c_step, t_step = _timed(batched(roll), cs, repeats=repeats)
     c_ray, t_ray = _timed(batched(look), cs, repeats=repeats)
     return {"batch": batch, "steps": steps, "rays_per_scene": rays,
-            "chunk": chunk if batch > chunk else None,
+            "chunk": chunk if chunk and batch > chunk else None,
             "step_compile_s": round(c_step, 2), "step_run_s": round(t_step, 4),
             "physics_steps_per_s": round(batch * steps / t_step),
             "ray_compile_s": round(c_ray, 2), "ray_run_s": round(t_ray, 4),
@@ -79,7 +82,7 @@ def main() -> None:
     p.add_argument("--batches", type=int, nargs="+", default=[1, 64, 256, 1024])
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--rays", type=int, default=64)
-    p.add_argument("--chunk", type=int, default=256)
+    p.add_argument("--chunk", type=int, default=0)
     p.add_argument("--repeats", type=int, default=3)
     a = p.parse_args()
     import mujoco

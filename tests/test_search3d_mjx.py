@@ -183,12 +183,19 @@ def episodes(env):
     return single, batch
 
 
-def test_same_key_same_episode_and_batch_equals_loop(episodes):
+def test_same_key_same_episode_and_batch_equals_loop(env, episodes):
     single, batch = episodes
     key = jax.random.key(7)
     e0 = single(jax.random.fold_in(key, 0))
     e0b = single(jax.random.fold_in(key, 0))
     jax.tree_util.tree_map(np.testing.assert_array_equal, e0, e0b)
+    # the pose MJX reached, rounded, is the abstract model's prediction at every step
+    ab = search3d.environment(menv.agent(env))
+    r = ab.init_robot()
+    for t in range(STEPS):
+        r = ab.robot_transition(None, r, e0.actions[t])
+        np.testing.assert_array_equal(np.asarray(e0.observations.robot.pos[t]), np.asarray(r.pos))
+        assert int(e0.observations.robot.direction[t]) == int(r.direction)
     keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(BATCH, dtype=jnp.uint32))
     eb = jax.block_until_ready(batch(keys))                # the advertised batch size runs
     assert eb.actions.shape == (BATCH, STEPS)
@@ -213,3 +220,13 @@ def test_construction_errors():
         menv.make_search3d_mjx("small", mjcf=xml.replace('camera name="eye"', 'camera name="cam"'))
     with pytest.raises(ValueError, match="inside an obstacle"):
         menv.make_search3d_mjx("small", targets=((3, 3, 0), (0, 0, 0)))   # the cabinet's voxel
+
+
+def test_scene_sizes_and_obstacle_voxels():
+    small = menv.make_search3d_mjx("small", seed=0)
+    large = menv.make_search3d_mjx("large", seed=0)
+    assert (small.abstract.n, large.abstract.n) == (4, 8)
+    assert small.abstract.world.obstacles == ((3, 3, 0),)                  # the cabinet
+    assert set(large.abstract.world.obstacles) == {(7, 0, 0), (0, 7, 0)}
+    assert large.scene.mj.nmat >= 1 and large.scene.mj.nmocap == large.abstract.n_targets
+    assert small.far_m == pytest.approx((3 - 0.5) * V)                      # far = 3 voxels
