@@ -119,7 +119,53 @@ def check_02_object_search(res: dict, nb) -> None:
     assert len(images_of(nb)) >= 4
 
 
-CHECKS = {"01_tiger": check_01_tiger, "02_object_search": check_02_object_search}
+def _frustum_voxels(n: int, robot, axis: int, sign: int, near: float, far: float,
+                    fov_deg: float) -> list[int]:
+    """Flat indices ``(z * n + y) * n + x`` of the voxels in a square frustum along
+    ``sign`` times axis ``axis`` from ``robot``, by enumeration (no obstacles)."""
+    import math
+
+    tan_half = math.tan(math.radians(fov_deg) / 2)
+    out = []
+    for z in range(n):
+        for y in range(n):
+            for x in range(n):
+                o = [x - robot[0], y - robot[1], z - robot[2]]
+                depth = sign * o[axis]
+                lateral = [abs(o[j]) for j in range(3) if j != axis]
+                if near < depth < far and all(v < depth * tan_half for v in lateral):
+                    out.append((z * n + y) * n + x)
+    return out
+
+
+def check_03_robot_search_3d(res: dict, nb) -> None:
+    # The camera's view after "look -x" (direction 1), by enumeration of the frustum.
+    assert res["obstacles"] == 0 and res["view_direction"] == 1
+    want = _frustum_voxels(res["n"], res["robot"], 0, -1, res["near"], res["far"], res["fov"])
+    assert res["view_voxels"] == sorted(want)
+    # Bayes on paper after that look detected nothing: the in-view voxels scale by the
+    # miss probability beta / (alpha + beta), the others share the rest.
+    m, miss = len(want), res["beta"] / (res["alpha"] + res["beta"])
+    z = (res["n_free"] - m) + m * miss
+    assert res["after_look_in_view"] == pytest.approx(miss / z, rel=1e-4)
+    assert res["after_look_out_view"] == pytest.approx(1.0 / z, rel=1e-5)
+    # The settings of the notebook's section 3, and normalised beliefs throughout.
+    assert (res["max_steps"], res["pouct_sims"], res["pouct_depth"]) == (40, 200, 10)
+    assert res["pouct_exploration_const"] == 1000.0 and res["belief_sum_err"] < 1e-4
+    k = res["n_targets"]
+    for name in ("pouct_return", "greedy_mean", "random_mean"):
+        assert res[name] <= 1000.0 * k, name          # at most one +1000 per target
+    floor = res["random_mean"] + 4 * res["random_stderr"]
+    assert res["greedy_all_found_frac"] == 1.0 or res["greedy_mean"] > floor
+    assert res["pouct_found"] == k or res["pouct_return"] > floor
+    assert res["episodes"] >= 16 and 0 <= res["mjx_frames"]
+    if res["mjx_ran"]:
+        assert 0 <= res["mjx_found"] <= res["mjx_targets"] and res["mjx_steps"] >= 1
+    assert len(images_of(nb)) >= 5 + (res["mjx_frames"] > 0)
+
+
+CHECKS = {"01_tiger": check_01_tiger, "02_object_search": check_02_object_search,
+          "03_robot_search_3d": check_03_robot_search_3d}
 
 
 def test_notebooks_exist():
