@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import chex
 import jax
 import jax.numpy as jnp
 
@@ -57,7 +58,9 @@ def execute(mjx_model: Any, data: Any, targets: jax.Array, substeps: int) -> Any
     if isinstance(substeps, bool) or int(substeps) < 1:
         raise ValueError(f"execute: substeps must be a positive int, got {substeps!r}")
     mjx = _mjx()
-    d = data.replace(ctrl=jnp.asarray(targets, data.ctrl.dtype).reshape(data.ctrl.shape))
+    targets = jnp.asarray(targets, data.ctrl.dtype)
+    chex.assert_shape(targets, data.ctrl.shape)
+    d = data.replace(ctrl=targets)
 
     def body(d, _):
         return mjx.step(mjx_model, d), None
@@ -111,7 +114,8 @@ def visible(mjx_model: Any, data: Any, points: jax.Array, far: float,
         raise ValueError(f"visible: points must have shape [m, 3], got {points.shape}")
     m = points.shape[0]
     own = (jnp.full((m,), -1, jnp.int32) if geom_ids is None
-           else jnp.asarray(geom_ids, jnp.int32).reshape(m))
+           else jnp.asarray(geom_ids, jnp.int32))
+    chex.assert_shape(own, (m,))
     pos, rot = camera_pose(mjx_model, data, camera)
     rel = points - pos[None, :]
     dist = jnp.linalg.norm(rel, axis=-1)
