@@ -2,10 +2,10 @@
 built from a belief and a state; the marks sit at the voxels computed by hand."""
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
-import types
 
 import numpy as np
 import pytest
@@ -17,7 +17,6 @@ import jax.numpy as jnp  # noqa: E402
 
 from pomdpjax.envs import search3d as s3  # noqa: E402
 from pomdpjax.envs.search3d import render  # noqa: E402
-from pomdpjax.models.objects import ObjectState  # noqa: E402
 
 N = 4
 TARGETS = ((2, 1, 1), (3, 3, 0))
@@ -140,28 +139,48 @@ def test_import_loads_neither_matplotlib_nor_mujoco():
     assert out.stdout.split() == ["False", "False"]
 
 
-_XML = """<mujoco><worldbody><light pos="1 1 1.9"/>
+_FRAMES = r"""
+import json, sys, types
+import numpy as np
+import mujoco
+from pomdpjax.envs.search3d import render
+from pomdpjax.models.objects import ObjectState
+
+XML = '''<mujoco><worldbody><light pos="1 1 1.9"/>
 <geom type="plane" size="2 2 .1" rgba=".8 .8 .8 1"/>
 <body name="t" mocap="true" pos=".25 .25 .25"><geom type="box" size=".2 .2 .2" rgba="1 0 0 1"/></body>
 <body><joint name="j" type="slide" axis="1 0 0"/><geom type="sphere" size=".01" contype="0"/></body>
-</worldbody></mujoco>"""
+</worldbody></mujoco>'''
+mj = mujoco.MjModel.from_xml_string(XML)
+env = types.SimpleNamespace(scene=types.SimpleNamespace(mj=mj, voxel=0.5),
+                            abstract=types.SimpleNamespace(n=4))
+states = ObjectState(types.SimpleNamespace(pos=np.zeros((2, 3), int), qpos=np.zeros((2, 1))),
+                     types.SimpleNamespace(voxel=np.array([[0], [(0 * 4 + 1) * 4 + 1]])))
+try:
+    imgs = render.render_mjx_frames(env, states, width=64, height=48)
+except Exception as err:
+    print("NOGL", repr(err)); sys.exit(0)
+r, g = imgs[..., 0].astype(int), imgs[..., 1].astype(int)
+red = (r > 80) & (r > 2 * g + 30)
+print("OK " + json.dumps({"shape": list(imgs.shape), "dtype": str(imgs.dtype),
+                         "red": [int(red[0].sum()), int(red[1].sum())],
+                         "moved": int((red[0] != red[1]).sum()), "fovy": mj.vis.global_.fovy}))
+"""
 
 
 def test_mjx_frames_offscreen_follow_the_target():
-    """render_mjx_frames on a tiny MuJoCo model: the red target moves with its voxel."""
-    os.environ.setdefault("MUJOCO_GL", "egl")        # the test process chooses the backend
-    mujoco = pytest.importorskip("mujoco")
-    mj = mujoco.MjModel.from_xml_string(_XML)
-    env = types.SimpleNamespace(scene=types.SimpleNamespace(mj=mj, voxel=0.5),
-                                abstract=types.SimpleNamespace(n=N))
-    states = ObjectState(types.SimpleNamespace(pos=np.zeros((2, 3), int), qpos=np.zeros((2, 1))),
-                         types.SimpleNamespace(voxel=np.array([[0], [_flat((1, 1, 0))]])))
-    try:
-        imgs = render.render_mjx_frames(env, states, width=64, height=48)
-    except Exception as err:   # no OpenGL backend here
-        pytest.skip(f"no offscreen OpenGL ({err})")
-    assert imgs.shape == (2, 48, 64, 3) and imgs.dtype == np.uint8
-    r, g = imgs[..., 0].astype(int), imgs[..., 1].astype(int)
-    red = (r > 80) & (r > 2 * g + 30)
-    assert red[0].any() and red[1].any() and (red[0] != red[1]).any()
-    assert mj.vis.global_.fovy == 45.0                # the caller's model is untouched
+    """render_mjx_frames on a tiny MuJoCo model (voxel 0.5 m): the red target moves
+    with its voxel, (0, 0, 0) then (1, 1, 0). In a subprocess, because mujoco picks
+    its OpenGL backend (``MUJOCO_GL``, egl unless set) when first imported."""
+    pytest.importorskip("mujoco")
+    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    out = subprocess.run([sys.executable, "-c", _FRAMES], capture_output=True, text=True,
+                         env=env, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = [ln for ln in out.stdout.splitlines() if ln.startswith(("OK", "NOGL"))][-1]
+    if line.startswith("NOGL"):
+        pytest.skip(f"no offscreen OpenGL: {line}")
+    res = json.loads(line[3:])
+    assert res["shape"] == [2, 48, 64, 3] and res["dtype"] == "uint8", res
+    assert min(res["red"]) > 0 and res["moved"] > 0, res
+    assert res["fovy"] == 45.0, res                  # the caller's model is untouched
