@@ -377,7 +377,8 @@ def render_mjx_frames(env: Any, states: Any, steps: Sequence[int] | None = None,
         camera).
 
     Each frame is ``mujoco.mj_forward`` of the state's ``qpos`` with the targets
-    (mocap bodies) at their voxels' centres. Needs a working OpenGL backend: set
+    (mocap bodies) at their voxels' centres, drawn on a copy of ``env.scene.mj``
+    with a brighter headlight. Needs a working OpenGL backend: set
     ``MUJOCO_GL`` (``egl``, ``osmesa``) in the process before mujoco is first
     imported; without one mujoco raises (the caller decides to skip).
     """
@@ -389,6 +390,8 @@ def render_mjx_frames(env: Any, states: Any, steps: Sequence[int] | None = None,
         raise ValueError(f"view must be 'overview' or 'eye', got {view!r}")
     mj = copy.deepcopy(env.scene.mj)
     mj.vis.global_.fovy = float(fovy)
+    mj.vis.headlight.ambient[:] = 0.45          # a copy: the caller's model keeps its light
+    mj.vis.headlight.diffuse[:] = 0.6
     n, vox = int(env.abstract.n), float(env.scene.voxel)
     qpos, voxels = np.asarray(states.robot.qpos), np.asarray(states.objects.voxel)
     chosen = _steps(states, steps)
