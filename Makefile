@@ -5,10 +5,16 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PYTHON ?= python3
 
+# Offscreen rendering of the MJX scenes (MuJoCo's EGL backend, Mesa): installed from
+# the distribution's packages where apt-get runs as root and they are missing.
+GL_PKGS := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1
+
 $(VENV)/.installed: pyproject.toml
+	@if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ] && ! dpkg -s $(GL_PKGS) >/dev/null 2>&1; then \
+	    apt-get update -qq && apt-get install -y -qq --no-install-recommends $(GL_PKGS); fi
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev,notebooks]"
+	$(PY) -m pip install --quiet -e ".[dev,notebooks,mjx]"
 	touch $@
 
 .PHONY: install demo test bench

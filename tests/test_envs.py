@@ -34,7 +34,9 @@ def concrete_names() -> list[str]:
     return out
 
 
-ENV_NAMES = concrete_names()
+#: the MJX scenes run physics in every step: tests/test_search3d_mjx.py covers them
+#: (with MJX installed), on compiled programs shared across its tests.
+ENV_NAMES = [n for n in concrete_names() if not n.startswith("search3d-mjx")]
 
 
 def _shape_dtype(tree):

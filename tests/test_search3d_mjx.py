@@ -230,3 +230,24 @@ def test_scene_sizes_and_obstacle_voxels():
     assert set(large.abstract.world.obstacles) == {(7, 0, 0), (0, 7, 0)}
     assert large.scene.mj.nmat >= 1 and large.scene.mj.nmocap == large.abstract.n_targets
     assert small.far_m == pytest.approx((3 - 0.5) * V)                      # far = 3 voxels
+
+
+def test_registry_names_give_the_physics_world_and_the_voxel_agent():
+    """``search3d-mjx-small``: the environment runs MJX; ``make_agent`` gives the
+    abstract voxel model the command line plans on; the default belief is the
+    agent's uniform prior, from either model. Without an agent hook the agent
+    plans on the environment's own model."""
+    import pomdpjax as pj
+    from pomdpjax.envs import search3d, search3d_mjx
+
+    env = pj.make("search3d-mjx-small", seed=1)
+    assert isinstance(env, search3d_mjx.MjxSearch3D)
+    agent = pj.envs.make_agent("search3d-mjx-small", env)
+    assert isinstance(agent, search3d.Search3DPOMDP) and agent.prior == "uniform"
+    assert agent.n == 4 and agent.num_actions == env.num_actions
+    for m in (env, agent):
+        probs = np.asarray(pj.make_belief("search3d-mjx-small", jax.random.key(0), m).probs)
+        assert probs.shape == (agent.n_targets, 2 * 4 ** 3)
+        np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-6)
+    tiger = pj.make("tiger")
+    assert pj.envs.make_agent("tiger", tiger) is tiger

@@ -398,12 +398,16 @@ def _check_belief(job: dict, spec: Any) -> None:
 
 
 def agent_and_config(job: dict, model: Any) -> tuple[Any, Any]:
-    """The agent's model and the solver config: the environment's own model, or
+    """The agent's model and the solver config: the environment's own model (or,
+    for a registry name with an agent hook, :func:`pomdpjax.envs.make_agent`'s), or
     with ``rollout = "knowledge"`` the agent model and rollout policy of the
     environment's domain-knowledge hook (:func:`pomdpjax.envs.make_knowledge`)."""
-    if job["rollout"] != "knowledge":
-        return model, job["config"]
     from pomdpjax import envs
+
+    if job["rollout"] != "knowledge":
+        if is_file_env(job["env"]) or is_import_path(job["env"]):
+            return model, job["config"]
+        return envs.make_agent(job["env"], model), job["config"]
 
     agent, policy = envs.make_knowledge(job["env"], model)
     return agent, dataclasses.replace(job["config"], rollout_policy=policy)

@@ -1,7 +1,7 @@
 """Classic POMDP domains and the environment registry."""
 from pomdpjax.envs.registry import (list_envs, list_exact_belief_envs, list_knowledge_envs,
-                                    make, make_belief, make_exact_belief, make_knowledge,
-                                    register)
+                                    make, make_agent, make_belief, make_exact_belief,
+                                    make_knowledge, register)
 from pomdpjax.envs.tiger import make_tiger
 
 
@@ -78,5 +78,38 @@ register("search3d-{n}n-{k}k", _search3d, belief=_search3d_belief,
          description="3D multi-object search (Zheng et al., IROS 2021): n^3 voxels, k targets, "
                      "frustum camera (far plane 3 / 4 / 7 for n = 4 / 8 / 16), seeded (seed=0)")
 
-__all__ = ["list_envs", "list_exact_belief_envs", "list_knowledge_envs", "make", "make_belief",
-           "make_exact_belief", "make_knowledge", "register", "make_tiger"]
+# --- 3D search executed through MuJoCo MJX (the ``mjx`` extra; docs/search3d_mjx.md):
+# physics runs the world, the agent plans on the abstract voxel model ---
+
+
+def _mjx(size):
+    def factory(**kw):
+        from pomdpjax.envs import search3d_mjx
+
+        return search3d_mjx.make_search3d_mjx(size, **kw)
+    return factory
+
+
+def _mjx_agent(env):
+    from pomdpjax.envs import search3d_mjx
+
+    return search3d_mjx.agent(env)
+
+
+def _mjx_belief(key, model):
+    """The agent's uniform prior, given the environment or the agent's model."""
+    from pomdpjax.beliefs.objects import ObjectHistograms
+
+    if not isinstance(model, search3d.Search3DPOMDP):
+        model = _mjx_agent(model)
+    return ObjectHistograms.from_model(search3d.agent(model))
+
+
+for _size, _n in (("small", 4), ("large", 8)):
+    register(f"search3d-mjx-{_size}", _mjx(_size), belief=_mjx_belief, agent=_mjx_agent,
+             description=f"3D object search in a MuJoCo MJX scene ({_n}^3 voxels, mobile base, "
+                         "torso, pan/tilt camera); the agent plans on the voxel model "
+                         "(needs the mjx extra)")
+
+__all__ = ["list_envs", "list_exact_belief_envs", "list_knowledge_envs", "make", "make_agent",
+           "make_belief", "make_exact_belief", "make_knowledge", "register", "make_tiger"]

@@ -7,7 +7,10 @@ domain-knowledge hook ``knowledge(model) -> (agent_model, rollout_policy)`` that
 which may carry extra history fields or rule out illegal actions, and its tree
 search rolls out with ``rollout_policy``; the environment keeps ``model``), and an
 exact-belief factory ``exact_belief(model) -> belief`` that ``pomdpjax eval --belief
-exact`` uses (Bayes' rule in closed form, for planners that accept any belief). Names
+exact`` uses (Bayes' rule in closed form, for planners that accept any belief), and an
+agent hook ``agent(model) -> agent_model`` for environments whose agent plans on
+another model than the one that runs the world (the MJX search: physics runs the
+world, the agent plans on voxels); without one the agent plans on ``model``. Names
 are case-insensitive. A name may be a pattern with integer fields (``rocksample-N-K``):
 the factory receives the fields as positional arguments.
 """
@@ -17,7 +20,7 @@ import dataclasses
 import re
 from typing import Any, Callable
 
-__all__ = ["register", "make", "make_belief", "make_exact_belief", "make_knowledge",
+__all__ = ["register", "make", "make_belief", "make_exact_belief", "make_knowledge", "make_agent",
            "list_envs", "list_knowledge_envs", "list_exact_belief_envs", "EnvSpec"]
 
 
@@ -30,6 +33,7 @@ class EnvSpec:
     description: str
     knowledge: Callable[[Any], tuple[Any, Any]] | None = None
     exact_belief: Callable[[Any], Any] | None = None
+    agent: Callable[[Any], Any] | None = None
 
 
 _ENVS: dict[str, EnvSpec] = {}
@@ -37,16 +41,19 @@ _ENVS: dict[str, EnvSpec] = {}
 
 def register(name: str, factory: Callable[..., Any], belief: Callable | None = None,
              description: str = "", knowledge: Callable[[Any], tuple[Any, Any]] | None = None,
-             exact_belief: Callable[[Any], Any] | None = None) -> None:
+             exact_belief: Callable[[Any], Any] | None = None,
+             agent: Callable[[Any], Any] | None = None) -> None:
     """Register ``factory`` under ``name``; ``N``/``K`` style fields in ``name``
     written as ``{n}`` become integer arguments (``"rocksample-{n}-{k}"``).
-    ``belief``, ``knowledge`` and ``exact_belief`` are the optional hooks described above."""
+    ``belief``, ``knowledge``, ``exact_belief`` and ``agent`` are the optional hooks
+    described above."""
     key = name.lower()
     pattern = None
     if "{" in key:
         rx = re.sub(r"\\\{\w+\\\}", r"(\\d+)", re.escape(key))
         pattern = re.compile(rf"^{rx}$")
-    _ENVS[key] = EnvSpec(key, factory, belief, pattern, description, knowledge, exact_belief)
+    _ENVS[key] = EnvSpec(key, factory, belief, pattern, description, knowledge, exact_belief,
+                         agent)
 
 
 def _lookup(name: str) -> tuple[EnvSpec, tuple[int, ...]]:
@@ -103,6 +110,13 @@ def make_knowledge(name: str, model: Any) -> tuple[Any, Any]:
       ValueError: when ``name`` has no such hook, listing the names that have one.
     """
     return _hook(name, "knowledge", "domain-knowledge rollout")(model)
+
+
+def make_agent(name: str, model: Any) -> Any:
+    """The model the agent of ``name`` plans and filters with, for the environment
+    ``model``: its agent hook's, else ``model`` itself."""
+    spec, _ = _lookup(name)
+    return model if spec.agent is None else spec.agent(model)
 
 
 def make_exact_belief(name: str, model: Any) -> Any:

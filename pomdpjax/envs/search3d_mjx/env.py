@@ -60,7 +60,7 @@ class MjxScene:
     ``camera`` the camera id, ``voxel`` metres, ``n`` voxels per side."""
 
     def __init__(self, mj: Any, voxel: float, n: int, num_targets: int) -> None:
-        from mujoco import mjx
+        mjx = physics._mjx()
 
         self.mj, self.m = mj, mjx.put_model(mj)
         self.voxel, self.n = float(voxel), int(n)
@@ -158,7 +158,7 @@ class MjxSearch3D(POMDP):
     def data(self, robot: MjxRobot, voxels: jax.Array) -> Any:
         """``mjx.Data`` of ``robot``'s qpos / qvel with the targets at the centres of
         ``voxels`` int32[k], positions refreshed."""
-        from mujoco import mjx
+        mjx = physics._mjx()
 
         m = self.scene.m
         xyz = search3d.voxel_coords(voxels, self.abstract.n).astype(jnp.float32)

@@ -28,8 +28,14 @@ RAY_GROUPS = tuple(0 if g == ROBOT_GROUP else 1 for g in range(6))
 
 
 def _mjx():
-    from mujoco import mjx
+    """``mujoco.mjx``, imported with its import-time messages ("Failed to import
+    warp" on a CPU) sent to stderr, so that a command's stdout (``eval --json``)
+    stays parseable."""
+    import contextlib
+    import sys
 
+    with contextlib.redirect_stdout(sys.stderr):
+        from mujoco import mjx
     return mjx
 
 
