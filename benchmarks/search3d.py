@@ -14,6 +14,8 @@ from the world's true state, the agent from a uniform prior per target
 * ``pouct``: PO-UCT, ``--sims`` simulations a step, depth 10, exploration
   constant 1000, discount 0.99, random rollouts over the legal actions, the tree
   kept between steps;
+* ``pouct-smart``: the same with
+  :func:`pomdpjax.envs.search3d.baselines.smart_rollout` rollouts;
 * ``greedy``: :func:`pomdpjax.envs.search3d.baselines.greedy_policy`
   (find threshold 0.99);
 * ``random``: uniform over the legal actions.
@@ -40,7 +42,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 DEPTH, GAMMA, C = 10, 0.99, 1000.0
-POLICIES = ("pouct", "greedy", "random")
+POLICIES = ("pouct", "pouct-smart", "greedy", "random")
 
 
 def grid_cell(text: str) -> tuple[int, int]:
@@ -72,9 +74,10 @@ def policy(name: str, sims: int, agent0):
     from pomdpjax.envs.search3d import baselines
     from pomdpjax.solvers.pouct import pouct
 
-    if name == "pouct":
+    if name in ("pouct", "pouct-smart"):
+        smart = baselines.smart_rollout(agent0) if name == "pouct-smart" else None
         return pouct(num_sims=sims, max_depth=DEPTH, exploration_const=C, discount=GAMMA,
-                     reuse_tree=True)
+                     reuse_tree=True, rollout_policy=smart)
     if name == "greedy":
         return baselines.greedy_policy(agent0, find_threshold=0.99)
     return baselines.random_legal_policy()

@@ -307,3 +307,21 @@ def test_registry_names_and_settings():
 def test_construction_errors(build, message):
     with pytest.raises(ValueError, match=message):
         build()
+
+
+def test_smart_rollout_detects_only_what_is_in_view():
+    # Target 0 at (2, 1, 1) is in view along +x from (0, 1, 1); target 1 is not.
+    m = s3.search3d_model(world(4, [(2, 1, 1), (0, 3, 3)], (0, 1, 1), [(0, 2, 1)]), far=3.0)
+    s = s3.true_state(m)
+    policy = jax.jit(jax.vmap(baselines.smart_rollout(m), in_axes=(0, None)))
+    keys = jax.random.split(jax.random.key(0), 64)
+    assert (np.asarray(policy(keys, s)) == s3.DETECT).all()
+    found0 = ObjectState(s.robot, s3.Search3DObject(s.objects.voxel, jnp.array([True, False])))
+    acts = np.asarray(policy(keys, found0))                 # nothing unfound in view
+    legal = np.asarray(m.legal_actions(found0))
+    assert (acts != s3.DETECT).all() and legal[acts].all()
+    assert len(set(acts.tolist())) > 5                      # spread over the moves and looks
+    agent, rollout = baselines.knowledge(s3.environment(m))
+    assert agent.prior == "uniform" and callable(rollout)
+    with pytest.raises(TypeError, match="Search3DPOMDP"):
+        baselines.smart_rollout(pj.make("tiger"))

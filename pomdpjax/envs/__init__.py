@@ -74,7 +74,13 @@ def _search3d(n, k, **kw):
     return search3d.environment(search3d.make_search3d(n, k, **kw))
 
 
-register("search3d-{n}n-{k}k", _search3d, belief=_search3d_belief,
+def _search3d_knowledge(model):
+    from pomdpjax.envs.search3d import baselines
+
+    return baselines.knowledge(model)
+
+
+register("search3d-{n}n-{k}k", _search3d, belief=_search3d_belief, knowledge=_search3d_knowledge,
          description="3D multi-object search (Zheng et al., IROS 2021): n^3 voxels, k targets, "
                      "frustum camera (far plane 3 / 4 / 7 for n = 4 / 8 / 16), seeded (seed=0)")
 

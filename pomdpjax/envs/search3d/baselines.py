@@ -23,6 +23,11 @@ grid size. Its actions are always legal.
 
 :func:`random_legal_policy` is :func:`pomdpjax.envs.mos.baselines.random_legal_policy`
 (uniform over the legal actions of the robot as last observed; model-agnostic).
+
+:func:`smart_rollout` is a rollout policy for tree search (``rollout_policy``; the
+registry's domain-knowledge hook, ``eval --rollout knowledge``): on the simulated
+state it DETECTs when an unfound target is in view, else picks uniformly among the
+legal moves and looks, so rollouts never pay for a DETECT that finds nothing.
 """
 from __future__ import annotations
 
@@ -40,7 +45,8 @@ from pomdpjax.envs.search3d.model import DETECT, Search3DPOMDP, Search3DRobot
 from pomdpjax.models.specs import is_concrete
 from pomdpjax.policies import Planner, belief_update
 
-__all__ = ["greedy_action", "greedy_policy", "distance_field", "random_legal_policy"]
+__all__ = ["greedy_action", "greedy_policy", "distance_field", "random_legal_policy",
+           "smart_rollout", "knowledge"]
 
 
 def distance_field(free: jax.Array, sources: jax.Array, n: int) -> jax.Array:
@@ -172,3 +178,35 @@ def _check_plan_args(agent_model: Any, belief: Any, n: int) -> None:
     if belief.probs.shape[-1] != 2 * n ** 3:
         raise ValueError(f"greedy_policy: belief.probs must have {2 * n ** 3} columns (2 * voxels), "
                          f"got shape {belief.probs.shape}")
+
+
+def smart_rollout(model: Search3DPOMDP):
+    """``(key, state) -> int32``: DETECT when an unfound target of ``state`` is in
+    view of its camera, else uniform over the legal moves and looks (see the module
+    docstring), for a tree search's ``rollout_policy``.
+
+    Raises:
+      TypeError: ``model`` is not a :class:`Search3DPOMDP`.
+    """
+    from pomdpjax.policies import legal_uniform_action
+
+    if not isinstance(model, Search3DPOMDP):
+        raise TypeError(f"smart_rollout: model must be a Search3DPOMDP, got {type(model).__name__}")
+
+    def policy(key, state):
+        seen = model.in_view(state.robot, state.objects.voxel) & ~state.objects.found
+        legal = model.legal_actions(state).at[DETECT].set(False)
+        return jnp.where(seen.any(), DETECT, legal_uniform_action(key, legal)).astype(jnp.int32)
+
+    return policy
+
+
+def knowledge(model: Search3DPOMDP) -> tuple[Search3DPOMDP, Any]:
+    """The registry's domain-knowledge hook: ``(agent model, smart_rollout)``; the
+    agent plans on the model with its uniform prior."""
+    from pomdpjax.envs.search3d.model import agent
+
+    if not isinstance(model, Search3DPOMDP):
+        raise TypeError(f"knowledge: model must be a Search3DPOMDP, got {type(model).__name__}")
+    a = agent(model)
+    return a, smart_rollout(a)
