@@ -137,7 +137,7 @@ def test_list_and_solve_registration(capsys):
      "--process-id must be in [0, 2)"),
     (["--env", "tiger", "--solver", "pomcp", "--rollout", "knowledge"],
      "environment 'tiger' has no domain-knowledge rollout; environments with one: "
-     "rocksample-{n}-{k}, tag"),
+     "rocksample-{n}-{k}, search3d-{n}n-{k}k, tag"),
     (["--env", "tag", "--solver", "random", "--rollout", "knowledge"],
      "--rollout applies to the tree-search solvers (pouct, pomcp, porollout), not 'random'"),
     (["--env", "tiger", "--solver", "porollout", "--reuse-tree"],
