@@ -3,6 +3,13 @@ random, over the IROS 2021 scalability grid (after Zheng et al.).
 
     .venv/bin/python benchmarks/search3d.py [--grid 4x2,4x4,8x2,8x4,16x2,16x4] \
         [--seeds 100 --sims 400 --max-steps 100 --cores 1] [--out FILE]
+    .venv/bin/python benchmarks/search3d.py --mjx small --seeds 50 --max-steps 50 \
+        --policies pouct-coverage,greedy,random
+
+``--mjx small`` (or ``large``) runs the MJX scene instead of the grid: world ``i``
+is ``search3d_mjx.make_search3d_mjx(scene, seed=i)`` (one compiled scene shared by
+every placement), the agent ``search3d_mjx.agent(env)``, the same policies and
+summary.
 
 For each ``n x k`` of ``--grid`` (``n`` voxels a side, ``k`` targets, the far
 plane of the IROS grid: 3, 4, 7 for n = 4, 8, 16), world ``i`` is
@@ -16,6 +23,12 @@ from the world's true state, the agent from a uniform prior per target
   kept between steps;
 * ``pouct-smart``: the same with
   :func:`pomdpjax.envs.search3d.baselines.smart_rollout` rollouts;
+* ``pouct-heuristic``: the same, no rollouts: the leaf is
+  :func:`pomdpjax.envs.search3d.heuristic.heuristic_value` (the sampled state's
+  targets reached by the fewest moves, a look and a detect);
+* ``pouct-coverage``: :func:`pomdpjax.envs.search3d.heuristic.coverage_pouct`
+  (same settings; the belief-aware coverage leaf and its DETECT / greedy action
+  prior, no rollouts);
 * ``greedy``: :func:`pomdpjax.envs.search3d.baselines.greedy_policy`
   (find threshold 0.99);
 * ``random``: uniform over the legal actions.
@@ -42,7 +55,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 DEPTH, GAMMA, C = 10, 0.99, 1000.0
-POLICIES = ("pouct", "pouct-smart", "greedy", "random")
+POLICIES = ("pouct", "pouct-smart", "pouct-heuristic", "pouct-coverage", "greedy", "random")
 
 
 def grid_cell(text: str) -> tuple[int, int]:
@@ -70,6 +83,23 @@ def worlds(n: int, k: int, seeds: int):
     return stack([s3.environment(m) for m in ms]), stack([s3.agent(m) for m in ms]), s3.agent(ms[0])
 
 
+def mjx_worlds(scene: str, seeds: int):
+    """The MJX scene's worlds ``make_search3d_mjx(scene, seed=i)``, stacked as
+    :func:`worlds` stacks the voxel ones: one compiled scene (the first world's;
+    the targets are mocap data, so every placement shares it) and ``world=None``."""
+    import jax
+    import jax.numpy as jnp
+
+    from pomdpjax.envs import search3d_mjx as sm
+
+    envs = [sm.make_search3d_mjx(scene, seed=i) for i in range(seeds)]
+    envs = [dataclasses.replace(e, scene=envs[0].scene,
+                                abstract=dataclasses.replace(e.abstract, world=None)) for e in envs]
+    agents = [sm.agent(e) for e in envs]
+    stack = lambda trees: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
+    return stack(envs), stack(agents), agents[0]
+
+
 def policy(name: str, sims: int, agent0):
     from pomdpjax.envs.search3d import baselines
     from pomdpjax.solvers.pouct import pouct
@@ -78,6 +108,16 @@ def policy(name: str, sims: int, agent0):
         smart = baselines.smart_rollout(agent0) if name == "pouct-smart" else None
         return pouct(num_sims=sims, max_depth=DEPTH, exploration_const=C, discount=GAMMA,
                      reuse_tree=True, rollout_policy=smart)
+    if name == "pouct-heuristic":
+        from pomdpjax.envs.search3d.heuristic import heuristic_pouct
+
+        return heuristic_pouct(num_sims=sims, max_depth=DEPTH, exploration_const=C,
+                               discount=GAMMA, reuse_tree=True)
+    if name == "pouct-coverage":
+        from pomdpjax.envs.search3d.heuristic import coverage_pouct
+
+        return coverage_pouct(num_sims=sims, max_depth=DEPTH, exploration_const=C,
+                              discount=GAMMA, reuse_tree=True)
     if name == "greedy":
         return baselines.greedy_policy(agent0, find_threshold=0.99)
     return baselines.random_legal_policy()
@@ -124,6 +164,8 @@ def parse_args(argv=None):
     p.add_argument("--max-steps", type=int, default=100)
     p.add_argument("--cores", type=int, default=1, help="cores this process runs on")
     p.add_argument("--seed", type=int, default=0, help="episode key seed")
+    p.add_argument("--mjx", default=None, choices=("small", "large"),
+                   help="run the MJX scene search3d-mjx-SCENE instead of --grid")
     p.add_argument("--out", default=None, help="write the JSON here too")
     args = p.parse_args(argv)
     args.grid = [grid_cell(c) for c in args.grid.split(",") if c]
@@ -154,9 +196,16 @@ def main(argv=None):
            "planner": {"solver": "pouct", "num_sims": args.sims, "max_depth": DEPTH,
                        "exploration_const": C, "discount": GAMMA, "reuse_tree": True},
            "cells": []}
-    for n, k in args.grid:
-        models = worlds(n, k, args.seeds)
+    cells = [("mjx", None)] if args.mjx else args.grid
+    for n, k in cells:
+        if args.mjx:
+            models = mjx_worlds(args.mjx, args.seeds)
+            n, k = models[2].n, models[2].n_targets
+        else:
+            models = worlds(n, k, args.seeds)
         cell = {"n": n, "k": k, "far": float(np.asarray(models[2].far)), "results": []}
+        if args.mjx:
+            cell["scene"] = f"search3d-mjx-{args.mjx}"
         for name in args.policies:
             cell["results"].append(run_cell(n, k, name, args, models))
             print(json.dumps({"n": n, "k": k, **cell["results"][-1]}), file=sys.stderr, flush=True)

@@ -325,3 +325,92 @@ def test_smart_rollout_detects_only_what_is_in_view():
     assert agent.prior == "uniform" and callable(rollout)
     with pytest.raises(TypeError, match="Search3DPOMDP"):
         baselines.smart_rollout(pj.make("tiger"))
+
+
+# ----- the heuristic leaf values and the coverage planner ------------------------------
+from pomdpjax.envs.search3d import heuristic  # noqa: E402
+
+
+def test_view_moves_equals_brute_force_over_poses():
+    """view_moves is the Manhattan distance to the nearest pose that has the voxel in its
+    frustum (no obstacles: frustum = view), per direction; n ** 3 where none exists."""
+    n = 4
+    m = s3.search3d_model(world(n, [(3, 3, 3)], (0, 0, 0)), far=3.0)
+    poses = np.array(list(itertools.product(range(n), repeat=3)), np.int32)
+    vis = jax.jit(jax.vmap(m.visible, in_axes=(0, None, None)))
+    moves = jax.jit(jax.vmap(lambda p, v: heuristic.view_moves(m, p, v), in_axes=(0, None)))
+    for v in (0, 21, 42, 63):
+        got = np.asarray(moves(jnp.asarray(poses[::5]), jnp.int32(v)))          # [P, 6]
+        assert got.shape == (len(poses[::5]), 6) and got.dtype == np.int32
+        for d in range(6):
+            ok = np.asarray(vis(jnp.asarray(poses), jnp.int32(d), jnp.int32(v)))
+            for row, p in zip(got, poses[::5]):
+                dist = np.abs(poses - p).sum(1)
+                assert row[d] == (dist[ok].min() if ok.any() else n ** 3)
+
+
+def test_heuristic_value_hand_case_and_distance():
+    """Target 0 two voxels ahead of the camera: with look_first one LOOK then DETECT,
+    find_reward * gamma - look_cost; without it, find_reward now. Further away: less."""
+    m = s3.search3d_model(world(4, [(2, 1, 1)], (0, 1, 1)), far=3.0)
+    value = jax.jit(lambda s: heuristic.heuristic_value(m, s))
+    s = s3.true_state(m)
+    np.testing.assert_allclose(float(value(s)), 1000.0 * 0.99 - 1.0, rtol=1e-6)
+    now = heuristic.heuristic_value(m, s, look_first=False)
+    np.testing.assert_allclose(float(now), 1000.0, rtol=1e-6)
+    vals = [float(value(ObjectState(s3.Search3DRobot(jnp.array([0, 1, z], jnp.int32), jnp.int32(0)),
+                                    s.objects))) for z in (1, 2, 3)]       # 0, 1, 2 moves off
+    assert vals[0] > vals[1] > vals[2]
+    far_away = s3.Search3DRobot(jnp.array([3, 3, 3], jnp.int32), jnp.int32(1))
+    assert float(value(ObjectState(far_away, s.objects))) < float(value(s))
+    found = ObjectState(s.robot, s3.Search3DObject(s.objects.voxel, jnp.array([True])))
+    assert float(value(found)) == 0.0
+    short = heuristic.heuristic_value(m, s, jnp.int32(1), horizon="steps_left")
+    assert float(short) == 0.0                 # the detection (step 1) is past a 1-step horizon
+    batch = jax.vmap(value)(jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), s))
+    assert batch.shape == (2,)
+
+
+def test_coverage_value_one_voxel_belief_and_distance():
+    """A known target's value is find_reward * gamma ** (moves + look); a searched one's
+    is below it (the schedule's rank) and falls as the robot moves away; viewing voxels
+    (ruling them out) makes the rest sooner."""
+    m = s3.search3d_model(world(4, [(3, 1, 1)], (0, 1, 1)), far=3.0)
+    v = m.world.index((3, 1, 1))
+    marg = jnp.zeros((1, 64)).at[0, v].set(1.0)
+    s = s3.true_state(m)
+    none = jnp.zeros((64,), bool)
+    known = heuristic.coverage_value(m, marg, s, none, known=jnp.array([True]))
+    np.testing.assert_allclose(float(known), 1000.0 * 0.99 ** 2, rtol=1e-5)   # 1 move + look
+    f = jax.jit(lambda s, viewed: heuristic.coverage_value(m, marg, s, viewed))
+    assert float(f(s, none)) < float(known)
+    assert np.asarray(heuristic.look_moves(m, s.robot.pos))[v] == 2
+    vals = [float(f(ObjectState(s3.Search3DRobot(jnp.array([x, 3, 3], jnp.int32), jnp.int32(0)),
+                                s.objects), none)) for x in (3, 2, 1, 0)]
+    assert all(a > b for a, b in zip(vals, vals[1:]))                  # further: smaller
+    uniform = jnp.ones((1, 64))
+    g = jax.jit(lambda s, viewed: heuristic.coverage_value(m, uniform, s, viewed))
+    seen = m.view_mask(s.robot)
+    assert float(g(s, seen)) > float(g(s, none))       # fewer voxels left to cover: sooner
+    tracked = heuristic.ViewTracking(m, heuristic.view_table(m))
+    out = jax.jit(tracked.step)(jax.random.key(0), tracked.wrap(s), jnp.int32(LOOK_PX))
+    np.testing.assert_array_equal(np.asarray(out.next_state.viewed), np.asarray(seen))
+    assert np.asarray(heuristic.view_table(m)).shape == (6 * 64, 64)
+
+
+def test_coverage_pouct_finds_both_targets_and_errors():
+    m = s3.search3d_model(world(3, [(0, 2, 2), (2, 0, 0)], (1, 1, 1)), far=3.0)
+    env, b0 = s3.environment(m), ObjectHistograms.from_model(m)
+    planner = heuristic.coverage_pouct(num_sims=100)
+    ep = jax.jit(lambda k: pj.run_episode(k, env, m, b0, planner, 40))(jax.random.key(0))
+    assert bool(ep.terminated) and float(np.sum(np.asarray(ep.rewards) == -1000.0)) == 0
+    with pytest.raises(ValueError, match="rate must be > 0"):
+        heuristic.coverage_pouct(rate=0.0)
+    with pytest.raises(ValueError, match="rollout_policy"):
+        heuristic.coverage_pouct(rollout_policy=lambda k, s: 0)
+    with pytest.raises(ValueError, match="horizon must be"):
+        heuristic.heuristic_leaf(horizon="forever")
+    with pytest.raises(TypeError, match="belief must be an ObjectHistograms"):
+        planner.plan(jax.random.key(0), m, b0.probs, ())
+    with pytest.raises(TypeError, match="model must be a Search3DPOMDP"):
+        planner.plan(jax.random.key(0), pj.make("tiger"), b0, ())
