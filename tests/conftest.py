@@ -14,8 +14,9 @@
   ``XLA_FLAGS`` unless it names the flag already): a small program compiles in
   about half the time, the suite in about two thirds; every test passes on both.
   ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=true`` runs it on the default emitters.
-* Tests marked ``slow`` are collected first (see
-  :func:`pytest_collection_modifyitems`).
+* ``make test`` distributes by ``--dist worksteal`` (files stay together, so
+  their module fixtures compile once); under ``--dist load`` tests marked
+  ``slow`` are collected first (see :func:`pytest_collection_modifyitems`).
 """
 import atexit
 import os
@@ -41,7 +42,8 @@ _runtime.enable_compilation_cache(os.environ["POMDPJAX_CACHE_DIR"])
 
 
 def pytest_collection_modifyitems(config, items):
-    """Tests marked ``slow`` run first (the sort is stable): with ``-n 2`` the
-    workers then finish together, not one idle while the other runs a long test
-    collected last."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+    """Under ``--dist load``, tests marked ``slow`` run first (the sort is stable):
+    the workers then finish together, not one idle while the other runs a long
+    test collected last. Other modes keep the files' order."""
+    if getattr(config.option, "dist", "no") == "load":
+        items.sort(key=lambda item: item.get_closest_marker("slow") is None)

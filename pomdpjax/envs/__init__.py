@@ -104,11 +104,9 @@ def _mjx_agent(env):
 
 def _mjx_belief(key, model):
     """The agent's uniform prior, given the environment or the agent's model."""
-    from pomdpjax.beliefs.objects import ObjectHistograms
-
     if not isinstance(model, search3d.Search3DPOMDP):
         model = _mjx_agent(model)
-    return ObjectHistograms.from_model(search3d.agent(model))
+    return _search3d_belief(key, model)
 
 
 for _size, _n in (("small", 4), ("large", 8)):

@@ -32,35 +32,19 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Any, NamedTuple, Sequence
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pomdpjax.envs._replay import Replay, frame, frame_title, replay_from, rgba
 from pomdpjax.envs.mos.model import ACTIONS, MosPOMDP, agent
 from pomdpjax.models.objects import ObjectState
 
 __all__ = ["draw_world", "draw_episode", "animate_episode", "marginals", "replay", "Replay"]
 
 _LAYOUTS = ("panels", "overlay")
-
-
-class Replay(NamedTuple):
-    """A replayed episode (see :func:`replay`).
-
-    Attributes:
-      states: :class:`ObjectState`, leading axis ``T + 1`` (the start, then the
-        state after each step; frozen after termination).
-      beliefs: the beliefs, leading axis ``T + 1`` (the initial one first).
-      actions: int32[T]; rewards: float32[T]; active: bool[T] (the step was taken).
-    """
-
-    states: Any
-    beliefs: Any
-    actions: jax.Array
-    rewards: jax.Array
-    active: jax.Array
 
 
 def marginals(belief: Any, num_cells: int) -> np.ndarray:
@@ -102,12 +86,6 @@ def _view_mask(model: MosPOMDP, pose: jax.Array, region: str) -> jax.Array:
     return model.view_mask(pose, region)
 
 
-def _rgba(mask: np.ndarray, color: tuple[float, float, float, float]) -> np.ndarray:
-    img = np.zeros(mask.shape + (4,))
-    img[mask] = color
-    return img
-
-
 def _draw_panel(ax: Any, model: MosPOMDP, pose: np.ndarray, cells: np.ndarray,
                 found: np.ndarray, heat: np.ndarray | None, region: str, cmap: str) -> None:
     """Draw one state (and a heat map over cells, float[C]) on ``ax``."""
@@ -120,10 +98,10 @@ def _draw_panel(ax: Any, model: MosPOMDP, pose: np.ndarray, cells: np.ndarray,
         ax.imshow(heat.reshape(l, w), cmap=cmap, norm=PowerNorm(0.5, vmin=0.0, vmax=1.0),
                   extent=extent, interpolation="nearest", gid="belief")
     fov = np.asarray(_view_mask(model, jnp.asarray(pose, jnp.int32), region)).reshape(l, w)
-    ax.imshow(_rgba(fov, (1.0, 0.75, 0.0, 0.4)), extent=extent, interpolation="nearest",
+    ax.imshow(rgba(fov, (1.0, 0.75, 0.0, 0.4)), extent=extent, interpolation="nearest",
               gid="fov")
     obst = np.asarray(model.obstacle_mask, bool).reshape(l, w)
-    ax.imshow(_rgba(obst, (0.15, 0.15, 0.15, 1.0)), extent=extent, interpolation="nearest",
+    ax.imshow(rgba(obst, (0.15, 0.15, 0.15, 1.0)), extent=extent, interpolation="nearest",
               gid="obstacles")
     x, y, d = (int(v) for v in pose)
     ax.add_patch(Circle((x, y), 0.28, facecolor="tab:purple", edgecolor="white", gid="robot"))
@@ -220,19 +198,6 @@ def draw_world(model: MosPOMDP, state: Any, belief: Any = None, ax: Any = None, 
     return fig
 
 
-def _frame(tree: Any, t: int) -> Any:
-    return None if tree is None else jax.tree_util.tree_map(lambda x: np.asarray(x)[t], tree)
-
-
-def _frame_title(t: int, actions: Any, rewards: Any) -> str:
-    text = f"t = {t}"
-    if actions is not None and t >= 1:
-        text += f", after {ACTIONS[int(np.asarray(actions)[t - 1])]}"
-    if rewards is not None and t >= 1:
-        text += f" (r = {float(np.asarray(rewards)[t - 1]):g})"
-    return text
-
-
 def _steps(states: Any, steps: Sequence[int] | None) -> list[int]:
     n = int(np.shape(states.robot.pose)[0]) if np.ndim(states.robot.pose) == 2 else 0
     if n == 0:
@@ -255,8 +220,8 @@ def draw_episode(model: MosPOMDP, states: Any, beliefs: Any = None,
     ``actions`` / ``rewards`` [T] (optional) title frame ``t`` with step ``t - 1``'s.
     ``kwargs`` go to :func:`draw_world` (not ``ax`` or ``title``).
     """
-    return [draw_world(model, _frame(states, t), _frame(beliefs, t),
-                       title=_frame_title(t, actions, rewards), **kwargs)
+    return [draw_world(model, frame(states, t), frame(beliefs, t),
+                       title=frame_title(t, actions, rewards, ACTIONS), **kwargs)
             for t in _steps(states, steps)]
 
 
@@ -270,8 +235,8 @@ def animate_episode(model: MosPOMDP, states: Any, beliefs: Any = None,
 
     chosen = _steps(states, steps)
     layout = kwargs.pop("layout", "panels")
-    first = draw_world(model, _frame(states, chosen[0]), _frame(beliefs, chosen[0]),
-                       layout=layout, title=_frame_title(chosen[0], actions, rewards), **kwargs)
+    first = draw_world(model, frame(states, chosen[0]), frame(beliefs, chosen[0]),
+                       layout=layout, title=frame_title(chosen[0], actions, rewards, ACTIONS), **kwargs)
     axes = list(first.axes)
     draw_kw = {k: v for k, v in kwargs.items() if k in ("region", "cmap")}
 
@@ -279,8 +244,8 @@ def animate_episode(model: MosPOMDP, states: Any, beliefs: Any = None,
         t = chosen[i]
         for a in axes:
             a.clear()
-        draw_world(model, _frame(states, t), _frame(beliefs, t), ax=axes if len(axes) > 1
-                   else axes[0], layout=layout, title=_frame_title(t, actions, rewards),
+        draw_world(model, frame(states, t), frame(beliefs, t), ax=axes if len(axes) > 1
+                   else axes[0], layout=layout, title=frame_title(t, actions, rewards, ACTIONS),
                    **draw_kw)
         return axes
 
@@ -308,36 +273,7 @@ def replay(model: MosPOMDP, key: jax.Array, start_state: ObjectState, belief0: A
     Returns:
       A :class:`Replay` (states and beliefs with leading axis ``T + 1``).
     """
-    from pomdpjax._episode import _resolve_belief, check_count
-
-    T = check_count("max_steps", max_steps)
     if not isinstance(model, MosPOMDP):
         raise TypeError(f"model: expected a MosPOMDP, got {type(model).__name__}")
     agent_model = agent(model) if agent_model is None else agent_model
-    # run_episode's start splits (state, belief, planner-init, loop) keys.
-    belief = _resolve_belief(belief0, jax.random.split(key, 4)[1])
-    return _replay(model, agent_model, key, start_state, belief, planner, T)
-
-
-@functools.partial(jax.jit, static_argnums=(5, 6))
-def _replay(model, agent_model, key, start_state, belief, planner, T):
-    """The scan of :func:`replay` (compiled once per planner, length and shapes)."""
-    from pomdpjax._episode import _episode_step
-
-    _, _, k_pinit, k_loop = jax.random.split(key, 4)
-    pstate = planner.init(k_pinit, agent_model, belief)
-    done0 = jnp.asarray(model.is_terminal(start_state), bool)
-    carry0 = (start_state, belief, pstate, done0, jnp.asarray(1.0, jnp.float32))
-    streams = tuple(jax.random.split(k_loop, 3))
-    gamma = float(model.discount)
-
-    def body(carry, t):
-        carry, (a, r, _, active, _, _, _) = _episode_step(
-            model, agent_model, planner, gamma, streams, carry, t, True)
-        return carry, (carry[0], carry[1], a, r, active)
-
-    _, (sts, bels, acts, rews, active) = jax.lax.scan(body, carry0,
-                                                      jnp.arange(T, dtype=jnp.uint32))
-    cat = lambda first, rest: jax.tree_util.tree_map(  # noqa: E731
-        lambda f, r: jnp.concatenate([jnp.asarray(f)[None], r]), first, rest)
-    return Replay(cat(start_state, sts), cat(belief, bels), acts, rews, active)
+    return replay_from(model, agent_model, key, start_state, belief0, planner, max_steps)

@@ -32,14 +32,13 @@ needs an OpenGL backend chosen by the process before mujoco is imported
 """
 from __future__ import annotations
 
-import functools
 from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.envs.mos.render import Replay, _replay
+from pomdpjax.envs._replay import Replay, frame, frame_title, replay_from, rgba
 from pomdpjax.envs.search3d import camera
 from pomdpjax.envs.search3d.model import ACTIONS, Search3DPOMDP, Search3DRobot, agent
 
@@ -106,12 +105,6 @@ def _obstacle_cube(model: Search3DPOMDP) -> np.ndarray:
     return np.asarray(model.obstacle_mask, bool).reshape(model.n, model.n, model.n)
 
 
-def _rgba(mask: np.ndarray, color: tuple[float, float, float, float]) -> np.ndarray:
-    img = np.zeros(mask.shape + (4,))
-    img[mask] = color
-    return img
-
-
 def _zs(model: Search3DPOMDP, zs: Sequence[int] | None) -> list[int]:
     chosen = list(range(model.n)) if zs is None else [int(z) for z in zs]
     bad = [z for z in chosen if not 0 <= z < model.n]
@@ -133,8 +126,8 @@ def _draw_slice(ax: Any, model: Search3DPOMDP, z: int, heat: np.ndarray | None,
     if heat is not None:
         ax.imshow(heat, cmap=cmap, norm=PowerNorm(0.5, vmin=0.0, vmax=1.0), gid="belief", **kw)
     if view is not None:
-        ax.imshow(_rgba(view, _VIEW_RGBA), gid="view", **kw)
-    ax.imshow(_rgba(_obstacle_cube(model)[z], _OBSTACLE_RGBA), gid="obstacles", **kw)
+        ax.imshow(rgba(view, _VIEW_RGBA), gid="view", **kw)
+    ax.imshow(rgba(_obstacle_cube(model)[z], _OBSTACLE_RGBA), gid="obstacles", **kw)
     here = xyz[:, 2] == z
     for gid, sel, colour, edge in (("targets", here & ~found, "tab:red", "white"),
                                    ("found_targets", here & found, "limegreen", "black")):
@@ -262,19 +255,6 @@ def draw_view(model: Search3DPOMDP, state: Any, *, kind: str = "slices",
     return fig
 
 
-def _frame(tree: Any, t: int) -> Any:
-    return None if tree is None else jax.tree_util.tree_map(lambda x: np.asarray(x)[t], tree)
-
-
-def _frame_title(t: int, actions: Any, rewards: Any) -> str:
-    text = f"t = {t}"
-    if actions is not None and t >= 1:
-        text += f", after {ACTIONS[int(np.asarray(actions)[t - 1])]}"
-    if rewards is not None and t >= 1:
-        text += f" (r = {float(np.asarray(rewards)[t - 1]):g})"
-    return text
-
-
 def _steps(states: Any, steps: Sequence[int] | None) -> list[int]:
     shape = np.shape(states.robot.pos)
     if len(shape) != 2:
@@ -304,16 +284,16 @@ def draw_episode(model: Search3DPOMDP, states: Any, beliefs: Any = None,
     chosen, levels = _steps(states, steps), _zs(m, zs)
     fig, axes = _new_figure(len(chosen), len(levels), float(panel_size))
     for r, t in enumerate(chosen):
-        pos, direction, xyz, found = _state_arrays(m, _frame(states, t))
+        pos, direction, xyz, found = _state_arrays(m, frame(states, t))
         heat = None
         if beliefs is not None:
-            marg = marginals(_frame(beliefs, t), m.num_voxels)
+            marg = marginals(frame(beliefs, t), m.num_voxels)
             heat = (marg.max(0) if target is None else marg[int(target)]).reshape(m.n, m.n, m.n)
         view = view_cube(m, pos, direction)
         for j, z in enumerate(levels):
             _draw_slice(axes[r, j], m, z, None if heat is None else heat[z], view[z], pos,
                         direction, xyz, found, cmap)
-            head = _frame_title(t, actions, rewards) + "\n" if j == 0 else ""
+            head = frame_title(t, actions, rewards, ACTIONS) + "\n" if j == 0 else ""
             axes[r, j].set_title(f"{head}z = {z}", fontsize=7)
     return fig
 
@@ -324,7 +304,7 @@ def replay(model: Any, key: jax.Array, start_state: Any, belief0: Any, planner: 
 
     The control loop, keys and freezing after termination are those of
     :func:`pomdpjax.run_episode` (one ``lax.scan``; see
-    :func:`pomdpjax.envs.mos.render.replay`), so from the environment's start the
+    :func:`pomdpjax.envs._replay.replay_from`), so from the environment's start the
     actions equal ``run_episode``'s. Pure JAX: the same key gives the same replay.
 
     Args:
@@ -340,16 +320,12 @@ def replay(model: Any, key: jax.Array, start_state: Any, belief0: Any, planner: 
     Returns:
       A :class:`Replay` (states and beliefs with leading axis ``T + 1``).
     """
-    from pomdpjax._episode import _resolve_belief, check_count
-
-    T = check_count("max_steps", max_steps)
     abstract = model if isinstance(model, Search3DPOMDP) else getattr(model, "abstract", None)
     if not isinstance(abstract, Search3DPOMDP):
         raise TypeError("model: expected a Search3DPOMDP or an MJX environment with an "
                         f"'abstract' Search3DPOMDP, got {type(model).__name__}")
     agent_model = agent(abstract) if agent_model is None else agent_model
-    belief = _resolve_belief(belief0, jax.random.split(key, 4)[1])
-    return _replay(model, agent_model, key, start_state, belief, planner, T)
+    return replay_from(model, agent_model, key, start_state, belief0, planner, max_steps)
 
 
 def _overview_camera(mujoco: Any, room: float, azimuth: float, elevation: float) -> Any:

@@ -181,8 +181,14 @@ class MjxSearch3D(POMDP):
 
     # ----- protocol ---------------------------------------------------------------
     def init_state(self, key: jax.Array) -> ObjectState:
-        """The world's true start: robot at its start voxel and direction, at rest."""
+        """The world's true start: robot at its start voxel and direction, at rest.
+
+        Jitted (one compiled program per scene): called eagerly, the physics
+        set-up would otherwise dispatch, and compile, op by op."""
         del key
+        return _start_state(self)
+
+    def _start_state(self) -> ObjectState:
         a = self.abstract
         q = joint_targets(a.robot_start, a.start_direction, self.scene.voxel)
         nq, nv = self.scene.mj.nq, self.scene.mj.nv
@@ -236,6 +242,9 @@ class MjxSearch3D(POMDP):
         r = state.robot
         return self.abstract.legal_actions(ObjectState(Search3DRobot(r.pos, r.direction),
                                                        state.objects))
+
+
+_start_state = jax.jit(MjxSearch3D._start_state)
 
 
 def agent(env: MjxSearch3D) -> search3d.Search3DPOMDP:
