@@ -14,6 +14,8 @@
   ``XLA_FLAGS`` unless it names the flag already): a small program compiles in
   about half the time, the suite in about two thirds; every test passes on both.
   ``XLA_FLAGS=--xla_cpu_use_fusion_emitters=true`` runs it on the default emitters.
+  The subprocesses the tests start (the command line, scripts) get the same
+  choice through ``TEST_SUBPROCESS_XLA_FLAGS``.
 * ``make test`` distributes by ``--dist worksteal`` (files stay together, so
   their module fixtures compile once); under ``--dist load`` tests marked
   ``slow`` are collected first (see :func:`pytest_collection_modifyitems`).
@@ -27,6 +29,10 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")   # before JAX is i
 if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + " --xla_cpu_use_fusion_emitters=false").strip()
+# Subprocesses start from XLA_FLAGS without the test process's device settings but
+# with its emitter choice: tests set ``env["XLA_FLAGS"]`` to this.
+os.environ["TEST_SUBPROCESS_XLA_FLAGS"] = " ".join(
+    f for f in os.environ["XLA_FLAGS"].split() if "xla_cpu_use_fusion_emitters" in f)
 
 if "POMDPJAX_CACHE_DIR" not in os.environ:
     _cache = tempfile.mkdtemp(prefix="pomdpjax-test-cache-")

@@ -266,7 +266,7 @@ _SHARDED_SCRIPT = textwrap.dedent("""
 
 def _sharded_vs_unsharded(tmp_path, planner: str) -> None:
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = os.environ.get("TEST_SUBPROCESS_XLA_FLAGS", "")
     out = tmp_path / "res.npz"
     p = subprocess.run([sys.executable, "-c", _SHARDED_SCRIPT, str(out), planner], env=env,
                        capture_output=True, text=True, timeout=300, cwd=REPO)
@@ -318,7 +318,7 @@ def test_device_copies_and_the_persistent_cache(tmp_path):
     # loaded from the cache fails at its first call, and copies would keep the
     # other devices' programs out of the cache
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = os.environ.get("TEST_SUBPROCESS_XLA_FLAGS", "")
     made = []
     for cache in ("", tmp_path / "cache", tmp_path / "cache"):
         p = subprocess.run([sys.executable, "-c", _COPY_SCRIPT, str(cache)],
@@ -419,7 +419,7 @@ _CORES_SCRIPT = textwrap.dedent("""
 def test_use_cores_restricts_the_process_and_warns_after_the_backend(tmp_path):
     # a subprocess: affinity belongs to the process, and the test runner must keep its cores
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = os.environ.get("TEST_SUBPROCESS_XLA_FLAGS", "")
     p = subprocess.run([sys.executable, "-c", _CORES_SCRIPT], env=env, capture_output=True,
                        text=True, timeout=120, cwd=REPO)
     assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr[-2000:]
@@ -466,7 +466,7 @@ _WIDE = (" --xla_cpu_prefer_vector_width=512"
 ])
 def test_xla_cpu_defaults_set_flags_unless_told_not_to(env_extra, expect):
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env.pop("XLA_FLAGS", None)                # the script prints the flags it ends with
     env.pop("POMDPJAX_XLA_DEFAULTS", None)
     env.update(env_extra)
     env["XLA_FLAGS_AT_START"] = env.get("XLA_FLAGS", "")
@@ -497,7 +497,7 @@ def test_xla_cpu_defaults_give_the_same_search():
     outs = []
     for flag in ("1", "0"):
         env = dict(os.environ)
-        env.pop("XLA_FLAGS", None)
+        env["XLA_FLAGS"] = os.environ.get("TEST_SUBPROCESS_XLA_FLAGS", "")
         env["POMDPJAX_XLA_DEFAULTS"] = flag
         p = subprocess.run([sys.executable, "-c", _SEARCH_SCRIPT], env=env, capture_output=True,
                            text=True, timeout=180, cwd=REPO)

@@ -31,7 +31,7 @@ def cache_dir(tmp_path_factory):
 
 def _env(cache_dir) -> dict:
     env = dict(os.environ)
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = os.environ.get("TEST_SUBPROCESS_XLA_FLAGS", "")
     env["POMDPJAX_CACHE_DIR"] = str(cache_dir)
     return env
 

@@ -139,7 +139,7 @@ def test_help_and_list_show_each_solvers_defaults(capsys):
 
 def _run(args, tmp_path):
     env = dict(os.environ, POMDPJAX_CACHE_DIR=str(tmp_path / "cache"))
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = os.environ.get("TEST_SUBPROCESS_XLA_FLAGS", "")
     return subprocess.run([sys.executable, "-m", "pomdpjax", *args], cwd=REPO, env=env,
                           capture_output=True, text=True, timeout=300)
 
