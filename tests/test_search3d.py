@@ -286,7 +286,9 @@ def test_registry_names_and_settings():
     assert m.prior == "world" and pj.make_belief("search3d-5n-2k", jax.random.key(0), m).probs.shape == (2, 250)
     assert m.world == s3.random_world(5, 2, 6, 4)
     assert (s3.default_far(5), s3.default_far(6), s3.default_far(12), s3.default_far(32)) == (3.0, 3.0, 4.0, 7.0)
-    assert {"search3d-random", "search3d-greedy"} <= set(pj.list_solvers())
+    assert {"search3d-random", "search3d-greedy", "search3d-pouct"} <= set(pj.list_solvers())
+    p = pj.make_solver("search3d-pouct", m, {"num_sims": 8})
+    assert p.name == "pouct-coverage"
 
 
 @pytest.mark.parametrize("build, message", [

@@ -188,6 +188,12 @@ def _search3d_greedy(model, cfg):
     return greedy_policy(agent(model), find_threshold=cfg.find_threshold)
 
 
+def _search3d_pouct(model, cfg):
+    from pomdpjax.envs.search3d.heuristic import coverage_pouct
+
+    return coverage_pouct(cfg.num_sims, cfg.max_depth, cfg.exploration_const)
+
+
 def _search3d_random(model, cfg):
     from pomdpjax.envs.search3d.baselines import random_legal_policy
 
@@ -215,6 +221,12 @@ def _register() -> None:
                 "needed to Detect", minimum=0.0, maximum=1.0),),
                     description="3D object search only: go look at the most likely unfound "
                                 "target's voxel, Detect when one is in view (greedy coverage)")
+    register_solver("search3d-pouct", _search3d_pouct, (
+        Setting("num_sims", int, 400, "simulations per step", minimum=1),
+        Setting("max_depth", int, 10, "search depth (steps below the root)", minimum=1),
+        Setting("exploration_const", float, 1000.0, "UCB1 exploration constant c", minimum=0.0)),
+                    description="3D object search only: PO-UCT with the coverage leaf and the "
+                                "greedy and Detect priors (search3d.heuristic.coverage_pouct)")
     register_solver("search3d-random", _search3d_random, (),
                     description="3D object search only: uniform over the legal actions of "
                                 "the last observed robot")
