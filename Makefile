@@ -25,7 +25,7 @@ demo: $(VENV)/.installed
 	    --exploration-const 5 --rollout knowledge --episodes 200 --max-steps 100
 
 test: $(VENV)/.installed
-	$(PY) -m pytest -q -n 2 --dist worksteal
+	$(PY) -m pytest -q -n 2 --dist worksteal --durations=20
 
 bench: $(VENV)/.installed
 	$(PY) benchmarks/beliefs.py
