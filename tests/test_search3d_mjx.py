@@ -251,3 +251,57 @@ def test_registry_names_give_the_physics_world_and_the_voxel_agent():
         np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-6)
     tiger = pj.make("tiger")
     assert pj.envs.make_agent("tiger", tiger) is tiger
+
+
+def test_occlusion_agent_sees_what_the_camera_sees(env):
+    """``agent(env, occlusion=True)``: the scene's thin furniture occludes in the
+    agent's model too. Over every pose (64 voxels x 6 directions) its view test of
+    the two targets equals the camera's (``seen``); the obstacle-voxel model
+    differs where the table top hides a target."""
+    n, c = env.abstract.n, env.abstract.num_voxels
+    plain, occ = menv.agent(env), menv.agent(env, occlusion=True)
+    assert plain.view_blocked is None and occ.view_blocked.shape == (c, c)
+    poses = jnp.arange(6 * c, dtype=jnp.int32)
+    pos, d = search3d.camera.voxel_coords(poses // 6, n), poses % 6
+    voxels = env.abstract.target_voxels
+
+    @jax.jit
+    def seen(p, di):
+        q = menv.joint_targets(p, di, env.scene.voxel)
+        r = menv.MjxRobot(p, di, jnp.zeros((env.scene.mj.nq,)).at[:6].set(q),
+                          jnp.zeros((env.scene.mj.nv,)), jnp.zeros((2,), bool))
+        return env._observe_pose(env.data(r, voxels), voxels)[2]
+
+    want = np.asarray(jax.vmap(seen)(pos, d))                              # [384, 2]
+    view = lambda m: np.asarray(jax.vmap(lambda p, di: m.in_view(        # noqa: E731
+        search3d.Search3DRobot(p, di), voxels))(pos, d))
+    np.testing.assert_array_equal(view(occ), want)
+    # target 1 at (2, 0, 2) above the table: from (2, 0, 0) looking +z the top hides it
+    row = (2 * 6 + 4)                                                      # voxel (2, 0, 0), +z
+    assert view(plain)[row, 1] and not want[row, 1]
+    # the table top hides the voxels under it from above and those above it from below;
+    # under it, the line between its legs is clear
+    blocked = menv.scene_view_blocked(env.scene.mj, n, env.scene.voxel)
+    idx = lambda x, y, z: (z * n + y) * n + x                              # noqa: E731
+    assert blocked[idx(2, 0, 1), idx(2, 0, 0)] and blocked[idx(3, 1, 2), idx(3, 1, 0)]
+    assert blocked[idx(3, 0, 0), idx(3, 0, 2)] and not blocked[idx(0, 0, 0), idx(2, 0, 0)]
+    assert not blocked[idx(0, 1, 1), idx(0, 3, 1)]                          # the shelf's front
+    assert not blocked[np.arange(c), np.arange(c)].any()
+
+
+def test_view_blocked_replaces_the_obstacle_march_and_is_checked():
+    world = search3d.Search3DWorld(4, ((3, 0, 0),), (0, 0, 0), ((1, 0, 0),))
+    m = search3d.search3d_model(world)
+    robot = search3d.Search3DRobot(jnp.asarray([0, 0, 0], jnp.int32), jnp.int32(0))
+    assert not bool(m.in_view(robot, jnp.int32(2)))                     # behind the obstacle
+    none = jnp.zeros((64, 64), bool)
+    m2 = menv.dataclasses.replace(m, view_blocked=none)
+    assert bool(m2.in_view(robot, jnp.int32(2)))                        # the table rules
+    m3 = menv.dataclasses.replace(m, view_blocked=none.at[0, 1].set(True))
+    assert not bool(m3.in_view(robot, jnp.int32(1))) and bool(m3.in_view(robot, jnp.int32(2)))
+    with pytest.raises(ValueError, match="view_blocked"):
+        menv.dataclasses.replace(m, view_blocked=jnp.zeros((64, 63), bool))
+    with pytest.raises(ValueError, match="view_blocked must be a bool"):
+        menv.dataclasses.replace(m, view_blocked=jnp.zeros((64, 64), jnp.int32))
+    with pytest.raises(TypeError, match="occlusion"):
+        menv.agent(menv.make_search3d_mjx("small", seed=0), occlusion=1)

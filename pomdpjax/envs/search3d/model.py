@@ -81,8 +81,11 @@ class Search3DPOMDP(ObjectPOMDP):
 
     Leaves: obstacle_mask bool[C], target_voxels int32[k] (the true placements),
     robot_start int32[3], start_direction int32, tan_half_fov, near, far, alpha,
-    beta, move_cost (2), look_cost (1), find_reward (1000). Static: n, n_targets,
-    layers (the occlusion march length), discount (0.99), world (the
+    beta, move_cost (2), look_cost (1), find_reward (1000), view_blocked (``None``
+    or bool[C, C]: row ``p``, column ``v``: voxel ``v`` is occluded from a camera at
+    voxel ``p``; when given it replaces the obstacle-voxel occlusion march, so that
+    a scene's thin occluders, which fill no voxel, can block views). Static: n,
+    n_targets, layers (the occlusion march length), discount (0.99), world (the
     :class:`Search3DWorld` or None), prior (``"uniform"``: the agent's, each target
     uniform over the free voxels; ``"world"``: each target at its true voxel).
     """
@@ -102,6 +105,7 @@ class Search3DPOMDP(ObjectPOMDP):
     n: int = static_field()
     n_targets: int = static_field()
     layers: int = static_field()
+    view_blocked: Any = None
     discount: float = static_field(default=0.99)
     world: Any = static_field(default=None)
     prior: str = static_field(default="uniform")
@@ -111,10 +115,15 @@ class Search3DPOMDP(ObjectPOMDP):
     def check_arrays(self) -> None:
         if self.prior not in ("uniform", "world"):
             raise ValueError(f"Search3DPOMDP: prior must be 'uniform' or 'world', got {self.prior!r}")
-        check_shapes(type(self).__name__, {
-            "obstacle_mask": (self.obstacle_mask, (self.n ** 3,)),
-            "target_voxels": (self.target_voxels, (self.n_targets,)),
-            "robot_start": (self.robot_start, (3,))})
+        arrays = {"obstacle_mask": (self.obstacle_mask, (self.n ** 3,)),
+                  "target_voxels": (self.target_voxels, (self.n_targets,)),
+                  "robot_start": (self.robot_start, (3,))}
+        if self.view_blocked is not None:
+            if getattr(self.view_blocked, "dtype", None) != jnp.bool_:
+                raise ValueError(f"{type(self).__name__}: view_blocked must be a bool array, got "
+                                 f"dtype {getattr(self.view_blocked, 'dtype', type(self.view_blocked))}")
+            arrays["view_blocked"] = (self.view_blocked, (self.n ** 3, self.n ** 3))
+        check_shapes(type(self).__name__, arrays)
 
     @property
     def num_voxels(self) -> int:
@@ -131,7 +140,14 @@ class Search3DPOMDP(ObjectPOMDP):
     # ----- geometry ------------------------------------------------------------------
     def visible(self, pos: jax.Array, direction: jax.Array, voxel: jax.Array) -> jax.Array:
         """bool: ``voxel`` (int32 flat index) is in view (frustum, not occluded) of the
-        camera at ``pos`` int32[3] looking along ``direction``."""
+        camera at ``pos`` int32[3] looking along ``direction``; occluded by the
+        obstacle voxels, or by ``view_blocked[voxel(pos), voxel]`` when given."""
+        if self.view_blocked is not None:
+            v = jnp.asarray(voxel, jnp.int32)
+            off = camera.voxel_coords(v, self.n) - jnp.asarray(pos, jnp.int32)
+            here = camera.voxel_index(jnp.asarray(pos, jnp.int32), self.n)
+            return (camera.in_frustum(off, direction, self.tan_half_fov, self.near, self.far)
+                    & ~self.view_blocked[here, v])
         return camera.visible(self.obstacle_mask, self.n, self.layers, self.tan_half_fov,
                               self.near, self.far, pos, direction, voxel)
 

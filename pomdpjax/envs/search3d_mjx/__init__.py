@@ -3,7 +3,7 @@
 functions that need it import it when called."""
 from pomdpjax.envs.search3d_mjx.env import (PAN_TILT, MjxRobot, MjxScene, MjxSearch3D, agent,
                                             check_mjcf, joint_targets, make_search3d_mjx,
-                                            obstacle_voxels)
+                                            obstacle_voxels, scene_view_blocked)
 from pomdpjax.envs.search3d_mjx.physics import (FOV_DEG, NEAR, RAY_GROUPS, camera_pose, execute,
                                                 in_frustum, refresh, visible)
 from pomdpjax.envs.search3d_mjx.scene import (CAMERA, JOINTS, ROBOT_GROUP, Box, SceneSpec,
@@ -11,7 +11,7 @@ from pomdpjax.envs.search3d_mjx.scene import (CAMERA, JOINTS, ROBOT_GROUP, Box, 
                                               small_scene)
 
 __all__ = ["PAN_TILT", "MjxRobot", "MjxScene", "MjxSearch3D", "agent", "check_mjcf",
-           "joint_targets", "make_search3d_mjx", "obstacle_voxels", "FOV_DEG", "NEAR",
-           "RAY_GROUPS", "camera_pose", "execute", "in_frustum", "refresh", "visible", "CAMERA",
-           "JOINTS", "ROBOT_GROUP", "Box", "SceneSpec", "build_model", "check_spec",
-           "large_scene", "scene_xml", "small_scene"]
+           "joint_targets", "make_search3d_mjx", "obstacle_voxels", "scene_view_blocked",
+           "FOV_DEG", "NEAR", "RAY_GROUPS", "camera_pose", "execute", "in_frustum", "refresh",
+           "visible", "CAMERA", "JOINTS", "ROBOT_GROUP", "Box", "SceneSpec", "build_model",
+           "check_spec", "large_scene", "scene_xml", "small_scene"]

@@ -34,7 +34,7 @@ from pomdpjax.models.protocol import POMDP, check_action
 from pomdpjax.pytree import pytree_dataclass, static_field
 
 __all__ = ["MjxRobot", "MjxSearch3D", "MjxScene", "make_search3d_mjx", "agent", "PAN_TILT",
-           "joint_targets", "obstacle_voxels", "check_mjcf"]
+           "joint_targets", "obstacle_voxels", "scene_view_blocked", "check_mjcf"]
 
 #: (pan, tilt) in radians of each camera direction 0..5 (+x, -x, +y, -y, +z, -z).
 PAN_TILT = np.array([[0.0, 0.0], [math.pi, 0.0], [math.pi / 2, 0.0], [-math.pi / 2, 0.0],
@@ -116,6 +116,52 @@ def obstacle_voxels(mj: Any, n: int, voxel: float) -> tuple[tuple[int, int, int]
         local = (centres - d.geom_xpos[g]) @ d.geom_xmat[g].reshape(3, 3)
         inside |= np.all(np.abs(local) < mj.geom_size[g][None, :], axis=-1)
     return tuple(tuple(int(c) for c in p) for p in idx[inside])
+
+
+def scene_view_blocked(mj: Any, n: int, voxel: float, target: str = "target0") -> np.ndarray:
+    """bool[C, C] (``C = n ** 3``): row ``p``, column ``v``: the scene's furniture
+    occludes a target at voxel ``v`` from a camera at the centre of voxel ``p``.
+
+    The test of :func:`~.physics.visible` without the other targets: one ray from
+    the centre of ``p`` towards the centre of ``v`` (``mujoco.mj_multiRay``, robot
+    and target geom groups skipped) is blocked when its first hit comes before the
+    ray enters the box of geom ``target`` (the target's box, half sizes
+    ``geom_size``) centred at ``v``. The diagonal (a camera never sees its own
+    voxel) is False.
+    """
+    import mujoco
+
+    from pomdpjax.envs.search3d_mjx.scene import ROBOT_GROUP
+
+    g = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_GEOM, target)
+    if g < 0:
+        raise ValueError(f"scene_view_blocked: the MJCF has no geom {target!r}")
+    half = np.asarray(mj.geom_size[g], np.float64)
+    group = int(mj.geom_group[g])
+    groups = np.array([0 if k in (ROBOT_GROUP, group) else 1 for k in range(6)], np.uint8)
+    d = mujoco.MjData(mj)
+    mujoco.mj_kinematics(mj, d)
+    idx = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    idx = idx[np.lexsort((idx[:, 0], idx[:, 1], idx[:, 2]))]            # flat order (z n + y) n + x
+    centres = (idx + 0.5) * float(voxel)
+    c = len(idx)
+    blocked = np.zeros((c, c), bool)
+    geomid = np.zeros(c, np.int32)
+    dist = np.zeros(c, np.float64)
+    for p in range(c):
+        rel = centres - centres[p]
+        length = np.linalg.norm(rel, axis=-1)
+        unit = rel / np.maximum(length, 1e-12)[:, None]
+        unit[p] = (1.0, 0.0, 0.0)
+        mujoco.mj_multiRay(mj, d, centres[p], unit.reshape(-1).copy(), groups, True, -1,
+                           geomid, dist, None, c, 10.0 * n * float(voxel))
+        # the ray enters the target's box at the largest per-axis slab entry
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slab = np.where(np.abs(unit) > 1e-12, (np.abs(rel) - half) / np.abs(unit), -np.inf)
+        entry = np.max(slab, axis=-1)
+        blocked[p] = (geomid >= 0) & (dist >= 0) & (dist < entry)
+        blocked[p, p] = False
+    return blocked
 
 
 def joint_targets(pos: jax.Array, direction: jax.Array, voxel: float) -> jax.Array:
@@ -247,12 +293,30 @@ class MjxSearch3D(POMDP):
 _start_state = jax.jit(MjxSearch3D._start_state)
 
 
-def agent(env: MjxSearch3D) -> search3d.Search3DPOMDP:
-    """The abstract model the agent plans with (uniform prior over the free voxels,
-    obstacle voxels from the furniture)."""
+def agent(env: MjxSearch3D, occlusion: bool = False) -> search3d.Search3DPOMDP:
+    """The abstract model the agent plans with: uniform prior over the free voxels,
+    obstacle voxels from the furniture, occlusion by the obstacle voxels only;
+    ``occlusion=True``: the scene's occlusion as ``view_blocked``
+    (:func:`scene_view_blocked`: thin table tops, shelf boards and panels block the
+    agent's views as they block the camera's)."""
     if not isinstance(env, MjxSearch3D):
         raise TypeError(f"search3d_mjx.agent: expected an MjxSearch3D, got {type(env).__name__}")
-    return search3d.agent(env.abstract)
+    if not isinstance(occlusion, bool):
+        raise TypeError(f"search3d_mjx.agent: occlusion must be a bool, got {occlusion!r}")
+    model = search3d.agent(env.abstract)
+    if not occlusion:
+        return model
+    blocked = _view_blocked_cached(env.scene)
+    return dataclasses.replace(model, view_blocked=jnp.asarray(blocked))
+
+
+def _view_blocked_cached(scene: MjxScene) -> np.ndarray:
+    """:func:`scene_view_blocked` of ``scene``, computed once per scene."""
+    table = getattr(scene, "_view_blocked", None)
+    if table is None:
+        table = scene_view_blocked(scene.mj, scene.n, scene.voxel)
+        scene._view_blocked = table
+    return table
 
 
 def _far_metres(far: float, voxel: float) -> float:
