@@ -128,7 +128,8 @@ def test_help_and_list_show_each_solvers_defaults(capsys):
     with pytest.raises(SystemExit):
         cli.main(["eval", "--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert "--num-sims NUM_SIMS simulations per step (default: 1000)" in text
+    assert ("--num-sims NUM_SIMS simulations per step (default: pomcp 1000; porollout 1000; "
+            "pouct 1000; search3d-pouct 400)") in text
     assert "UCB1 exploration constant c (default:" in text
     assert "seconds for the offline solve (default: fib until converged; pbvi 10;" in text
     assert cli.main(["eval", "--list"]) == 0
