@@ -16,7 +16,7 @@ Example::
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Callable
 
 import jax
 
@@ -38,30 +38,40 @@ def _check_belief(belief: Any, name: str) -> None:
 
 def pouct_from_config(cfg: TreeSearchConfig, name: str = "pouct", *,
                       select: SelectionRule | None = None,
-                      leaf: LeafEvaluation | None = None) -> Planner:
+                      leaf: LeafEvaluation | None = None,
+                      search: Callable[[Any, Any], tuple] | None = None) -> Planner:
     """A PO-UCT :class:`Planner` from a :class:`TreeSearchConfig`.
 
     ``plan(key, model, belief, state) -> (action, state, info)`` with the info of
     :func:`pomdpjax.solvers.tree.root_info`; the planner state is ``()``.
     ``select`` and ``leaf`` replace UCB1 and the rollout (the seams of
-    :func:`pomdpjax.solvers.tree.simulate`).
+    :func:`pomdpjax.solvers.tree.simulate`). ``search(model, belief) ->
+    (search_model, sample, leaf, cfg)``, called by ``init`` and ``plan``, sets up
+    each search from the belief (it checks its arguments itself): the tree is
+    searched on ``search_model`` from root states ``sample(key)``, with that leaf
+    evaluation and config (e.g. an action prior built from the belief).
     """
-    def init(key, model, belief):
+    def setup(model, belief):
+        if search is not None:
+            return search(model, belief)
         check_tree_model(model, "PO-UCT")
         _check_belief(belief, "PO-UCT")
+        return model, belief.sample, leaf, cfg
+
+    def init(key, model, belief):
+        search_model, sample, _, run_cfg = setup(model, belief)
         if not cfg.reuse_tree:
             return ()
-        return KeptTree.of(init_tree(cfg, model, belief.sample(key)), False)
+        return KeptTree.of(init_tree(run_cfg, search_model, sample(key)), False)
 
     def plan(key, model, belief, state):
-        check_tree_model(model, "PO-UCT")
-        _check_belief(belief, "PO-UCT")
+        search_model, sample, run_leaf, run_cfg = setup(model, belief)
         k_init, k_sims = jax.random.split(search_key(key))
-        tree = init_tree(cfg, model, belief.sample(k_init))
+        tree = init_tree(run_cfg, search_model, sample(k_init))
         if cfg.reuse_tree:
             tree = state.resume(tree)
-        tree = run_simulations(cfg, model, tree, k_sims, belief.sample, 0, cfg.num_sims,
-                               select, leaf)
+        tree = run_simulations(run_cfg, search_model, tree, k_sims, sample, 0, cfg.num_sims,
+                               select, run_leaf)
         new_state = KeptTree.of(tree) if cfg.reuse_tree else state
         return best_action(tree), new_state, root_info(tree)
 

@@ -426,9 +426,8 @@ def coverage_pouct(num_sims: int = 400, max_depth: int = 10, exploration_const: 
       :class:`Search3DPOMDP` or a belief that is not an ``ObjectHistograms``.
     """
     from pomdpjax.beliefs.objects import ObjectHistograms
-    from pomdpjax.policies import belief_update
-    from pomdpjax.solvers.tree import (KeptTree, best_action, check_tree_model, init_tree,
-                                       root_info, run_simulations, search_key)
+    from pomdpjax.solvers.pouct import pouct_from_config
+    from pomdpjax.solvers.tree import check_tree_model
 
     if "rollout_policy" in settings:
         raise ValueError("coverage_pouct: rollout_policy is not used (the leaf is the heuristic)")
@@ -468,28 +467,8 @@ def coverage_pouct(num_sims: int = 400, max_depth: int = 10, exploration_const: 
 
         return wm, (lambda k: wm.wrap(belief.sample(k))), leaf, run_cfg
 
-    def init(key, model, belief):
+    def search(model, belief):
         check(model, belief)
-        if not cfg.reuse_tree:
-            return ()
-        wm, sample, _, run_cfg = parts(model, belief)
-        return KeptTree.of(init_tree(run_cfg, wm, sample(key)), False)
+        return parts(model, belief)
 
-    def plan(key, model, belief, state):
-        check(model, belief)
-        wm, sample, leaf, run_cfg = parts(model, belief)
-        k_init, k_sims = jax.random.split(search_key(key))
-        tree = init_tree(run_cfg, wm, sample(k_init))
-        if cfg.reuse_tree:
-            tree = state.resume(tree)
-        tree = run_simulations(run_cfg, wm, tree, k_sims, sample, 0, cfg.num_sims, None, leaf)
-        new_state = KeptTree.of(tree) if cfg.reuse_tree else state
-        return best_action(tree), new_state, root_info(tree)
-
-    def update(key, model, belief, state, action, observation):
-        belief, state = belief_update(key, model, belief, state, action, observation)
-        if cfg.reuse_tree:
-            state = KeptTree.subtree(cfg, state.tree, action, model.obs_key(observation))
-        return belief, state
-
-    return Planner(init, plan, update, "pouct-coverage")
+    return pouct_from_config(cfg, "pouct-coverage", search=search)
