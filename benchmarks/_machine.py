@@ -16,3 +16,15 @@ def machine_info() -> dict:
             "python": platform.python_version(),
             "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
             "argv": sys.argv[1:]}
+
+
+def emit(out: dict, path: str | None) -> None:
+    """Print ``out`` as one JSON line and, when ``path`` is given, write it there too."""
+    import json
+    from pathlib import Path
+
+    text = json.dumps(out)
+    print(text)
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(text + "\n")

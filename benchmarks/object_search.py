@@ -499,7 +499,7 @@ def main(argv=None):
     pj.runtime.use_cores(args.cores)      # before JAX creates its backend
     pj.runtime.configure_host_devices(args.cores)  # one device per core (batch B)
     pj.runtime.xla_cpu_defaults()
-    from _machine import machine_info
+    from _machine import emit, machine_info
 
     out = {"machine": machine_info(), "cores": args.cores, "load_avg_start": list(load_start),
            "settings": {k: v for k, v in vars(args).items() if k != "out"},
@@ -557,11 +557,7 @@ def main(argv=None):
     out["cold_s_to_first_result"] = first
     out["wall_s"] = time.perf_counter() - _T0
     out["load_avg_end"] = list(os.getloadavg())
-    text = json.dumps(out)
-    print(text)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text + "\n")
+    emit(out, args.out)
 
 
 if __name__ == "__main__":

@@ -188,7 +188,7 @@ def main(argv=None):
     pj.runtime.use_cores(args.cores)      # before JAX creates its backend
     pj.runtime.xla_cpu_defaults()
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from _machine import machine_info
+    from _machine import emit, machine_info
 
     out = {"machine": machine_info(), "load_avg_start": list(load_start),
            "settings": {k: (v if k != "grid" else [f"{n}x{kk}" for n, kk in v])
@@ -212,11 +212,7 @@ def main(argv=None):
         out["cells"].append(cell)
     out["wall_s"] = time.perf_counter() - _T0
     out["load_avg_end"] = list(os.getloadavg())
-    text = json.dumps(out)
-    print(text)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text + "\n")
+    emit(out, args.out)
 
 
 if __name__ == "__main__":
