@@ -8,8 +8,10 @@ pytree as ``params``. See docs/rl.md.
 """
 from pomdpjax.rl import spaces
 from pomdpjax.rl.env import EnvState, GymEnv, base_state, make
-from pomdpjax.rl.wrappers import (AutoReset, FlattenObservation, PrevActionObservation,
-                                  TimeLimit, Wrapper)
+from pomdpjax.rl.features import belief_features
+from pomdpjax.rl.wrappers import (AutoReset, BeliefObservation, BeliefState, FlattenObservation,
+                                  PrevActionObservation, TimeLimit, Wrapper)
 
 __all__ = ["GymEnv", "EnvState", "make", "spaces", "base_state", "Wrapper", "FlattenObservation",
-           "PrevActionObservation", "TimeLimit", "AutoReset"]
+           "PrevActionObservation", "TimeLimit", "AutoReset", "BeliefObservation", "BeliefState",
+           "belief_features"]

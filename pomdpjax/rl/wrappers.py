@@ -24,12 +24,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pomdpjax.pytree import pytree_dataclass, static_field
+from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.rl import spaces
 from pomdpjax.rl.env import _where, base_state
 
 __all__ = ["Wrapper", "FlattenObservation", "PrevActionObservation", "TimeLimit", "AutoReset",
-           "BeliefObservation", "BeliefState", "belief_features"]
+           "BeliefObservation", "BeliefState"]
 
 
 class Wrapper:
@@ -185,3 +185,109 @@ class AutoReset(Wrapper):
         done = term | trunc
         info = dict(info, final_observation=obs)
         return _where(done, obs0, obs), _where(done, state0, nxt), r, term, trunc, info
+
+
+@pytree_dataclass
+class BeliefState:
+    """The state of a :class:`BeliefObservation`: the wrapped state and the belief.
+
+    Attributes:
+      inner: the wrapped environment's state.
+      belief: the belief pytree, updated with every (action, observation).
+    """
+
+    inner: Any
+    belief: Any
+
+
+def _histogram(key: jax.Array, model: Any) -> Any:
+    del key
+    from pomdpjax.beliefs import Histogram
+
+    return Histogram.from_model(model)
+
+
+def _raw_space(env: Any) -> spaces.Space:
+    """The observation space of the innermost environment."""
+    while isinstance(env, Wrapper):
+        env = env.env
+    return env.observation_space()
+
+
+class BeliefObservation(Wrapper):
+    """Hands the policy ``features(belief)`` instead of the raw observation.
+
+    The belief starts from ``belief_factory(key, model)`` at each reset and is
+    updated with ``belief.update(key, model, action, observation)`` after every
+    live step (it stays as it is on absorbing steps after termination). ``model``
+    is ``agent_model`` when given, else, for an environment from the registry with
+    an agent hook (``search3d-mjx-*``), :func:`pomdpjax.envs.make_agent`'s model,
+    else the ``params`` of the call.
+
+    Args:
+      env: a :class:`GymEnv` (or a wrapper that keeps its raw observations).
+      belief_factory: ``(key, model) -> belief``; default the registry's
+        :func:`pomdpjax.envs.make_belief` for a registered environment, else
+        ``Histogram.from_model`` (a model that enumerates its states, e.g. a
+        ``.pomdp`` file).
+      features: ``belief -> float32[D]``, default :func:`belief_features`.
+      agent_model: the model beliefs are built and updated with (see above).
+
+    ``reset`` and ``step`` split their key in two: the first half goes to the
+    wrapped env, the second to the belief.
+
+    Raises:
+      TypeError: ``env``'s observations are not its raw model observations.
+    """
+
+    def __init__(self, env: Any, belief_factory: Callable[[jax.Array, Any], Any] | None = None,
+                 features: Callable[[Any], jax.Array] | None = None, agent_model: Any = None):
+        super().__init__(env)
+        if env.observation_space() != _raw_space(env):
+            raise TypeError("BeliefObservation(env): env must emit the model's raw observations "
+                            f"(got {env.observation_space()}); put BeliefObservation innermost")
+        name = getattr(env, "registry_name", None)
+        from pomdpjax.envs import registry
+        from pomdpjax.rl.features import belief_features
+
+        if belief_factory is None:
+            belief_factory = (_histogram if name is None else
+                              (lambda key, model: registry.make_belief(name, key, model)))
+        if agent_model is None and name is not None:
+            agent = registry.make_agent(name, env.default_params)
+            agent_model = None if agent is env.default_params else agent
+        self._factory, self._agent = belief_factory, agent_model
+        self._features = belief_features if features is None else features
+        shape = jax.eval_shape(lambda k, m: self._features(belief_factory(k, self._model(m))),
+                               jax.random.key(0), env.default_params)
+        self._space = spaces.Box(None, None, tuple(shape.shape), jnp.float32)
+
+    def _model(self, params: Any) -> Any:
+        if self._agent is not None:
+            return self._agent
+        return self.env.default_params if params is None else params
+
+    def observation_space(self, params: Any = None) -> spaces.Box:
+        self.env.observation_space(params)
+        return self._space
+
+    def reset(self, key: jax.Array, params: Any = None) -> tuple[jax.Array, BeliefState]:
+        k_env, k_b = jax.random.split(key)
+        _, inner = self.env.reset(k_env, params)
+        belief = self._factory(k_b, self._model(params))
+        return self._obs(belief), BeliefState(inner, belief)
+
+    def _obs(self, belief: Any) -> jax.Array:
+        return jnp.asarray(self._features(belief), jnp.float32)
+
+    def step(self, key: jax.Array, state: BeliefState, action: Any, params: Any = None) -> tuple:
+        if not isinstance(state, BeliefState):
+            raise TypeError(f"state must be the BeliefState that reset/step returned, got "
+                            f"{type(state).__name__}")
+        k_env, k_b = jax.random.split(key)
+        was_done = base_state(state.inner).terminated
+        obs, inner, r, term, trunc, info = self.env.step(k_env, state.inner, action, params)
+        applied = base_state(inner).last_action
+        new = state.belief.update(k_b, self._model(params), applied, obs)
+        belief = _where(was_done, state.belief, new)
+        return self._obs(belief), BeliefState(inner, belief), r, term, trunc, info
