@@ -255,8 +255,12 @@ class Tree(Space):
         return self.treedef.unflatten([s.sample(k) for s, k in zip(self.leaves, keys)])
 
     def _leaves_of(self, x: Any) -> list | None:
-        leaves, treedef = jax.tree_util.tree_flatten(x)
-        return leaves if treedef == self.treedef else None
+        """The subtrees of ``x`` at this tree's leaf spaces (``None`` when ``x``
+        does not have the tree's structure down to them)."""
+        try:
+            return self.treedef.flatten_up_to(x)
+        except (ValueError, TypeError):
+            return None
 
     def contains(self, x: Any) -> jax.Array:
         """bool[]: ``x`` has this pytree structure and every leaf is in its space."""
