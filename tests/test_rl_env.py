@@ -421,3 +421,26 @@ def test_from_spec():
     assert isinstance(mos, spaces.Tree) and not isinstance(mos, (spaces.Dict, spaces.Tuple))
     with pytest.raises(TypeError, match="from_spec"):
         spaces.from_spec({"a": 3})
+
+
+def test_box_actions():
+    env = rl.make("lightdark", continuous=True)
+    space = env.action_space()
+    assert isinstance(space, spaces.Box) and space.shape == (3,)
+    with pytest.raises(AttributeError, match="continuous"):
+        env.num_actions
+    key = jax.random.key(0)
+    _, state = env.reset(key)
+    with pytest.raises(ValueError, match="action"):
+        env.step(key, state, jnp.array([0.0, 0.0, 2.0], jnp.float32))
+    high = jnp.asarray(space.high, jnp.float32)
+    got = jax.jit(env.step)(key, state, high + 5.0)
+    want = env.step(key, state, high)
+    np.testing.assert_array_equal(np.asarray(got[1].last_action), np.asarray(high))
+    np.testing.assert_allclose(np.asarray(got[0]), np.asarray(want[0]), rtol=1e-6)
+    wrapped = rl.PrevActionObservation(rl.FlattenObservation(env))
+    assert wrapped.obs_size == 2 + 3 + 1
+    a = space.sample(key)
+    assert bool(space.contains(a))
+    obs, _, *_ = wrapped.step(key, wrapped.reset(key)[1], a)
+    np.testing.assert_allclose(np.asarray(obs)[2:5], np.asarray(a))

@@ -149,9 +149,11 @@ class GymEnv:
             return self._model
         treedef = jax.tree_util.tree_structure(params)
         if treedef != self._treedef:
+            text = str(treedef)
+            text = text if len(text) <= 300 else text[:300] + "..."
             raise TypeError(f"params must have the tree structure of {self._name}'s default_params "
                             f"(a {type(self._model).__name__} with the same static fields), got "
-                            f"{type(params).__name__} with structure {treedef}")
+                            f"{type(params).__name__} with structure {text}")
         return params
 
     def reset(self, key: jax.Array, params: Any = None) -> tuple[Any, EnvState]:

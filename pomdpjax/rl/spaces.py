@@ -91,7 +91,8 @@ class Discrete(Space):
     def __eq__(self, other: Any) -> bool:
         return isinstance(other, Discrete) and other.n == self.n
 
-    __hash__ = object.__hash__
+    def __hash__(self) -> int:
+        return hash(("Discrete", self.n))
 
     def sample(self, key: jax.Array) -> jax.Array:
         """int32[]: uniform over ``0 .. n-1``."""
@@ -164,7 +165,8 @@ class Box(Space):
         return (isinstance(other, Box) and other.shape == self.shape and other.dtype == self.dtype
                 and np.array_equal(other.low, self.low) and np.array_equal(other.high, self.high))
 
-    __hash__ = object.__hash__
+    def __hash__(self) -> int:
+        return hash((self.shape, str(self.dtype), self.low.tobytes(), self.high.tobytes()))
 
     def _kind(self) -> str:
         if self.dtype == jnp.bool_:
@@ -247,7 +249,8 @@ class Tree(Space):
     def __eq__(self, other: Any) -> bool:
         return isinstance(other, Tree) and other.treedef == self.treedef and other.leaves == self.leaves
 
-    __hash__ = object.__hash__
+    def __hash__(self) -> int:
+        return hash((self.treedef, self.leaves))
 
     def sample(self, key: jax.Array) -> Any:
         """One draw per leaf space, each with its own key split from ``key``."""
