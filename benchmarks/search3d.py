@@ -8,8 +8,9 @@ random, over the IROS 2021 scalability grid (after Zheng et al.).
 
 ``--mjx small`` (or ``large``) runs the MJX scene instead of the grid: world ``i``
 is ``search3d_mjx.make_search3d_mjx(scene, seed=i)`` (one compiled scene shared by
-every placement), the agent ``search3d_mjx.agent(env)``, the same policies and
-summary.
+every placement; the scene's far plane, 7 voxels, unless ``--far``), the agent
+``search3d_mjx.agent(env)`` (the furniture's occlusion; ``--no-occlusion``: the
+obstacle voxels' only), the same policies and summary.
 
 For each ``n x k`` of ``--grid`` (``n`` voxels a side, ``k`` targets, the far
 plane of the IROS grid: 3, 4, 7 for n = 4, 8, 16), world ``i`` is
@@ -69,7 +70,7 @@ def grid_cell(text: str) -> tuple[int, int]:
     return n, k
 
 
-def worlds(n: int, k: int, seeds: int):
+def worlds(n: int, k: int, seeds: int, far: float | None = None):
     """Stacked (environment, agent) models of worlds ``0 .. seeds-1`` and the
     first agent model (concrete, for the greedy policy). ``world=None`` so that
     the worlds share one structure."""
@@ -78,13 +79,14 @@ def worlds(n: int, k: int, seeds: int):
 
     from pomdpjax.envs import search3d as s3
 
-    ms = [dataclasses.replace(s3.make_search3d(n, k, seed=i), world=None) for i in range(seeds)]
+    ms = [dataclasses.replace(s3.make_search3d(n, k, far, seed=i), world=None) for i in range(seeds)]
     stack = lambda trees: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
     return stack([s3.environment(m) for m in ms]), stack([s3.agent(m) for m in ms]), s3.agent(ms[0])
 
 
-def mjx_worlds(scene: str, seeds: int):
-    """The MJX scene's worlds ``make_search3d_mjx(scene, seed=i)``, stacked as
+def mjx_worlds(scene: str, seeds: int, far: float | None = None, occlusion: bool = True):
+    """The MJX scene's worlds ``make_search3d_mjx(scene, seed=i, far=far)`` and
+    their agents ``agent(env, occlusion)``, stacked as
     :func:`worlds` stacks the voxel ones: one compiled scene (the first world's;
     the targets are mocap data, so every placement shares it) and ``world=None``."""
     import jax
@@ -92,10 +94,10 @@ def mjx_worlds(scene: str, seeds: int):
 
     from pomdpjax.envs import search3d_mjx as sm
 
-    envs = [sm.make_search3d_mjx(scene, seed=i) for i in range(seeds)]
+    envs = [sm.make_search3d_mjx(scene, seed=i, far=far) for i in range(seeds)]
     envs = [dataclasses.replace(e, scene=envs[0].scene,
                                 abstract=dataclasses.replace(e.abstract, world=None)) for e in envs]
-    agents = [sm.agent(e) for e in envs]
+    agents = [sm.agent(e, occlusion=occlusion) for e in envs]
     stack = lambda trees: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
     return stack(envs), stack(agents), agents[0]
 
@@ -166,6 +168,12 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0, help="episode key seed")
     p.add_argument("--mjx", default=None, choices=("small", "large"),
                    help="run the MJX scene search3d-mjx-SCENE instead of --grid")
+    p.add_argument("--far", type=float, default=None,
+                   help="far plane in voxels (default: the grid's 3, 4, 7 for n = 4, 8, 16; "
+                        "the MJX scene's own)")
+    p.add_argument("--no-occlusion", action="store_true",
+                   help="with --mjx: the agent's model occludes by obstacle voxels only "
+                        "(search3d_mjx.agent(env, occlusion=False))")
     p.add_argument("--out", default=None, help="write the JSON here too")
     args = p.parse_args(argv)
     args.grid = [grid_cell(c) for c in args.grid.split(",") if c]
@@ -199,10 +207,10 @@ def main(argv=None):
     cells = [("mjx", None)] if args.mjx else args.grid
     for n, k in cells:
         if args.mjx:
-            models = mjx_worlds(args.mjx, args.seeds)
+            models = mjx_worlds(args.mjx, args.seeds, args.far, not args.no_occlusion)
             n, k = models[2].n, models[2].n_targets
         else:
-            models = worlds(n, k, args.seeds)
+            models = worlds(n, k, args.seeds, args.far)
         cell = {"n": n, "k": k, "far": float(np.asarray(models[2].far)), "results": []}
         if args.mjx:
             cell["scene"] = f"search3d-mjx-{args.mjx}"

@@ -229,7 +229,7 @@ def test_scene_sizes_and_obstacle_voxels():
     assert small.abstract.world.obstacles == ((3, 3, 0),)                  # the cabinet
     assert set(large.abstract.world.obstacles) == {(7, 0, 0), (0, 7, 0)}
     assert large.scene.mj.nmat >= 1 and large.scene.mj.nmocap == large.abstract.n_targets
-    assert small.far_m == pytest.approx((3 - 0.5) * V)                      # far = 3 voxels
+    assert small.far_m == pytest.approx((7 - 0.5) * V)                      # far = 7 voxels
 
 
 def test_registry_names_give_the_physics_world_and_the_voxel_agent():
@@ -259,7 +259,7 @@ def test_occlusion_agent_sees_what_the_camera_sees(env):
     the two targets equals the camera's (``seen``); the obstacle-voxel model
     differs where the table top hides a target."""
     n, c = env.abstract.n, env.abstract.num_voxels
-    plain, occ = menv.agent(env), menv.agent(env, occlusion=True)
+    plain, occ = menv.agent(env, occlusion=False), menv.agent(env)
     assert plain.view_blocked is None and occ.view_blocked.shape == (c, c)
     poses = jnp.arange(6 * c, dtype=jnp.int32)
     pos, d = search3d.camera.voxel_coords(poses // 6, n), poses % 6

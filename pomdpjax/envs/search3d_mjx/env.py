@@ -293,12 +293,12 @@ class MjxSearch3D(POMDP):
 _start_state = jax.jit(MjxSearch3D._start_state)
 
 
-def agent(env: MjxSearch3D, occlusion: bool = False) -> search3d.Search3DPOMDP:
+def agent(env: MjxSearch3D, occlusion: bool = True) -> search3d.Search3DPOMDP:
     """The abstract model the agent plans with: uniform prior over the free voxels,
-    obstacle voxels from the furniture, occlusion by the obstacle voxels only;
-    ``occlusion=True``: the scene's occlusion as ``view_blocked``
-    (:func:`scene_view_blocked`: thin table tops, shelf boards and panels block the
-    agent's views as they block the camera's)."""
+    obstacle voxels from the furniture and the scene's occlusion as
+    ``view_blocked`` (:func:`scene_view_blocked`: thin table tops, shelf boards and
+    panels block the agent's views as they block the camera's);
+    ``occlusion=False``: occlusion by the obstacle voxels only."""
     if not isinstance(env, MjxSearch3D):
         raise TypeError(f"search3d_mjx.agent: expected an MjxSearch3D, got {type(env).__name__}")
     if not isinstance(occlusion, bool):
@@ -335,7 +335,7 @@ def make_search3d_mjx(spec: SceneSpec | str = "small", *, targets=None, robot=No
       targets: ``(x, y, z)`` voxels of the targets (``spec.num_targets`` of them);
         default a seeded draw over the free voxels.  robot: the start voxel (default
         part of the same draw).  direction: the camera's start direction (0..5).
-      far: the far plane in voxels (> 0; default the abstract model's for ``n``).
+      far: the far plane in voxels (> 0; default ``spec.far``, 7 for both presets).
       seed: the placement draw's seed.  substeps: ``mjx.step`` calls per action.
       mjcf: optional MJCF text replacing the generated scene (same joint, camera,
         target and material names; checked by :func:`check_mjcf`).
@@ -369,6 +369,7 @@ def make_search3d_mjx(spec: SceneSpec | str = "small", *, targets=None, robot=No
     targets = tuple(targets) if targets is not None else tuple(xyz[:k])
     robot = tuple(robot) if robot is not None else next(p for p in xyz[k:] if p not in targets)
     world = search3d.Search3DWorld(n, targets, robot, walls, int(direction))
+    far = spec.far if far is None else far
     abstract = search3d.environment(search3d.search3d_model(world, far, **settings))
     scene = MjxScene(mj, spec.voxel, n, k)
     return MjxSearch3D(abstract, scene, int(substeps), _far_metres(float(abstract.far), spec.voxel))

@@ -63,6 +63,8 @@ class SceneSpec:
       target_half: half-size of a target box as a fraction of the voxel, in (0, 0.5).
       timestep: physics timestep, seconds.
       omega: the joints' angular frequency (rad/s) of the tuned actuator response.
+      far: the camera's far plane in voxels (> 0); ``None``: the abstract model's
+        default for ``n`` (:func:`~pomdpjax.envs.search3d.world.default_far`).
     """
 
     room: float
@@ -72,6 +74,7 @@ class SceneSpec:
     target_half: float = 0.2
     timestep: float = 0.02
     omega: float = 20.0
+    far: float | None = None
 
     @property
     def n(self) -> int:
@@ -95,6 +98,8 @@ def check_spec(spec: SceneSpec) -> SceneSpec:
     if not (spec.timestep > 0 and spec.omega > 0):
         raise ValueError(f"SceneSpec: timestep and omega must be > 0, got {spec.timestep!r}, "
                          f"{spec.omega!r}")
+    if spec.far is not None and (isinstance(spec.far, bool) or not spec.far > 0):
+        raise ValueError(f"SceneSpec: far must be None or > 0 (voxels), got {spec.far!r}")
     return spec
 
 
@@ -125,18 +130,19 @@ def _cabinet(name: str, x: int, y: int, v: float) -> list[Box]:
 
 
 def small_scene(num_targets: int = 2) -> SceneSpec:
-    """A 2 m room of 4 x 4 x 4 voxels (0.5 m) with a table, a shelf and a cabinet."""
+    """A 2 m room of 4 x 4 x 4 voxels (0.5 m) with a table, a shelf and a cabinet;
+    the camera's far plane 7 voxels (3.25 m, a depth camera's range)."""
     v = 0.5
     furniture = (_table("table", 3 * v, 1 * v, 0.45, 0.45, v)
                  + _shelf("shelf", 0.5 * v, 3.75 * v, 0.24, 0.12, [v, 2 * v])
                  + _cabinet("cabinet", 3, 3, v))
     return check_spec(SceneSpec(room=4 * v, voxel=v, furniture=tuple(furniture),
-                                num_targets=num_targets))
+                                num_targets=num_targets, far=7.0))
 
 
 def large_scene(num_targets: int = 3) -> SceneSpec:
     """A 4 m room of 8 x 8 x 8 voxels (0.5 m) with two tables, two shelves and two
-    cabinets."""
+    cabinets; the far plane 7 voxels (3.25 m), as in the small scene."""
     v = 0.5
     furniture = (_cabinet("cabinet0", 7, 0, v) + _cabinet("cabinet1", 0, 7, v)
                  + _table("table0", 2 * v, 2 * v, 0.45, 0.7, v)
@@ -144,7 +150,7 @@ def large_scene(num_targets: int = 3) -> SceneSpec:
                  + _shelf("shelf0", 6.5 * v, 7.75 * v, 0.45, 0.12, [v, 2 * v, 3 * v])
                  + _shelf("shelf1", 0.25 * v, 5.5 * v, 0.12, 0.45, [v, 2 * v]))
     return check_spec(SceneSpec(room=8 * v, voxel=v, furniture=tuple(furniture),
-                                num_targets=num_targets))
+                                num_targets=num_targets, far=7.0))
 
 
 def _fmt(v) -> str:
