@@ -200,6 +200,16 @@ def _search3d_random(model, cfg):
     return random_legal_policy()
 
 
+def _ppo(model, cfg):
+    from pomdpjax.solvers.ppo import load_params, ppo_planner
+
+    if cfg.params_file is None:
+        raise ValueError("ppo needs params_file: the .npz that pomdpjax.solvers.ppo.save_params "
+                         "wrote (benchmarks/rl.py --save PATH trains and writes one)")
+    params, _ = load_params(cfg.params_file)
+    return ppo_planner(params, greedy=cfg.greedy)
+
+
 def _register() -> None:
     register_solver("pouct", _pouct, TREE_SETTINGS, rollout=True, tree=True, timed=_pouct_timed,
                     description="PO-UCT: UCT over histories from any belief")
@@ -230,6 +240,12 @@ def _register() -> None:
     register_solver("search3d-random", _search3d_random, (),
                     description="3D object search only: uniform over the legal actions of "
                                 "the last observed robot")
+    register_solver("ppo", _ppo, (
+        Setting("params_file", str, None, "trained PPO params (.npz from ppo.save_params)",
+                auto_doc="required"),
+        Setting("greedy", bool, True, "act on the most likely action (else sample the policy)")),
+                    description="recurrent PPO policy (pomdpjax.solvers.ppo) from a params file; "
+                                "ignores the belief")
     offline = {
         "qmdp": (_solve_qmdp, (_time_limit("qmdp"), _tol(1e-4)),
                  "QMDP: greedy on the MDP's Q-values (an upper bound)"),
