@@ -346,6 +346,20 @@ def test_belief_observation_is_tiger_bayes_update():
     assert env.observation_space().contains(obs)
 
 
+def test_belief_observation_restarts_its_belief_on_auto_reset():
+    env = rl.AutoReset(rl.TimeLimit(rl.BeliefObservation(rl.make("tiger")), 2))
+    _, (_, obs, nxt, r, term, trunc, final) = jax.jit(_autoreset_trace, static_argnums=0)(
+        env, jax.random.key(6), jnp.zeros(6, jnp.int32))               # listen throughout
+    done = np.asarray(term | trunc)
+    np.testing.assert_array_equal(done, [False, True] * 3)
+    np.testing.assert_allclose(np.asarray(obs)[done], 0.5)            # a fresh prior
+    np.testing.assert_allclose(np.asarray(obs)[~done], np.asarray(nxt.belief.probs)[~done])
+    p2 = 0.85 ** 2 / (0.85 ** 2 + 0.15 ** 2)
+    after_one, after_two = np.asarray(final)[0::2, 0], np.asarray(final)[1::2, 0]
+    assert np.all(np.min(np.abs(after_one[:, None] - [0.15, 0.85]), axis=1) < 1e-5)
+    assert np.all(np.min(np.abs(after_two[:, None] - [1 - p2, 0.5, p2]), axis=1) < 1e-5)
+
+
 def test_belief_observation_with_a_given_factory_and_features():
     model = pj.make("rocksample-4-4")
     env = rl.BeliefObservation(rl.make("rocksample-4-4"),
