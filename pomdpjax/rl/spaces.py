@@ -144,14 +144,18 @@ class Box(Space):
     def __init__(self, low: Any = None, high: Any = None, shape: Any = None,
                  dtype: Any = jnp.float32):
         self.dtype = jnp.dtype(dtype)
-        if shape is None:
-            shape = np.shape(low if low is not None else high) if (low is not None or high is not None) else ()
-        self.shape = (int(shape),) if isinstance(shape, (int, np.integer)) else tuple(int(d) for d in shape)
+        if shape is None:                                   # np.shape(None) == ()
+            shape = np.broadcast_shapes(np.shape(low), np.shape(high))
+        if isinstance(shape, (int, np.integer)):
+            shape = (shape,)
+        self.shape = tuple(int(d) for d in shape)
         lo_d, hi_d = _dtype_limits(self.dtype)
         kind = np.float64 if jnp.issubdtype(self.dtype, jnp.floating) else np.int64
         try:
-            self.low = np.broadcast_to(np.asarray(lo_d if low is None else low, kind), self.shape).copy()
-            self.high = np.broadcast_to(np.asarray(hi_d if high is None else high, kind), self.shape).copy()
+            low = np.asarray(lo_d if low is None else low, kind)
+            high = np.asarray(hi_d if high is None else high, kind)
+            self.low = np.broadcast_to(low, self.shape).copy()
+            self.high = np.broadcast_to(high, self.shape).copy()
         except ValueError:
             raise ValueError(f"Box: low/high of shapes {np.shape(low)}/{np.shape(high)} do not "
                              f"broadcast to shape {self.shape}") from None
