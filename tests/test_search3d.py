@@ -2,6 +2,7 @@
 brute-force geometry, the factored belief against exact joint Bayes, episodes, errors."""
 from __future__ import annotations
 
+import dataclasses
 import itertools
 
 import jax
@@ -349,6 +350,29 @@ def test_view_moves_equals_brute_force_over_poses():
             for row, p in zip(got, poses[::5]):
                 dist = np.abs(poses - p).sum(1)
                 assert row[d] == (dist[ok].min() if ok.any() else n ** 3)
+
+
+def test_look_moves_table_honours_view_blocked():
+    """Without view_blocked each row is look_moves; with it, a voxel hidden from every
+    pose but one is valued at the Manhattan distance to that pose plus one LOOK."""
+    n, c = 3, 27
+    m = s3.search3d_model(world(n, [(2, 2, 2)], (0, 0, 0)), far=3.0)
+    plain = np.asarray(jax.jit(heuristic.look_moves_table)(m))
+    coords = np.array([[v % n, v // n % n, v // (n * n)] for v in range(c)], np.int32)
+    want = np.stack([np.asarray(heuristic.look_moves(m, jnp.asarray(p))) for p in coords])
+    np.testing.assert_array_equal(plain, want)
+    clear = dataclasses.replace(m, view_blocked=jnp.zeros((c, c), bool))
+    np.testing.assert_array_equal(np.asarray(heuristic.look_moves_table(clear)), want)
+    target, only = m.world.index((1, 1, 2)), m.world.index((1, 1, 0))   # seen from below only
+    blocked = np.ones((c, c), bool)
+    blocked[:, :] = False
+    blocked[:, target] = True
+    blocked[only, target] = False
+    got = np.asarray(heuristic.look_moves_table(dataclasses.replace(
+        m, view_blocked=jnp.asarray(blocked))))
+    np.testing.assert_array_equal(got[:, target], np.abs(coords - coords[only]).sum(1) + 1)
+    others = np.arange(c) != target
+    np.testing.assert_array_equal(got[:, others], want[:, others])
 
 
 def test_heuristic_value_hand_case_and_distance():

@@ -47,7 +47,8 @@ view (:func:`detect_prior`), and the greedy-coverage action on the node's belief
 (:func:`node_probs`: the root marginals off ``viewed``, known and found targets
 at their voxels) starts with 200 visits at the node's leaf value. With at most
 :data:`TABLE_VOXELS` voxels the view masks and ``look_moves`` of every pose are
-tabulated once per ``plan`` call (``O(C^2)``).
+tabulated once per ``plan`` call (``O(C^2)``; :func:`look_moves_table`, which
+honours a model's ``view_blocked``: ``O(C^3)``).
 """
 from __future__ import annotations
 
@@ -70,7 +71,7 @@ from pomdpjax.solvers.tree import LeafEvaluation, TreeSearchConfig
 
 __all__ = ["view_moves", "heuristic_value", "heuristic_leaf", "heuristic_pouct", "TrackedState",
            "ViewTracking", "voxels_per_look", "coverage_value", "coverage_pouct", "view_table",
-           "look_moves", "known_targets", "detect_prior", "TABLE_VOXELS", "node_probs",
+           "look_moves", "look_moves_table", "known_targets", "detect_prior", "TABLE_VOXELS", "node_probs",
            "greedy_prior"]
 
 _HORIZONS = (None, "steps_left")
@@ -275,6 +276,29 @@ def look_moves(model: Search3DPOMDP, pos: jax.Array) -> jax.Array:
         jnp.arange(model.num_voxels, dtype=jnp.int32)), axis=-1) + 1
 
 
+def look_moves_table(model: Search3DPOMDP, views: jax.Array | None = None) -> jax.Array:
+    """int32[C, C]: row the robot's voxel, column a target voxel: :func:`look_moves`.
+
+    Without ``model.view_blocked`` each row is :func:`look_moves` (frustum only).
+    With it, a voxel counts as viewable only from the poses whose view mask holds it
+    (``views``: :func:`view_table`, computed when ``None``): the fewest moves
+    (Manhattan, obstacles ignored) to a free voxel with such a pose, plus one LOOK,
+    so a voxel that the scene hides from nearby poses is not valued as near.
+    """
+    c, n = model.num_voxels, model.n
+    coords = camera.voxel_coords(jnp.arange(c, dtype=jnp.int32), n)       # [C, 3]
+    if model.view_blocked is None:
+        return jax.vmap(lambda p: look_moves(model, p))(coords)
+    views = view_table(model) if views is None else views
+    chex.assert_shape(views, (6 * c, c))
+    seen_from = views.reshape(c, 6, c).any(axis=1) & ~model.obstacle_mask[:, None]
+    big = n ** 3
+    cost = jnp.where(seen_from, 0, big).astype(jnp.int32)                 # [pose voxel, v]
+    dist = jnp.sum(jnp.abs(coords[:, None, :] - coords[None, :, :]), -1).astype(jnp.int32)
+    best = jax.lax.map(lambda d: jnp.min(d[:, None] + cost, axis=0), dist)  # [C, C]
+    return jnp.minimum(best, big) + 1
+
+
 def voxels_per_look(model: Search3DPOMDP) -> jax.Array:
     """float32: voxels in an unobstructed frustum, ``sum_t (2 L(t) + 1) ** 2`` over the
     depths ``near < t < far``, ``1 <= t <= n - 1`` (at least 1)."""
@@ -448,10 +472,10 @@ def coverage_pouct(num_sims: int = 400, max_depth: int = 10, exploration_const: 
     def parts(model, belief):
         c = model.num_voxels
         tables = c <= TABLE_VOXELS
-        wm = ViewTracking(model, view_table(model) if tables else None)
+        views = view_table(model) if tables else None
+        wm = ViewTracking(model, views)
         marg = belief.probs[:, :c]
-        taus = (jax.vmap(lambda p: look_moves(model, p))(camera.voxel_coords(jnp.arange(c), model.n))
-                if tables else None)
+        taus = look_moves_table(model, views) if tables else None
 
         def value(s):
             tau = taus[camera.voxel_index(s.state.robot.pos, model.n)] if tables else None
