@@ -33,6 +33,7 @@ __version__ = "0.1.0"
 _LAZY = {
     "solvers": ("pomdpjax.solvers", None),
     "batch": ("pomdpjax.batch", None),
+    "rl": ("pomdpjax.rl", None),
     "list_solvers": ("pomdpjax.solvers", "list_solvers"),
     "make_solver": ("pomdpjax.solvers", "make_solver"),
     "register_solver": ("pomdpjax.solvers", "register_solver"),
@@ -54,7 +55,7 @@ def __dir__():
 
 
 __all__ = [
-    "beliefs", "envs", "models", "policies", "runtime", "simulate", "solvers", "batch",
+    "beliefs", "envs", "models", "policies", "runtime", "simulate", "solvers", "batch", "rl",
     "Belief", "Gaussian", "Histogram", "Particles", "WeightedParticles",
     "list_envs", "make", "make_belief",
     "POMDP", "Agent", "BlackboxPOMDP", "ComposedPOMDP", "Environment", "LinearGaussianPOMDP",

@@ -23,7 +23,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-RUNNABLE = ("own_model.md", "core.md")
+RUNNABLE = ("own_model.md", "core.md", "rl.md")
 _FENCE = re.compile(r"^```python[ \t]*\n(.*?)^```[ \t]*$", re.M | re.S)
 
 PAGE_LIMIT = 12_000          # bytes: "under 12 KB" read strictly
