@@ -115,6 +115,8 @@ def test_bad_input_names_the_argument(problem):
         gp.optimize_plan(m, b0, init_moves=jnp.zeros((5, 2)))
     with pytest.raises(ValueError, match=r"initial_moves must have shape \[horizon=12, 2\]"):
         gp.open_loop_planner(initial_moves=jnp.zeros((12, 3)))
+    with pytest.raises(ValueError, match="num_steps must be an int > 0"):
+        gp.optimize_plan(m, b0, num_steps=0)
     with pytest.raises(ValueError, match="horizon must be an int > 0"):
         gp.GradientPlanConfig(horizon=0)
     with pytest.raises(ValueError, match="cov_weight must be >= 0"):
@@ -151,5 +153,7 @@ def test_planners_run_in_evaluate(problem, plan, policy):
         assert res.summary["episodes"] == 16 and res.summary["invalid_action_steps"] == 0, name
         assert np.all(res.terminated) and np.all(res.steps == 13), name   # 12 moves + STOP
         assert np.all(np.isfinite(res.discounted_returns)), name
-        # the return is the discounted move costs plus the discounted STOP reward (+-10)
-        assert np.all(np.abs(res.discounted_returns) < 10 + 12 * 2), name
+        # the undiscounted return is minus the move costs the planner reports, plus
+        # the STOP reward, +10 inside the goal radius and -10 outside
+        stop_reward = res.returns + res.info_sums["move_cost"]
+        assert np.all(np.isclose(np.abs(stop_reward), 10.0, atol=1e-3)), (name, stop_reward)

@@ -212,11 +212,14 @@ def optimize_plan(model: LightDark, belief: Gaussian, cfg: GradientPlanConfig = 
       (moves float32[T, 2], costs float32[num_steps + 1]): the optimised moves and
       the cost before each step and after the last. Deterministic (no draws).
     Raises:
-      TypeError: naming ``model`` or ``belief``; ValueError: naming ``init_moves``.
+      TypeError: naming ``model`` or ``belief``; ValueError: naming ``init_moves``
+        or ``num_steps``.
     """
     check_model(model)
     mean, cov = _belief_parts(belief)
     n = cfg.num_steps if num_steps is None else num_steps
+    if not (isinstance(n, (int, np.integer)) and not isinstance(n, bool) and n > 0):
+        raise ValueError(f"num_steps must be an int > 0, got {num_steps!r}")
     if init_moves is None:
         theta0 = _straight_params(model, mean, cfg.horizon)
     else:
@@ -235,7 +238,7 @@ def _optimize(model, mean, cov, theta0, cfg, num_steps):
 
 
 # ----- the open-loop planner (receding horizon) -------------------------------------
-_STOP = jnp.array([0.0, 0.0, 1.0], jnp.float32)
+_STOP = np.array([0.0, 0.0, 1.0], np.float32)      # numpy: importing starts no backend
 
 
 def _shift(tree: Any, horizon: int) -> Any:
@@ -245,6 +248,12 @@ def _shift(tree: Any, horizon: int) -> Any:
             return x
         return jnp.concatenate([x[1:], jnp.zeros_like(x[:1])])
     return jax.tree_util.tree_map(roll, tree)
+
+
+def _move_cost(model: LightDark, action: jax.Array) -> jax.Array:
+    """float32 ``step_cost * (dx² + dy²)`` of a move, 0 for STOP (what the
+    environment charges, before any terminal reward)."""
+    return jnp.where(action[2] >= 0.5, 0.0, model.step_cost * jnp.sum(action[:2] ** 2))
 
 
 def open_loop_planner(cfg: GradientPlanConfig = GradientPlanConfig(),
@@ -258,7 +267,8 @@ def open_loop_planner(cfg: GradientPlanConfig = GradientPlanConfig(),
     receding horizon, warm-started from the previous plan and Adam state); with
     ``replan_steps=0`` the first plan runs unchanged. Step ``t >= T`` plays STOP.
     Planner state: ``(theta float32[T, 2], adam state, t int32)``; info:
-    ``plan_cost`` (the replanned cost of the remaining plan).
+    ``plan_cost`` (the replanned cost of the remaining plan) and ``move_cost``
+    (the step's control cost, 0 for STOP).
     """
     T = cfg.horizon
     if initial_moves is not None:
@@ -286,7 +296,7 @@ def open_loop_planner(cfg: GradientPlanConfig = GradientPlanConfig(),
         move = moves_from_params(theta[0], model.max_move)
         action = jnp.where(t < T, _action(move), _STOP)
         new = (_shift(theta, T), _shift(opt_state, T), t + 1)
-        return action, new, {"plan_cost": loss(theta)}
+        return action, new, {"plan_cost": loss(theta), "move_cost": _move_cost(model, action)}
 
     return Planner(init, plan, belief_update, name)
 
@@ -386,8 +396,9 @@ def feedback_planner(params: dict, cfg: GradientPlanConfig = GradientPlanConfig(
                      name: str = "gradient-feedback") -> Planner:
     """The trained policy behind the :class:`~pomdpjax.policies.Planner` interface:
     step ``t < T`` plays ``pi_theta(belief.mean, belief.cov, t / T)``, step
-    ``t >= T`` plays STOP. Planner state: ``t`` (int32). The belief is updated by
-    its own EKF ``update``."""
+    ``t >= T`` plays STOP. Planner state: ``t`` (int32); info: ``move_cost`` (the
+    step's control cost, 0 for STOP). The belief is updated by its own EKF
+    ``update``."""
     T = cfg.horizon
 
     def init(key, model, belief):
@@ -399,6 +410,7 @@ def feedback_planner(params: dict, cfg: GradientPlanConfig = GradientPlanConfig(
     def plan(key, model, belief, t):
         del key
         u = policy_moves(params, model, belief.mean, belief.cov, t.astype(jnp.float32) / T)
-        return jnp.where(t < T, _action(u), _STOP), t + 1, {}
+        action = jnp.where(t < T, _action(u), _STOP)
+        return action, t + 1, {"move_cost": _move_cost(model, action)}
 
     return Planner(init, plan, belief_update, name)
