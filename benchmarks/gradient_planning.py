@@ -116,7 +116,8 @@ def main(argv=None) -> dict:
     out["policy_training"] = {"compile_s": c_s, "run_s": r_s, "loss_first": float(losses[0]),
                               "loss_last_10_mean": float(losses[-10:].mean())}
     max_steps = cfg.horizon + 2
-    runs = {"open_loop_fixed": gp.open_loop_planner(dataclasses.replace(cfg, replan_steps=0), moves),
+    fixed = dataclasses.replace(cfg, replan_steps=0)
+    runs = {"open_loop_fixed": gp.open_loop_planner(fixed, moves),
             "open_loop_receding": gp.open_loop_planner(cfg, moves),
             "feedback": gp.feedback_planner(params, cfg)}
     for name, planner in runs.items():

@@ -133,10 +133,10 @@ def test_bad_input_names_the_argument(problem):
         gp.feedback_planner({}).init(jax.random.key(0), make_lightdark(), b0)
 
 
-def test_fixed_plan_is_executed_then_stop(problem, plan):
+def test_fixed_plan_is_optimised_in_init_executed_then_stop(problem, plan):
     m, b0 = problem
     moves = plan[0]
-    planner = gp.open_loop_planner(gp.GradientPlanConfig(replan_steps=0), initial_moves=moves)
+    planner = gp.open_loop_planner(gp.GradientPlanConfig(replan_steps=0))   # plans in init
     ep = pj.run_episode(jax.random.key(2), m, m, b0, planner, 14)
     np.testing.assert_allclose(np.asarray(ep.actions[:12, :2]), np.asarray(moves), atol=2e-3)
     np.testing.assert_array_equal(np.asarray(ep.actions[12]), [0.0, 0.0, 1.0])

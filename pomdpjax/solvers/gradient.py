@@ -197,8 +197,9 @@ def _straight_params(model: LightDark, mean: jax.Array, horizon: int) -> jax.Arr
     return jnp.broadcast_to(jnp.arctanh(frac), (horizon, 2)).astype(jnp.float32)
 
 
-def optimize_plan(model: LightDark, belief: Gaussian, cfg: GradientPlanConfig = GradientPlanConfig(),
-                  init_moves: Any | None = None, num_steps: int | None = None):
+def optimize_plan(model: LightDark, belief: Gaussian,
+                  cfg: GradientPlanConfig = GradientPlanConfig(), init_moves: Any | None = None,
+                  num_steps: int | None = None) -> tuple[jax.Array, jax.Array]:
     """Optimise a horizon-``cfg.horizon`` open-loop plan from ``belief`` with Adam.
 
     Args:
@@ -257,7 +258,8 @@ def _move_cost(model: LightDark, action: jax.Array) -> jax.Array:
 
 
 def open_loop_planner(cfg: GradientPlanConfig = GradientPlanConfig(),
-                      initial_moves: Any | None = None, name: str = "gradient-open-loop") -> Planner:
+                      initial_moves: Any | None = None,
+                      name: str = "gradient-open-loop") -> Planner:
     """The open-loop plan behind the :class:`~pomdpjax.policies.Planner` interface.
 
     ``init`` optimises a plan from the initial belief (``cfg.num_steps`` Adam steps
