@@ -177,3 +177,20 @@ def test_trained_planner_runs_in_evaluate(tiger_run, tmp_path):
     planner = pj.make_solver("ppo", tiger, {"params_file": str(path)})
     again = pj.evaluate(jax.random.key(1), tiger, tiger, b0, planner, num_episodes=64, max_steps=100)
     np.testing.assert_array_equal(again.discounted_returns, res.discounted_returns)
+
+
+def test_eval_command_runs_a_saved_policy(tiger_run, tmp_path, capsys):
+    import json
+
+    from pomdpjax import cli
+
+    path = tmp_path / "tiger.npz"
+    ppo.save_params(path, tiger_run[1])
+    job = ["eval", "--env", "tiger", "--solver", "ppo", "--episodes", "8", "--max-steps", "20",
+           "--json", "--quiet", "--no-cache", "--devices", "1"]
+    assert cli.main([*job, "--params-file", str(path)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["solver"] == "ppo" and res["episodes"] == 8
+    assert res["settings"]["params_file"] == str(path)
+    with pytest.raises(ValueError, match="ppo needs params_file"):
+        pj.make_solver("ppo", tiger_run[0].default_params, {})
