@@ -12,6 +12,7 @@ installed ``pomdpjax``.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -164,8 +165,30 @@ def check_03_robot_search_3d(res: dict, nb) -> None:
     assert len(images_of(nb)) >= 5 + (res["mjx_frames"] > 0)
 
 
+def check_04_gradient_planning(res: dict, nb) -> None:
+    # The straight-line plan's final covariance, by the scalar Kalman recursion on paper
+    # (start (2, 2), P = I; motion std 0.1; observation variance 0.5 (x - 5)^2 + 0.05^2).
+    x, p = 2.0, 1.0
+    for _ in range(res["horizon"]):
+        x -= 2.0 / res["horizon"]
+        pp = p + 0.1 ** 2
+        r = 0.5 * (x - 5.0) ** 2 + 0.05 ** 2
+        p = pp * r / (pp + r)
+    assert res["straight_final_trace"] == pytest.approx(2 * p, rel=1e-3)
+    assert res["plan_cost_final"] < 0.5 * res["plan_cost_initial"]
+    assert res["plan_max_x"] > res["light_x"] - 0.5               # the detour to the light
+    assert math.hypot(*res["plan_final_mean"]) < 0.5 * res["goal_radius"]
+    assert res["plan_final_trace"] < 0.2 < res["straight_final_trace"]
+    assert res["policy_cost_trained"] < 0.5 * res["policy_cost_untrained"]
+    assert res["episodes"] >= 200
+    for name in ("open_loop_receding", "feedback"):
+        assert res[f"{name}_success"] > res["open_loop_fixed_success"] + 0.2, name
+    assert len(images_of(nb)) >= 4
+
+
 CHECKS = {"01_tiger": check_01_tiger, "02_object_search": check_02_object_search,
-          "03_robot_search_3d": check_03_robot_search_3d}
+          "03_robot_search_3d": check_03_robot_search_3d,
+          "04_gradient_planning": check_04_gradient_planning}
 
 
 def test_notebooks_exist():
