@@ -50,11 +50,13 @@ class PPOConfig:
         if self.total_steps < self.num_envs * self.num_steps:
             raise ValueError(f"PPOConfig.total_steps={self.total_steps} is below one update "
                              f"(num_envs * num_steps = {self.num_envs * self.num_steps})")
-        for f, lo, hi in (("lr", 0.0, None), ("gae_lambda", 0.0, 1.0), ("clip_eps", 0.0, None),
-                          ("max_grad_norm", 0.0, None)):
-            v = getattr(self, f)
-            if not (v > lo or (f == "gae_lambda" and v == lo)) or (hi is not None and v > hi):
-                raise ValueError(f"PPOConfig.{f} out of range, got {v!r}")
+        for f in ("lr", "clip_eps", "max_grad_norm"):
+            if not getattr(self, f) > 0:
+                raise ValueError(f"PPOConfig.{f} must be > 0, got {getattr(self, f)!r}")
+        for f in ("gae_lambda", "ent_coef", "vf_coef"):
+            if not getattr(self, f) >= 0 or (f == "gae_lambda" and self.gae_lambda > 1):
+                raise ValueError(f"PPOConfig.{f} must be >= 0{' and <= 1' * (f == 'gae_lambda')}"
+                                 f", got {getattr(self, f)!r}")
         if self.gamma is not None and not 0.0 < self.gamma <= 1.0:
             raise ValueError(f"PPOConfig.gamma must be in (0, 1] or None, got {self.gamma!r}")
 

@@ -126,8 +126,8 @@ def _update(env: Any, env_params: Any, cfg: PPOConfig, gamma: float, opt: Any, r
 @functools.partial(jax.jit, static_argnames=("env", "cfg", "gamma"))
 def _train(key: jax.Array, env_params: Any, env: Any, cfg: PPOConfig, gamma: float
            ) -> tuple[Any, dict[str, jax.Array]]:
-    obs_size, num_actions = env_sizes(env.value, env_params)
     e = env.value
+    obs_size, num_actions = env_sizes(e, env_params)
     k_init, k_reset, k_train = jax.random.split(key, 3)
     params = nets.init(k_init, obs_size, num_actions, cfg.hidden)
     opt = _optimizer(cfg)
