@@ -143,6 +143,8 @@ def test_save_load_round_trip_and_bad_files(tmp_path):
         ppo.load_params(tmp_path / "other.npz")
     with pytest.raises(ValueError, match="3 actions but the model has 13"):
         ppo.ppo_planner(q).init(None, pj.make("rocksample-7-8"), None)
+    with pytest.raises(ValueError, match="3 actions but the model has 13"):
+        pj.make_solver("ppo", pj.make("rocksample-7-8"), {"params_file": str(path)})
 
 
 @pytest.fixture(scope="module")

@@ -201,12 +201,13 @@ def _search3d_random(model, cfg):
 
 
 def _ppo(model, cfg):
-    from pomdpjax.solvers.ppo import load_params, ppo_planner
+    from pomdpjax.solvers.ppo import check_params, load_params, ppo_planner
 
     if cfg.params_file is None:
         raise ValueError("ppo needs params_file: the .npz that pomdpjax.solvers.ppo.save_params "
                          "wrote (benchmarks/rl.py --save PATH trains and writes one)")
     params, _ = load_params(cfg.params_file)
+    check_params(params, model)
     return ppo_planner(params, greedy=cfg.greedy)
 
 

@@ -28,10 +28,10 @@ from __future__ import annotations
 
 from pomdpjax.solvers.ppo import nets
 from pomdpjax.solvers.ppo.core import Batch, PPOConfig, gae, ppo_config, ppo_loss
-from pomdpjax.solvers.ppo.planner import (load_params, null_observation, policy_features,
-                                          ppo_planner, save_params)
+from pomdpjax.solvers.ppo.planner import (check_params, load_params, null_observation,
+                                          policy_features, ppo_planner, save_params)
 from pomdpjax.solvers.ppo.loop import env_sizes, policy_env, train
 
 __all__ = ["PPOConfig", "ppo_config", "gae", "ppo_loss", "Batch", "policy_env", "env_sizes",
-           "train", "ppo_planner", "policy_features", "null_observation", "save_params",
-           "load_params", "nets"]
+           "train", "ppo_planner", "check_params", "policy_features", "null_observation",
+           "save_params", "load_params", "nets"]

@@ -12,7 +12,8 @@ import numpy as np
 from pomdpjax.policies import Planner
 from pomdpjax.solvers.ppo import nets
 
-__all__ = ["ppo_planner", "policy_features", "null_observation", "save_params", "load_params"]
+__all__ = ["ppo_planner", "check_params", "policy_features", "null_observation", "save_params",
+           "load_params"]
 
 _FORMAT = "pomdpjax-ppo-1"
 
@@ -49,7 +50,8 @@ def null_observation(model: Any) -> Any:
     return _spaces(model)[0].zeros()
 
 
-def _check_sizes(params: nets.Params, model: Any) -> None:
+def check_params(params: nets.Params, model: Any) -> None:
+    """``ValueError`` unless ``params`` take this model's policy input and actions."""
     d = int(params["embed"]["w"].shape[0])
     a = int(params["actor"]["w2"].shape[1])
     if a != model.num_actions:
@@ -72,7 +74,7 @@ def ppo_planner(params: nets.Params, greedy: bool = True, name: str = "ppo") -> 
     """
     def init(key, model, belief):
         del key, belief
-        _check_sizes(params, model)
+        check_params(params, model)
         return {"h": nets.initial_hidden(params), "obs": null_observation(model),
                 "prev_action": jnp.int32(0), "first": jnp.bool_(True)}
 
