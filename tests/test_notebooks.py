@@ -186,9 +186,24 @@ def check_04_gradient_planning(res: dict, nb) -> None:
     assert len(images_of(nb)) >= 4
 
 
+def check_05_ppo(res: dict, nb) -> None:
+    t, r = res["tiger"], res["rocksample"]
+    # the uniformly random policy's exact Tiger return over 100 steps: each step's
+    # expected reward is (-1 - 100 + 10) / 3 whatever the state, discounted by 0.95
+    exact_random = -(91.0 / 3.0) * (1.0 - 0.95 ** 100) / 0.05
+    assert abs(t["random"]["mean"] - exact_random) < 4 * t["random"]["stderr"]
+    for name in ("ppo", "full"):                  # the optimal value (19.37) bounds any policy
+        assert t[name]["mean"] <= 19.37 + 4 * t[name]["stderr"] + 1e-6, name
+    assert t["full"]["mean"] > 17.43 - 4 * t["full"]["stderr"] and t["full"]["episodes"] >= 1000
+    assert t["ppo"]["mean"] > t["random"]["mean"] + 200
+    assert t["train_last"] > t["train_first"] + 250
+    assert r["ppo"]["mean"] > r["random"]["mean"]
+    assert len(images_of(nb)) >= 1
+
+
 CHECKS = {"01_tiger": check_01_tiger, "02_object_search": check_02_object_search,
           "03_robot_search_3d": check_03_robot_search_3d,
-          "04_gradient_planning": check_04_gradient_planning}
+          "04_gradient_planning": check_04_gradient_planning, "05_ppo": check_05_ppo}
 
 
 def test_notebooks_exist():
