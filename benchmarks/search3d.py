@@ -102,7 +102,7 @@ def mjx_worlds(scene: str, seeds: int, far: float | None = None, occlusion: bool
     return stack(envs), stack(agents), agents[0]
 
 
-def policy(name: str, sims: int, agent0):
+def policy(name: str, sims: int, agent0, preferred_visits: int = 200):
     from pomdpjax.envs.search3d import baselines
     from pomdpjax.solvers.pouct import pouct
 
@@ -119,7 +119,7 @@ def policy(name: str, sims: int, agent0):
         from pomdpjax.envs.search3d.heuristic import coverage_pouct
 
         return coverage_pouct(num_sims=sims, max_depth=DEPTH, exploration_const=C,
-                              discount=GAMMA, reuse_tree=True)
+                              discount=GAMMA, reuse_tree=True, preferred_visits=preferred_visits)
     if name == "greedy":
         return baselines.greedy_policy(agent0, find_threshold=0.99)
     return baselines.random_legal_policy()
@@ -134,7 +134,7 @@ def run_cell(n: int, k: int, name: str, args, models) -> dict:
 
     env_s, ag_s, agent0 = models
     b0 = jax.vmap(ObjectHistograms.from_model)(ag_s)
-    pl = policy(name, args.sims, agent0)
+    pl = policy(name, args.sims, agent0, args.preferred_visits)
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(args.seed), i))(
         np.arange(args.seeds))
     run = jax.jit(jax.vmap(lambda key, e, a, b: pj.run_episode(key, e, a, b, pl, args.max_steps)))
@@ -168,6 +168,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0, help="episode key seed")
     p.add_argument("--mjx", default=None, choices=("small", "large"),
                    help="run the MJX scene search3d-mjx-SCENE instead of --grid")
+    p.add_argument("--preferred-visits", type=int, default=200,
+                   help="pouct-coverage: prior visits of the greedy action at a new node")
     p.add_argument("--far", type=float, default=None,
                    help="far plane in voxels (default: the grid's 3, 4, 7 for n = 4, 8, 16; "
                         "the MJX scene's own)")
@@ -181,6 +183,8 @@ def parse_args(argv=None):
     bad = [c for c in args.policies if c not in POLICIES]
     if bad:
         p.error(f"--policies: unknown {bad}; expected a subset of {list(POLICIES)}")
+    if args.preferred_visits < 0:
+        p.error("--preferred-visits must be >= 0")
     for name in ("seeds", "sims", "max_steps", "cores"):
         if getattr(args, name) <= (1 if name == "seeds" else 0):
             p.error(f"--{name.replace('_', '-')} must be a positive integer"
