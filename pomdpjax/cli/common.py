@@ -54,8 +54,10 @@ def positive_float(name: str) -> Callable[[str], float]:
 
 
 def is_file_env(name: str) -> bool:
-    """``name`` designates a model file (``.pomdp`` / ``.pomdpx`` or a path)."""
-    return name.endswith((".pomdp", ".pomdpx")) or os.path.sep in name
+    """``name`` designates a model file (:func:`pomdpjax.models.io.is_model_path`)."""
+    from pomdpjax.models.io import is_model_path
+
+    return is_model_path(name)
 
 
 def is_import_path(name: str) -> bool:

@@ -206,12 +206,12 @@ def make(name_or_path: str, **kwargs: Any) -> GymEnv:
       ValueError: an unknown registry name (listing the valid ones).
       FileNotFoundError: a model file path that does not exist.
     """
+    from pomdpjax.models import io as model_io
+
     name = str(name_or_path)
-    if name.endswith((".pomdp", ".pomdpx")) or os.path.sep in name:
+    if model_io.is_model_path(name):
         if not os.path.isfile(name):
             raise FileNotFoundError(f"make(name_or_path): no model file at {name!r}")
-        from pomdpjax.models import io as model_io
-
         return GymEnv(model_io.load_model(name, **kwargs), name=os.path.basename(name))
     from pomdpjax import envs
 

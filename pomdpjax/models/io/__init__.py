@@ -13,8 +13,14 @@ from typing import Any
 from pomdpjax.models.io.cassandra import read_pomdp, write_pomdp
 from pomdpjax.models.io.common import DENSE_LIMIT, PomdpParseError
 
-__all__ = ["load_model", "read_pomdp", "write_pomdp", "read_pomdpx", "read_policy", "write_policy",
+__all__ = ["load_model", "is_model_path", "read_pomdp", "write_pomdp", "read_pomdpx", "read_policy", "write_policy",
            "PomdpParseError", "DENSE_LIMIT"]
+
+
+def is_model_path(name: str) -> bool:
+    """``name`` designates a model file (``.pomdp`` / ``.pomdpx``, or any path with
+    a separator) rather than a registry name."""
+    return name.endswith((".pomdp", ".pomdpx")) or os.path.sep in name
 
 
 def load_model(path: Any, renormalize: bool = False, **kwargs: Any):
