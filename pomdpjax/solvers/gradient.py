@@ -123,6 +123,12 @@ def moves_from_params(theta: jax.Array, max_move: float) -> jax.Array:
     return max_move * jnp.tanh(theta)
 
 
+def _params_from_moves(moves: jax.Array, max_move: float) -> jax.Array:
+    """The ``theta`` of :func:`moves_from_params` for ``moves`` (clipped just inside
+    the box, where ``arctanh`` is finite)."""
+    return jnp.arctanh(jnp.clip(moves / max_move, -0.999, 0.999))
+
+
 def _action(move: jax.Array) -> jax.Array:
     """float32[3] continuous LightDark move ``(dx, dy, stop=0)``."""
     return jnp.concatenate([move, jnp.zeros((1,), move.dtype)])
@@ -225,7 +231,7 @@ def optimize_plan(model: LightDark, belief: Gaussian,
         theta0 = _straight_params(model, mean, cfg.horizon)
     else:
         u0 = _check_moves(init_moves, cfg.horizon, "init_moves")
-        theta0 = jnp.arctanh(jnp.clip(u0 / model.max_move, -0.999, 0.999))
+        theta0 = _params_from_moves(u0, model.max_move)
     return _optimize(model, mean, cov, theta0, cfg, n)
 
 
@@ -283,7 +289,7 @@ def open_loop_planner(cfg: GradientPlanConfig = GradientPlanConfig(),
             moves, _ = optimize_plan(model, belief, cfg)
         else:
             moves = initial_moves
-        theta = jnp.arctanh(jnp.clip(moves / model.max_move, -0.999, 0.999))
+        theta = _params_from_moves(moves, model.max_move)
         return theta, _adam(cfg).init(theta), jnp.zeros((), jnp.int32)
 
     def plan(key, model, belief, state):
