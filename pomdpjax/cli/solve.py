@@ -2,7 +2,8 @@
 
 Solves a model offline and prints the value at the initial belief: the lower and
 upper bound where the method gives them (``null`` in JSON where it does not), the
-wall time and the compile time inside it. ``--out PATH`` saves the policy
+wall time and the compile time inside it, and (PBVI) the number of XLA programs
+the solve built, compiled or loaded from the persistent compilation cache. ``--out PATH`` saves the policy
 (``.npz``, or SARSOP ``.policy``).
 
 ``MODEL`` is a ``.pomdp`` / ``.pomdpx`` file, a registered environment name (which
@@ -151,5 +152,8 @@ def _table(file: str, solver: str, res: Any, wall: float) -> str:
             ("wall s", f"{wall:.2f}")]
     if "compile_s" in res.info:
         rows.append(("compile s (in wall s)", f"{res.info['compile_s']:.2f}"))
+    if "programs" in res.info:
+        rows.append(("programs built (from cache)",
+                     f"{res.info['programs']} ({res.info.get('programs_cached', 0)})"))
     w = max(len(r[0]) for r in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)

@@ -77,7 +77,8 @@ Layout (the package's names are its public surface; the modules are internal):
 - :mod:`.bounds`: the blind-policy vectors, the FIB lookahead and the sawtooth rounds;
 - :mod:`.structure`: the model's structure (transition groups, observations per
   state, successor and predecessor lists);
-- :mod:`.buffers`: the vector set, its archive and the device buffers.
+- :mod:`.buffers`: the vector set, its archive and the device buffers;
+- :mod:`.compiles`: :class:`CompileCount`, the programs a solve builds.
 """
 from __future__ import annotations
 
@@ -85,12 +86,13 @@ import jax
 
 from pomdpjax.solvers.pbvi import kernels as _kernels
 from pomdpjax.solvers.pbvi.bounds import blind_lower_bound
+from pomdpjax.solvers.pbvi.compiles import CompileCount
 from pomdpjax.solvers.pbvi.driver import DEFAULT_TIME_LIMIT, pbvi
 from pomdpjax.solvers.pbvi.expansion import default_max_beliefs
 from pomdpjax.solvers.pbvi.structure import observations_per_state, transition_groups
 
 __all__ = ["pbvi", "DEFAULT_TIME_LIMIT", "blind_lower_bound", "point_backup",
-           "default_max_beliefs", "transition_groups", "observations_per_state"]
+           "default_max_beliefs", "transition_groups", "observations_per_state", "CompileCount"]
 
 #: :func:`pomdpjax.solvers.pbvi.kernels.point_backup` as one program (its static
 #: sizes as static arguments).

@@ -13,6 +13,7 @@ from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, SolveClock
 from pomdpjax.solvers.pbvi.bounds import (MAX_CORNER_STATES, UPPER_K, UPPER_START_S,
                                           blind_lower_bound, lookahead_upper, sequential_upper,
                                           tighten_upper, upper_k)
+from pomdpjax.solvers.pbvi.compiles import CompileCount
 from pomdpjax.solvers.pbvi.buffers import (VectorArchive, belief_buffer, capacity, dedupe,
                                            pad_set, split_key, support_buffer, transpose,
                                            zero_rows)
@@ -175,12 +176,16 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       ``support`` and ``obs_support`` (the static sizes of the last backups,
       ``None``: dense), ``upper_kind`` (``"sawtooth"`` or ``"fib+lookahead"``),
       ``upper_points`` and ``upper_s`` (the sawtooth's points and solving
-      seconds), ``compile_s`` (seconds of the run spent compiling).
+      seconds), ``compile_s`` (seconds of the run spent compiling),
+      ``programs`` (XLA programs the run built: compiled, or loaded from the
+      persistent compilation cache; :class:`CompileCount`), ``programs_cached``
+      (of those, the ones loaded) and ``programs_by_function`` (``{jitted
+      function: programs}``).
     """
     tl = check_settings(time_limit, num_trajectories, sweeps_per_expansion, batch, max_sweeps,
                         max_beliefs, upper_share, upper_trajectories, policy_vectors, upper_bound,
                         eps_random, p_upper)
-    with SolveClock() as clock:
+    with SolveClock() as clock, CompileCount() as programs:
         run = Run(model, tl, clock, seed=seed, max_beliefs=max_beliefs,
                   num_trajectories=num_trajectories, depth=depth,
                   sweeps_per_expansion=sweeps_per_expansion, batch=batch,
@@ -200,7 +205,10 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             run.sweep()
             if run.stalled():
                 break
-        return run.result(policy_vectors)
+        res = run.result(policy_vectors)
+    res.info.update(programs=programs.programs, programs_cached=programs.cached,
+                    programs_by_function=programs.by_function())
+    return res
 
 
 def check_settings(time_limit: Any, num_trajectories: Any, sweeps_per_expansion: Any, batch: Any,

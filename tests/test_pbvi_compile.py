@@ -1,0 +1,79 @@
+"""How many XLA programs a PBVI solve builds (issue 37: a solve compiles a
+handful of programs, not dozens).
+
+Each solve runs after ``jax.clear_caches()``, so every program it needs is
+built again in this process (compiled, or loaded from the session's persistent
+cache: both count), and is bounded by iterations (``max_sweeps``), not seconds.
+The bounds below are the counts measured on these runs plus a small margin; a
+change that makes the kernels' shapes vary with the sets' sizes again (one
+program per capacity) exceeds them.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pomdpjax.models.io import load_model
+from pomdpjax.solvers.pbvi import CompileCount, pbvi
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "pomdp"
+
+#: The most programs a solve below may build (measured count + margin).
+MAX_PROGRAMS_TIGER = 24
+MAX_PROGRAMS_HALLWAY = 22
+
+
+def _file(name: str) -> Path:
+    p = DATA / name
+    if not p.exists():
+        pytest.skip(f"{p} not present")
+    return p
+
+
+def test_compile_count_counts_each_new_shape_once():
+    """The counter against a known truth: a fresh jitted function called at
+    three shapes, then at one of them again, builds exactly three programs."""
+    f = jax.jit(lambda x: jnp.sin(x) * 2.0 + 1.0)
+    with CompileCount() as cc:
+        for n in (3, 5, 7, 5):
+            jax.block_until_ready(f(np.ones((n,), np.float32)))   # host inputs: no eager op
+    assert cc.programs == 3, cc.by_function()
+    assert 0 <= cc.cached <= cc.programs and cc.compiled == cc.programs - cc.cached
+    assert sum(cc.by_function().values()) == 3
+    with CompileCount() as cc2:
+        jax.block_until_ready(f(np.ones((3,), np.float32)))   # in-memory cache: none built
+    assert cc2.programs == 0
+
+
+def test_tiger_solve_builds_a_bounded_number_of_programs():
+    """Tiger to its bounds' meeting (the sawtooth upper bound on): the lower
+    bound reaches the optimum 19.3714 (Kaelbling et al.; SARSOP's converged
+    value, REFERENCE.md) and the solve builds at most ``MAX_PROGRAMS_TIGER``
+    programs; ``info`` reports the count and its split per function."""
+    m = load_model(_file("Tiger.pomdp"))
+    jax.clear_caches()
+    res = pbvi(m, time_limit=1e6, max_sweeps=40, seed=0)
+    info = res.info
+    assert res.lower == pytest.approx(19.3714, abs=0.01)
+    assert res.lower <= res.upper + 1e-4
+    assert info["programs"] == sum(info["programs_by_function"].values())
+    assert 0 <= info["programs_cached"] <= info["programs"]
+    assert info["programs"] > 0                    # the caches were cleared: it built some
+    assert info["programs"] <= MAX_PROGRAMS_TIGER, info["programs_by_function"]
+
+
+def test_hallway_solve_builds_a_bounded_number_of_programs():
+    """Hallway (60 states, 21 observations), a few sweeps with the FIB upper
+    bound (a path that depends on the seed alone): at most
+    ``MAX_PROGRAMS_HALLWAY`` programs while the vector set grows through its
+    capacities."""
+    m = load_model(_file("Hallway.pomdp"))
+    jax.clear_caches()
+    res = pbvi(m, time_limit=1e6, max_sweeps=6, seed=0, upper_bound="fib")
+    assert res.iterations == 6
+    assert np.isfinite(res.lower) and res.lower <= res.upper
+    assert res.info["programs"] <= MAX_PROGRAMS_HALLWAY, res.info["programs_by_function"]
