@@ -165,8 +165,8 @@ def belief_buffer(buf: jax.Array | None, n_dev: int, pending: list, b0: np.ndarr
     ``pending``: the beliefs added since the last call, as ``(src, rows)``
     pairs (float32[..., S] on device, int[n] of its rows), in order; each row is
     normalised and written in place after the last, in one update per pair
-    (padded to a power-of-two count, at least 64, so the update compiles a few
-    times per run). The list is emptied. The beliefs stay on the device: the
+    (padded to a power of two at least ``src``'s row count and 64, so the update
+    compiles once per source shape). The list is emptied. The beliefs stay on the device: the
     expansion's float32[H, K, S] trajectories are written straight from its
     output, so a sweep neither rebuilds and uploads the whole buffer (1,600 x
     12,800 floats on RockSample_7_8) nor copies each expansion's new beliefs to
@@ -182,7 +182,8 @@ def belief_buffer(buf: jax.Array | None, n_dev: int, pending: list, b0: np.ndarr
         rows = np.asarray(rows, np.int64)
         if rows.size == 0:
             continue
-        dst = new_rows(n_dev, n_dev + rows.size, cap)
+        # as wide as ``src`` has rows: one width per source shape, so one program
+        dst = new_rows(n_dev, n_dev + rows.size, cap, int(np.prod(src.shape[:-1])))
         at = np.zeros(dst.shape[0], np.int32)
         at[:rows.size] = rows
         buf = put_beliefs(buf, device_array(dst, dst.dtype), src, device_array(at, np.int32))
@@ -204,11 +205,12 @@ def broadcast_rows(row: jax.Array, n: int) -> jax.Array:
     return jnp.broadcast_to(row, (n,) + row.shape)
 
 
-def new_rows(n_old: int, n_new: int, cap: int) -> np.ndarray:
+def new_rows(n_old: int, n_new: int, cap: int, minimum: int = 64) -> np.ndarray:
     """int32[W]: the rows ``n_old:n_new``, padded with ``cap`` (past the end:
-    dropped) to a power-of-two count of at least 64, so that the in-place
-    updates compile a few times per run."""
-    idx = np.full(max(64, 1 << (n_new - n_old - 1).bit_length()), cap, np.int32)
+    dropped) to a power-of-two count of at least ``minimum`` (and 64), so that
+    the in-place updates compile a few times per run."""
+    width = max(64, 1 << (max(n_new - n_old, int(minimum)) - 1).bit_length())
+    idx = np.full(width, cap, np.int32)
     idx[:n_new - n_old] = np.arange(n_old, n_new)
     return idx
 

@@ -325,8 +325,8 @@ class Run:
         self.q_up = fib.policy.alphas
         self.upper = min(float(fib.upper), float(lookahead_upper(model, self.b0_j, self.q_up)))
         # each belief's width (:func:`widths_of`): it sizes the supports
-        w0, k0 = widths_and_keys(model, self.b0_j)
-        self.widths = [int(np.asarray(w0)[0])]   # one per belief
+        w0, k0 = self.host_widths_and_keys(b0[None])[:2]
+        self.widths = [int(w0[0])]   # one per belief
         self.max_support = self.widths[0]
         self.support = support_bucket(self.max_support, S) if self.sparse_beliefs else None
         if upper_bound == "auto":
@@ -345,6 +345,33 @@ class Run:
             self.corner_support = support_bucket(
                 int(max_pred_support(model, device_array(eye, np.float32))), S)
         return k0
+
+    def host_widths_and_keys(self, rows: np.ndarray) -> tuple:
+        """:func:`widths_and_keys` of host beliefs ``rows`` float32[n, S], in
+        blocks of the expansion's shape ``[depth, num_trajectories, S]`` (the
+        last padded with copies of ``b0``), so that ``b0``, the initial beliefs
+        and every expansion share one program (and the belief buffer's update,
+        :func:`put_beliefs`, one source shape). Where a block would exceed
+        2^24 entries (the largest models) the rows go as one array instead.
+        Returns ``(widths int[n], keys uint32[n, 2], [(block on device, rows
+        used)])``."""
+        S, n = self.S, rows.shape[0]
+        H, K = self.depth, self.num_trajectories
+        if H * K * S > 1 << 24:
+            src = device_array(rows, np.float32)
+            w, k = widths_and_keys(self.model, src)
+            return np.asarray(w), np.asarray(k), [(src, n)]
+        ws, ks, blocks = [], [], []
+        for lo in range(0, n, H * K):
+            part = rows[lo:lo + H * K]
+            block = np.broadcast_to(self.b0, (H * K, S)).copy()
+            block[:part.shape[0]] = part
+            src = device_array(block.reshape(H, K, S), np.float32)
+            w, k = widths_and_keys(self.model, src)
+            ws.append(np.asarray(w)[:part.shape[0]])
+            ks.append(np.asarray(k)[:part.shape[0]])
+            blocks.append((src, part.shape[0]))
+        return np.concatenate(ws), np.concatenate(ks), blocks
 
     def min_capacity(self, num_obs: int) -> int:
         """The smallest vector capacity: as large as keeps one batch's backup near
@@ -378,9 +405,11 @@ class Run:
         self.key = jax.random.key(seed)
         init = initial_beliefs(model, self.b0_j, self.max_b, root_children, corner_beliefs)
         if init.shape[0]:
-            init_j = device_array(init, np.float32)
-            iw, ik = widths_and_keys(model, init_j)
-            self.add_beliefs(np.asarray(ik), init_j, np.arange(init.shape[0]), np.asarray(iw))
+            iw, ik, blocks = self.host_widths_and_keys(init)
+            at = 0
+            for block, n in blocks:
+                self.add_beliefs(ik[at:at + n], block, np.arange(n), iw[at:at + n])
+                at += n
         # b0's support only (RockSample_7_8: 256 of 12,800 states), in float64
         self.b0_nz = np.flatnonzero(self.b0)
         self.b0_p = self.b0[self.b0_nz].astype(np.float64)
@@ -569,8 +598,11 @@ class Run:
         lsup = self.lsup
         with_root = lsup is None or self.widths[0] <= lsup
         rows_tb = (ok.shape[0] + with_root) * ok.shape[1]
-        if self.traj_out is not None and self.traj_out[0].shape[0] != rows_tb:
-            self.traj_out = None
+        if self.traj_out is None or self.traj_out[0].shape[0] != rows_tb:
+            # fresh buffers uploaded, not made on device: the backup then has
+            # one signature (``out`` given) from its first call, one program
+            self.traj_out = (device_array(np.zeros((rows_tb, self.S), np.float32), np.float32),
+                             device_array(np.zeros(rows_tb, np.int32), np.int32))
         buf_a, buf_u = trajectory_backup(self.model, new_b, ok, self.al_pad, self.ac_pad,
                                          support=lsup, obs_support=self.obs_support,
                                          groups=self.groups, obs_per_state=self.obs_k,
