@@ -277,6 +277,8 @@ def test_ros_episode_equals_in_process_with_a_dropped_observation(ros, reference
     assert f"dropping the observation of step {DROP}" in env_text
     assert f"action for step {DROP} again: re-sending its observation" in env_text
     assert env.poll() is None                                 # the environment keeps serving
+    os.killpg(env.pid, signal.SIGINT)                         # ... until ROS shuts it down
+    assert _wait(env, env_log, timeout=60) == 0, env_log.read_text()[-3000:]
     # the node's python: the venv's numpy and jax, rospy wherever it was found
     line = next(x for x in text.splitlines() if "modules: numpy " in x)
     assert f"numpy {np.__file__}," in line and f"jax {jax.__file__}," in line
@@ -297,6 +299,11 @@ def test_ros_malformed_observations_are_logged_and_ignored(ros, tmp_path):
         ros.start(f"t2_pub{i}", ["rostopic", "pub", "/t2/observation", "std_msgs/String",
                                  f"data: '{m}'"])
     ros.wait_for_publishers("/t2/observation", len(msgs))
+    stopped = tmp_path / "t2_stop.json"                       # an agent that ROS shuts down
+    stop, stop_log = ros.node("agent_node", "t2_stop", env="tiger", solver="random",
+                              obs_timeout=60.0, connect_timeout=0.1, result_path=str(stopped),
+                              action_topic="/t2s/action", observation_topic="/t2s/observation",
+                              belief_topic="/t2s/belief")
     result = tmp_path / "t2.json"
     agent, log = ros.node("agent_node", "t2_agent", env="tiger", solver="random",
                           max_steps=5, obs_timeout=2.0, max_retries=1, connect_timeout=0.1,
@@ -313,6 +320,13 @@ def test_ros_malformed_observations_are_logged_and_ignored(ros, tmp_path):
     assert "no observation for step 0 after 2 publications" in text
     rec = json.loads(result.read_text())
     assert rec["status"] == "no_observation" and rec["steps"] == 0 and rec["beliefs"] == []
+    for _ in range(1500):                                     # 0.1 s polls, bounded
+        if "step 0: published action" in stop_log.read_text() or stop.poll() is not None:
+            break
+        time.sleep(0.1)
+    os.killpg(stop.pid, signal.SIGINT)                        # a shutdown request while waiting
+    assert _wait(stop, stop_log, timeout=60) == 0, stop_log.read_text()[-3000:]
+    assert json.loads(stopped.read_text())["status"] == "shutdown"
 
 
 @needs_ros

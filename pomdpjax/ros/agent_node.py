@@ -133,6 +133,9 @@ def run(rospy: Any, String: Any, p: dict, agent: Any) -> tuple[int, dict]:
     rec = {"actions": [], "rewards": [], "observations": [], "beliefs": [], "steps": 0,
            "return": 0.0, "terminated": False, "status": "done"}
     for t in range(p["max_steps"]):
+        if rospy.is_shutdown():
+            rec["status"] = "shutdown"
+            break
         a, s_planned, _, _ = agent.plan(t, s)
         item = _exchange(rospy, String, pub, inbox, p, t, a)
         if item is None:
