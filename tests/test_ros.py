@@ -143,6 +143,32 @@ def test_env_server_steps_once_per_step(tiger_loops, reference):
         assert int(g[1]) == int(ref["observations"][g[0]]) and g[2] == ref["rewards"][g[0]]
 
 
+def test_terminal_states_end_the_episode_as_the_runner_ends_it():
+    """RockSample(4, 2) driven east exits (a terminal state) after a few moves: the
+    host-stepped episode stops there with the runner's steps and rewards, and the
+    environment node answers the next step with a null observation."""
+    from pomdpjax.envs.rocksample import EAST, RockBelief
+
+    model = pj.make("rocksample-4-2")
+    key = rl.episode_key(0)
+    agent = rl.AgentLoop(key, model, RockBelief.from_model(model),
+                         pj.fixed_sequence_policy([EAST]))
+    env = rl.EnvLoop(key, model)
+    ref = rl.reference_episode(agent, env, 10)
+    ep = pj.run_episode(key, model, model, agent.belief0, agent.planner, 10)
+    assert ref["terminated"] and bool(ep.terminated) and ref["steps"] == int(ep.steps) < 10
+    assert ref["rewards"] == np.asarray(ep.rewards)[:ref["steps"]].tolist()
+    assert ref["rewards"][-1] == 10.0                         # the exit's reward
+    sent = []
+    server = EnvServer(env, sent.append, lambda lvl, t: None)
+    for t in range(ref["steps"] + 1):
+        server.on_action(encode_action(t, EAST))
+    struct = rl.observation_structure(model)
+    got = [decode_observation(m, struct) for m in sent]
+    assert [g[2] for g in got[:-1]] == ref["rewards"] and got[-2][3] is True
+    assert got[-1][0] == ref["steps"] and got[-1][1] is None and got[-1][3] is True
+
+
 def test_builders_name_what_is_wrong():
     key = rl.episode_key(0)
     cases = [(("nosuchenv", "pouct", {}), "env", "nosuchenv"),
