@@ -23,7 +23,7 @@ from pomdpjax.solvers.pbvi import CompileCount, pbvi
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "pomdp"
 
 #: The most programs a solve below may build (measured count + margin).
-MAX_PROGRAMS_TIGER = 19
+MAX_PROGRAMS_TIGER = 18
 MAX_PROGRAMS_HALLWAY = 16
 
 

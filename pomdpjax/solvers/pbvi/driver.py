@@ -336,6 +336,7 @@ class Run:
         self.saw = UpperPoints(self.q_up) if upper_bound == "sawtooth" else None
         self.upper_s = 0.0         # seconds spent on sawtooth backups
         self.upper_from = None     # they are budgeted from the first sweep's end (>= 2 s)
+        self.sim_bound = None      # the bound the expansion's last simulation took
         # the upper backups' last rows: b0, then every point mass up to MAX_CORNER_STATES
         self.corner_support = None
         self.upper_tail = device_array(b0[None], np.float32)
@@ -534,6 +535,13 @@ class Run:
         self.n_up = min(self.upper_trajectories, self.num_trajectories)
         tu = self.clock.elapsed()
         self.bound = bound = self.saw.bound() if self.tighten else None
+        if self.saw is not None:
+            # the last packed bound when the round is not due: the simulation
+            # then skips its guided branch (``guided`` False) in the same
+            # program as a guided call (one program, not two)
+            if bound is not None or self.sim_bound is None:
+                self.sim_bound = bound if bound is not None else self.saw.bound()
+            bound = self.sim_bound
         kk = upper_k(self.support, self.S)
         # the set transposed once, for the simulation's and the trajectory
         # backup's row gathers (rather than by each: a transpose of
@@ -543,10 +551,12 @@ class Run:
             self.model, k, (self.al_pad, self.ac_pad), self.q_up, self.b0_j,
             np.float32(self.eps_random), np.float32(self.p_upper),
             num_traj=self.num_trajectories, depth=self.depth, bound=bound,
-            num_guided=self.n_up if self.tighten else 0, support=self.support, k=kk,
-            sequential=self.tighten and sequential_upper(self.model, self.n_up,
-                                                         bound.num_points, self.support or kk),
-            lower_set_t=self.al_pad_t)
+            num_guided=self.n_up if bound is not None else 0, support=self.support, k=kk,
+            sequential=bound is not None and sequential_upper(self.model, self.n_up,
+                                                              bound.num_points,
+                                                              self.support or kk),
+            lower_set_t=self.al_pad_t,
+            guided=None if bound is None else device_array(self.tighten, bool))
         if self.tighten:
             jax.block_until_ready(out[0])
             self.upper_s += self.clock.elapsed() - tu

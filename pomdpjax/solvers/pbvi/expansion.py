@@ -21,7 +21,8 @@ from pomdpjax.solvers.sawtooth import Sawtooth, sawtooth_values, upper_q
 def simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
                      num_traj: int, depth: int, bound: Sawtooth | None = None,
                      num_guided: int = 0, support: int | None = None, k: int | None = None,
-                     sequential: bool = False, lower_set_t: jax.Array | None = None):
+                     sequential: bool = False, lower_set_t: jax.Array | None = None,
+                     guided: jax.Array | None = None):
     """Step-major: float32[depth, num_traj, S] beliefs along forward-simulated
     trajectories, bool[depth, num_traj] "is a live belief" flags, and
     int32[depth, num_traj] the number of observations of non-zero probability
@@ -36,7 +37,11 @@ def simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
     ``P(o) (V_up - V_lo)(b^{a,o})``, sampled rather than maximised so that the
     guided trajectories differ), so the upper backups along them tighten the
     bound where it matters at ``b0`` (``support``, ``k``, ``sequential``: as in
-    :func:`~pomdpjax.solvers.sawtooth.upper_q`)."""
+    :func:`~pomdpjax.solvers.sawtooth.upper_q`). ``guided``: ``None``, or a
+    traced bool: where False the first ``num_guided`` trajectories follow the
+    plain rule too (their HSVI branch is skipped by ``lax.cond``), so that a
+    run with the sawtooth on calls one program whether or not its round is
+    due."""
     O = jnp.asarray(model.O, jnp.float32)
     term = terminal_mask(model)
     A = model.num_actions
@@ -78,9 +83,17 @@ def simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
         if a_up is None:
             a_up = argmax(b @ q_upper.T)
         if G:
-            a_hsvi = argmax(upper_q(model, bound, b[:G], support, sequential, k))
-            a_low = a_low.at[:G].set(a_hsvi)
-            a_up = a_up.at[:G].set(a_hsvi)
+            if guided is None:
+                a_hsvi = argmax(upper_q(model, bound, b[:G], support, sequential, k))
+                a_low = a_low.at[:G].set(a_hsvi)
+                a_up = a_up.at[:G].set(a_hsvi)
+            else:
+                a_hsvi = jax.lax.cond(
+                    guided, lambda: argmax(upper_q(model, bound, b[:G], support, sequential,
+                                                   k)).astype(a_low.dtype),
+                    lambda: a_low[:G])
+                a_up = jnp.where(guided, a_up.at[:G].set(a_hsvi.astype(a_up.dtype)), a_up)
+                a_low = a_low.at[:G].set(a_hsvi)
         a_rand = jnp.minimum((u[:, 1] * A).astype(jnp.int32), A - 1)
         a = jnp.where(u[:, 0] < eps_random, a_rand,
                       jnp.where(u[:, 0] < eps_random + p_upper, a_up, a_low)).astype(jnp.int32)
@@ -98,17 +111,20 @@ def simulate_beliefs(model, key, lower_set, q_upper, b0, eps_random, p_upper,
         p_obs = jnp.maximum(jnp.sum(po, axis=1), 0.0)                 # [K, O]
         w = p_obs
         if G:
-            pot = jnp.swapaxes(po[:G], 1, 2)                          # [G, O, S']
-            if support is None:
-                lo = jnp.max(jnp.einsum("gos,ns->gon", pot, alphas), axis=-1)
-                up = sawtooth_values(bound, pot, None, k)
-            else:
-                idx = jax.lax.top_k(pred[:G], support)[1]             # [G, K]
-                lo = jnp.max(rows_dot(jnp.take_along_axis(pot, idx[:, None, :], axis=2),
-                                      idx, alphas_t), axis=-1)
-                up = sawtooth_values(bound, pot, idx)
-            gap = jnp.where(p_obs[:G] > 0, jnp.maximum(up - lo, 0.0), 0.0)   # [G, O]
-            gap = jnp.where(jnp.sum(gap, axis=1, keepdims=True) > 0, gap, p_obs[:G])
+            def weighted_gap():
+                pot = jnp.swapaxes(po[:G], 1, 2)                      # [G, O, S']
+                if support is None:
+                    lo = jnp.max(jnp.einsum("gos,ns->gon", pot, alphas), axis=-1)
+                    up = sawtooth_values(bound, pot, None, k)
+                else:
+                    idx = jax.lax.top_k(pred[:G], support)[1]         # [G, K]
+                    lo = jnp.max(rows_dot(jnp.take_along_axis(pot, idx[:, None, :], axis=2),
+                                          idx, alphas_t), axis=-1)
+                    up = sawtooth_values(bound, pot, idx)
+                gap = jnp.where(p_obs[:G] > 0, jnp.maximum(up - lo, 0.0), 0.0)   # [G, O]
+                return jnp.where(jnp.sum(gap, axis=1, keepdims=True) > 0, gap, p_obs[:G])
+            gap = (weighted_gap() if guided is None
+                   else jax.lax.cond(guided, weighted_gap, lambda: p_obs[:G]))
             w = w.at[:G].set(gap)
         cdf = jnp.cumsum(w, axis=1)
         o = jnp.minimum(jnp.sum(cdf < u[:, 2:3] * cdf[:, -1:], axis=1), p_obs.shape[1] - 1)
