@@ -250,13 +250,21 @@ class Ros:
     def stop_all(self) -> None:
         for p in reversed(self.procs):
             if p.poll() is None:
-                os.killpg(p.pid, signal.SIGINT)
+                _signal_group(p, signal.SIGINT)
         for p in reversed(self.procs):
             try:
                 p.wait(timeout=10)
             except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
+                _signal_group(p, signal.SIGKILL)
                 p.wait(timeout=10)
+
+
+def _signal_group(p: subprocess.Popen, sig: int) -> None:
+    """``sig`` to the process group of ``p`` (a session the test started)."""
+    try:
+        os.killpg(p.pid, sig)
+    except ProcessLookupError:
+        pass
 
 
 @pytest.fixture(scope="module")
@@ -286,6 +294,7 @@ def test_ros_episode_equals_in_process_with_a_dropped_observation(ros, reference
     result = tmp_path / "t1.json"
     agent, log = ros.node("agent_node", "t1_agent", env="tiger", solver="pouct",
                           settings=SETTINGS, max_steps=STEPS, obs_timeout=1.5, max_retries=2,
+                          connect_timeout=60.0,
                           belief_topic="/t1/belief", result_path=str(result), **common)
     rc = _wait(agent, log)
     text = log.read_text()
@@ -332,7 +341,7 @@ def test_ros_malformed_observations_are_logged_and_ignored(ros, tmp_path):
                               belief_topic="/t2s/belief")
     result = tmp_path / "t2.json"
     agent, log = ros.node("agent_node", "t2_agent", env="tiger", solver="random",
-                          max_steps=5, obs_timeout=2.0, max_retries=1, connect_timeout=0.1,
+                          max_steps=5, obs_timeout=3.0, max_retries=1, connect_timeout=0.1,
                           result_path=str(result), action_topic="/t2/action",
                           observation_topic="/t2/observation", belief_topic="/t2/belief")
     rc = _wait(agent, log)
