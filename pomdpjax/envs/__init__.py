@@ -115,5 +115,29 @@ for _size, _n in (("small", 4), ("large", 8)):
                          "torso, pan/tilt camera); the agent plans on the voxel model "
                          "(needs the mjx extra)")
 
+# --- the POMCPOW paper's benchmark problems (see docs/continuous_envs.md); default
+# beliefs: 1000 particles from the initial distribution ---
+from pomdpjax.envs import lasertag as _lasertag  # noqa: E402
+from pomdpjax.envs import simple_lightdark as _simple_lightdark  # noqa: E402
+from pomdpjax.envs import subhunt as _subhunt  # noqa: E402
+from pomdpjax.envs import vdptag as _vdptag  # noqa: E402
+
+register("lasertag", _lasertag.make_lasertag, belief=particles_1000,
+         description="Laser Tag (DESPOT; LaserTag.jl's DESPOTEmu readings), 7 x 11 floor, "
+                     "8 obstacles, 8 laser beams")
+register("simple-lightdark", _simple_lightdark.make_simple_lightdark, belief=particles_1000,
+         description="POMDPModels.jl's SimpleLightDark: integer line -60..60, light at 10, "
+                     "continuous observation, γ = 0.95")
+register("subhunt", _subhunt.make_subhunt, belief=particles_1000,
+         description="SubHunt.jl: 20 x 20 sea, ping / engage, 8 continuous beam readings, "
+                     "γ = 0.99")
+register("vdptag", _vdptag.make_vdptag, belief=particles_1000,
+         description="VDPTag2.jl with cardinal barriers: Van der Pol target, continuous "
+                     "(angle, look) action, 8 continuous beam readings")
+register("vdptag-{n}", lambda n, **kw: _vdptag.make_vdptag(num_angles=n, **kw),
+         belief=particles_1000,
+         description="VDP Tag with 2n discrete actions (n move angles, each with or without "
+                     "the look), for discrete-action tree search")
+
 __all__ = ["list_envs", "list_exact_belief_envs", "list_knowledge_envs", "make", "make_agent",
            "make_belief", "make_exact_belief", "make_knowledge", "register", "make_tiger"]

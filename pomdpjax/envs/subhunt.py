@@ -1,0 +1,274 @@
+"""Sub Hunt: an own ship hunts a submarine that crosses a square sea.
+
+Source followed: SubHunt.jl (Z. Sunberg; ``src/SubHunt.jl``, ``enums.jl``,
+``spaces_and_distributions.jl``, ``transition.jl``, ``observation.jl``), the
+problem of the POMCPOW paper (Sunberg & Kochenderfer, ICAPS 2018). Its constants
+are the defaults here: ``size = 20``, ``ownspeed = 3``, ``kill_radius = 2``,
+``p_aware_kill = 0.6``, ``passive_detect_radius = 3``, ``passive_std = 5``,
+``passive_detected_std = 0.5``, ``active_std = 0.5``, γ = 0.99.
+
+Coordinates are the file's, ``1 .. size`` on each axis. Directions ``0 N (0, +1),
+1 E (+1, 0), 2 S (0, -1), 3 W (-1, 0)``.
+
+* State (:class:`SubState`): own position, target position (``int32[2]`` each),
+  the target's goal direction (``int32`` 0..3), ``aware`` (the target heard a
+  ping) and ``killed`` (the file's ``END_KILL``).
+* Actions (``int32``): ``0..3`` move the own ship ``ownspeed`` cells that way
+  (clamped to the sea), ``4 PING`` (stay; the target becomes aware, the
+  observation is active), ``5 ENGAGE`` (stay; fire).
+* Target: moves towards its goal edge: ``+2 dir`` w.p. 1/2, ``dir + left`` and
+  ``dir + right`` w.p. 1/4 each (clamped). ENGAGE with the target within
+  ``kill_radius`` (Euclidean, before the move) kills it surely when unaware and
+  w.p. ``p_aware_kill`` when aware (otherwise the target moves as usual).
+* Reward: +100 on entering the killed state, else 0.
+* Terminal: killed, or the target on its goal edge (``y == size`` for N,
+  ``x == size`` for E, ``y == 1`` for S, ``x == 1`` for W).
+* Initial state: own ship at ``(round(size / 2),) * 2``, goal uniform, the target
+  uniform along the edge opposite its goal, unaware.
+* Observation ``float32[8]``, one reading per 45° beam (beam ``i`` covers bearings
+  ``(45 i, 45 (i + 1)]`` degrees counter-clockwise from +x; a bearing of 0 is beam
+  7, as the file's ``(0, 2π]`` convention gives). Relative position ``d = target -
+  own``, distance ``|d|``. After PING: the beam holding ``d`` reads
+  ``N(|d|, active_std²)``, the others ``N(size, active_std²)``. Otherwise, within
+  ``passive_detect_radius`` the beam holding ``d`` reads ``N(|d|,
+  passive_detected_std²)`` and every other beam ``N(passive_detect_radius,
+  passive_std²)``; beyond it every beam reads ``N(passive_detect_radius,
+  passive_std²)``.
+
+``obs_key`` bins each reading as SubHunt.jl's ``DSubHuntPOMDP`` does:
+``floor(o_i / obs_bin)`` (``obs_bin`` static, 1.0; :meth:`SubHunt.obs_bins`, clipped
+to ±2^30), and the key is the scalar :func:`hash_bins` of the eight bins, so POMCP /
+PO-UCT branch on binned observations (two distinct bin vectors share a key with
+probability about 2^-32).
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pomdpjax.models.protocol import POMDP, check_action, is_concrete
+from pomdpjax.models.specs import Box
+from pomdpjax.pytree import pytree_dataclass, static_field
+
+__all__ = ["SubHunt", "SubState", "make_subhunt", "beam_index", "hash_bins", "DIRS", "PING", "ENGAGE",
+           "NORTH", "EAST", "SOUTH", "WEST"]
+
+NORTH, EAST, SOUTH, WEST, PING, ENGAGE = 0, 1, 2, 3, 4, 5
+ACTIONS = ("north", "east", "south", "west", "ping", "engage")
+#: int32[4, 2]: the unit step of each direction ``(dx, dy)``.
+DIRS = np.array([[0, 1], [1, 0], [0, -1], [-1, 0]], np.int32)
+_LOG_SQRT_2PI = float(0.5 * np.log(2 * np.pi))
+_KEY_LIMIT = float(2 ** 30)
+
+
+def hash_bins(bins: jax.Array) -> jax.Array:
+    """int32: a 32-bit FNV-1a hash of the int32 vector ``bins`` (wrapping
+    arithmetic), the scalar ``obs_key`` of a binned vector observation. Equal bins
+    give equal keys; distinct bins collide with probability about 2^-32."""
+    words = jax.lax.bitcast_convert_type(jnp.asarray(bins, jnp.int32), jnp.uint32)
+
+    def mix(h, w):
+        return (h ^ w) * jnp.uint32(16777619), None
+
+    h, _ = jax.lax.scan(mix, jnp.uint32(2166136261), words.reshape(-1))
+    return jax.lax.bitcast_convert_type(h, jnp.int32)
+
+
+def beam_index(rel: jax.Array) -> jax.Array:
+    """int32 in [0, 8): the 45° beam holding the bearing of ``rel = (x, y)``.
+
+    Beam ``i`` covers bearings in ``(45 i, 45 (i + 1)]`` degrees, measured
+    counter-clockwise from +x in ``(0, 360]``, so a bearing of exactly 0 (and the
+    zero vector) is beam 7. Decided by sign and magnitude comparisons only, so
+    bearings on a beam edge (integer offsets such as ``(1, 1)`` or ``(0, 2)``) go
+    to the beam the definition says, with no rounding of an ``atan2``.
+    """
+    x, y = rel[0], rel[1]
+    conds = jnp.stack([
+        (x > 0) & (y > 0) & (y <= x),        # (0, 45]
+        (y > 0) & (x >= 0) & (x < y),        # (45, 90]
+        (x < 0) & (y > 0) & (y >= -x),       # (90, 135]
+        (x < 0) & (y >= 0) & (y < -x),       # (135, 180]
+        (x < 0) & (y < 0) & (y >= x),        # (180, 225]
+        (y < 0) & (x <= 0) & (y < x),        # (225, 270]
+        (x > 0) & (y < 0) & (y <= -x),       # (270, 315]
+        jnp.asarray(True),                   # (315, 360] and the zero vector
+    ])
+    return jnp.argmax(conds).astype(jnp.int32)
+
+
+@pytree_dataclass
+class SubState:
+    """A Sub Hunt state.
+
+    Attributes:
+      own: int32[2], the own ship's ``(x, y)`` in ``1 .. size``.
+      target: int32[2], the submarine's ``(x, y)``.
+      goal: int32, the submarine's direction (0 N, 1 E, 2 S, 3 W).
+      aware: bool, the submarine has heard a ping.
+      killed: bool, the submarine is destroyed (terminal).
+    """
+
+    own: jax.Array
+    target: jax.Array
+    goal: jax.Array
+    aware: jax.Array
+    killed: jax.Array
+
+
+@pytree_dataclass
+class SubHunt(POMDP):
+    """Sub Hunt (see the module docstring).
+
+    Attributes (float32 leaves): kill_radius, p_aware_kill, passive_detect_radius,
+    passive_std, passive_detected_std, active_std, kill_reward (100). Static: size
+    (20), ownspeed (3), discount (0.99), obs_bin (1.0).
+    """
+
+    kill_radius: jax.Array
+    p_aware_kill: jax.Array
+    passive_detect_radius: jax.Array
+    passive_std: jax.Array
+    passive_detected_std: jax.Array
+    active_std: jax.Array
+    kill_reward: jax.Array
+    size: int = static_field(default=20)
+    ownspeed: int = static_field(default=3)
+    discount: float = static_field(default=0.99)
+    obs_bin: float = static_field(default=1.0)
+
+    num_actions = 6
+
+    @property
+    def observation_spec(self) -> Box:
+        """``Box((8,), float32)``: eight unbounded beam readings."""
+        return Box((8,), jnp.float32)
+
+    def _clamp(self, pos: jax.Array) -> jax.Array:
+        return jnp.clip(pos, 1, self.size).astype(jnp.int32)
+
+    def reached_goal(self, state: SubState) -> jax.Array:
+        """bool: the target is on its goal edge."""
+        d = jnp.asarray(DIRS)[state.goal]
+        progress = jnp.sum(d * state.target)
+        return jnp.where(jnp.sum(d) == 1, progress == self.size, progress == -1)
+
+    def target_moves(self, state: SubState) -> jax.Array:
+        """int32[3, 2]: the target's three successors (``+2 dir``, ``dir + left``,
+        ``dir + right``), drawn w.p. 1/2, 1/4, 1/4."""
+        dirs = jnp.asarray(DIRS)
+        g = state.goal
+        d, left, right = dirs[g], dirs[(g + 3) % 4], dirs[(g + 1) % 4]
+        return jax.vmap(self._clamp)(state.target + jnp.stack([2 * d, d + left, d + right]))
+
+    def kill_probability(self, state: SubState, action: jax.Array) -> jax.Array:
+        """float32: the chance that ``action`` kills the target from ``state``."""
+        rel = (state.target - state.own).astype(jnp.float32)
+        near = jnp.sqrt(jnp.sum(rel * rel)) <= self.kill_radius
+        pk = jnp.where(state.aware, self.p_aware_kill, 1.0)
+        return jnp.where((jnp.asarray(action) == ENGAGE) & near, pk, 0.0).astype(jnp.float32)
+
+    # ----- generative interface ------------------------------------------------------
+    def init_state(self, key: jax.Array) -> SubState:
+        k_g, k_s = jax.random.split(key)
+        mid = int(np.round(self.size / 2))
+        goal = jax.random.randint(k_g, (), 0, 4, dtype=jnp.int32)
+        start = jax.random.randint(k_s, (), 1, self.size + 1, dtype=jnp.int32)
+        d = jnp.asarray(DIRS)[goal]
+        edge_y = jnp.where(d[1] > 0, 1, self.size)
+        edge_x = jnp.where(d[0] > 0, 1, self.size)
+        target = jnp.where(d[0] == 0, jnp.stack([start, edge_y]), jnp.stack([edge_x, start]))
+        return SubState(jnp.full((2,), mid, jnp.int32), target.astype(jnp.int32), goal,
+                        jnp.asarray(False), jnp.asarray(False))
+
+    def transition(self, key: jax.Array, state: SubState, action: jax.Array) -> SubState:
+        check_action(action, self.num_actions)
+        a = jnp.asarray(action, jnp.int32)
+        k_kill, k_move = jax.random.split(key)
+        move = jnp.asarray(DIRS)[jnp.clip(a, 0, 3)] * self.ownspeed
+        own = jnp.where(a < PING, self._clamp(state.own + move), state.own)
+        aware = state.aware | (a == PING)
+        kill = jax.random.uniform(k_kill) < self.kill_probability(state, a)
+        u = jax.random.uniform(k_move)
+        pick = (u >= 0.5).astype(jnp.int32) + (u >= 0.75).astype(jnp.int32)
+        target = self.target_moves(state)[pick]
+        nxt = SubState(own, target, state.goal, aware, kill)
+        done = self.is_terminal(state)
+        return jax.tree_util.tree_map(lambda old, new: jnp.where(done, old, new), state, nxt)
+
+    def obs_params(self, next_state: SubState, action: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(mean float32[8], std float32[8]) of the beam readings (module docstring)."""
+        rel = (next_state.target - next_state.own).astype(jnp.float32)
+        dist = jnp.sqrt(jnp.sum(rel * rel))
+        ping = jnp.asarray(action) == PING
+        on_beam = (jnp.arange(8) == beam_index(rel)) & (ping | (dist <= self.passive_detect_radius))
+        base_mean = jnp.where(ping, float(self.size), self.passive_detect_radius)
+        base_std = jnp.where(ping, self.active_std, self.passive_std)
+        beam_std = jnp.where(ping, self.active_std, self.passive_detected_std)
+        mean = jnp.where(on_beam, dist, base_mean)
+        std = jnp.where(on_beam, beam_std, base_std)
+        return mean.astype(jnp.float32), std.astype(jnp.float32)
+
+    def observe(self, key: jax.Array, next_state: SubState, action: jax.Array) -> jax.Array:
+        mean, std = self.obs_params(next_state, action)
+        return (mean + std * jax.random.normal(key, (8,), jnp.float32)).astype(jnp.float32)
+
+    def reward(self, state: SubState, action: jax.Array, next_state: SubState) -> jax.Array:
+        """``kill_reward`` on entering the killed state, else 0 (0 from a terminal state)."""
+        check_action(action, self.num_actions)
+        r = jnp.where(next_state.killed & ~state.killed, self.kill_reward, 0.0)
+        return jnp.where(self.is_terminal(state), 0.0, r).astype(jnp.float32)
+
+    def is_terminal(self, state: SubState) -> jax.Array:
+        return jnp.asarray(state.killed, bool) | self.reached_goal(state)
+
+    def step(self, key, state, action):
+        check_action(action, self.num_actions)
+        return super().step(key, state, action)
+
+    def obs_bins(self, observation: jax.Array) -> jax.Array:
+        """int32[8]: ``floor(o_i / obs_bin)`` per beam (clipped to ±2^30)."""
+        b = jnp.floor(jnp.asarray(observation, jnp.float32) / self.obs_bin)
+        return jnp.clip(b, -_KEY_LIMIT, _KEY_LIMIT).astype(jnp.int32)
+
+    def obs_key(self, observation: jax.Array) -> jax.Array:
+        """int32: :func:`hash_bins` of :meth:`obs_bins`."""
+        return hash_bins(self.obs_bins(observation))
+
+    # ----- explicit interface ------------------------------------------------------------
+    def obs_log_prob(self, observation: jax.Array, next_state: SubState, action: jax.Array) -> jax.Array:
+        """Sum over the beams of the Gaussian log densities."""
+        mean, std = self.obs_params(next_state, action)
+        z = (jnp.asarray(observation, jnp.float32) - mean) / std
+        return jnp.sum(-0.5 * z * z - jnp.log(std) - _LOG_SQRT_2PI).astype(jnp.float32)
+
+
+def make_subhunt(size: int = 20, ownspeed: int = 3, kill_radius: float = 2.0,
+                 p_aware_kill: float = 0.6, passive_detect_radius: float = 3.0,
+                 passive_std: float = 5.0, passive_detected_std: float = 0.5,
+                 active_std: float = 0.5, kill_reward: float = 100.0, discount: float = 0.99,
+                 obs_bin: float = 1.0) -> SubHunt:
+    """Build Sub Hunt; the defaults are SubHunt.jl's.
+
+    Raises:
+      ValueError: naming the argument: ``size`` not an int >= 2, ``ownspeed`` not
+        a positive int, a standard deviation or ``obs_bin`` not > 0,
+        ``p_aware_kill`` outside [0, 1], ``discount`` outside (0, 1].
+    """
+    for name, v, low in (("size", size, 2), ("ownspeed", ownspeed, 1)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+            raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
+    for name, v in (("passive_std", passive_std), ("passive_detected_std", passive_detected_std),
+                    ("active_std", active_std), ("obs_bin", obs_bin)):
+        if is_concrete(v) and not np.all(np.asarray(v, np.float64) > 0):
+            raise ValueError(f"{name} must be > 0, got {v}")
+    if is_concrete(p_aware_kill) and not np.all((np.asarray(p_aware_kill) >= 0)
+                                                & (np.asarray(p_aware_kill) <= 1)):
+        raise ValueError(f"p_aware_kill must be a probability in [0, 1], got {p_aware_kill}")
+    if not 0.0 < float(discount) <= 1.0:
+        raise ValueError(f"discount must be in (0, 1], got {discount}")
+    f = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    return SubHunt(f(kill_radius), f(p_aware_kill), f(passive_detect_radius), f(passive_std),
+                   f(passive_detected_std), f(active_std), f(kill_reward), size=int(size),
+                   ownspeed=int(ownspeed), discount=float(discount), obs_bin=float(obs_bin))
