@@ -32,7 +32,18 @@ The process runs with :func:`pomdpjax.runtime.tune_allocator` (freed memory kept
 for reuse, as ``python -m pomdpjax`` runs), recorded as ``machine.allocator``;
 ``--default-allocator`` leaves glibc's settings.
 
+``--cold`` measures instead what a user waits for: for each file, a fresh
+``python -m pomdpjax solve FILE --solver pbvi --json --history`` process with
+an empty compilation cache (a new temporary folder), then another with the
+cache that run filled. Each row gives the process's whole wall time, its
+programs (``programs``, ``programs_cached``) and compile seconds, and for each
+of SARSOP's 1 s, 10 s and 60 s lower bounds the process time to reach it (the
+process's start to the solver's start, ``wall_s - solve wall_s``, plus the
+history's seconds), beside SARSOP's own time to it. Each process stops at the
+60 s bound or at ``--cap`` seconds of solving.
+
     python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000] [--cores 1] [--warm-tries 4] [--seeds 5] [--default-allocator]
+    python benchmarks/offline.py --cold [--cap 60] [--files Tiger.pomdp ...] [--cores 1]
 """
 from __future__ import annotations
 
@@ -117,6 +128,65 @@ def seed_runs(model, args, ref, warm0):
             "reached": reached}
 
 
+def solve_process(path: Path, cap: float, target: float, cache_dir: str,
+                  cores: int | None) -> dict:
+    """One fresh ``python -m pomdpjax solve`` process (PBVI, JSON with its
+    history) with the compilation cache in ``cache_dir``: its JSON, with
+    ``process_s`` (the process's wall time) added."""
+    import subprocess
+
+    cmd = [sys.executable, "-m", "pomdpjax", "solve", str(path), "--solver", "pbvi",
+           "--time-limit", str(cap), "--target-lower", str(target), "--json", "--history",
+           "--cache-dir", cache_dir]
+    if cores is not None:
+        cmd += ["--cores", str(cores)]
+    t0 = time.perf_counter()
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    if done.returncode != 0:
+        return {"error": done.stderr.strip().splitlines()[-1:], "process_s": wall}
+    out = json.loads(done.stdout)
+    out["process_s"] = wall
+    return out
+
+
+def cold_rows(args) -> list[dict]:
+    """``--cold``: per file, an empty-cache and a filled-cache solve process
+    (:func:`solve_process`), each with its times to SARSOP's bounds."""
+    import shutil
+    import tempfile
+
+    rows = []
+    for name in args.files:
+        if name not in SARSOP or not (DATA / name).exists():
+            continue
+        ref = SARSOP[name]
+        cache = tempfile.mkdtemp(prefix="pomdpjax-cold-")
+        row = {"file": name, "sarsop_lower": ref,
+               "sarsop_time_s": {str(k): float(k) for k in ref}}
+        try:
+            for label in ("empty_cache", "filled_cache"):
+                r = solve_process(DATA / name, args.cap, ref[60], cache, args.cores)
+                if "error" in r:
+                    row[label] = r
+                    continue
+                start = r["process_s"] - r["wall_s"]   # process start to the solver's start
+                times = {}
+                for k, v in ref.items():
+                    t = first_time(r["history"], v)
+                    times[str(k)] = None if t is None else start + t
+                row[label] = {"process_s": r["process_s"], "solve_wall_s": r["wall_s"],
+                              "compile_s": r.get("compile_s"), "programs": r.get("programs"),
+                              "programs_cached": r.get("programs_cached"),
+                              "lower": r["lower"], "upper": r["upper"],
+                              "sweeps": r["iterations"], "process_time_to": times}
+                print(json.dumps({"file": name, label: row[label]}), file=sys.stderr, flush=True)
+        finally:
+            shutil.rmtree(cache, ignore_errors=True)
+        rows.append(row)
+    return rows
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cap", type=float, default=60.0, help="seconds per run (default 60)")
@@ -134,10 +204,16 @@ def main(argv=None) -> int:
     ap.add_argument("--default-allocator", action="store_true",
                     help="leave malloc as it is (default: pomdpjax.runtime.tune_allocator, "
                          "as python -m pomdpjax does)")
+    ap.add_argument("--cold", action="store_true",
+                    help="fresh solve processes, empty then filled compilation cache")
     args = ap.parse_args(argv)
     if not DATA.is_dir():
         print(json.dumps({"error": f"data folder {DATA} is absent"}))
         return 1
+    if args.cold:
+        print(json.dumps({"machine": {"cpus": os.cpu_count()}, "cap_s": args.cap,
+                          "cold": cold_rows(args)}, indent=1))
+        return 0
     from pomdpjax.runtime import tune_allocator, use_cores, xla_cpu_defaults
 
     tuned = False if args.default_allocator else tune_allocator()

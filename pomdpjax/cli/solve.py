@@ -4,7 +4,8 @@ Solves a model offline and prints the value at the initial belief: the lower and
 upper bound where the method gives them (``null`` in JSON where it does not), the
 wall time and the compile time inside it, and (PBVI) the number of XLA programs
 the solve built, compiled or loaded from the persistent compilation cache. ``--out PATH`` saves the policy
-(``.npz``, or SARSOP ``.policy``).
+(``.npz``, or SARSOP ``.policy``); ``--json --history`` adds the bounds over
+time (``[seconds, lower, upper]``, seconds from the solver's start).
 
 ``MODEL`` is a ``.pomdp`` / ``.pomdpx`` file, a registered environment name (which
 must be enumerable: ``as_tabular()``) or a ``module:function`` returning a model.
@@ -49,6 +50,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="rescale rows of the file that do not sum to 1")
     p.add_argument("--out", default=None, help="save the policy (.npz or .policy)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--history", action="store_true",
+                   help="with --json: add the bounds over time, [[seconds, lower, upper], ...]")
     p.add_argument("--cores", type=int_arg("--cores"), default=None,
                    help="run on this many of the machine's cores (default: all)")
     p.add_argument("--no-cache", action="store_true",
@@ -80,7 +83,8 @@ def _settings(args: argparse.Namespace, solver: str) -> Any:
     names = getattr(args, "setting_names", None)
     if names is None:                         # a Namespace built by hand
         names = [k for k in vars(args) if k not in ("file", "solver", "renormalize", "out",
-                                                   "json", "cores", "no_cache", "cache_dir")]
+                                                   "json", "cores", "no_cache", "cache_dir",
+                                                   "history")]
         given = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     else:
         given = given_settings(args, names)
@@ -135,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
            **{k: v for k, v in res.info.items() if k != "solver"}}
     if getattr(args, "out", None):
         out["policy_file"] = args.out
+    if getattr(args, "history", False):
+        out["history"] = [[float(x) if x is not None else None for x in h] for h in res.history]
     print(json.dumps(out) if args.json else _table(args.file, solver, res, wall))
     return 0
 
