@@ -368,7 +368,8 @@ def test_ros_malformed_observations_are_logged_and_ignored(ros, tmp_path):
 def test_ros_bad_parameters_exit_2_naming_the_parameter(ros):
     cases = [("agent_node", {"env": "nosuchenv"},
               "parameter ~env: unknown environment 'nosuchenv'"),
-             ("agent_node", {"settings": {"num_simz": 3}}, "parameter ~settings:"),
+             ("agent_node", {"solver": "pomcp"},       # fails while tracing: a Histogram
+              "parameter ~solver: pomcp cannot run on tiger: POMCP needs"),
              ("env_node", {"env": "nosuchenv"}, "parameter ~env: unknown environment")]
     procs = [ros.node(module, f"t3_bad{i}", **params) + (want,)
              for i, (module, params, want) in enumerate(cases)]
@@ -377,7 +378,6 @@ def test_ros_bad_parameters_exit_2_naming_the_parameter(ros):
         text = log.read_text()
         assert rc == 2 and want in text and "[FATAL]" in text, text[-2000:]
         assert "published" not in text
-    assert "num_simz" in procs[1][1].read_text()
 
 
 class _FakeRospy:

@@ -108,8 +108,9 @@ def _wait_for_subscriber(rospy: Any, pub: Any, timeout: float) -> None:
     rospy.logwarn("no subscriber on the action topic yet: publishing anyway")
 
 
-def run(rospy: Any, String: Any, p: dict, agent: Any) -> tuple[int, dict]:
-    """The episode loop of a started node; ``(exit status, record)``.
+def run(rospy: Any, String: Any, p: dict, agent: Any, s: Any) -> tuple[int, dict]:
+    """The episode loop of a started node, from the agent's state ``s``;
+    ``(exit status, record)``.
 
     The record has ``actions``, ``rewards``, ``observations`` (leaf lists),
     ``beliefs`` (summaries after each update), ``steps``, ``return``,
@@ -127,8 +128,6 @@ def run(rospy: Any, String: Any, p: dict, agent: Any) -> tuple[int, dict]:
     pub = rospy.Publisher(p["action_topic"], String, queue_size=10)
     belief_pub = rospy.Publisher(p["belief_topic"], String, queue_size=10, latch=True)
     rospy.Subscriber(p["observation_topic"], String, inbox.callback, queue_size=100)
-    s = agent.start()
-    agent.warm_up(s)
     _wait_for_subscriber(rospy, pub, p["connect_timeout"])
     rec = {"actions": [], "rewards": [], "observations": [], "beliefs": [], "steps": 0,
            "return": 0.0, "terminated": False, "status": "done"}
@@ -149,7 +148,8 @@ def run(rospy: Any, String: Any, p: dict, agent: Any) -> tuple[int, dict]:
         summary = belief_summary(s.belief)
         rec["actions"].append(np.asarray(a).tolist())
         rec["rewards"].append(r)
-        rec["observations"].append([np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(obs)])
+        rec["observations"].append([np.asarray(x).tolist()
+                                    for x in jax.tree_util.tree_leaves(obs)])
         rec["beliefs"].append(summary)
         rec["steps"], rec["return"] = t + 1, rec["return"] + r
         belief_pub.publish(String(encode_belief(t, a, r, rec["return"], summary)))
@@ -172,16 +172,22 @@ def main(argv: list[str] | None = None) -> int:
         _node.prepare_process()
         agent = build_agent(p["env"], p["solver"], p["settings"],
                             episode_key(p["seed"], p["episode"]))
+        s0 = agent.start()
+        agent.warm_up(s0)          # compiled before anything is published
     except _node.ParamError as e:
         rospy.logfatal(str(e))
         return _node.EXIT_BAD_PARAMS
     except SetupError as e:
         rospy.logfatal(f"parameter ~{e.what}: {e}")
         return _node.EXIT_BAD_PARAMS
+    except (TypeError, ValueError, NotImplementedError) as e:   # raised while tracing
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        rospy.logfatal(f"parameter ~solver: {p['solver']} cannot run on {p['env']}: {first}")
+        return _node.EXIT_BAD_PARAMS
     rospy.loginfo(f"agent ready: env {p['env']}, solver {p['solver']}, settings "
                   f"{p['settings']}, seed {p['seed']}, episode {p['episode']}")
     rospy.loginfo(_node.module_paths(rospy))
-    code, rec = run(rospy, String, p, agent)
+    code, rec = run(rospy, String, p, agent, s0)
     rospy.loginfo(f"episode {rec['status']}: {rec['steps']} steps, return {rec['return']}, "
                   f"terminated {rec['terminated']}")
     if p["result_path"]:
