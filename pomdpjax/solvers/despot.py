@@ -346,9 +346,34 @@ def init_despot(cfg: DespotConfig, model: Any, key: jax.Array, sample: Callable,
         node_overflow=jnp.int32(0), obs_overflow=jnp.int32(0))
 
 
-def _children(cfg, model, gamma, upper, tree, b, states):
-    """Every action's step of node ``b``'s scenarios: ``(rho[A], members[A, M, K],
-    l0[A, M], u0[A, M], exists[A, M], merged bool)``, bounds weighted and discounted."""
+def _rollouts(cfg, model, gamma, streams, states, alive, start, steps) -> jax.Array:
+    """float32[A, K]: the default policy's return of every alive (action,
+    scenario) pair (0 for the others). The alive pairs are packed first and
+    rolled out K at a time, so a node with few scenarios pays for few rollouts."""
+    a_n, k = alive.shape
+    flat = jax.tree_util.tree_map(lambda x: x.reshape((a_n * k,) + x.shape[2:]), states)
+    order = jnp.argsort(~alive.reshape(-1), stable=True).astype(jnp.int32)
+    n = jnp.sum(alive.astype(jnp.int32))
+
+    def body(c):
+        i, vals = c
+        # the last chunk's start is clamped to fit: it redoes some packed pairs,
+        # with the same streams, so the same values
+        idx = jax.lax.dynamic_slice(order, (i * k,), (k,))
+        st = jax.tree_util.tree_map(lambda x: x[idx], flat)
+        v = jax.vmap(lambda r, s: _rollout(cfg, model, gamma, r, s, start, steps))(
+            streams[idx % k], st)
+        return i + 1, vals.at[idx].set(v)
+
+    vals = jax.lax.while_loop(lambda c: c[0] * k < n, body,
+                              (jnp.int32(0), jnp.zeros((a_n * k,), jnp.float32)))[1]
+    return jnp.where(alive, vals.reshape(a_n, k), 0.0)
+
+
+def _children(cfg, model, gamma, upper, tree, b, states, legal):
+    """Every legal action's step of node ``b``'s scenarios: ``(rho[A], members[A,
+    M, K], l0[A, M], u0[A, M], exists[A, M], merged bool)``, bounds weighted and
+    discounted."""
     a_n, m, k = model.num_actions, tree.children.shape[2], tree.members.shape[1]
     d, mem = tree.depth[b], tree.members[b]
     steps_left = cfg.max_depth - d - 1
@@ -357,20 +382,20 @@ def _children(cfg, model, gamma, upper, tree, b, states):
     def per_action(a):
         out = jax.vmap(lambda st, s: _step(model, st, d, s, a))(tree.streams, states)
         rsum = jnp.sum(jnp.where(mem, jnp.asarray(out.reward, jnp.float32), 0.0))
-        alive = mem & ~jnp.asarray(out.done, bool)
+        alive = mem & ~jnp.asarray(out.done, bool) & legal[a]
         keys = jax.vmap(lambda o: key_vector(model.obs_key(o)))(out.observation)
         slot, groups, merged = _group(keys, alive, m)
-        kids = slot[None, :] == jnp.arange(m)[:, None]                      # [M, K]
-        vals = jax.vmap(lambda st, s: _rollout(cfg, model, gamma, st, s, d + 1, steps_left))(
-            tree.streams, out.next_state)
-        l0 = jnp.sum(jnp.where(kids, vals[None], 0.0), axis=1)
-        u0 = jax.vmap(lambda km: upper(out.next_state, km, steps_left))(kids)
-        return rsum, kids, l0, u0, jnp.arange(m) < groups, merged
+        return out.next_state, rsum, alive, slot, groups, merged
 
-    rsum, kids, l0, u0, exists, merged = jax.lax.map(per_action, jnp.arange(a_n))
+    nxt, rsum, alive, slot, groups, merged = jax.vmap(per_action)(jnp.arange(a_n, dtype=jnp.int32))
+    kids = slot[:, None, :] == jnp.arange(m)[None, :, None]                 # [A, M, K]
+    vals = _rollouts(cfg, model, gamma, tree.streams, nxt, alive, d + 1, steps_left)
+    l0 = jnp.sum(jnp.where(kids, vals[:, None, :], 0.0), axis=2)
+    u0 = jax.vmap(lambda s, km: jax.vmap(lambda x: upper(s, x, steps_left))(km))(nxt, kids)
     rho = disc * rsum / k - cfg.regularization
     w = disc * jnp.float32(gamma) / k
-    return rho, kids, w * l0, w * u0, exists, jnp.any(merged)
+    exists = jnp.arange(m)[None, :] < groups[:, None]
+    return rho, kids, w * l0, w * u0, exists & legal[:, None], jnp.any(merged & legal)
 
 
 def _expand(cfg, model, gamma, upper, tree: DespotTree, b, states) -> tuple[DespotTree, jax.Array]:
@@ -379,8 +404,7 @@ def _expand(cfg, model, gamma, upper, tree: DespotTree, b, states) -> tuple[Desp
     when the children do not fit the tree nothing changes but ``node_overflow``."""
     n, a_n, m = tree.members.shape[0], model.num_actions, tree.children.shape[2]
     legal = _legal(model, states, tree.members[b])
-    rho, kids, l0, u0, exists, merged = _children(cfg, model, gamma, upper, tree, b, states)
-    exists = exists & legal[:, None]
+    rho, kids, l0, u0, exists, merged = _children(cfg, model, gamma, upper, tree, b, states, legal)
     flat = exists.reshape(-1)
     need = jnp.sum(flat.astype(jnp.int32))
     ok = tree.num_nodes + need <= n
