@@ -19,6 +19,8 @@ import pytest
 
 from pomdpjax.models.io import load_model
 from pomdpjax.solvers.pbvi import CompileCount, pbvi
+from pomdpjax.solvers.pbvi.driver import (SMALL_MODEL_SIZE, optimize_programs_for,
+                                          xla_optimizations)
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "pomdp"
 
@@ -63,6 +65,7 @@ def test_tiger_solve_builds_a_bounded_number_of_programs():
     assert info["programs"] == sum(info["programs_by_function"].values())
     assert 0 <= info["programs_cached"] <= info["programs"]
     assert info["programs"] > 0                    # the caches were cleared: it built some
+    assert info["optimized"] is False              # auto: S A O = 12, unoptimised programs
     assert info["programs"] <= MAX_PROGRAMS_TIGER, info["programs_by_function"]
 
 
@@ -77,3 +80,32 @@ def test_hallway_solve_builds_a_bounded_number_of_programs():
     assert res.iterations == 6
     assert np.isfinite(res.lower) and res.lower <= res.upper
     assert res.info["programs"] <= MAX_PROGRAMS_HALLWAY, res.info["programs_by_function"]
+
+
+def test_optimize_programs_auto_follows_the_model_size_and_is_restored():
+    """``"auto"`` leaves XLA's optimisations off exactly up to
+    ``SMALL_MODEL_SIZE`` states x actions x observations; the context manager
+    sets JAX's flag inside and restores it after (an error inside too)."""
+    tiger = load_model(_file("Tiger.pomdp"))               # 2 x 3 x 2
+    hallway = load_model(_file("Hallway.pomdp"))           # 60 x 5 x 21
+    assert optimize_programs_for(tiger, "auto") is False
+    assert optimize_programs_for(hallway, "auto") is True
+    assert 2 * 3 * 2 <= SMALL_MODEL_SIZE < 60 * 5 * 21
+    assert optimize_programs_for(tiger, True) is True
+    with pytest.raises(ValueError, match="optimize_programs"):
+        optimize_programs_for(tiger, "fast")
+    flag = "jax_disable_most_optimizations"
+    before = jax.config.read(flag)
+    try:
+        jax.config.update(flag, False)
+        with xla_optimizations(False):
+            assert jax.config.read(flag) is True
+        assert jax.config.read(flag) is False
+        with pytest.raises(RuntimeError):
+            with xla_optimizations(False):
+                raise RuntimeError("inside")
+        assert jax.config.read(flag) is False
+        with xla_optimizations(True):
+            assert jax.config.read(flag) is False
+    finally:
+        jax.config.update(flag, before)

@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+from contextlib import contextmanager
+from typing import Any, Iterator
 
 import jax
 import numpy as np
@@ -40,7 +41,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
          root_children: bool = True, corner_beliefs: bool | None = None,
          upper_bound: str = "auto",
          upper_share: float = 0.2, upper_trajectories: int = 4,
-         target_lower: float | None = None,
+         target_lower: float | None = None, optimize_programs: bool | str = "auto",
          tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
     """Point-based value iteration within a time limit.
 
@@ -160,6 +161,14 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         gap) and along which the upper bound is backed up; the others stay as
         above.
       target_lower: stop as soon as the lower bound at ``b0`` reaches this value.
+      optimize_programs: whether XLA optimises the run's programs (``True``,
+        ``False``, or ``"auto"``: off where ``S A O <=``
+        :data:`SMALL_MODEL_SIZE`, as on Tiger, whose backups cost microseconds
+        while their optimisation is most of the time a cold run waits for).
+        Off, JAX's ``jax_disable_most_optimizations`` is set for the run and
+        restored after it (programs compiled in other threads meanwhile are
+        built the same way); the results agree with optimised programs up to
+        float rounding.
       tol: stop when ``upper - lower <= tol``, or when the belief set is full and a
         sweep improves the lower bound by less than ``tol * (1 - g)``.
       max_sweeps: cap on backups.
@@ -177,6 +186,7 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       ``None``: dense), ``upper_kind`` (``"sawtooth"`` or ``"fib+lookahead"``),
       ``upper_points`` and ``upper_s`` (the sawtooth's points and solving
       seconds), ``compile_s`` (seconds of the run spent compiling),
+      ``optimized`` (whether XLA optimised the run's programs),
       ``programs`` (XLA programs the run built: compiled, or loaded from the
       persistent compilation cache; :class:`CompileCount`), ``programs_cached``
       (of those, the ones loaded) and ``programs_by_function`` (``{jitted
@@ -185,7 +195,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     tl = check_settings(time_limit, num_trajectories, sweeps_per_expansion, batch, max_sweeps,
                         max_beliefs, upper_share, upper_trajectories, policy_vectors, upper_bound,
                         eps_random, p_upper)
-    with SolveClock() as clock, CompileCount() as programs:
+    optimized = optimize_programs_for(model, optimize_programs)
+    with xla_optimizations(optimized), SolveClock() as clock, CompileCount() as programs:
         run = Run(model, tl, clock, seed=seed, max_beliefs=max_beliefs,
                   num_trajectories=num_trajectories, depth=depth,
                   sweeps_per_expansion=sweeps_per_expansion, batch=batch,
@@ -206,9 +217,46 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             if run.stalled():
                 break
         res = run.result(policy_vectors)
-    res.info.update(programs=programs.programs, programs_cached=programs.cached,
+    res.info.update(optimized=optimized, programs=programs.programs,
+                    programs_cached=programs.cached,
                     programs_by_function=programs.by_function())
     return res
+
+
+#: ``optimize_programs="auto"`` leaves XLA's optimisations off for models of
+#: at most this many ``S A O`` (states x actions x observations).
+SMALL_MODEL_SIZE = 1024
+
+
+def optimize_programs_for(model: Any, setting: bool | str) -> bool:
+    """Whether a run with ``optimize_programs=setting`` on ``model`` has XLA
+    optimise its programs (``"auto"``: unless ``S A O <=``
+    :data:`SMALL_MODEL_SIZE`; a model without those sizes: optimised)."""
+    if isinstance(setting, bool):
+        return setting
+    if setting != "auto":
+        raise ValueError(f"optimize_programs must be True, False or 'auto', got {setting!r}")
+    try:
+        size = int(model.num_states) * int(model.num_actions) * int(model.num_obs)
+    except (AttributeError, TypeError, ValueError):
+        return True
+    return size > SMALL_MODEL_SIZE
+
+
+@contextmanager
+def xla_optimizations(on: bool) -> Iterator[None]:
+    """Within the block, JAX compiles with XLA's optimisations as ``on`` says
+    where it would otherwise optimise (``jax_disable_most_optimizations`` set,
+    then restored; a process that has them off keeps them off)."""
+    before = bool(jax.config.read("jax_disable_most_optimizations"))
+    if on or before:
+        yield
+        return
+    jax.config.update("jax_disable_most_optimizations", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", before)
 
 
 def check_settings(time_limit: Any, num_trajectories: Any, sweeps_per_expansion: Any, batch: Any,
