@@ -211,14 +211,171 @@ def _ppo(model, cfg):
     return ppo_planner(params, greedy=cfg.greedy)
 
 
+# --- POMCPOW and PFT-DPW (progressive widening; pomdpjax.solvers.pomcpow / .pft) -----
+#: The settings the POMCPOW paper (Sunberg & Kochenderfer, ICAPS 2018) tuned per
+#: problem, by registry name; the registry's defaults are POMCPOW.jl's generic ones
+#: (docs/continuous_solvers.md tabulates both; benchmarks/continuous.py uses these).
+WIDENING_PAPER_SETTINGS = {
+    "pomcpow": {
+        "lasertag": {"exploration_const": 26.0, "k_observation": 4.0, "alpha_observation": 1 / 35},
+        "simple-lightdark": {"exploration_const": 90.0, "k_observation": 5.0,
+                             "alpha_observation": 1 / 15},
+        "subhunt": {"exploration_const": 17.0, "k_observation": 6.0, "alpha_observation": 1 / 100},
+        "vdptag": {"exploration_const": 110.0, "k_action": 30.0, "alpha_action": 1 / 30,
+                   "k_observation": 5.0, "alpha_observation": 1 / 100},
+    },
+    "pft": {
+        "lasertag": {"exploration_const": 26.0, "k_observation": 4.0, "alpha_observation": 1 / 35,
+                     "num_particles": 20},
+        "simple-lightdark": {"exploration_const": 100.0, "k_observation": 4.0,
+                             "alpha_observation": 1 / 10, "num_particles": 20},
+        "subhunt": {"exploration_const": 100.0, "k_observation": 2.0, "alpha_observation": 1 / 10,
+                    "num_particles": 20},
+        "vdptag": {"exploration_const": 70.0, "k_action": 20.0, "alpha_action": 1 / 25,
+                   "k_observation": 8.0, "alpha_observation": 1 / 85, "num_particles": 20},
+    },
+}
+
+
+def _widening_settings(particles: int, particles_help: str) -> tuple:
+    def k(name, what):
+        return Setting(name, float, 10.0, f"{what} widening: k in 'a new child while children "
+                       f"<= k N^alpha'", minimum=0.0, exclusive_minimum=True)
+
+    def alpha(name, what):
+        return Setting(name, float, 0.5, f"{what} widening: alpha (in (0, 1))", minimum=0.0,
+                       maximum=1.0, exclusive_minimum=True)
+
+    return (
+        _SIMS, _DEPTH,
+        Setting("exploration_const", float, None, "UCB1 exploration constant c", minimum=0.0,
+                auto_doc="R_max - R_min of the planning model"),
+        k("k_action", "action"), alpha("alpha_action", "action"),
+        k("k_observation", "observation"), alpha("alpha_observation", "observation"),
+        Setting("action_widening", bool, None, "add actions by progressive widening",
+                auto_doc="on for Box actions, off for Discrete"),
+        Setting("num_particles", int, particles, particles_help, minimum=1),
+        Setting("max_actions", int, None, "action slots per node", minimum=1,
+                auto_doc="the action count, or ceil(k_action num_sims^alpha_action) <= 64"),
+        Setting("max_obs", int, None, "observation children per (node, action)", minimum=1,
+                auto_doc="ceil(k_observation num_sims^alpha_observation) <= 64"),
+        Setting("max_nodes", int, None, "tree capacity in nodes", minimum=2,
+                auto_doc="num_sims + 1"),
+        _DISCOUNT, _ROLLOUT_POLICY)
+
+
+POMCPOW_SETTINGS = _widening_settings(32, "weighted particles kept per observation node")
+PFT_SETTINGS = _widening_settings(20, "particles m of every belief node")
+
+
+def _widening_config(model, cfg):
+    from pomdpjax.solvers.widening import WideningConfig
+
+    return WideningConfig(
+        num_sims=cfg.num_sims, max_depth=cfg.max_depth, discount=cfg.discount,
+        exploration_const=exploration_const(model, cfg), k_action=cfg.k_action,
+        alpha_action=cfg.alpha_action, k_observation=cfg.k_observation,
+        alpha_observation=cfg.alpha_observation, action_widening=cfg.action_widening,
+        num_particles=cfg.num_particles, max_actions=cfg.max_actions, max_obs=cfg.max_obs,
+        max_nodes=cfg.max_nodes, rollout_policy=cfg.rollout_policy)
+
+
+def _pomcpow(model, cfg):
+    from pomdpjax.solvers.pomcpow import pomcpow_from_config
+
+    return pomcpow_from_config(_widening_config(model, cfg))
+
+
+def _pft(model, cfg):
+    from pomdpjax.solvers.pft import pft_from_config
+
+    return pft_from_config(_widening_config(model, cfg))
+
+
+def _widening_timed_config(model, cfg):
+    import dataclasses
+
+    from pomdpjax.solvers.widening import TIMED_MAX_SIMS
+
+    c = _widening_config(model, cfg)
+    return dataclasses.replace(c, num_sims=min(int(c.num_sims), TIMED_MAX_SIMS))
+
+
+def _pomcpow_timed(model, cfg, seconds):
+    from pomdpjax.solvers.pomcpow import pomcpow_timed_from_config
+
+    return pomcpow_timed_from_config(_widening_timed_config(model, cfg), seconds)
+
+
+def _pft_timed(model, cfg, seconds):
+    from pomdpjax.solvers.pft import pft_timed_from_config
+
+    return pft_timed_from_config(_widening_timed_config(model, cfg), seconds)
+
+
+def _despot_config(model, cfg):
+    from pomdpjax.solvers.despot import DespotConfig
+
+    return DespotConfig(
+        num_sims=cfg.num_sims, max_depth=cfg.max_depth, num_scenarios=cfg.num_scenarios,
+        regularization=cfg.regularization, xi=cfg.xi, discount=cfg.discount,
+        upper_bound=cfg.upper_bound, upper_value=cfg.upper_value, r_max=cfg.r_max,
+        rollout_policy=cfg.rollout_policy, max_nodes=cfg.max_nodes, max_obs=cfg.max_obs)
+
+
+def _despot(model, cfg):
+    from pomdpjax.models.specs import require_discrete
+    from pomdpjax.solvers.despot import despot_from_config
+
+    require_discrete(model, "DESPOT")
+    return despot_from_config(_despot_config(model, cfg), model)
+
+
+def _despot_timed(model, cfg, seconds):
+    from pomdpjax.solvers.despot import despot_timed_from_config
+
+    return despot_timed_from_config(_despot_config(model, cfg), model, seconds)
+
+
+#: DESPOT's settings; K, depth and xi are DESPOT's C++ defaults, lambda ARDESPOT.jl's
+DESPOT_SETTINGS = (
+    Setting("num_sims", int, 100, "trials per step (descents from the root)", minimum=1),
+    Setting("max_depth", int, 90, "search depth D (the horizon of the objective)", minimum=1),
+    Setting("num_scenarios", int, 500, "sampled scenarios K", minimum=1),
+    Setting("regularization", float, 0.01, "lambda: the cost of each policy-tree node",
+            minimum=0.0),
+    Setting("xi", float, 0.95, "gap fraction of the weighted excess uncertainty", minimum=0.0,
+            maximum=1.0, exclusive_minimum=True),
+    Setting("upper_bound", str, "auto", "upper-bound heuristic (auto: fib if tabular, else rmax)",
+            choices=("auto", "fib", "rmax")),
+    Setting("r_max", float, None, "largest one-step reward of the rmax bound",
+            auto_doc="the model's reward range"),
+    Setting("max_nodes", int, 4096, "tree capacity in belief nodes", minimum=2),
+    Setting("max_obs", int, None, "children per (node, action)", minimum=1,
+            auto_doc="min(num_obs, K) when num_obs <= 64, else min(16, K)"),
+    _DISCOUNT, _ROLLOUT_POLICY,
+    Setting("upper_value", callable, None, "(state, steps_left) -> upper bound on a "
+            "scenario's return", cli=False, auto_doc="upper_bound"),
+)
+
+
 def _register() -> None:
     register_solver("pouct", _pouct, TREE_SETTINGS, rollout=True, tree=True, timed=_pouct_timed,
                     description="PO-UCT: UCT over histories from any belief")
     register_solver("pomcp", _pomcp, TREE_SETTINGS, rollout=True, tree=True,
                     particle_belief=True, timed=_pomcp_timed,
                     description="POMCP: PO-UCT whose nodes keep particle beliefs")
+    register_solver("pomcpow", _pomcpow, POMCPOW_SETTINGS, rollout=True, timed=_pomcpow_timed,
+                    description="POMCPOW: progressive widening on actions and observations, "
+                                "weighted particles per observation node (continuous spaces)")
+    register_solver("pft", _pft, PFT_SETTINGS, rollout=True, timed=_pft_timed,
+                    description="PFT-DPW: a tree of m-particle beliefs with double "
+                                "progressive widening")
     register_solver("porollout", _porollout, ROLLOUT_SETTINGS, rollout=True,
                     description="PO-rollout: each root action scored by Monte-Carlo rollouts")
+    register_solver("despot", _despot, DESPOT_SETTINGS, rollout=True, timed=_despot_timed,
+                    description="AR-DESPOT: K sampled scenarios, regularised lower and upper "
+                                "bounds, trials by weighted excess uncertainty")
     register_solver("mos-greedy", _mos_greedy, (
         Setting("find_threshold", float, 0.99, "the goal's probability needed to Find after a "
                 "Look", minimum=0.0, maximum=1.0),),

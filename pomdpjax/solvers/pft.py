@@ -41,12 +41,13 @@ from pomdpjax.beliefs.weighted import systematic_resample
 from pomdpjax.policies import Planner, belief_update
 from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.solvers.tree import search_key
-from pomdpjax.solvers.widening import (WideningConfig, WideningTree, backup, best_slot,
-                                       check_widening_model, draw_log_weighted,
-                                       init_widening_tree, new_node, rollout_any, select_slot,
-                                       widen_action, widen_limit, widening_info)
+from pomdpjax.solvers.widening import (TimedWideningPlanner, WideningConfig, WideningTree,
+                                       add_node, apply_path, best_slot,
+                                       check_widening_model, draw_log_weighted, empty_path,
+                                       init_widening_tree, read_node, record_step, rollout_any,
+                                       select_slot, widen_action, widen_limit, widening_info)
 
-__all__ = ["pft", "pft_from_config", "PftNodes", "simulate", "run_simulations", "search",
+__all__ = ["pft", "pft_from_config", "pft_timed_from_config", "PftNodes", "simulate", "run_simulations", "search",
            "particle_filter_step"]
 
 
@@ -104,82 +105,103 @@ def particle_filter_step(key: jax.Array, model: Any, states: Any, log_w: jax.Arr
     return _take(moved, idx), lw.astype(jnp.float32), reward, one
 
 
-def _step(cfg, model, tree, keys, node, slot, action, d):
-    """The belief part of one tree step. Returns ``(tree, go_on, stop, child,
-    leaf_state, reward)``."""
-    k_pf, k_draw, k_leaf = keys
+def _step(cfg: WideningConfig, model: Any, tree: WideningTree, keys: tuple, node: jax.Array,
+          d: jax.Array) -> dict:
+    """One tree step at ``node``, reading ``tree`` and writing nothing: returns
+    what it did (``view``, ``slot``, the slot's new ``kids`` / ``counts``, the new
+    belief, the leaf state, ``reward``, ``go_on``, ``stop``)."""
+    k_act, k_sel, k_pf, k_draw, k_leaf = keys
     nodes: PftNodes = tree.extra
-    n_cap, k_cap = tree.capacity, tree.children.shape[-1]
-    kids = tree.children[node, slot]
+    n_cap = tree.capacity
+    states, log_w = _take(nodes.states, node), nodes.log_w[node]
+    view = widen_action(cfg, model, read_node(tree, node), k_act, _take(states, 0))
+    slot = select_slot(jax.random.uniform(k_sel), view.row, cfg.exploration_const)
+    a = view.actions[slot]
+    kids, cnt = view.children[slot], view.counts[slot]
     used = kids >= 0
     nch = used.sum().astype(jnp.int32)
-    n_ba = jnp.maximum(tree.stats[node, slot, 0], 0.0)
+    n_ba = jnp.maximum(view.row[slot, 0], 0.0)
     widen = nch.astype(jnp.float32) <= widen_limit(cfg.k_observation, cfg.alpha_observation, n_ba)
-    has_free, room = nch < k_cap, tree.num_nodes < n_cap
+    has_free, room = nch < kids.shape[0], tree.num_nodes < n_cap
     branch = d + 1 < cfg.max_depth
-    states, log_w = _take(nodes.states, node), nodes.log_w[node]
-    new_s, new_lw, r_bar, one = particle_filter_step(k_pf, model, states, log_w, action)
+    new_s, new_lw, r_bar, one = particle_filter_step(k_pf, model, states, log_w, a)
     is_new = branch & widen & has_free & room
     is_draw = branch & ~is_new & (nch > 0)
     j = jnp.where(is_new, nch, draw_log_weighted(jax.random.uniform(k_draw),
                                                  jnp.zeros(used.shape, jnp.float32), used))
-    first = _take(new_s, 0)
-    tree, made = new_node(cfg, model, tree, first, node, slot, j, d + 1, is_new)
-    nodes = tree.extra
-    nodes = PftNodes(
-        jax.tree_util.tree_map(lambda b, x: b.at[made].set(x, mode="drop"), nodes.states, new_s),
-        nodes.log_w.at[made].set(new_lw, mode="drop"), nodes.reward.at[made].set(r_bar, mode="drop"))
-    child = jnp.where(is_new, made, kids[j])
+    child = jnp.where(is_new, tree.num_nodes, kids[j])
     c_safe = jnp.clip(child, 0, n_cap - 1)
     # a new node: roll out from one of its particles; no node: from one particle's step
     i = draw_log_weighted(jax.random.uniform(k_leaf), new_lw, jnp.ones(new_lw.shape, bool))
-    leaf_state = jax.tree_util.tree_map(lambda a, b: jnp.where(is_new, a, b),
-                                        _take(new_s, i), one.next_state)
+    leaf_state = _where(is_new, _take(new_s, i), one.next_state)
     reward = jnp.where(is_new, r_bar, jnp.where(is_draw, nodes.reward[c_safe],
                                                jnp.asarray(one.reward, jnp.float32)))
-    child_done = _all_terminal(model, _take(nodes.states, c_safe))
-    stop = jnp.where(is_draw, child_done, jnp.where(is_new, _all_terminal(model, new_s),
-                                                    jnp.asarray(one.done, bool) | ~branch))
-    tree = dataclasses.replace(
-        tree, extra=nodes,
-        obs_overflow=tree.obs_overflow + (branch & widen & ~has_free).astype(jnp.int32),
-        node_overflow=tree.node_overflow + (branch & widen & has_free & ~room).astype(jnp.int32))
-    return tree, is_draw, stop, child, leaf_state, reward
+    stop = jnp.where(is_draw, _all_terminal(model, _take(nodes.states, c_safe)),
+                     jnp.where(is_new, _all_terminal(model, new_s),
+                               jnp.asarray(one.done, bool) | ~branch))
+    at_j = jnp.arange(kids.shape[0]) == j
+    return dict(view=view, slot=slot, child=child, kids=jnp.where(at_j & is_new, child, kids),
+                counts=cnt + (at_j & is_new).astype(jnp.int32), new=is_new, new_states=new_s,
+                new_log_w=new_lw, new_reward=r_bar, state=leaf_state, reward=reward,
+                go_on=is_draw, stop=stop, obs_full=branch & widen & ~has_free,
+                node_full=branch & widen & has_free & ~room)
+
+
+def _where(c: jax.Array, x: Any, y: Any) -> Any:
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), x, y)
 
 
 def simulate(cfg: WideningConfig, model: Any, tree: WideningTree, key: jax.Array) -> WideningTree:
-    """One PFT-DPW simulation from the root belief (node 0's particles)."""
+    """One PFT-DPW simulation from the root belief (node 0's particles): a
+    descent that reads the tree, a rollout, the record written back."""
     depth, gamma = int(cfg.max_depth), cfg.gamma(model)
     k_loop, k_leaf = jax.random.split(key)
-    root = _take(tree.extra.states, 0)
-    c0 = dict(key=k_loop, tree=tree, node=jnp.zeros((), jnp.int32), state=_take(root, 0),
-              depth=jnp.zeros((), jnp.int32), in_tree=jnp.asarray(True),
-              stop=_all_terminal(model, root),
-              path=jnp.zeros((depth, 2), jnp.int32), rewards=jnp.zeros((depth,), jnp.float32))
+    nodes: PftNodes = tree.extra
+    root = _take(nodes.states, 0)
+    i32 = lambda v: jnp.asarray(v, jnp.int32)                           # noqa: E731
+    no = jnp.asarray(False)
+    c0 = dict(key=k_loop, node=i32(0), state=_take(root, 0), depth=i32(0),
+              in_tree=jnp.asarray(True), stop=_all_terminal(model, root),
+              rec=empty_path(tree, depth), rewards=jnp.zeros((depth,), jnp.float32), new=no,
+              new_states=root, new_log_w=nodes.log_w[0], new_reward=jnp.zeros((), jnp.float32),
+              new_parent=i32(0), new_slot=i32(0), obs_full=no, node_full=no)
 
     def cond(c):
         return c["in_tree"] & (~c["stop"]) & (c["depth"] < depth)
 
     def body(c):
-        k, k_act, k_sel, k_pf, k_draw, k_lf = jax.random.split(c["key"], 6)
+        k, *keys = jax.random.split(c["key"], 6)
         node, d = c["node"], c["depth"]
-        first = _take(_take(c["tree"].extra.states, node), 0)
-        t = widen_action(cfg, model, c["tree"], k_act, node, first)
-        slot = select_slot(jax.random.uniform(k_sel), t.stats[node], cfg.exploration_const)
-        a = t.actions[node, slot]
-        t, go_on, stop, child, leaf_state, reward = _step(cfg, model, t, (k_pf, k_draw, k_lf),
-                                                          node, slot, a, d)
+        st = _step(cfg, model, tree, tuple(keys), node, d)
         at = jnp.arange(depth) == d
-        return dict(key=k, tree=t, node=jnp.where(go_on, child, node), state=leaf_state,
-                    depth=d + 1, in_tree=go_on, stop=stop,
-                    path=jnp.where(at[:, None], jnp.stack([node, slot]), c["path"]),
-                    rewards=jnp.where(at, reward, c["rewards"]))
+        return dict(key=k, node=jnp.where(st["go_on"], st["child"], node), state=st["state"],
+                    depth=d + 1, in_tree=st["go_on"], stop=st["stop"],
+                    rec=record_step(c["rec"], d, node, st["slot"], st["view"], st["kids"],
+                                    st["counts"]),
+                    rewards=jnp.where(at, st["reward"], c["rewards"]), new=st["new"],
+                    new_states=_where(st["new"], st["new_states"], c["new_states"]),
+                    new_log_w=jnp.where(st["new"], st["new_log_w"], c["new_log_w"]),
+                    new_reward=jnp.where(st["new"], st["new_reward"], c["new_reward"]),
+                    new_parent=node, new_slot=st["slot"],
+                    obs_full=c["obs_full"] | st["obs_full"],
+                    node_full=c["node_full"] | st["node_full"])
 
     c = jax.lax.while_loop(cond, body, c0)
     steps_left = jnp.where(c["stop"] | c["in_tree"], 0, depth - c["depth"])
     value = jnp.where(steps_left > 0, rollout_any(k_leaf, model, c["state"], steps_left, gamma,
                                                   cfg.rollout_policy), 0.0)
-    return backup(c["tree"], c["path"], c["rewards"], c["depth"], value, gamma)
+    tree = apply_path(tree, c["rec"], c["depth"], c["rewards"], value, gamma)
+    tree, made = add_node(cfg, model, tree, _take(c["new_states"], 0), c["new_parent"],
+                          c["new_slot"], c["depth"], c["new"])
+    nodes = tree.extra
+    nodes = PftNodes(
+        jax.tree_util.tree_map(lambda b, x: b.at[made].set(x, mode="drop"), nodes.states,
+                               c["new_states"]),
+        nodes.log_w.at[made].set(c["new_log_w"], mode="drop"),
+        nodes.reward.at[made].set(c["new_reward"], mode="drop"))
+    return dataclasses.replace(tree, extra=nodes,
+                               obs_overflow=tree.obs_overflow + c["obs_full"].astype(jnp.int32),
+                               node_overflow=tree.node_overflow + c["node_full"].astype(jnp.int32))
 
 
 def run_simulations(cfg: WideningConfig, model: Any, tree: WideningTree, key: jax.Array,
@@ -243,3 +265,14 @@ def pft(num_sims: int = 1000, max_depth: int = 20, **settings: Any) -> Planner:
     """A PFT-DPW planner; ``settings``: those of
     :class:`~pomdpjax.solvers.widening.WideningConfig` (``num_particles`` is ``m``)."""
     return pft_from_config(WideningConfig(num_sims=num_sims, max_depth=max_depth, **settings))
+
+
+def pft_timed_from_config(cfg: WideningConfig, time_limit_s: float, chunk_sims: int = 256,
+                       name: str = "pft") -> TimedWideningPlanner:
+    """PFT-DPW planning ``time_limit_s`` seconds per ``plan`` call, host side
+    (:class:`~pomdpjax.solvers.widening.TimedWideningPlanner`; ``cfg.num_sims`` caps a
+    call and sizes the tree)."""
+    base = pft_from_config(cfg, name)
+    cfg = dataclasses.replace(cfg, match_obs=False)
+    return TimedWideningPlanner(cfg, start_tree, run_simulations, time_limit_s, base.init,
+                                base.update, chunk_sims, name)

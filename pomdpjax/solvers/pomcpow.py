@@ -31,13 +31,13 @@ child instead and is counted in ``obs_overflow`` / ``node_overflow``.
 Example::
 
     import jax, pomdpjax as pj
+    from pomdpjax.beliefs.weighted import WeightedParticles
     from pomdpjax.solvers.pomcpow import pomcpow
-    model = pj.make("lightdark")
-    planner = pomcpow(num_sims=1000, max_depth=20, exploration_const=90.0,
+    model = pj.make("simple-lightdark")
+    belief = WeightedParticles.from_model(jax.random.key(0), model, 1000)
+    planner = pomcpow(num_sims=1000, max_depth=30, exploration_const=90.0,
                       k_observation=5.0, alpha_observation=1 / 15)
-    action, _, info = jax.jit(lambda k, b: planner.plan(k, model, b, ()))(
-        jax.random.key(0), pj.make_belief("lightdark", model) if False else
-        planner_belief)   # any belief with sample(key)
+    action, _, info = jax.jit(lambda k: planner.plan(k, model, belief, ()))(jax.random.key(1))
 """
 from __future__ import annotations
 
@@ -50,12 +50,13 @@ import jax.numpy as jnp
 from pomdpjax.policies import Planner, belief_update
 from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.solvers.tree import search_key
-from pomdpjax.solvers.widening import (WideningConfig, WideningTree, backup, best_slot,
-                                       check_widening_model, draw_log_weighted,
-                                       init_widening_tree, new_node, rollout_any, widen_action,
-                                       widen_limit, widening_info, select_slot)
+from pomdpjax.solvers.widening import (TimedWideningPlanner, WideningConfig, WideningTree,
+                                       add_node, apply_path, best_slot,
+                                       check_widening_model, draw_log_weighted, empty_path,
+                                       init_widening_tree, read_node, record_step, rollout_any,
+                                       select_slot, widen_action, widen_limit, widening_info)
 
-__all__ = ["pomcpow", "pomcpow_from_config", "PomcpowNodes", "empty_nodes", "simulate",
+__all__ = ["pomcpow", "pomcpow_from_config", "pomcpow_timed_from_config", "PomcpowNodes", "empty_nodes", "simulate",
            "run_simulations", "search"]
 
 
@@ -98,20 +99,6 @@ def _take(tree: Any, i: jax.Array) -> Any:
     return jax.tree_util.tree_map(lambda x: x[i], tree)
 
 
-def _offer(nodes: PomcpowNodes, key: jax.Array, node: jax.Array, state: Any, reward: jax.Array,
-           log_w: jax.Array, do: jax.Array) -> PomcpowNodes:
-    """Offer one particle to ``node``'s collection (reservoir sampling) when ``do``."""
-    n_cap, p = nodes.rewards.shape
-    cnt = nodes.count[node]
-    j = jnp.where(cnt < p, cnt, jax.random.randint(key, (), 0, jnp.maximum(cnt + 1, 1)))
-    i = jnp.where(do & (j < p), node, n_cap)
-    return PomcpowNodes(
-        nodes.obs,
-        jax.tree_util.tree_map(lambda b, x: b.at[i, j].set(x, mode="drop"), nodes.states, state),
-        nodes.rewards.at[i, j].set(reward, mode="drop"), nodes.log_w.at[i, j].set(log_w, mode="drop"),
-        nodes.count.at[jnp.where(do, node, n_cap)].add(1, mode="drop"))
-
-
 def _obs_equal(stored: Any, obs: Any) -> jax.Array:
     """bool[K]: which of the stored observations (leading axis K) equal ``obs``."""
     eqs = jax.tree_util.tree_map(
@@ -119,93 +106,147 @@ def _obs_equal(stored: Any, obs: Any) -> jax.Array:
     return jnp.all(jnp.stack(jax.tree_util.tree_leaves(eqs)), axis=0)
 
 
-def _observe_step(cfg, model, tree, keys, node, slot, action, out, d):
-    """The observation part of one tree step (see the module docstring). Returns
-    ``(tree, go_on, leaf, next_node, state, reward)``."""
-    k_off, k_draw, k_res = keys
+def _where(c: jax.Array, x: Any, y: Any) -> Any:
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), x, y)
+
+
+def _collection_step(nodes: PomcpowNodes, key: jax.Array, child: jax.Array, sp: Any,
+                     r: jax.Array, log_z: jax.Array, offered: jax.Array) -> tuple:
+    """The child's collection after offering ``(sp, r, log_z)`` (reservoir
+    sampling) when ``offered``, computed from one read of it: ``(states, rewards,
+    log_w, count, write_slot, accepted)``."""
+    k_slot, _ = jax.random.split(key)
+    p = nodes.rewards.shape[1]
+    states, rew, lw, cnt = (_take(nodes.states, child), nodes.rewards[child],
+                            nodes.log_w[child], nodes.count[child])
+    j = jnp.where(cnt < p, cnt, jax.random.randint(k_slot, (), 0, jnp.maximum(cnt + 1, 1)))
+    ok = offered & (j < p)
+    at = (jnp.arange(p) == j) & ok
+    states = jax.tree_util.tree_map(
+        lambda b, x: jnp.where(at.reshape((p,) + (1,) * (b.ndim - 1)), x, b), states, sp)
+    return (states, jnp.where(at, r, rew), jnp.where(at, log_z, lw),
+            cnt + offered.astype(jnp.int32), j, ok)
+
+
+def _tree_step(cfg: WideningConfig, model: Any, tree: WideningTree, keys: tuple,
+               node: jax.Array, state: Any, d: jax.Array) -> dict:
+    """One tree step at ``node`` (see the module docstring), reading ``tree`` and
+    writing nothing: returns what the step did (``view``, ``slot``, the slot's new
+    ``kids`` / ``counts``, the particle offer, the new node, the next ``state``,
+    ``reward``, ``go_on``, ``done``)."""
+    k_act, k_sel, k_step, k_off, k_draw, k_res = keys
     nodes: PomcpowNodes = tree.extra
-    n_cap, k_cap = tree.capacity, tree.children.shape[-1]
-    kids, cnt = tree.children[node, slot], tree.counts[node, slot]
+    n_cap = tree.capacity
+    view = widen_action(cfg, model, read_node(tree, node), k_act, state)
+    slot = select_slot(jax.random.uniform(k_sel), view.row, cfg.exploration_const)
+    a = view.actions[slot]
+    out = model.step(k_step, state, a)
+    sp, o, r, done = (out.next_state, out.observation, jnp.asarray(out.reward, jnp.float32),
+                      jnp.asarray(out.done, bool))
+    kids, cnt = view.children[slot], view.counts[slot]
     used = kids >= 0
     nch = used.sum().astype(jnp.int32)
-    n_ha = jnp.maximum(tree.stats[node, slot, 0], 0.0)
+    n_ha = jnp.maximum(view.row[slot, 0], 0.0)
     widen = nch.astype(jnp.float32) <= widen_limit(cfg.k_observation, cfg.alpha_observation, n_ha)
-    sp, o, r, done = out.next_state, out.observation, jnp.asarray(out.reward, jnp.float32), \
-        jnp.asarray(out.done, bool)
     branch = (~done) & (d + 1 < cfg.max_depth)
-    if cfg.match_obs:
-        match = used & _obs_equal(_take(nodes.obs, jnp.maximum(kids, 0)), o)
-    else:
-        match = jnp.zeros_like(used)
+    kid_obs = _take(nodes.obs, jnp.maximum(kids, 0))
+    match = used & _obs_equal(kid_obs, o) if cfg.match_obs else jnp.zeros_like(used)
     found = match.any()
-    has_free, room = nch < k_cap, tree.num_nodes < n_cap
+    has_free, room = nch < kids.shape[0], tree.num_nodes < n_cap
     is_match = branch & widen & found
     is_new = branch & widen & ~found & has_free & room
     is_draw = branch & ~is_match & ~is_new & (nch > 0)
-    is_leaf = branch & ~is_match & ~is_new & (nch == 0)
-    # the child: the matching one, a new one, or one drawn in proportion to counts
     j_draw = draw_log_weighted(jax.random.uniform(k_draw), jnp.log(cnt.astype(jnp.float32)), used)
     j = jnp.where(is_match, jnp.argmax(match), jnp.where(is_new, nch, j_draw)).astype(jnp.int32)
-    tree, made = new_node(cfg, model, tree, sp, node, slot, j, d + 1, is_new)
-    nodes = tree.extra
-    nodes = dataclasses.replace(nodes, obs=jax.tree_util.tree_map(
-        lambda b, x: b.at[made].set(x, mode="drop"), nodes.obs, o))
-    child = jnp.where(is_new, made, kids[j])
-    tree = dataclasses.replace(tree, counts=tree.counts.at[
-        jnp.where(is_match, node, n_cap), slot, j].add(1, mode="drop"))
-    o_child = _take(nodes.obs, jnp.clip(child, 0, n_cap - 1))
-    log_z = jnp.asarray(model.obs_log_prob(o_child, sp, action), jnp.float32)
-    nodes = _offer(nodes, k_off, jnp.clip(child, 0, n_cap - 1), sp, r, log_z,
-                   is_match | is_new | is_draw)
-    # the draw branch goes on from a particle of the child's collection
+    child = jnp.where(is_new, tree.num_nodes, kids[j])
     c_safe = jnp.clip(child, 0, n_cap - 1)
-    valid = jnp.arange(nodes.rewards.shape[1]) < nodes.count[c_safe]
-    i = draw_log_weighted(jax.random.uniform(k_res), nodes.log_w[c_safe], valid)
-    s_draw = _take(_take(nodes.states, c_safe), i)
-    state = jax.tree_util.tree_map(lambda a, b: jnp.where(is_draw, a, b), s_draw, sp)
-    reward = jnp.where(is_draw, nodes.rewards[c_safe, i], r)
-    tree = dataclasses.replace(
-        tree, extra=nodes,
-        obs_overflow=tree.obs_overflow + (branch & widen & ~found & ~has_free).astype(jnp.int32),
-        node_overflow=tree.node_overflow + (branch & widen & ~found & has_free & ~room).astype(
-            jnp.int32))
-    return tree, is_match | is_draw, is_new | is_leaf, child, state, reward, done
+    o_child = _where(is_new | is_match, o, _take(kid_obs, j))
+    log_z = jnp.asarray(model.obs_log_prob(o_child, sp, a), jnp.float32)
+    offered = is_match | is_new | is_draw
+    c_states, c_rew, c_lw, c_cnt, c_slot, accepted = _collection_step(
+        nodes, k_off, c_safe, sp, r, log_z, offered)
+    i = draw_log_weighted(jax.random.uniform(k_res), c_lw, jnp.arange(c_rew.shape[0]) < c_cnt)
+    at_j = jnp.arange(kids.shape[0]) == j
+    return dict(
+        view=view, slot=slot, child=child, kids=jnp.where(at_j & is_new, child, kids),
+        counts=cnt + (at_j & (is_match | is_new)).astype(jnp.int32),
+        offer=dict(row=jnp.where(accepted, c_safe, n_cap), slot=c_slot, state=sp, reward=r,
+                   log_w=log_z, count_row=jnp.where(offered, c_safe, n_cap), count=c_cnt),
+        new=is_new, obs=o, new_state=sp,
+        state=_where(is_draw, _take(c_states, i), sp), reward=jnp.where(is_draw, c_rew[i], r),
+        go_on=is_match | is_draw, done=done,
+        obs_full=branch & widen & ~found & ~has_free,
+        node_full=branch & widen & ~found & has_free & ~room)
+
+
+def _put(buf: Any, at: jax.Array, x: Any) -> Any:
+    return jax.tree_util.tree_map(
+        lambda b, v: jnp.where(at.reshape((-1,) + (1,) * (b.ndim - 1)), v, b), buf, x)
+
+
+def _apply_offers(nodes: PomcpowNodes, off: dict, made: jax.Array, obs: Any) -> PomcpowNodes:
+    """Write a descent's particle offers (one per step, [D]) and the new node's
+    observation."""
+    return PomcpowNodes(
+        jax.tree_util.tree_map(lambda b, x: b.at[made].set(x, mode="drop"), nodes.obs, obs),
+        jax.tree_util.tree_map(lambda b, x: b.at[off["row"], off["slot"]].set(x, mode="drop"),
+                               nodes.states, off["state"]),
+        nodes.rewards.at[off["row"], off["slot"]].set(off["reward"], mode="drop"),
+        nodes.log_w.at[off["row"], off["slot"]].set(off["log_w"], mode="drop"),
+        nodes.count.at[off["count_row"]].set(off["count"], mode="drop"))
 
 
 def simulate(cfg: WideningConfig, model: Any, tree: WideningTree, key: jax.Array,
              root_state: Any) -> WideningTree:
-    """One POMCPOW simulation from ``root_state`` (one ``lax.while_loop`` of tree
-    steps, then a rollout from a new node's particle, then the backup)."""
-    depth, gamma = int(cfg.max_depth), cfg.gamma(model)
+    """One POMCPOW simulation from ``root_state``: a descent (one
+    ``lax.while_loop`` that reads the tree), a rollout from a new node's particle,
+    then the record written back with the backup."""
+    depth, gamma, n_cap = int(cfg.max_depth), cfg.gamma(model), tree.capacity
     k_loop, k_leaf = jax.random.split(key)
-    c0 = dict(key=k_loop, tree=tree, node=jnp.zeros((), jnp.int32), state=root_state,
-              depth=jnp.zeros((), jnp.int32), in_tree=jnp.asarray(True),
-              stop=jnp.asarray(model.is_terminal(root_state), bool),
-              path=jnp.zeros((depth, 2), jnp.int32), rewards=jnp.zeros((depth,), jnp.float32))
+    i32 = lambda v: jnp.asarray(v, jnp.int32)                           # noqa: E731
+    no = jnp.asarray(False)
+    off0 = dict(row=jnp.full((depth,), n_cap, jnp.int32), slot=jnp.zeros((depth,), jnp.int32),
+                state=jax.tree_util.tree_map(lambda x: jnp.zeros((depth,) + jnp.shape(x),
+                                                                 jnp.asarray(x).dtype), root_state),
+                reward=jnp.zeros((depth,), jnp.float32), log_w=jnp.zeros((depth,), jnp.float32),
+                count_row=jnp.full((depth,), n_cap, jnp.int32), count=jnp.zeros((depth,), jnp.int32))
+    obs0 = _take(tree.extra.obs, 0)
+    c0 = dict(key=k_loop, node=i32(0), state=root_state, depth=i32(0), in_tree=jnp.asarray(True),
+              stop=jnp.asarray(model.is_terminal(root_state), bool), rec=empty_path(tree, depth),
+              off=off0, rewards=jnp.zeros((depth,), jnp.float32), new=no, obs=obs0,
+              new_state=root_state, new_parent=i32(0), new_slot=i32(0), obs_full=no, node_full=no)
 
     def cond(c):
         return c["in_tree"] & (~c["stop"]) & (c["depth"] < depth)
 
     def body(c):
-        k, k_act, k_sel, k_step, k_off, k_draw, k_res = jax.random.split(c["key"], 7)
+        k, *keys = jax.random.split(c["key"], 7)
         node, d = c["node"], c["depth"]
-        t = widen_action(cfg, model, c["tree"], k_act, node, c["state"])
-        slot = select_slot(jax.random.uniform(k_sel), t.stats[node], cfg.exploration_const)
-        a = t.actions[node, slot]
-        out = model.step(k_step, c["state"], a)
-        t, go_on, leaf, child, state, reward, done = _observe_step(
-            cfg, model, t, (k_off, k_draw, k_res), node, slot, a, out, d)
+        st = _tree_step(cfg, model, tree, tuple(keys), node, c["state"], d)
         at = jnp.arange(depth) == d
-        return dict(key=k, tree=t, node=jnp.where(go_on, child, node), state=state, depth=d + 1,
-                    in_tree=go_on, stop=done,
-                    path=jnp.where(at[:, None], jnp.stack([node, slot]), c["path"]),
-                    rewards=jnp.where(at, reward, c["rewards"]))
+        return dict(key=k, node=jnp.where(st["go_on"], st["child"], node),
+                    state=st["state"], depth=d + 1, in_tree=st["go_on"], stop=st["done"],
+                    rec=record_step(c["rec"], d, node, st["slot"], st["view"], st["kids"],
+                                    st["counts"]),
+                    off=_put(c["off"], at, st["offer"]), rewards=jnp.where(at, st["reward"],
+                                                                           c["rewards"]),
+                    new=st["new"], obs=_where(st["new"], st["obs"], c["obs"]),
+                    new_state=_where(st["new"], st["new_state"], c["new_state"]),
+                    new_parent=node, new_slot=st["slot"],
+                    obs_full=c["obs_full"] | st["obs_full"],
+                    node_full=c["node_full"] | st["node_full"])
 
     c = jax.lax.while_loop(cond, body, c0)
     steps_left = jnp.where(c["stop"], 0, depth - c["depth"])
     value = jnp.where(steps_left > 0, rollout_any(k_leaf, model, c["state"], steps_left, gamma,
                                                   cfg.rollout_policy), 0.0)
-    return backup(c["tree"], c["path"], c["rewards"], c["depth"], value, gamma)
+    tree = apply_path(tree, c["rec"], c["depth"], c["rewards"], value, gamma)
+    tree, made = add_node(cfg, model, tree, c["new_state"], c["new_parent"], c["new_slot"],
+                          c["depth"], c["new"])
+    return dataclasses.replace(
+        tree, extra=_apply_offers(tree.extra, c["off"], made, c["obs"]),
+        obs_overflow=tree.obs_overflow + c["obs_full"].astype(jnp.int32),
+        node_overflow=tree.node_overflow + c["node_full"].astype(jnp.int32))
 
 
 def run_simulations(cfg: WideningConfig, model: Any, tree: WideningTree, key: jax.Array,
@@ -267,3 +308,13 @@ def pomcpow(num_sims: int = 1000, max_depth: int = 20, **settings: Any) -> Plann
     :class:`~pomdpjax.solvers.widening.WideningConfig` (``num_particles`` is the
     per-node collection's capacity)."""
     return pomcpow_from_config(WideningConfig(num_sims=num_sims, max_depth=max_depth, **settings))
+
+
+def pomcpow_timed_from_config(cfg: WideningConfig, time_limit_s: float, chunk_sims: int = 256,
+                       name: str = "pomcpow") -> TimedWideningPlanner:
+    """POMCPOW planning ``time_limit_s`` seconds per ``plan`` call, host side
+    (:class:`~pomdpjax.solvers.widening.TimedWideningPlanner`; ``cfg.num_sims`` caps a
+    call and sizes the tree)."""
+    base = pomcpow_from_config(cfg, name)
+    return TimedWideningPlanner(cfg, start_tree, run_simulations, time_limit_s, base.init,
+                                base.update, chunk_sims, name)

@@ -44,8 +44,11 @@ from pomdpjax.sampling import key_uniform, pick, split_pair
 
 __all__ = ["WideningConfig", "WideningTree", "init_widening_tree", "widen_limit",
            "check_widening_model", "action_spec_of", "default_action", "widen_action",
-           "select_slot", "backup", "best_slot", "widening_info", "rollout_any",
-           "draw_log_weighted", "tree_bound"]
+           "select_slot", "best_slot", "widening_info", "rollout_any",
+           "draw_log_weighted", "tree_bound", "NodeView", "read_node", "empty_path",
+           "record_step", "apply_path", "add_node",
+           "TimedWideningPlanner",
+           "TIMED_MAX_SIMS"]
 
 
 def _pos_int(name: str, v: Any) -> None:
@@ -211,7 +214,8 @@ def check_widening_model(model: Any, cfg: WideningConfig, planner: str,
         if cfg.action_widening is False:
             raise ValueError(f"{planner}: action_widening=False needs a finite action set; the "
                              f"model's actions are continuous ({spec})")
-    if needs_obs_weight and type(model).obs_log_prob is _protocol_obs_log_prob():
+    if needs_obs_weight and getattr(type(model), "obs_log_prob", None) in (
+            None, _protocol_obs_log_prob()):
         raise TypeError(f"{planner} weights particles by Z(o | s, a, s'): the model "
                         f"{type(model).__name__} must define obs_log_prob(observation, "
                         f"next_state, action)")
@@ -322,60 +326,137 @@ def init_widening_tree(cfg: WideningConfig, model: Any, root_state: Any,
         extra=extra)
 
 
-def new_node(cfg: WideningConfig, model: Any, tree: WideningTree, state: Any, parent: jax.Array,
-             slot: jax.Array, obs_slot: jax.Array, depth: jax.Array,
-             do: jax.Array) -> tuple[WideningTree, jax.Array]:
-    """``tree`` with a new node (index ``num_nodes``) under ``(parent, slot)`` in
-    observation slot ``obs_slot`` when ``do`` (bool); its generation count is 1.
-    Returns ``(tree, index)`` (the index is ``capacity``, out of range, when not
-    ``do``: writes there are dropped)."""
-    n_cap = tree.capacity
-    idx = jnp.where(do, tree.num_nodes, n_cap)
+@pytree_dataclass
+class NodeView:
+    """What one tree step reads of its node, all at once. The descent never
+    writes the tree: it records the rows it changed (:func:`record_step`) and
+    :func:`apply_path` writes them after it (writes inside the loop made XLA copy
+    whole arrays at every step).
+
+    Attributes: ``row`` float32[A+1, 2] (the node's ``stats``), ``actions`` [A,
+    ...], ``num_actions`` int32, ``children`` / ``counts`` int32[A, K]."""
+
+    row: jax.Array
+    actions: jax.Array
+    num_actions: jax.Array
+    children: jax.Array
+    counts: jax.Array
+
+
+def read_node(tree: WideningTree, node: jax.Array) -> NodeView:
+    """The node's rows (one gather per array)."""
+    return NodeView(tree.stats[node], tree.actions[node], tree.num_actions[node],
+                    tree.children[node], tree.counts[node])
+
+
+def widen_action(cfg: WideningConfig, model: Any, view: NodeView, key: jax.Array,
+                 state: Any) -> NodeView:
+    """Action widening on a node's rows (reached with ``state``): when actions
+    are widened, the node has ``m`` actions, ``m <= k_action N^alpha_action`` for
+    its visits ``N`` and ``m < A``, add one in slot ``m``: uniform in the box
+    (Box), or uniform over the legal actions not yet in a slot (Discrete; none
+    left: nothing added)."""
+    if not cfg.widens_actions(model):
+        return view
+    a_cap = view.row.shape[0] - 1
+    m = view.num_actions
+    want = (m.astype(jnp.float32) <= widen_limit(cfg.k_action, cfg.alpha_action,
+                                                 view.row[-1, 0])) & (m < a_cap)
+    spec = action_spec_of(model)
+    if isinstance(spec, Box):
+        a, ok = _uniform_box(key, spec), want
+    else:
+        legal = jnp.asarray(model.legal_actions(state), bool).reshape((-1,))
+        ids = jnp.arange(legal.shape[0], dtype=jnp.int32)
+        used = ((view.actions[:, None] == ids[None, :]) & (view.row[:-1, 0] >= 0)[:, None]).any(0)
+        free = legal & ~used
+        a = pick(key_uniform(key), free).astype(jnp.int32)
+        ok = want & free.any()
+    at = (jnp.arange(a_cap) == m) & ok
+    shape = (a_cap,) + (1,) * (view.actions.ndim - 1)
+    return dataclasses.replace(
+        view, actions=jnp.where(at.reshape(shape), a, view.actions),
+        row=view.row.at[:-1].set(jnp.where(at[:, None], 0.0, view.row[:-1])),
+        num_actions=m + ok.astype(jnp.int32))
+
+
+def empty_path(tree: WideningTree, depth: int) -> dict:
+    """The per-depth record of one descent: each step's node and slot and the
+    node's rows after the step (``rows`` [D, A+1, 2], ``actions`` [D, A, ...],
+    ``num_actions`` [D], the slot's ``children`` / ``counts`` [D, K]). The
+    descent reads the tree and writes nothing; :func:`apply_path` writes the
+    record back after it (a write inside the loop made XLA copy whole arrays at
+    every step)."""
+    a1, k = tree.stats.shape[-2], tree.children.shape[-1]
+    return dict(path=jnp.zeros((depth, 2), jnp.int32),
+                rows=jnp.zeros((depth, a1, 2), jnp.float32),
+                actions=jnp.zeros((depth,) + tree.actions.shape[1:], tree.actions.dtype),
+                num_actions=jnp.zeros((depth,), jnp.int32),
+                children=jnp.zeros((depth, k), jnp.int32), counts=jnp.zeros((depth, k), jnp.int32))
+
+
+def record_step(rec: dict, d: jax.Array, node: jax.Array, slot: jax.Array, view: NodeView,
+                kids: jax.Array, counts: jax.Array) -> dict:
+    """``rec`` with step ``d``: ``(node, slot)``, the node's (widened) rows and the
+    slot's new ``kids`` / ``counts`` (one-hot selects over the short depth axis)."""
+    at = jnp.arange(rec["path"].shape[0]) == d
+
+    def put(buf, x):
+        return jnp.where(at.reshape((-1,) + (1,) * (buf.ndim - 1)), x, buf)
+
+    return dict(path=put(rec["path"], jnp.stack([node, slot])), rows=put(rec["rows"], view.row),
+                actions=put(rec["actions"], view.actions),
+                num_actions=put(rec["num_actions"], view.num_actions),
+                children=put(rec["children"], kids), counts=put(rec["counts"], counts))
+
+
+def apply_path(tree: WideningTree, rec: dict, n_steps: jax.Array, rewards: jax.Array,
+               value: jax.Array, gamma: float) -> WideningTree:
+    """Write a descent's record back with its backup: each step's (visits, Q)
+    gets its discounted return-to-go (``rewards`` float32[D], the leaf ``value``
+    after ``n_steps`` steps), each node one visit; the rows, actions and child
+    tables recorded are written in one scatter per array."""
+    from pomdpjax.solvers.tree import _returns_to_go
+
+    depth, n_cap = rec["path"].shape[0], tree.capacity
+    a_cap = tree.stats.shape[-2] - 1
+    at_leaf = jnp.arange(depth + 1) == n_steps
+    r = jnp.concatenate([rewards, jnp.zeros((1,), jnp.float32)])
+    returns = _returns_to_go(r + jnp.where(at_leaf, value, 0.0), gamma)
+    idx = jnp.where(jnp.arange(depth) < n_steps, rec["path"][:, 0], n_cap)
+    slot = rec["path"][:, 1]
+    rows = rec["rows"]
+    at_slot = (jnp.arange(a_cap + 1)[None, :] == slot[:, None])[..., None]      # [D, A+1, 1]
+    old = jnp.take_along_axis(rows, slot[:, None, None].repeat(2, -1), 1)[:, 0]   # [D, 2]
+    n_new = jnp.maximum(old[:, 0], 0.0) + 1.0
+    q_new = old[:, 1] + (returns - old[:, 1]) / n_new
+    rows = jnp.where(at_slot, jnp.stack([n_new, q_new], -1)[:, None, :], rows)
+    rows = rows.at[:, a_cap, 0].add(1.0)
+    return dataclasses.replace(
+        tree, stats=tree.stats.at[idx].set(rows, mode="drop"),
+        actions=tree.actions.at[idx].set(rec["actions"], mode="drop"),
+        num_actions=tree.num_actions.at[idx].set(rec["num_actions"], mode="drop"),
+        children=tree.children.at[idx, slot].set(rec["children"], mode="drop"),
+        counts=tree.counts.at[idx, slot].set(rec["counts"], mode="drop"),
+        num_sims=tree.num_sims + 1)
+
+
+def add_node(cfg: WideningConfig, model: Any, tree: WideningTree, state: Any, parent: jax.Array,
+             slot: jax.Array, depth: jax.Array, make: jax.Array) -> tuple[WideningTree, jax.Array]:
+    """When ``make`` (bool), a new node (index ``num_nodes``, its actions from
+    ``state``) under ``(parent, slot)`` (the parent's child table is written by
+    :func:`apply_path`). Returns ``(tree, index)``; the index is ``capacity`` (out
+    of range, writes dropped) when not ``make``."""
+    idx = jnp.where(make, tree.num_nodes, tree.capacity)
     row, acts, na = _slot_row(model, cfg, state, tree.stats.shape[-2] - 1)
-    pidx = jnp.where(do, parent, n_cap)
-    tree = dataclasses.replace(
+    return dataclasses.replace(
         tree, stats=tree.stats.at[idx].set(row, mode="drop"),
         actions=tree.actions.at[idx].set(acts, mode="drop"),
         num_actions=tree.num_actions.at[idx].set(na, mode="drop"),
         depth=tree.depth.at[idx].set(depth, mode="drop"),
         parent=tree.parent.at[idx].set(parent, mode="drop"),
         parent_slot=tree.parent_slot.at[idx].set(slot, mode="drop"),
-        children=tree.children.at[pidx, slot, obs_slot].set(tree.num_nodes, mode="drop"),
-        counts=tree.counts.at[pidx, slot, obs_slot].set(1, mode="drop"),
-        num_nodes=tree.num_nodes + do.astype(jnp.int32))
-    return tree, idx
-
-
-def widen_action(cfg: WideningConfig, model: Any, tree: WideningTree, key: jax.Array,
-                 node: jax.Array, state: Any) -> WideningTree:
-    """Action widening at ``node`` (reached with ``state``): when actions are
-    widened, the node has ``m`` actions, ``m <= k_action N^alpha_action`` for its
-    visits ``N`` and ``m < A``, add one: uniform in the box (Box), or uniform over
-    the legal actions not yet in a slot (Discrete; none left: nothing added)."""
-    if not cfg.widens_actions(model):
-        return tree
-    a_cap = tree.stats.shape[-2] - 1
-    m = tree.num_actions[node]
-    row = tree.stats[node]
-    want = (m.astype(jnp.float32) <= widen_limit(cfg.k_action, cfg.alpha_action, row[-1, 0])) \
-        & (m < a_cap)
-    spec = action_spec_of(model)
-    if isinstance(spec, Box):
-        a = _uniform_box(key, spec)
-        ok = want
-    else:
-        legal = jnp.asarray(model.legal_actions(state), bool).reshape((-1,))
-        ids = jnp.arange(legal.shape[0], dtype=jnp.int32)
-        used = ((tree.actions[node][:, None] == ids[None, :])
-                & tree.action_used[node][:, None]).any(0)
-        free = legal & ~used
-        a = pick(key_uniform(key), free).astype(jnp.int32)
-        ok = want & free.any()
-    i = jnp.where(ok, node, tree.capacity)
-    return dataclasses.replace(
-        tree, actions=tree.actions.at[i, m].set(a, mode="drop"),
-        stats=tree.stats.at[i, m].set(jnp.zeros((2,), jnp.float32), mode="drop"),
-        num_actions=tree.num_actions.at[i].add(1, mode="drop"))
+        num_nodes=tree.num_nodes + make.astype(jnp.int32)), idx
 
 
 def select_slot(u: jax.Array, row: jax.Array, c: float) -> jax.Array:
@@ -398,33 +479,6 @@ def draw_log_weighted(u: jax.Array, log_w: jax.Array, valid: jax.Array) -> jax.A
     i = jnp.sum(c <= u * c[-1])
     last = w.shape[0] - 1 - jnp.argmax(w[::-1] > 0)
     return jnp.minimum(i, last).astype(jnp.int32)
-
-
-def backup(tree: WideningTree, path: jax.Array, rewards: jax.Array, n_steps: jax.Array,
-           value: jax.Array, gamma: float) -> WideningTree:
-    """Back one simulation up: ``path`` int32[D, 2] (node, slot) per tree step,
-    ``rewards`` float32[D] and the leaf ``value`` after ``n_steps`` steps; each
-    step's (visits, Q) gets its discounted return-to-go, each node one visit."""
-    from pomdpjax.solvers.tree import _returns_to_go
-
-    depth, n_cap = path.shape[0], tree.capacity
-    a_cap = tree.stats.shape[-2] - 1
-    at_leaf = jnp.arange(depth + 1) == n_steps
-    r = jnp.concatenate([rewards, jnp.zeros((1,), jnp.float32)])
-    returns = _returns_to_go(r + jnp.where(at_leaf, value, 0.0), gamma)
-    on = jnp.arange(depth) < n_steps
-    idx = jnp.where(on, path[:, 0], n_cap)
-    slot = path[:, 1]
-    old = tree.stats[jnp.minimum(idx, n_cap - 1), slot]               # [D, 2]
-    nodes = tree.stats[jnp.minimum(idx, n_cap - 1), a_cap, 0]
-    n_new = jnp.maximum(old[:, 0], 0.0) + 1.0
-    q_new = old[:, 1] + (returns - old[:, 1]) / n_new
-    rows = jnp.concatenate([idx, idx])
-    cols = jnp.concatenate([slot, jnp.full((depth,), a_cap, jnp.int32)])
-    upd = jnp.concatenate([jnp.stack([n_new, q_new], -1),
-                           jnp.stack([nodes + 1.0, jnp.zeros_like(nodes)], -1)])
-    return dataclasses.replace(tree, stats=tree.stats.at[rows, cols].set(upd, mode="drop"),
-                               num_sims=tree.num_sims + 1)
 
 
 def best_slot(tree: WideningTree) -> jax.Array:
@@ -481,3 +535,89 @@ def rollout_any(key: jax.Array, model: Any, state: Any, steps: jax.Array, gamma:
     c0 = (key, state, jnp.asarray(model.is_terminal(state), bool), jnp.zeros((), jnp.int32),
           jnp.ones((), jnp.float32), jnp.zeros((), jnp.float32))
     return jax.lax.while_loop(cond, body, c0)[5]
+
+
+#: The cap on a step's simulations (and so the tree's capacity) when a planner
+#: built for planning by time is given more (``eval --time-per-step`` asks for
+#: 200,000): a fresh tree is allocated at every step.
+TIMED_MAX_SIMS = 50_000
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TimedWideningPlanner:
+    """A progressive-widening planner whose ``plan`` runs host side for
+    ``time_limit_s`` seconds: chunks of ``chunk_sims`` simulations on one tree
+    (donated, updated in place) until the time passes or ``cfg.num_sims`` ran.
+
+    ``init`` and ``update`` are the count-budget planner's (``update`` runs
+    jit-compiled); ``plan(key, model, belief, state, time_limit_s=None) ->
+    (action, state, info)`` adds ``elapsed_s`` to
+    :func:`widening_info`. The kernels compile on the first call for a (model,
+    belief) structure (that call's clock includes the compilation). Simulation
+    ``i`` uses ``fold_in(key, i)``, so the tree equals the count-budget search's
+    with the same key and number of simulations. Not jit-able: one episode per
+    call.
+
+    Attributes:
+      cfg: the settings (``num_sims`` caps a call). start: ``(cfg, model,
+      belief, key) -> (tree, sims_key)``. run: ``(cfg, model, tree, sims_key,
+      sample_root, start, count) -> tree``. time_limit_s: seconds per call (> 0).
+      init_fn, update_fn: the planner's. chunk_sims: simulations between clock
+      reads. name: the planner's name.
+    """
+
+    cfg: WideningConfig
+    start: Callable[..., Any]
+    run: Callable[..., Any]
+    time_limit_s: float
+    init_fn: Callable[..., Any]
+    update_fn: Callable[..., Any]
+    chunk_sims: int = 256
+    name: str = "timed"
+    _jit: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    def __post_init__(self):
+        t = self.time_limit_s
+        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating)) or not t > 0:
+            raise ValueError(f"time_limit_s must be a positive number of seconds, got {t!r}")
+        _pos_int("chunk_sims", self.chunk_sims)
+
+    def _kernels(self) -> tuple:
+        if not self._jit:
+            cfg, chunk = self.cfg, min(int(self.chunk_sims), int(self.cfg.num_sims))
+            self._jit["start"] = jax.jit(lambda k, m, b: self.start(cfg, m, b, k))
+            self._jit["grow"] = jax.jit(
+                lambda t, first, ks, m, b: self.run(cfg, m, t, ks, b.sample, first, chunk),
+                donate_argnums=0)
+            self._jit["finish"] = jax.jit(lambda t: t.actions[0, best_slot(t)])
+            self._jit["update"] = jax.jit(self.update_fn)
+            self._jit["chunk"] = chunk
+        j = self._jit
+        return j["start"], j["grow"], j["finish"], j["chunk"]
+
+    def init(self, key, model, belief):
+        return self.init_fn(key, model, belief)
+
+    def plan(self, key: jax.Array, model: Any, belief: Any, state: Any,
+             time_limit_s: float | None = None) -> tuple:
+        import time
+
+        limit = self.time_limit_s if time_limit_s is None else float(time_limit_s)
+        self.init_fn(key, model, belief)                     # the planner's checks
+        start, grow, finish, chunk = self._kernels()
+        t0 = time.perf_counter()
+        tree, k_sims = start(key, model, belief)
+        done, total = 0, int(self.cfg.num_sims)
+        while done + chunk <= total:
+            tree = grow(tree, np.int32(done), k_sims, model, belief)
+            jax.block_until_ready(tree.num_sims)
+            done += chunk
+            if time.perf_counter() - t0 >= limit:
+                break
+        info = widening_info(tree)
+        info["elapsed_s"] = time.perf_counter() - t0
+        return finish(tree), state, info
+
+    def update(self, key, model, belief, state, action, observation) -> tuple:
+        self._kernels()
+        return self._jit["update"](key, model, belief, state, action, observation)
