@@ -27,8 +27,45 @@ I = lambda *v: jnp.asarray(v, jnp.int32)  # noqa: E731
 F = lambda *v: jnp.asarray(v, jnp.float32)  # noqa: E731
 
 
-def _keys(n, seed=0):
+N = 8000  # draws per empirical check (one compiled shape per sampler)
+
+
+def _keys(n=N, seed=0):
     return jax.random.split(jax.random.key(seed), n)
+
+
+class _Fns:
+    """A model's functions compiled once: single calls and ``N``-key samplers."""
+
+    def __init__(self, m):
+        self.m = m
+        self.trans = jax.jit(m.transition)
+        self.reward = jax.jit(m.reward)
+        self.lp = jax.jit(m.obs_log_prob)
+        self.term = jax.jit(m.is_terminal)
+        self.trans_n = jax.jit(jax.vmap(m.transition, (0, None, None)))
+        self.obs_n = jax.jit(jax.vmap(m.observe, (0, None, None)))
+        self.init_n = jax.jit(jax.vmap(m.init_state))
+
+
+@pytest.fixture(scope="module")
+def lt():
+    return _Fns(make_lasertag())
+
+
+@pytest.fixture(scope="module")
+def sld():
+    return _Fns(make_simple_lightdark())
+
+
+@pytest.fixture(scope="module")
+def sub():
+    return _Fns(make_subhunt())
+
+
+@pytest.fixture(scope="module")
+def vdp():
+    return _Fns(make_vdptag())
 
 
 # ----------------------------------------------------------------------------------
@@ -68,8 +105,8 @@ def test_lasertag_matches_despot_cpp_observation_probabilities():
     np.testing.assert_allclose(np.exp(np.asarray(lp)), [p for _, _, p in _CPP_CASES], rtol=1e-4)
 
 
-def test_lasertag_readings_pmf_sums_to_one_and_matches_draws():
-    m = make_lasertag()
+def test_lasertag_readings_pmf_sums_to_one_and_matches_draws(lt):
+    m = lt.m
     s = _lt((5, 3), (8, 3))
     d = m.beam_lengths(s)
     # hand count on the default map: N (5,4)..(5,6) then the wall; E (6,3), (7,3) then
@@ -79,18 +116,18 @@ def test_lasertag_readings_pmf_sums_to_one_and_matches_draws():
     r = jnp.arange(0, 20)
     pmf = np.exp(np.asarray(jax.vmap(lambda dd: m.reading_log_probs(dd, r))(d)))   # [8, 20]
     np.testing.assert_allclose(pmf.sum(axis=1), 1.0, atol=1e-5)
-    draws = np.asarray(jax.jit(jax.vmap(lambda k: m.observe(k, s, jnp.int32(0))))(_keys(20000)))
+    draws = np.asarray(lt.obs_n(_keys(), s, jnp.int32(0)))
     for beam in range(8):
         freq = np.bincount(draws[:, beam], minlength=20)[:20] / len(draws)
-        np.testing.assert_allclose(freq, pmf[beam], atol=0.015)
+        np.testing.assert_allclose(freq, pmf[beam], atol=0.02)
     # the whole observation's probability is the product of the beams' pmfs
     o = draws[0]
-    lp = float(m.obs_log_prob(jnp.asarray(o), s, jnp.int32(0)))
+    lp = float(lt.lp(jnp.asarray(o), s, jnp.int32(0)))
     assert lp == pytest.approx(float(np.sum(np.log(pmf[np.arange(8), o]))), rel=1e-4)
 
 
-def test_lasertag_transitions_rewards_and_same_cell():
-    m = make_lasertag()                     # obstacles include (7, 1) and (9, 1)
+def test_lasertag_transitions_rewards_and_same_cell(lt):
+    m, key = lt.m, jax.random.key(0)        # obstacles include (7, 1) and (9, 1)
     # opponent east of the robot on its row: +x 0.4, +y 0.2, -y 0.2, stay 0.2
     dest, prob = m.opponent_moves(I(2, 4), I(5, 4))
     want = {(5, 5): 0.2, (5, 3): 0.2, (6, 4): 0.4, (5, 4): 0.2}
@@ -102,75 +139,73 @@ def test_lasertag_transitions_rewards_and_same_cell():
     dest, prob = m.opponent_moves(I(2, 0), I(8, 1))
     stay = np.asarray(prob)[np.all(np.asarray(dest) == [8, 1], axis=1)].sum()
     assert stay == pytest.approx(0.2 + 0.4)
-    nxt = jax.jit(jax.vmap(lambda k: m.transition(k, _lt((2, 4), (5, 4)), jnp.int32(1))))(_keys(8000))
+    nxt = lt.trans_n(_keys(), _lt((2, 4), (5, 4)), jnp.int32(1))
     assert np.all(np.asarray(nxt.robot) == [3, 4])
     opp = np.asarray(nxt.opponent)
-    assert np.mean(np.all(opp == [6, 4], axis=1)) == pytest.approx(0.4, abs=0.03)
-    # the robot is blocked by walls and obstacles: (3, 0) is an obstacle north of (3, -)
-    blocked = m.transition(jax.random.key(0), _lt((2, 0), (9, 6)), jnp.int32(1))   # east
-    assert np.asarray(blocked.robot).tolist() == [2, 0]
-    wall = m.transition(jax.random.key(0), _lt((0, 0), (9, 6)), jnp.int32(3))      # west
-    assert np.asarray(wall.robot).tolist() == [0, 0]
+    assert np.mean(np.all(opp == [6, 4], axis=1)) == pytest.approx(0.4, abs=0.02)
+    # the robot is blocked by obstacles ((3, 0) east of (2, 0)) and walls
+    assert np.asarray(lt.trans(key, _lt((2, 0), (9, 6)), jnp.int32(1)).robot).tolist() == [2, 0]
+    assert np.asarray(lt.trans(key, _lt((0, 0), (9, 6)), jnp.int32(3)).robot).tolist() == [0, 0]
     # tag: +10 and terminal on the opponent's cell, -10 and no move elsewhere
     s = _lt((5, 3), (5, 3))
-    s2 = m.transition(jax.random.key(1), s, jnp.int32(4))
-    assert bool(s2.terminal) and float(m.reward(s, jnp.int32(4), s2)) == 10.0
-    assert np.all(np.asarray(m.observe(jax.random.key(2), s2, jnp.int32(4))) == -1)
-    assert float(m.obs_log_prob(jnp.full((8,), -1, jnp.int32), s2, jnp.int32(4))) == 0.0
+    s2 = lt.trans(key, s, jnp.int32(4))
+    assert bool(s2.terminal) and float(lt.reward(s, jnp.int32(4), s2)) == 10.0
+    assert np.all(np.asarray(lt.obs_n(_keys(), s2, jnp.int32(4))) == -1)
+    assert float(lt.lp(jnp.full((8,), -1, jnp.int32), s2, jnp.int32(4))) == 0.0
+    assert float(lt.lp(jnp.zeros((8,), jnp.int32), s2, jnp.int32(4))) == -np.inf
     miss = _lt((5, 3), (8, 3))
-    assert float(m.reward(miss, jnp.int32(4), miss)) == -10.0
-    assert np.asarray(m.transition(jax.random.key(1), miss, jnp.int32(4)).robot).tolist() == [5, 3]
-    assert float(m.reward(miss, jnp.int32(0), miss)) == -1.0
+    assert float(lt.reward(miss, jnp.int32(4), miss)) == -10.0
+    assert np.asarray(lt.trans(key, miss, jnp.int32(4)).robot).tolist() == [5, 3]
+    assert float(lt.reward(miss, jnp.int32(0), miss)) == -1.0
     # the terminal state is absorbing and pays nothing
-    s3 = m.transition(jax.random.key(3), s2, jnp.int32(0))
-    assert bool(s3.terminal) and float(m.reward(s2, jnp.int32(0), s3)) == 0.0
+    s3 = lt.trans(key, s2, jnp.int32(0))
+    assert bool(s3.terminal) and float(lt.reward(s2, jnp.int32(0), s3)) == 0.0
 
 
 def test_lasertag_initial_states_and_obs_key():
-    m = make_lasertag(seed=3)
+    f = _Fns(make_lasertag(seed=3))
+    m = f.m
     assert int(np.asarray(m.obstacles).sum()) == 8
-    init = jax.jit(jax.vmap(m.init_state))(_keys(4000))
+    init = f.init_n(_keys())
     grid = np.asarray(m.obstacles)
     for cells in (np.asarray(init.robot), np.asarray(init.opponent)):
         assert not grid[cells[:, 1], cells[:, 0]].any()
         assert len({tuple(c) for c in cells.tolist()}) == 77 - 8     # every free cell drawn
     lp = float(m.init_log_prob(jax.tree_util.tree_map(lambda x: x[0], init)))
     assert lp == pytest.approx(-2 * math.log(69))
-    obs = np.asarray(jax.vmap(lambda k, s: m.observe(k, s, jnp.int32(0)))(_keys(4000, 1), init))
-    keys = np.asarray(jax.vmap(m.obs_key)(jnp.asarray(obs)))
-    assert len(set(keys.tolist())) == len({tuple(o) for o in obs.tolist()})
+    obs = jax.jit(jax.vmap(m.observe, (0, 0, None)))(_keys(seed=1), init, jnp.int32(0))
+    keys = np.asarray(jax.jit(jax.vmap(m.obs_key))(obs))
+    assert len(set(keys.tolist())) == len({tuple(o) for o in np.asarray(obs).tolist()})
 
 
 # ----------------------------------------------------------------------------------
 # Simple Light Dark
 # ----------------------------------------------------------------------------------
-def test_simple_lightdark_dynamics_and_rewards():
-    m = make_simple_lightdark()
-    t = lambda s, a: int(m.transition(None, jnp.int32(s), jnp.int32(a)))  # noqa: E731
+def test_simple_lightdark_dynamics_and_rewards(sld):
+    t = lambda s, a: int(sld.trans(None, jnp.int32(s), jnp.int32(a)))  # noqa: E731
     assert [t(5, 4), t(55, 4), t(-58, 0), t(3, 1), t(3, 3)] == [15, 60, -60, 2, 4]
-    assert t(7, 2) == 61 and bool(m.is_terminal(jnp.int32(61)))
-    assert t(61, 4) == 61 and not bool(m.is_terminal(jnp.int32(60)))
-    r = lambda s, a: float(m.reward(jnp.int32(s), jnp.int32(a), jnp.int32(0)))  # noqa: E731
+    assert t(7, 2) == 61 and bool(sld.term(jnp.int32(61)))
+    assert t(61, 4) == 61 and not bool(sld.term(jnp.int32(60)))
+    r = lambda s, a: float(sld.reward(jnp.int32(s), jnp.int32(a), jnp.int32(0)))  # noqa: E731
     assert [r(0, 2), r(3, 2), r(0, 1), r(61, 2)] == [100.0, -100.0, -1.0, 0.0]
-    init = np.asarray(jax.jit(jax.vmap(m.init_state))(_keys(30000)))
+    init = np.asarray(sld.init_n(_keys()))
     assert init.min() == -30 and init.max() == 30
     freq = np.bincount(init + 30) / len(init)
-    np.testing.assert_allclose(freq, 1 / 61, atol=0.003)
+    np.testing.assert_allclose(freq, 1 / 61, atol=0.006)
 
 
 @pytest.mark.parametrize("sp", [0, 9, 25])
-def test_simple_lightdark_observation_density(sp):
-    m = make_simple_lightdark()
+def test_simple_lightdark_observation_density(sld, sp):
     sd = abs(sp - 10) + 1e-4
     grid = np.linspace(sp - 12 * sd, sp + 12 * sd, 20001)
-    lp = np.asarray(jax.vmap(lambda o: m.obs_log_prob(o, jnp.int32(sp), jnp.int32(0)))(
-        jnp.asarray(grid, jnp.float32)))
+    lp = np.asarray(jax.jit(jax.vmap(sld.m.obs_log_prob, (0, None, None)))(
+        jnp.asarray(grid, jnp.float32), jnp.int32(sp), jnp.int32(0)))
     assert np.trapezoid(np.exp(lp), grid) == pytest.approx(1.0, abs=1e-4)
     np.testing.assert_allclose(lp, stats.norm.logpdf(grid, sp, sd), rtol=1e-4, atol=1e-4)
-    draws = np.asarray(jax.vmap(lambda k: m.observe(k, jnp.int32(sp), jnp.int32(0)))(_keys(20000)))
-    assert draws.mean() == pytest.approx(sp, abs=4 * sd / math.sqrt(20000) + 1e-6)
+    draws = np.asarray(sld.obs_n(_keys(), jnp.int32(sp), jnp.int32(0)))
+    assert draws.mean() == pytest.approx(sp, abs=4 * sd / math.sqrt(N) + 1e-6)
     assert draws.std() == pytest.approx(sd, rel=0.03)
-    assert int(m.obs_key(jnp.float32(-2.5))) == -3 and int(m.obs_key(jnp.float32(7.99))) == 7
+    assert int(sld.m.obs_key(jnp.float32(-2.5))) == -3 and int(sld.m.obs_key(jnp.float32(7.99))) == 7
 
 
 # ----------------------------------------------------------------------------------
@@ -184,54 +219,50 @@ def test_beam_index_follows_the_half_open_45_degree_beams():
     # (0, 45] is beam 0, ..., (315, 360] is beam 7; a bearing of 0 is 360 degrees
     edges = {(1, 0): 7, (1, 1): 0, (0, 1): 1, (-1, 1): 2, (-1, 0): 3, (-1, -1): 4,
              (0, -1): 5, (1, -1): 6, (0, 0): 7, (2, 1): 0, (1, 2): 1, (-3, 1): 3}
-    for rel, beam in edges.items():
-        assert int(beam_index(I(*rel))) == beam, rel
+    got = jax.jit(jax.vmap(beam_index))(jnp.asarray(list(edges), jnp.int32))
+    assert np.asarray(got).tolist() == list(edges.values())
     pts = np.random.default_rng(0).normal(size=(2000, 2)).astype(np.float32)
     ang = np.mod(np.arctan2(pts[:, 1], pts[:, 0]), 2 * np.pi)
     want = np.clip(np.ceil(8 * ang / (2 * np.pi)).astype(int) - 1, 0, 7)
-    np.testing.assert_array_equal(jax.vmap(beam_index)(jnp.asarray(pts)), want)
+    np.testing.assert_array_equal(jax.jit(jax.vmap(beam_index))(jnp.asarray(pts)), want)
 
 
-def test_subhunt_transitions_kill_and_goal():
-    m = make_subhunt()
+def test_subhunt_transitions_kill_and_goal(sub):
+    m, key = sub.m, jax.random.key(0)
     s = _sub((10, 10), (5, 1), goal=0)                       # heading north
-    nxt = jax.jit(jax.vmap(lambda k: m.transition(k, s, jnp.int32(1))))(_keys(8000))
+    nxt = sub.trans_n(_keys(), s, jnp.int32(1))
     assert np.all(np.asarray(nxt.own) == [13, 10])
     tgt = np.asarray(nxt.target)
     for cell, p in (((5, 3), 0.5), ((4, 2), 0.25), ((6, 2), 0.25)):
         assert np.mean(np.all(tgt == cell, axis=1)) == pytest.approx(p, abs=0.02)
-    assert np.asarray(m.transition(jax.random.key(0), _sub((19, 2), (5, 1), 0),
-                                   jnp.int32(1)).own).tolist() == [20, 2]     # clamped
-    ping = m.transition(jax.random.key(0), s, jnp.int32(4))
+    assert np.asarray(sub.trans(key, _sub((19, 2), (5, 1), 0), jnp.int32(1)).own).tolist() \
+        == [20, 2]                                           # clamped to the sea
+    ping = sub.trans(key, s, jnp.int32(4))
     assert bool(ping.aware) and np.asarray(ping.own).tolist() == [10, 10]
     # engage within kill_radius: certain when unaware, 0.6 when aware, none out of range
     near = _sub((10, 10), (11, 11), goal=1)
-    kill = jax.vmap(lambda k: m.transition(k, near, jnp.int32(5)))(_keys(4000))
-    assert np.all(np.asarray(kill.killed))
-    k2 = m.transition(jax.random.key(0), near, jnp.int32(5))
-    assert float(m.reward(near, jnp.int32(5), k2)) == 100.0 and bool(m.is_terminal(k2))
+    assert np.all(np.asarray(sub.trans_n(_keys(), near, jnp.int32(5)).killed))
+    k2 = sub.trans(key, near, jnp.int32(5))
+    assert float(sub.reward(near, jnp.int32(5), k2)) == 100.0 and bool(sub.term(k2))
     aware = _sub((10, 10), (11, 11), goal=1, aware=True)
-    frac = np.mean(np.asarray(jax.vmap(lambda k: m.transition(k, aware, jnp.int32(5)).killed)(
-        _keys(8000))))
+    frac = np.mean(np.asarray(sub.trans_n(_keys(), aware, jnp.int32(5)).killed))
     assert frac == pytest.approx(0.6, abs=0.02)
     far = _sub((10, 10), (12, 12), goal=1)                   # distance 2.83 > 2
-    assert not np.any(np.asarray(jax.vmap(lambda k: m.transition(k, far, jnp.int32(5)).killed)(
-        _keys(500))))
-    assert float(m.reward(far, jnp.int32(0), far)) == 0.0
+    assert not np.any(np.asarray(sub.trans_n(_keys(), far, jnp.int32(5)).killed))
+    assert float(sub.reward(far, jnp.int32(0), far)) == 0.0
     # goal edges: N at y == 20, E at x == 20, S at y == 1, W at x == 1
     for goal, target in ((0, (4, 20)), (1, (20, 4)), (2, (4, 1)), (3, (1, 4))):
-        assert bool(m.is_terminal(_sub((10, 10), target, goal)))
-        assert not bool(m.is_terminal(_sub((10, 10), (4, 4), goal)))
-    init = jax.vmap(m.init_state)(_keys(2000))
+        assert bool(sub.term(_sub((10, 10), target, goal)))
+        assert not bool(sub.term(_sub((10, 10), (4, 4), goal)))
+    init = sub.init_n(_keys())
     assert np.all(np.asarray(init.own) == 10)
     g, t = np.asarray(init.goal), np.asarray(init.target)
     edge = np.where(g == 0, t[:, 1] == 1, np.where(g == 1, t[:, 0] == 1,
                     np.where(g == 2, t[:, 1] == 20, t[:, 0] == 20)))
-    assert edge.all() and np.allclose(np.bincount(g) / 2000, 0.25, atol=0.04)
+    assert edge.all() and np.allclose(np.bincount(g) / N, 0.25, atol=0.02)
 
 
-def test_subhunt_observation_model():
-    m = make_subhunt()
+def test_subhunt_observation_model(sub):
     near = _sub((10, 10), (12, 11), goal=1)                  # distance √5 <= 3, beam 0
     far = _sub((10, 10), (16, 10), goal=1)
     d = math.sqrt(5)
@@ -239,19 +270,20 @@ def test_subhunt_observation_model():
              (far, 0, None, None, (3.0, 5.0)), (far, 4, 7, (6.0, 0.5), (20.0, 0.5))]
     rng = np.random.default_rng(1)
     for s, a, beam, on, off in cases:
-        mean = np.full(8, off[0]); std = np.full(8, off[1])
+        mean, std = np.full(8, off[0]), np.full(8, off[1])
         if beam is not None:
             mean[beam], std[beam] = on
         o = rng.normal(mean, std).astype(np.float32)
-        lp = float(m.obs_log_prob(jnp.asarray(o), s, jnp.int32(a)))
+        lp = float(sub.lp(jnp.asarray(o), s, jnp.int32(a)))
         assert lp == pytest.approx(stats.norm.logpdf(o, mean, std).sum(), rel=1e-5)
-        draws = np.asarray(jax.vmap(lambda k: m.observe(k, s, jnp.int32(a)))(_keys(6000)))
-        np.testing.assert_allclose(draws.mean(0), mean, atol=4 * std.max() / math.sqrt(6000))
-        np.testing.assert_allclose(draws.std(0), std, rtol=0.05)
+        draws = np.asarray(sub.obs_n(_keys(), s, jnp.int32(a)))
+        np.testing.assert_allclose(draws.mean(0), mean, atol=4 * std.max() / math.sqrt(N))
+        np.testing.assert_allclose(draws.std(0), std, rtol=0.04)
     # the density integrates to one along a beam (the others' factors held fixed)
     o = jnp.zeros((8,), jnp.float32)
     grid = np.linspace(-40, 40, 8001)
-    f = jax.vmap(lambda v: m.obs_log_prob(o.at[3].set(v), near, jnp.int32(0)))(jnp.asarray(grid))
+    f = jax.jit(jax.vmap(lambda v: sub.m.obs_log_prob(o.at[3].set(v), near, jnp.int32(0))))(
+        jnp.asarray(grid, jnp.float32))
     rest = stats.norm.logpdf(np.zeros(8), [d] + [3.0] * 7, [0.5] + [5.0] * 7)
     assert np.trapezoid(np.exp(np.asarray(f, np.float64) - (rest.sum() - rest[3])), grid) == \
         pytest.approx(1.0, abs=1e-3)
@@ -260,24 +292,25 @@ def test_subhunt_observation_model():
 # ----------------------------------------------------------------------------------
 # VDP Tag
 # ----------------------------------------------------------------------------------
-def test_vdptag_target_flow_against_scipy():
-    m = make_vdptag()
+def test_vdptag_target_flow_against_scipy(vdp):
     f = lambda t, p: [2.0 * (p[0] - p[0] ** 3 / 3 - p[1]), p[0] / 2.0]  # noqa: E731
+    flow = jax.jit(vdp.m.next_ml_target)
     for p0 in ([0.5, -1.0], [2.0, 1.5], [-3.0, 3.0]):
         ref = integrate.solve_ivp(f, (0, 0.5), p0, rtol=1e-10, atol=1e-12).y[:, -1]
-        got = np.asarray(m.next_ml_target(F(*p0)))
-        np.testing.assert_allclose(got, ref, atol=2e-3 * max(1.0, np.abs(ref).max()))
-    draws = np.asarray(jax.vmap(lambda k: m.transition(
-        k, VDPTagState(F(0.0, 0.0), F(0.5, -1.0)), F(0.0, 0.0)).target)(_keys(8000)))
-    np.testing.assert_allclose(draws.mean(0), m.next_ml_target(F(0.5, -1.0)), atol=0.003)
-    np.testing.assert_allclose(draws.std(0), 0.05, rtol=0.05)
+        np.testing.assert_allclose(flow(F(*p0)), ref, atol=2e-3 * max(1.0, np.abs(ref).max()))
+    draws = np.asarray(vdp.trans_n(_keys(), VDPTagState(F(0.0, 0.0), F(0.5, -1.0)),
+                                   F(0.0, 0.0)).target)
+    np.testing.assert_allclose(draws.mean(0), flow(F(0.5, -1.0)), atol=0.003)
+    np.testing.assert_allclose(draws.std(0), 0.05, rtol=0.04)
 
 
-def test_vdptag_barriers_rewards_and_terminal():
-    m = make_vdptag()
-    far = F(-3.5, -3.5)
-    move = lambda agent, angle, mm=m: np.asarray(mm.transition(  # noqa: E731
-        jax.random.key(0), VDPTagState(F(*agent), far), F(angle, 0.0)).agent)
+def test_vdptag_barriers_rewards_and_terminal(vdp):
+    far, key = F(-3.5, -3.5), jax.random.key(0)
+    free = jax.jit(make_vdptag(barriers=False).transition)
+
+    def move(agent, angle, fn=vdp.trans):
+        return np.asarray(fn(key, VDPTagState(F(*agent), far), F(angle, 0.0)).agent)
+
     # eastward across the +y barrier (x = 0, y in [0.2, 3.0]) at y = 1: stopped at x = 0
     got = move((-0.2, 1.0), 0.0)
     assert got[0] == pytest.approx(0.0, abs=1e-4) and got[0] < 0 and got[1] == pytest.approx(1.0)
@@ -286,20 +319,19 @@ def test_vdptag_barriers_rewards_and_terminal():
     # northward across the +x barrier (y = 0, x in [0.2, 3.0]) at x = 2
     got = move((2.0, -0.3), math.pi / 2)
     assert got[1] == pytest.approx(0.0, abs=1e-4) and got[1] < 0
-    np.testing.assert_allclose(move((-0.2, 1.0), 0.0, make_vdptag(barriers=False)), [0.3, 1.0],
-                               atol=1e-6)
+    np.testing.assert_allclose(move((-0.2, 1.0), 0.0, free), [0.3, 1.0], atol=1e-6)
     # rewards: -1 a step, -5 more for looking, +100 on a tag; tagged states are terminal
     s = VDPTagState(F(0.0, 0.0), F(2.0, 2.0))
     tagged = VDPTagState(F(1.0, 1.0), F(1.05, 1.0))
-    assert float(m.reward(s, F(1.0, 0.2), s)) == -1.0
-    assert float(m.reward(s, F(1.0, 0.7), s)) == -6.0
-    assert float(m.reward(s, F(1.0, 0.0), tagged)) == 100.0
-    assert bool(m.is_terminal(tagged)) and not bool(m.is_terminal(s))
-    assert float(m.reward(tagged, F(1.0, 0.0), tagged)) == 0.0
-    init = jax.vmap(m.init_state)(_keys(4000))
+    assert float(vdp.reward(s, F(1.0, 0.2), s)) == -1.0
+    assert float(vdp.reward(s, F(1.0, 0.7), s)) == -6.0
+    assert float(vdp.reward(s, F(1.0, 0.0), tagged)) == 100.0
+    assert bool(vdp.term(tagged)) and not bool(vdp.term(s))
+    assert float(vdp.reward(tagged, F(1.0, 0.0), tagged)) == 0.0
+    init = vdp.init_n(_keys())
     assert np.all(np.asarray(init.agent) == 0.0)
     t = np.asarray(init.target)
-    assert t.min() >= -4 and t.max() <= 4 and np.allclose(t.mean(0), 0.0, atol=0.15)
+    assert t.min() >= -4 and t.max() <= 4 and np.allclose(t.mean(0), 0.0, atol=0.1)
     # discretised actions: i < n moves at (i + 0.5) 2π / n, i >= n also looks
     md = make_vdptag(num_angles=4)
     assert md.num_actions == 8
@@ -308,23 +340,26 @@ def test_vdptag_barriers_rewards_and_terminal():
     assert float(md.reward(s, jnp.int32(5), s)) == -6.0
 
 
-def test_vdptag_observation_model():
-    m = make_vdptag()
+def test_vdptag_observation_model(vdp):
     sp = VDPTagState(F(0.0, 0.0), F(-1.0, 2.0))               # bearing 116.6°: beam 2
     d = math.sqrt(5.0)
     rng = np.random.default_rng(2)
     for look, beam_std in ((0.9, 0.1), (0.1, 5.0)):
-        mean = np.full(8, 1.0); mean[2] = d
-        std = np.full(8, 5.0); std[2] = beam_std
+        mean = np.full(8, 1.0)
+        mean[2] = d
+        std = np.full(8, 5.0)
+        std[2] = beam_std
         o = rng.normal(mean, std).astype(np.float32)
-        lp = float(m.obs_log_prob(jnp.asarray(o), sp, F(0.0, look)))
+        lp = float(vdp.lp(jnp.asarray(o), sp, F(0.0, look)))
         assert lp == pytest.approx(stats.norm.logpdf(o, mean, std).sum(), rel=1e-5)
-        draws = np.asarray(jax.vmap(lambda k: m.observe(k, sp, F(0.0, look)))(_keys(6000)))
-        np.testing.assert_allclose(draws.mean(0), mean, atol=4 * 5.0 / math.sqrt(6000))
-        np.testing.assert_allclose(draws.std(0), std, rtol=0.05)
+        draws = np.asarray(vdp.obs_n(_keys(), sp, F(0.0, look)))
+        np.testing.assert_allclose(draws.mean(0), mean, atol=4 * 5.0 / math.sqrt(N))
+        np.testing.assert_allclose(draws.std(0), std, rtol=0.04)
     o = jnp.asarray(rng.normal(size=8), jnp.float32)
-    assert np.asarray(m.obs_bins(o)).tolist() == np.floor(np.asarray(o) / 0.5).astype(int).tolist()
-    assert int(m.obs_key(o)) == int(m.obs_key(o + 0.0)) != int(m.obs_key(o.at[0].add(0.5)))
+    assert np.asarray(vdp.m.obs_bins(o)).tolist() == \
+        np.floor(np.asarray(o) / 0.5).astype(int).tolist()
+    assert int(vdp.m.obs_key(o)) == int(vdp.m.obs_key(o + 0.0)) != \
+        int(vdp.m.obs_key(o.at[0].add(0.5)))
 
 
 # ----------------------------------------------------------------------------------
@@ -342,8 +377,9 @@ def test_same_key_same_result_and_vmap_equals_loop(name):
     step = jax.jit(jax.vmap(lambda k, s: m.step(k, s, a)))
     out, again = step(keys, states), step(keys, states)
     jax.tree_util.tree_map(np.testing.assert_array_equal, out, again)
+    single = jax.jit(lambda k, s: m.step(k, s, a))
     for i in range(4):
-        one = m.step(keys[i], jax.tree_util.tree_map(lambda x: x[i], states), a)
+        one = single(keys[i], jax.tree_util.tree_map(lambda x: x[i], states))
         jax.tree_util.tree_map(lambda b, x: np.testing.assert_allclose(b[i], x, rtol=1e-6),
                                out, one)
     lp = jax.vmap(lambda o, s: m.obs_log_prob(o, s, a))(out.observation, out.next_state)
