@@ -167,12 +167,13 @@ def test_lasertag_initial_states_and_obs_key():
     m = f.m
     assert int(np.asarray(m.obstacles).sum()) == 8
     init = f.init_n(_keys())
-    grid = np.asarray(m.obstacles)
+    # uniform over all 77 cells, obstacles included (LaserTag.jl's LTInitialBelief)
     for cells in (np.asarray(init.robot), np.asarray(init.opponent)):
-        assert not grid[cells[:, 1], cells[:, 0]].any()
-        assert len({tuple(c) for c in cells.tolist()}) == 77 - 8     # every free cell drawn
+        freq = np.bincount(cells[:, 1] * 11 + cells[:, 0], minlength=77) / N
+        np.testing.assert_allclose(freq, 1 / 77, atol=0.006)
     lp = float(m.init_log_prob(jax.tree_util.tree_map(lambda x: x[0], init)))
-    assert lp == pytest.approx(-2 * math.log(69))
+    assert lp == pytest.approx(-2 * math.log(77))
+    assert float(m.init_log_prob(_lt((11, 0), (0, 0)))) == -np.inf
     obs = jax.jit(jax.vmap(m.observe, (0, 0, None)))(_keys(seed=1), init, jnp.int32(0))
     keys = np.asarray(jax.jit(jax.vmap(m.obs_key))(obs))
     assert len(set(keys.tolist())) == len({tuple(o) for o in np.asarray(obs).tolist()})

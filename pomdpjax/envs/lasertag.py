@@ -22,7 +22,9 @@ ICAPS 2018) with ``robot_position_known = false``.
   is a stay.
 * Reward: a move costs ``step_cost = 1``; TAG on the opponent's cell pays
   ``tag_reward = 10`` and ends the episode, elsewhere it costs ``tag_reward``.
-* Initial state: robot and opponent independently uniform over the free cells.
+* Initial state: robot and opponent independently uniform over all the floor's
+  cells (LaserTag.jl's ``LTInitialBelief``; obstacle cells included, where the
+  DESPOT C++ program draws free cells only).
 * Observation ``int32[8]``: when robot and opponent share a cell, ``-1`` on every
   beam (``D_SAME_LOC``); otherwise one reading per direction ``N, E, S, W, NE, SE,
   SW, NW``. With ``c`` the number of clear cells before the first wall, obstacle or
@@ -167,15 +169,13 @@ class LaserTag(POMDP):
         return jnp.log(jnp.maximum(p, 0.0)).astype(jnp.float32)
 
     # ----- generative interface ------------------------------------------------------
-    def _free_cell(self, key: jax.Array) -> jax.Array:
-        rows, cols = self.shape
-        logits = jnp.where(self.obstacles.reshape(-1), -jnp.inf, 0.0)
-        i = jax.random.categorical(key, logits).astype(jnp.int32)
-        return jnp.stack([i % cols, i // cols]).astype(jnp.int32)
-
     def init_state(self, key: jax.Array) -> LaserTagState:
-        k_r, k_o = jax.random.split(key)
-        return LaserTagState(self._free_cell(k_r), self._free_cell(k_o), jnp.asarray(False))
+        """Robot and opponent independently uniform over all the floor's cells
+        (LaserTag.jl's ``LTInitialBelief``, obstacle cells included)."""
+        rows, cols = self.shape
+        i = jax.random.randint(key, (2,), 0, rows * cols, dtype=jnp.int32)
+        cells = jnp.stack([i % cols, i // cols], axis=-1).astype(jnp.int32)
+        return LaserTagState(cells[0], cells[1], jnp.asarray(False))
 
     def transition(self, key: jax.Array, state: LaserTagState, action: jax.Array) -> LaserTagState:
         check_action(action, self.num_actions)
@@ -235,10 +235,13 @@ class LaserTag(POMDP):
         return jnp.where(same, lp_same, lp).astype(jnp.float32)
 
     def init_log_prob(self, state: LaserTagState) -> jax.Array:
-        n_free = jnp.sum(~self.obstacles).astype(jnp.float32)
-        ok = ~self._blocked(state.robot) & ~self._blocked(state.opponent) & ~state.terminal
-        return jnp.where(ok, -2.0 * jnp.log(n_free), -jnp.inf).astype(jnp.float32)
+        rows, cols = self.shape
 
+        def on_floor(c):
+            return (c[0] >= 0) & (c[0] < cols) & (c[1] >= 0) & (c[1] < rows)
+
+        ok = on_floor(state.robot) & on_floor(state.opponent) & ~state.terminal
+        return jnp.where(ok, -2.0 * math.log(rows * cols), -jnp.inf).astype(jnp.float32)
 
 def _obstacle_grid(obstacles: Any, seed: Any, n_rows: int, n_cols: int,
                    n_obstacles: int) -> np.ndarray:
