@@ -52,6 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pomdpjax import sampling
 from pomdpjax.models.protocol import POMDP, check_action, is_concrete
 from pomdpjax.pytree import pytree_dataclass, static_field
 
@@ -184,7 +185,7 @@ class LaserTag(POMDP):
         caught = (a == TAG) & jnp.all(robot == opp)
         dest, prob = self.opponent_moves(robot, opp)
         u = jax.random.uniform(key)
-        cdf = jnp.cumsum(prob)
+        cdf = sampling.prefix_sum(prob)
         pick = jnp.minimum(jnp.sum(u >= cdf[:-1]), 4)
         robot2 = self._step_if_clear(robot, jnp.asarray(ACTION_DIRS)[a])
         nxt = LaserTagState(jnp.where(caught, robot, robot2), jnp.where(caught, opp, dest[pick]),
@@ -194,11 +195,13 @@ class LaserTag(POMDP):
 
     def observe(self, key: jax.Array, next_state: LaserTagState, action: jax.Array) -> jax.Array:
         noise = jnp.abs(self.reading_std * jax.random.normal(key, (8,), jnp.float32))
-        reading = jnp.maximum(0.0, jnp.floor(self.beam_lengths(next_state) - noise)).astype(jnp.int32)
+        reading = jnp.maximum(0.0, jnp.floor(self.beam_lengths(next_state) - noise))
+        reading = reading.astype(jnp.int32)
         same = jnp.all(next_state.robot == next_state.opponent)
         return jnp.where(same, SAME_LOC, reading).astype(jnp.int32)
 
-    def reward(self, state: LaserTagState, action: jax.Array, next_state: LaserTagState) -> jax.Array:
+    def reward(self, state: LaserTagState, action: jax.Array,
+            next_state: LaserTagState) -> jax.Array:
         """``-step_cost`` per move; TAG: ``+tag_reward`` on the opponent's cell,
         else ``-tag_reward``; 0 from the terminal state."""
         del next_state
@@ -225,7 +228,8 @@ class LaserTag(POMDP):
         return jax.lax.bitcast_convert_type(h, jnp.int32)
 
     # ----- explicit interface ------------------------------------------------------------
-    def obs_log_prob(self, observation: jax.Array, next_state: LaserTagState, action: jax.Array) -> jax.Array:
+    def obs_log_prob(self, observation: jax.Array, next_state: LaserTagState,
+            action: jax.Array) -> jax.Array:
         """Sum of the beams' :meth:`reading_log_probs`; the all ``-1`` observation
         has probability 1 on a shared cell and 0 elsewhere."""
         o = jnp.asarray(observation, jnp.int32)

@@ -121,15 +121,18 @@ class SimpleLightDark(POMDP):
         return jnp.clip(b, -_KEY_LIMIT, _KEY_LIMIT).astype(jnp.int32)
 
     # ----- explicit interface ------------------------------------------------------------
-    def obs_log_prob(self, observation: jax.Array, next_state: jax.Array, action: jax.Array) -> jax.Array:
+    def obs_log_prob(self, observation: jax.Array, next_state: jax.Array,
+            action: jax.Array) -> jax.Array:
         """Gaussian log density of ``observation`` given ``next_state``."""
         sd = self.obs_std(next_state)
         z = (jnp.asarray(observation, jnp.float32) - jnp.asarray(next_state, jnp.float32)) / sd
         return (-0.5 * z * z - jnp.log(sd) - _LOG_SQRT_2PI).astype(jnp.float32)
 
-    def transition_log_prob(self, next_state: jax.Array, state: jax.Array, action: jax.Array) -> jax.Array:
+    def transition_log_prob(self, next_state: jax.Array, state: jax.Array,
+            action: jax.Array) -> jax.Array:
         nxt = self.transition(None, state, action)
-        return jnp.where(jnp.asarray(next_state, jnp.int32) == nxt, 0.0, -jnp.inf).astype(jnp.float32)
+        same = jnp.asarray(next_state, jnp.int32) == nxt
+        return jnp.where(same, 0.0, -jnp.inf).astype(jnp.float32)
 
     def init_log_prob(self, state: jax.Array) -> jax.Array:
         h = self.radius // 2

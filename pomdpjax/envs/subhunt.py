@@ -51,8 +51,8 @@ from pomdpjax.models.protocol import POMDP, check_action, is_concrete
 from pomdpjax.models.specs import Box
 from pomdpjax.pytree import pytree_dataclass, static_field
 
-__all__ = ["SubHunt", "SubState", "make_subhunt", "beam_index", "hash_bins", "DIRS", "PING", "ENGAGE",
-           "NORTH", "EAST", "SOUTH", "WEST"]
+__all__ = ["SubHunt", "SubState", "make_subhunt", "beam_index", "hash_bins", "DIRS", "PING",
+           "ENGAGE", "NORTH", "EAST", "SOUTH", "WEST"]
 
 NORTH, EAST, SOUTH, WEST, PING, ENGAGE = 0, 1, 2, 3, 4, 5
 ACTIONS = ("north", "east", "south", "west", "ping", "engage")
@@ -71,7 +71,8 @@ def hash_bins(bins: jax.Array) -> jax.Array:
     def mix(h, w):
         return (h ^ w) * jnp.uint32(16777619), None
 
-    h, _ = jax.lax.scan(mix, jnp.uint32(2166136261), words.reshape(-1))
+    flat = words.reshape(-1)
+    h, _ = jax.lax.scan(mix, jnp.uint32(2166136261), flat, unroll=max(flat.shape[0], 1))
     return jax.lax.bitcast_convert_type(h, jnp.int32)
 
 
@@ -237,7 +238,8 @@ class SubHunt(POMDP):
         return hash_bins(self.obs_bins(observation))
 
     # ----- explicit interface ------------------------------------------------------------
-    def obs_log_prob(self, observation: jax.Array, next_state: SubState, action: jax.Array) -> jax.Array:
+    def obs_log_prob(self, observation: jax.Array, next_state: SubState,
+            action: jax.Array) -> jax.Array:
         """Sum over the beams of the Gaussian log densities."""
         mean, std = self.obs_params(next_state, action)
         z = (jnp.asarray(observation, jnp.float32) - mean) / std

@@ -241,7 +241,8 @@ class VDPTag(POMDP):
         return hash_bins(self.obs_bins(observation))
 
     # ----- explicit interface ------------------------------------------------------------
-    def obs_log_prob(self, observation: jax.Array, next_state: VDPTagState, action: jax.Array) -> jax.Array:
+    def obs_log_prob(self, observation: jax.Array, next_state: VDPTagState,
+            action: jax.Array) -> jax.Array:
         """Sum over the beams of the Gaussian log densities."""
         mean, std = self.obs_params(next_state, action)
         z = (jnp.asarray(observation, jnp.float32) - mean) / std
