@@ -209,6 +209,18 @@ def test_simple_lightdark_observation_density(sld, sp):
     assert int(sld.m.obs_key(jnp.float32(-2.5))) == -3 and int(sld.m.obs_key(jnp.float32(7.99))) == 7
 
 
+def test_simple_lightdark_exact_belief_is_bayes_rule():
+    m = make_simple_lightdark()
+    b = envs.make_exact_belief("simple-lightdark", m)
+    b2 = jax.jit(lambda b: b.update(jax.random.key(0), m, jnp.int32(4), jnp.float32(12.0)))(b)
+    states = np.arange(-60, 62)
+    prior = np.where((states >= -20) & (states <= 40), 1.0, 0.0)      # uniform -30..30, +10
+    lik = stats.norm.pdf(12.0, states, np.abs(states - 10) + 1e-4)
+    want = prior * lik / np.sum(prior * lik)
+    np.testing.assert_array_equal(np.asarray(b2.states), states)
+    np.testing.assert_allclose(np.asarray(b2.probs), want, atol=1e-6)
+
+
 # ----------------------------------------------------------------------------------
 # Sub Hunt
 # ----------------------------------------------------------------------------------

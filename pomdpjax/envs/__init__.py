@@ -116,7 +116,8 @@ for _size, _n in (("small", 4), ("large", 8)):
                          "(needs the mjx extra)")
 
 # --- the POMCPOW paper's benchmark problems (see docs/continuous_envs.md); default
-# beliefs: 1000 particles from the initial distribution ---
+# beliefs: 1000 particles from the initial distribution (Simple Light Dark's exact
+# belief: a Histogram over its 122 states) ---
 from pomdpjax.envs import lasertag as _lasertag  # noqa: E402
 from pomdpjax.envs import simple_lightdark as _simple_lightdark  # noqa: E402
 from pomdpjax.envs import subhunt as _subhunt  # noqa: E402
@@ -126,6 +127,7 @@ register("lasertag", _lasertag.make_lasertag, belief=particles_1000,
          description="Laser Tag (DESPOT; LaserTag.jl's DESPOTEmu readings), 7 x 11 floor, "
                      "8 obstacles, 8 laser beams")
 register("simple-lightdark", _simple_lightdark.make_simple_lightdark, belief=particles_1000,
+         exact_belief=_exact,
          description="POMDPModels.jl's SimpleLightDark: integer line -60..60, light at 10, "
                      "continuous observation, γ = 0.95")
 register("subhunt", _subhunt.make_subhunt, belief=particles_1000,
