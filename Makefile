@@ -22,10 +22,11 @@ $(VENV)/.installed: pyproject.toml
 	    (apt-get update -qq && apt-get install -y -qq --no-install-recommends $(ROS_PKGS)) \
 	    || echo "make: ROS packages ($(ROS_PKGS)) not installed: pomdpjax.ros is unavailable"; fi
 	$(PYTHON) -m venv $(VENV)
-	@if [ -d $(DEBIAN_PY)/rospy ]; then \
-	    echo $(DEBIAN_PY) > "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/debian-ros.pth"; fi
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e ".[dev,notebooks,mjx]"
+	@# after pip, so that pip never takes a Debian package for an installed requirement
+	@if [ -d $(DEBIAN_PY)/rospy ]; then \
+	    echo $(DEBIAN_PY) > "$$($(PY) -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')/debian-ros.pth"; fi
 	touch $@
 
 .PHONY: install demo test bench
