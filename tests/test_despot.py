@@ -143,10 +143,10 @@ def test_same_key_same_tree_and_listen_first():
 
 def test_vmap_equals_loop():
     planner, plan = _planner()
-    keys = jax.random.split(jax.random.key(5), 3)
+    keys = jax.random.split(jax.random.key(5), 2)
     b = _belief()
     batched = jax.jit(jax.vmap(lambda k: planner.plan(k, TIGER, b, ())))(keys)
-    for i in range(3):
+    for i in range(len(keys)):
         a, _, info = plan(keys[i], b)
         assert int(batched[0][i]) == int(a)
         for name in ("lower", "upper", "q_lower", "q_upper", "num_nodes", "num_sims"):

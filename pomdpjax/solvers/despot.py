@@ -103,7 +103,7 @@ class DespotConfig:
         ``info["obs_overflow"]``).
     """
 
-    num_sims: int = 1000
+    num_sims: int = 100
     max_depth: int = 90
     num_scenarios: int = 500
     regularization: float = 0.01
