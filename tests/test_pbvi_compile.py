@@ -51,15 +51,32 @@ def test_compile_count_counts_each_new_shape_once():
     assert cc2.programs == 0
 
 
-def test_tiger_solve_builds_a_bounded_number_of_programs():
+def test_tiger_solve_builds_a_bounded_number_of_programs(monkeypatch):
     """Tiger to its bounds' meeting (the sawtooth upper bound on): the lower
     bound reaches the optimum 19.3714 (Kaelbling et al.; SARSOP's converged
     value, REFERENCE.md) and the solve builds at most ``MAX_PROGRAMS_TIGER``
-    programs; ``info`` reports the count and its split per function."""
+    programs; ``info`` reports the count and its split per function. The
+    sweep's one program is built ahead, in the background, so that no sweep
+    call builds one."""
+    from pomdpjax.solvers.pbvi import driver
+
+    sweep, built = driver.perseus_sweep, []
+
+    class Counted:
+        lower = staticmethod(sweep.lower)
+
+        def __call__(self, *a, **k):
+            with CompileCount() as cc:
+                out = jax.block_until_ready(sweep(*a, **k))
+            built.append(cc.programs)
+            return out
+    monkeypatch.setattr(driver, "perseus_sweep", Counted())
     m = load_model(_file("Tiger.pomdp"))
     jax.clear_caches()
     res = pbvi(m, time_limit=1e6, max_sweeps=40, seed=0)
     info = res.info
+    assert len(built) == res.iterations and built[0] == 0 and sum(built) == 0, built
+    assert info["programs_by_function"]["jit(perseus_sweep)"] == 1
     assert res.lower == pytest.approx(19.3714, abs=0.01)
     assert res.lower <= res.upper + 1e-4
     assert info["programs"] == sum(info["programs_by_function"].values())

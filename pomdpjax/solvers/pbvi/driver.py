@@ -385,6 +385,7 @@ class Run:
         self.upper_s = 0.0         # seconds spent on sawtooth backups
         self.upper_from = None     # they are budgeted from the first sweep's end (>= 2 s)
         self.sim_bound = None      # the bound the expansion's last simulation took
+        self.ahead: Any = None     # the sweep's program compiling ahead (a thread)
         # the upper backups' last rows: b0, then every point mass up to MAX_CORNER_STATES
         self.corner_support = None
         self.upper_tail = device_array(b0[None], np.float32)
@@ -543,6 +544,14 @@ class Run:
         tw, tkeys = widths_and_keys(self.model, new_b)
         tw = np.asarray(tw).reshape(ok.shape)
         traj_wide = self.resize(tw, ok, n_obs)
+        cap_a = capacity(self.alphas.shape[0], self.min_cap)
+        most = self.alphas.shape[0] + (self.depth + 1) * self.num_trajectories
+        if self.sweeps == 0 and self.ahead is None and capacity(most, self.min_cap) == cap_a:
+            # the first sweep's program compiles in the background while the
+            # trajectory backup compiles and runs, where the sweep's vector
+            # capacity is sure (the backup's new vectors cannot raise it:
+            # Tiger, Hallway), so the guess is not wasted work
+            self.compile_sweep_ahead(cap_a)
         if self.out_of_time():
             return True
         if self.trajectory_backups and self.backup_trajectories(new_b, ok, new_sup, traj_wide):
@@ -686,6 +695,48 @@ class Run:
                 return True
         return False
 
+    def compile_sweep_ahead(self, cap_a: int) -> None:
+        """Compiles, in a background thread, the sweep's program for a vector
+        capacity ``cap_a`` with the sizes known now (:func:`perseus_sweep`'s
+        call in :meth:`sweep`, its arrays as shapes): the sweep then finds it
+        built (:meth:`await_ahead`) instead of compiling it. A guess that turns
+        out wrong (the sizes changed meanwhile) costs only the background
+        work; an error there is dropped (the sweep compiles as usual)."""
+        import threading
+
+        S = self.S
+        cap_m = -(-self.max_b // 64) * 64
+        sup = None if self.lsup == "unset" else self.lsup
+        wide, wide_idx, wide_batch, _ = self.wide_rows(sup, cap_m)
+        sweep_b = int(min(self.batch, cap_m))
+        n_out = sweep_rows(cap_m, cap_a, sweep_b, sup is not None and wide is not None)
+
+        def shape(*sh: int, dtype: Any = np.float32) -> jax.ShapeDtypeStruct:
+            return jax.ShapeDtypeStruct(sh, dtype)
+        args = (self.model, self.key, shape(cap_m, S), shape(cap_m, dtype=bool),
+                shape(cap_a, S), shape(cap_a, dtype=np.int32))
+        kwargs = dict(batch=sweep_b, support=sup, obs_support=self.obs_support,
+                      groups=self.groups, obs_per_state=self.obs_k, wide=wide,
+                      wide_idx=wide_idx, wide_batch=wide_batch,
+                      belief_support=None if sup is None else (
+                          shape(cap_m, sup), shape(cap_m, sup, dtype=np.int32)),
+                      always=shape(cap_m, dtype=bool),
+                      out=(shape(n_out, S), shape(n_out, dtype=np.int32)))
+
+        def build() -> None:
+            try:
+                perseus_sweep.lower(*args, **kwargs).compile()
+            except Exception:      # noqa: BLE001 - a guess; the sweep compiles itself
+                pass
+        self.ahead = threading.Thread(target=build, name="pbvi-compile-ahead", daemon=True)
+        self.ahead.start()
+
+    def await_ahead(self) -> None:
+        """Waits for :meth:`compile_sweep_ahead`'s program (if one is being built)."""
+        if self.ahead is not None and self.ahead is not False:
+            self.ahead.join()
+            self.ahead = False       # done: no more ahead-of-time builds this run
+
     def sweep(self) -> None:
         """One Perseus sweep (:func:`perseus_sweep`) over the belief set against
         the set padded to its capacity, ``b0`` and the wide beliefs backed up
@@ -715,6 +766,7 @@ class Run:
         n_out = sweep_rows(cap_m, cap_a, sweep_b, sup is not None and wide is not None)
         if self.sweep_out is None or self.sweep_out[0].shape[0] != n_out:
             self.sweep_out = zero_rows(n_out, S)
+        self.await_ahead()
         buf_a, buf_u, count, complete = perseus_sweep(
             model, k, self.B_dev, device_array(valid, bool), al_pad, ac_pad, batch=sweep_b,
             support=sup, obs_support=self.obs_support, groups=self.groups,
