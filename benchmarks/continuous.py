@@ -10,7 +10,10 @@ one episode at a time, as ``eval --time-per-step``). Each solver runs with the
 settings the paper tuned for the problem
 (:data:`pomdpjax.solvers.builtin.WIDENING_PAPER_SETTINGS`), over ``--set``
 overrides. The agent's belief is a weighted particle filter of
-``--belief-particles`` particles (every problem defines ``obs_log_prob``).
+``--belief-particles`` particles (every problem defines ``obs_log_prob``). With
+``--leaf mdp`` (the default) a new leaf is valued by the fully observable MDP's
+value where this script computes it (SimpleLightDark, by value iteration: the
+paper's choice), else by a random rollout; the paper's search depth is 20.
 
 Published figures: the issue's, recomputed from the paper's result files
 (Sunberg & Kochenderfer, ICAPS 2018, Table 1); ``ratio`` is ours over theirs and
@@ -32,7 +35,6 @@ import sys
 import time
 
 import jax
-import numpy as np
 
 import pomdpjax as pj
 from pomdpjax.beliefs.weighted import WeightedParticles
@@ -56,6 +58,31 @@ def paper_settings(solver: str, problem: str) -> dict:
     return dict(WIDENING_PAPER_SETTINGS.get(solver, {}).get(problem, {}))
 
 
+def simple_lightdark_value(model, iters: int = 300):
+    """The fully observable MDP's value of every SimpleLightDark state by value
+    iteration (its moves are deterministic), as a leaf value ``(state,
+    steps_left) -> V[state]``: the paper's ``FOValue(ValueIterationSolver())``."""
+    import jax.numpy as jnp
+
+    r = int(model.radius)
+    states = jnp.arange(-r, r + 2, dtype=jnp.int32)                 # r + 1: terminal
+    acts = jnp.arange(model.num_actions, dtype=jnp.int32)
+    step = jax.vmap(jax.vmap(lambda s, a: model.step(jax.random.key(0), s, a), (None, 0)),
+                    (0, None))(states, acts)
+    nxt = jnp.clip(step.next_state + r, 0, 2 * r + 1)
+    live = ~jnp.asarray(step.done, bool)
+    term = jax.vmap(model.is_terminal)(states)
+    v = jnp.zeros(states.shape, jnp.float32)
+    for _ in range(iters):
+        q = step.reward + model.discount * jnp.where(live, v[nxt], 0.0)
+        v = jnp.where(term, 0.0, q.max(-1))
+    return lambda s, steps_left: v[jnp.clip(jnp.asarray(s, jnp.int32) + r, 0, 2 * r + 1)]
+
+
+#: Leaf values the paper used (its POMCPOW's ``estimate_value``), by problem.
+LEAF_VALUES = {"simple-lightdark": simple_lightdark_value}
+
+
 def _belief_factory(model, n: int):
     return lambda key: WeightedParticles.from_model(key, model, n)
 
@@ -64,6 +91,9 @@ def run_one(problem: str, solver: str, args: argparse.Namespace, extra: dict) ->
     """One (problem, solver) row."""
     model = pj.make(problem)
     settings = {**paper_settings(solver, problem), "max_depth": args.max_depth, **extra}
+    leaf = "rollout"
+    if args.leaf == "mdp" and problem in LEAF_VALUES and solver in ("pomcpow", "pft"):
+        settings["leaf_value"], leaf = LEAF_VALUES[problem](model), "mdp"
     key = jax.random.key(args.seed)
     belief0 = _belief_factory(model, args.belief_particles)
     t0 = time.perf_counter()
@@ -87,7 +117,7 @@ def run_one(problem: str, solver: str, args: argparse.Namespace, extra: dict) ->
            "max_steps": args.max_steps, "mean": mean, "stderr": se,
            "budget": ({"time_per_step_s": args.time_per_step} if args.time_per_step is not None
                       else {"num_sims": args.num_sims}),
-           "settings": {k: v for k, v in settings.items() if not callable(v)},
+           "settings": {k: v for k, v in settings.items() if not callable(v)}, "leaf": leaf,
            "mean_sims_per_step": float(s.get("mean_num_sims", float("nan"))),
            "tree_full_steps": int(s.get("tree_full_steps", 0)),
            "wall_s": time.perf_counter() - t0}
@@ -115,7 +145,11 @@ def main(argv=None) -> int:
     p.add_argument("--solvers", default="pomcpow,pft")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--max-steps", type=int, default=100)
-    p.add_argument("--max-depth", type=int, default=30, help="search depth (tree + rollout)")
+    p.add_argument("--max-depth", type=int, default=20,
+                   help="search depth (tree + rollout; the paper's 20)")
+    p.add_argument("--leaf", choices=("mdp", "rollout"), default="mdp",
+                   help="leaf values: the fully observable MDP's value where this script "
+                        "has it (the paper's choice), else random rollouts")
     p.add_argument("--num-sims", type=int, default=1000, help="simulations per step")
     p.add_argument("--time-per-step", type=float, default=None,
                    help="plan each step for this many seconds instead (one episode at a time)")

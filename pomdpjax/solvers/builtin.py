@@ -261,7 +261,9 @@ def _widening_settings(particles: int, particles_help: str) -> tuple:
                 auto_doc="ceil(k_observation num_sims^alpha_observation) <= 64"),
         Setting("max_nodes", int, None, "tree capacity in nodes", minimum=2,
                 auto_doc="num_sims + 1"),
-        _DISCOUNT, _ROLLOUT_POLICY)
+        _DISCOUNT, _ROLLOUT_POLICY,
+        Setting("leaf_value", callable, None, "(state, steps_left) -> value of a new leaf",
+                cli=False, auto_doc="a rollout"))
 
 
 POMCPOW_SETTINGS = _widening_settings(32, "weighted particles kept per observation node")
@@ -277,7 +279,7 @@ def _widening_config(model, cfg):
         alpha_action=cfg.alpha_action, k_observation=cfg.k_observation,
         alpha_observation=cfg.alpha_observation, action_widening=cfg.action_widening,
         num_particles=cfg.num_particles, max_actions=cfg.max_actions, max_obs=cfg.max_obs,
-        max_nodes=cfg.max_nodes, rollout_policy=cfg.rollout_policy)
+        max_nodes=cfg.max_nodes, rollout_policy=cfg.rollout_policy, leaf_value=cfg.leaf_value)
 
 
 def _pomcpow(model, cfg):

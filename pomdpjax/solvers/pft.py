@@ -44,11 +44,11 @@ from pomdpjax.solvers.tree import search_key
 from pomdpjax.solvers.widening import (TimedWideningPlanner, WideningConfig, WideningTree,
                                        add_node, apply_path, best_slot,
                                        check_widening_model, draw_log_weighted, empty_path,
-                                       init_widening_tree, read_node, record_step, rollout_any,
+                                       init_widening_tree, leaf_estimate, read_node, record_step,
                                        select_slot, widen_action, widen_limit, widening_info)
 
-__all__ = ["pft", "pft_from_config", "pft_timed_from_config", "PftNodes", "simulate", "run_simulations", "search",
-           "particle_filter_step"]
+__all__ = ["pft", "pft_from_config", "pft_timed_from_config", "PftNodes", "simulate",
+           "run_simulations", "search", "start_tree", "particle_filter_step"]
 
 
 @pytree_dataclass
@@ -188,8 +188,12 @@ def simulate(cfg: WideningConfig, model: Any, tree: WideningTree, key: jax.Array
 
     c = jax.lax.while_loop(cond, body, c0)
     steps_left = jnp.where(c["stop"] | c["in_tree"], 0, depth - c["depth"])
-    value = jnp.where(steps_left > 0, rollout_any(k_leaf, model, c["state"], steps_left, gamma,
-                                                  cfg.rollout_policy), 0.0)
+    value = leaf_estimate(cfg, k_leaf, model, c["state"], steps_left, gamma)
+    if cfg.leaf_value is not None:                 # a new node: its particles' mean value
+        w = jnp.exp(c["new_log_w"] - jax.nn.logsumexp(c["new_log_w"]))
+        v = jax.vmap(lambda s: jnp.asarray(cfg.leaf_value(s, steps_left), jnp.float32).reshape(
+            ()))(c["new_states"])
+        value = jnp.where(c["new"] & (steps_left > 0), jnp.sum(w * v), value)
     tree = apply_path(tree, c["rec"], c["depth"], c["rewards"], value, gamma)
     tree, made = add_node(cfg, model, tree, _take(c["new_states"], 0), c["new_parent"],
                           c["new_slot"], c["depth"], c["new"])

@@ -53,11 +53,11 @@ from pomdpjax.solvers.tree import search_key
 from pomdpjax.solvers.widening import (TimedWideningPlanner, WideningConfig, WideningTree,
                                        add_node, apply_path, best_slot,
                                        check_widening_model, draw_log_weighted, empty_path,
-                                       init_widening_tree, read_node, record_step, rollout_any,
+                                       init_widening_tree, leaf_estimate, read_node, record_step,
                                        select_slot, widen_action, widen_limit, widening_info)
 
-__all__ = ["pomcpow", "pomcpow_from_config", "pomcpow_timed_from_config", "PomcpowNodes", "empty_nodes", "simulate",
-           "run_simulations", "search"]
+__all__ = ["pomcpow", "pomcpow_from_config", "pomcpow_timed_from_config", "PomcpowNodes",
+           "empty_nodes", "simulate", "run_simulations", "search", "start_tree"]
 
 
 @pytree_dataclass
@@ -209,7 +209,8 @@ def simulate(cfg: WideningConfig, model: Any, tree: WideningTree, key: jax.Array
                 state=jax.tree_util.tree_map(lambda x: jnp.zeros((depth,) + jnp.shape(x),
                                                                  jnp.asarray(x).dtype), root_state),
                 reward=jnp.zeros((depth,), jnp.float32), log_w=jnp.zeros((depth,), jnp.float32),
-                count_row=jnp.full((depth,), n_cap, jnp.int32), count=jnp.zeros((depth,), jnp.int32))
+                count_row=jnp.full((depth,), n_cap, jnp.int32),
+                count=jnp.zeros((depth,), jnp.int32))
     obs0 = _take(tree.extra.obs, 0)
     c0 = dict(key=k_loop, node=i32(0), state=root_state, depth=i32(0), in_tree=jnp.asarray(True),
               stop=jnp.asarray(model.is_terminal(root_state), bool), rec=empty_path(tree, depth),
@@ -238,8 +239,7 @@ def simulate(cfg: WideningConfig, model: Any, tree: WideningTree, key: jax.Array
 
     c = jax.lax.while_loop(cond, body, c0)
     steps_left = jnp.where(c["stop"], 0, depth - c["depth"])
-    value = jnp.where(steps_left > 0, rollout_any(k_leaf, model, c["state"], steps_left, gamma,
-                                                  cfg.rollout_policy), 0.0)
+    value = leaf_estimate(cfg, k_leaf, model, c["state"], steps_left, gamma)
     tree = apply_path(tree, c["rec"], c["depth"], c["rewards"], value, gamma)
     tree, made = add_node(cfg, model, tree, c["new_state"], c["new_parent"], c["new_slot"],
                           c["depth"], c["new"])

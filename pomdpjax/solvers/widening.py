@@ -44,7 +44,7 @@ from pomdpjax.sampling import key_uniform, pick, split_pair
 
 __all__ = ["WideningConfig", "WideningTree", "init_widening_tree", "widen_limit",
            "check_widening_model", "action_spec_of", "default_action", "widen_action",
-           "select_slot", "best_slot", "widening_info", "rollout_any",
+           "select_slot", "best_slot", "widening_info", "rollout_any", "leaf_estimate",
            "draw_log_weighted", "tree_bound", "NodeView", "read_node", "empty_path",
            "record_step", "apply_path", "add_node",
            "TimedWideningPlanner",
@@ -98,6 +98,10 @@ class WideningConfig:
         actions (Discrete) or over the box (Box).
       match_obs: POMCPOW: a generated observation equal to a child's (every leaf
         equal) joins that child instead of making a new one.
+      leaf_value: ``None`` (a rollout values a new leaf), or ``(state, steps_left)
+        -> float32``, a value estimate used instead (POMCPOW.jl's
+        ``estimate_value``, e.g. the fully observable MDP's value); PFT-DPW averages
+        it over the new node's particles by weight.
     """
 
     num_sims: int
@@ -115,6 +119,7 @@ class WideningConfig:
     max_nodes: int | None = None
     rollout_policy: Callable | None = None
     match_obs: bool = True
+    leaf_value: Callable | None = None
 
     def __post_init__(self):
         _pos_int("num_sims", self.num_sims)
@@ -138,6 +143,8 @@ class WideningConfig:
                 raise ValueError(f"max_nodes must be >= 2, got {self.max_nodes}")
         if self.rollout_policy is not None and not callable(self.rollout_policy):
             raise TypeError("rollout_policy must be a function (key, state) -> action")
+        if self.leaf_value is not None and not callable(self.leaf_value):
+            raise TypeError("leaf_value must be a function (state, steps_left) -> value")
 
     @property
     def capacity(self) -> int:
@@ -205,7 +212,8 @@ def check_widening_model(model: Any, cfg: WideningConfig, planner: str,
     actions a bounded box (new actions are drawn uniformly in it) and action
     widening."""
     if not hasattr(model, "step") or not hasattr(model, "init_state"):
-        raise TypeError(f"{planner}: model must provide step(key, state, action) and init_state(key)")
+        raise TypeError(f"{planner}: model must provide step(key, state, action) and "
+                        "init_state(key)")
     spec = action_spec_of(model)
     if isinstance(spec, Box):
         if spec.low is None or spec.high is None:
@@ -299,8 +307,8 @@ def _slot_row(model: Any, cfg: WideningConfig, state: Any, a_cap: int) -> tuple:
     stats = jnp.zeros((a_cap + 1, 2), jnp.float32)
     if cfg.widens_actions(model):
         stats = stats.at[:a_cap, 0].set(-1.0)
-        acts = jnp.broadcast_to(default_action(model), (a_cap,) + tuple(spec.shape if
-                                                                      isinstance(spec, Box) else ()))
+        shape = tuple(spec.shape) if isinstance(spec, Box) else ()
+        acts = jnp.broadcast_to(default_action(model), (a_cap,) + shape)
         return stats, acts, jnp.zeros((), jnp.int32)
     legal = jnp.asarray(model.legal_actions(state), bool).reshape((-1,))[:a_cap]
     stats = stats.at[:a_cap, 0].set(jnp.where(legal, 0.0, -1.0))
@@ -499,6 +507,18 @@ def widening_info(tree: WideningTree) -> dict:
             "num_nodes": tree.num_nodes, "obs_overflow": tree.obs_overflow,
             "node_overflow": tree.node_overflow, "visit_counts": tree.action_visits[0],
             "q_values": tree.q_values[0], "root_actions": tree.actions[0], "tree": tree}
+
+
+def leaf_estimate(cfg: WideningConfig, key: jax.Array, model: Any, state: Any,
+                  steps_left: jax.Array, gamma: float) -> jax.Array:
+    """float32: the value of the ``steps_left`` steps after ``state`` (0 when
+    none): ``cfg.leaf_value(state, steps_left)``, or a rollout
+    (:func:`rollout_any` with ``cfg.rollout_policy``)."""
+    if cfg.leaf_value is not None:
+        v = jnp.asarray(cfg.leaf_value(state, steps_left), jnp.float32).reshape(())
+    else:
+        v = rollout_any(key, model, state, steps_left, gamma, cfg.rollout_policy)
+    return jnp.where(steps_left > 0, v, 0.0)
 
 
 def rollout_any(key: jax.Array, model: Any, state: Any, steps: jax.Array, gamma: float,
