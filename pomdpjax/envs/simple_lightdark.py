@@ -20,7 +20,7 @@ State: ``int32`` scalar. Observation: ``float32`` scalar.
 
 ``obs_key`` is the discretised observation of the same file's ``DSimpleLightDark``
 (the paper's "POMCP on a discretised observation"): ``floor(o / obs_bin)`` with
-``obs_bin = 1.0`` (static), clipped to the int32 range, so POMCP / PO-UCT branch on
+``obs_bin = 1.0`` (static), clipped to ±2^30, so POMCP / PO-UCT branch on
 unit-width bins.
 """
 from __future__ import annotations
