@@ -120,6 +120,31 @@ def test_pomcp_episodes_run_through_the_runner(tiger):
     np.testing.assert_array_equal(res.info["num_sims"], 64.0)
 
 
+def test_pomcp_runs_on_vector_observation_keys(tiger):
+    """A model whose ``obs_key`` is int32[2] (as an object-factored model's joint key):
+    POMCP's state keeps the tree's [A, K, W] keys from ``init`` on, and its episodes
+    equal those on the scalar-key model (the second key entry is constant)."""
+    def step(params, key, state, action):
+        out = tiger.step(key, state, action)
+        return out.next_state, out.observation, out.reward, out.done
+
+    vec = BlackboxPOMDP(None, lambda p, k: tiger.init_state(k), step, 3, tiger.discount,
+                        obs_key_fn=lambda p, o: jnp.stack([jnp.asarray(o, jnp.int32), 7]))
+    scalar = BlackboxPOMDP(None, lambda p, k: tiger.init_state(k), step, 3, tiger.discount,
+                           obs_key_fn=lambda p, o: jnp.asarray(o, jnp.int32))
+    runs = []
+    for m in (vec, scalar):
+        planner = pomcp(num_sims=32, max_depth=3, exploration_const=100.0)
+        state = planner.init(jax.random.key(0), m, Particles.from_model(jax.random.key(1), m, 32))
+        want = (3, state.used.shape[1]) + ((2,) if m is vec else ())
+        assert state.obs_keys.shape == want
+        run = jax.jit(lambda k, m=m, pl=planner: pj.run_episode(
+            k, m, m, lambda kk: Particles.from_model(kk, m, 32), pl, 6))
+        runs.append(run(jax.random.key(3)))
+    np.testing.assert_array_equal(np.asarray(runs[0].actions), np.asarray(runs[1].actions))
+    np.testing.assert_array_equal(np.asarray(runs[0].rewards), np.asarray(runs[1].rewards))
+
+
 # ----- PO-rollout -----------------------------------------------------------------
 def test_porollout_scores_each_action_by_its_own_rollouts(tiger):
     planner = porollout(num_sims=3000, max_depth=1)

@@ -39,7 +39,8 @@ from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.solvers.timed import TimedPlanner, TimedSearch, cached_planner
 from pomdpjax.solvers.tree import (keys_equal, KeptTree, LeafEvaluation, SelectionRule, StepHook,
                                    TreeSearchConfig, TreeStep, best_action, check_tree_model,
-                                   init_tree, obs_width, root_info, run_simulations, search_key)
+                                   init_tree, obs_key_width, obs_width, root_info, run_simulations,
+                                   search_key)
 
 __all__ = ["pomcp", "pomcp_from_config", "PomcpState", "Reservoirs", "RESERVOIR_HOOK",
            "empty_reservoirs", "reservoir_belief", "pomcp_plan_for_time", "pomcp_for_time",
@@ -175,12 +176,13 @@ def pomcp_from_config(cfg: TreeSearchConfig, name: str = "pomcp", *,
     def init(key, model, belief):
         check_tree_model(model, "POMCP")
         _check_belief(belief)
-        a, k = int(model.num_actions), obs_width(cfg, model)
+        a, k, w = int(model.num_actions), obs_width(cfg, model), obs_key_width(model)
         res = jax.tree_util.tree_map(lambda x: jnp.zeros((a, k) + x.shape, x.dtype), belief.states)
         kept = ()
         if cfg.reuse_tree:
             kept = KeptTree.of(init_tree(cfg, model, belief.sample(key)), False)
-        return PomcpState(jnp.zeros((a, k), jnp.int32), jnp.zeros((a, k), bool), res,
+        keys = jnp.zeros((a, k) if w == 1 else (a, k, w), jnp.int32)   # as the tree's obs_keys[0]
+        return PomcpState(keys, jnp.zeros((a, k), bool), res,
                           jnp.zeros((a, k), jnp.int32), kept)
 
     def plan(key, model, belief, state):
