@@ -399,18 +399,12 @@ def test_same_key_same_result_and_vmap_equals_loop(name):
     assert np.all(np.isfinite(np.asarray(lp)))
 
 
-@pytest.mark.parametrize("name", ["lasertag", "simple-lightdark", "subhunt", "vdptag"])
-def test_random_policy_episodes_run_under_the_runner(name):
-    m = envs.make(name)
-    belief = envs.make_belief(name, jax.random.key(0), m)
-    assert isinstance(belief, Particles) and belief.num_particles == 1000
-    res = pj.evaluate(jax.random.key(1), m, m, belief, pj.random_policy(), num_episodes=8,
-                      max_steps=12)
-    ret = res.summary["mean_discounted_return"]
-    assert np.isfinite(ret)
-    lo, hi = {"lasertag": (-12 * 10, 10), "simple-lightdark": (-100, 100),
-              "subhunt": (0, 100), "vdptag": (-12 * 6, 100)}[name]
-    assert lo <= ret <= hi
+def test_default_beliefs_are_1000_particles():
+    """(Random-policy episodes of every registered name, single against batched, run in
+    tests/test_envs.py's conformance suite.)"""
+    for name in ("lasertag", "simple-lightdark", "subhunt", "vdptag"):
+        belief = envs.make_belief(name, jax.random.key(0), envs.make(name))
+        assert isinstance(belief, Particles) and belief.num_particles == 1000, name
 
 
 def test_bad_constructor_arguments_name_the_setting():

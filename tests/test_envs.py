@@ -14,6 +14,8 @@ from scipy import stats
 import pomdpjax as pj
 from pomdpjax.envs import lightdark, loadunload, rocksample, tag
 from pomdpjax.models.agent import Environment
+from pomdpjax.models.protocol import model_action_spec
+from pomdpjax.models.specs import Box
 from pomdpjax.policies import random_policy
 from pomdpjax.simulate import run_episode
 
@@ -37,6 +39,21 @@ def concrete_names() -> list[str]:
 #: the MJX scenes run physics in every step: tests/test_search3d_mjx.py covers them
 #: (with MJX installed), on compiled programs shared across its tests.
 ENV_NAMES = [n for n in concrete_names() if not n.startswith("search3d-mjx")]
+
+
+def _box(model) -> Box | None:
+    """The model's action box, or ``None`` for a finite action set."""
+    spec = model_action_spec(model)
+    return spec if isinstance(spec, Box) else None
+
+
+def _an_action(model, t: int):
+    """A valid action: ``t mod A``, or a point of the box that moves with ``t``."""
+    box = _box(model)
+    if box is None:
+        return jnp.asarray(t % model.num_actions, jnp.int32)
+    lo, hi = np.nan_to_num(box.low_array, neginf=-1.0), np.nan_to_num(box.high_array, posinf=1.0)
+    return jnp.asarray(lo + (hi - lo) * ((t % 4) + 0.5) / 4, box.dtype)
 
 
 def _shape_dtype(tree):
@@ -88,8 +105,14 @@ def test_episode_single_equals_batched_and_is_deterministic(env):
         chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[i], batch), one,
                                     atol=1e-5, rtol=1e-5)
     assert batch.rewards.shape == (BATCH, MAX_STEPS) and batch.rewards.dtype == jnp.float32
-    assert batch.actions.dtype == jnp.int32
-    assert np.all((np.asarray(batch.actions) >= 0) & (np.asarray(batch.actions) < env.model.num_actions))
+    box = _box(env.model)
+    acts = np.asarray(batch.actions)
+    if box is None:
+        assert batch.actions.dtype == jnp.int32
+        assert np.all((acts >= 0) & (acts < env.model.num_actions))
+    else:   # continuous actions: inside the box
+        assert batch.actions.dtype == box.dtype and acts.shape[2:] == tuple(box.shape)
+        assert np.all((acts >= box.low_array) & (acts <= box.high_array))
     assert np.all(np.isfinite(np.asarray(batch.rewards)))
 
 
@@ -122,7 +145,7 @@ def test_step_compiles_once_and_keeps_its_types(env):
     spec0 = _shape_dtype(s)
     for t in range(4):
         k = jax.random.key(10 + t)
-        a = jnp.asarray(t % model.num_actions, jnp.int32)
+        a = _an_action(model, t)
         out = step(k, s, a)
         assert _shape_dtype(out.next_state) == spec0, "step changed the state's shapes/dtypes"
         assert out.reward.shape == () and out.reward.dtype == jnp.float32
@@ -137,6 +160,8 @@ def test_step_compiles_once_and_keeps_its_types(env):
 
 def test_legal_actions_mask(env):
     model = env.model
+    if _box(model) is not None:
+        pytest.skip("continuous actions: no legal-action mask")
     s = model.init_state(jax.random.key(0))
     mask = model.legal_actions(s)
     assert mask.shape == (model.num_actions,) and mask.dtype == jnp.bool_
@@ -146,6 +171,12 @@ def test_legal_actions_mask(env):
 def test_out_of_range_action_raises(env):
     model = env.model
     s = model.init_state(jax.random.key(0))
+    box = _box(model)
+    if box is not None:
+        outside = jnp.asarray(np.nan_to_num(box.high_array, posinf=1e30) + 1.0, box.dtype)
+        with pytest.raises(ValueError, match="action"):
+            Environment(model, s).step(jax.random.key(0), outside)
+        return
     bad = model.num_actions
     with pytest.raises(ValueError, match=rf"action={bad} is out of range.*\[0, {bad}\)"):
         Environment(model, s).step(jax.random.key(0), jnp.int32(bad))
