@@ -37,12 +37,13 @@ def _has_mjx() -> bool:
 
 # One concrete instance of every registered name or pattern (checked below).
 REGISTERED = ["tiger", "rocksample-4-4", "tag", "lightdark", "loadunload", "mos-5x5-1t-1o",
-              "mos-world0", "search3d-4n-2k", "search3d-mjx-small"]
+              "mos-world0", "search3d-4n-2k", "lasertag", "simple-lightdark", "subhunt", "vdptag",
+              "vdptag-4", "search3d-mjx-small"]
 # search3d-mjx-large is search3d-mjx-small's factory on an 8^3 scene: its compile
 # alone would exceed this file's time budget.
 NOT_RUN = {"search3d-mjx-large"}
 LOOP_CASES = [
-    *REGISTERED[:8],
+    *REGISTERED[:-1],
     pytest.param("search3d-mjx-small", marks=[
         pytest.mark.slow,
         pytest.mark.skipif(not _has_mjx(), reason="mujoco.mjx does not import (the mjx extra)")]),
