@@ -273,9 +273,14 @@ PFT_SETTINGS = _widening_settings(20, "particles m of every belief node")
 def _widening_config(model, cfg):
     from pomdpjax.solvers.widening import WideningConfig
 
+    try:
+        c = exploration_const(model, cfg)
+    except (AttributeError, TypeError, NotImplementedError) as e:     # e.g. Box actions
+        raise ValueError(f"exploration_const: R_max - R_min cannot be estimated for "
+                         f"{type(model).__name__} ({e}); give exploration_const") from None
     return WideningConfig(
         num_sims=cfg.num_sims, max_depth=cfg.max_depth, discount=cfg.discount,
-        exploration_const=exploration_const(model, cfg), k_action=cfg.k_action,
+        exploration_const=c, k_action=cfg.k_action,
         alpha_action=cfg.alpha_action, k_observation=cfg.k_observation,
         alpha_observation=cfg.alpha_observation, action_widening=cfg.action_widening,
         num_particles=cfg.num_particles, max_actions=cfg.max_actions, max_obs=cfg.max_obs,
