@@ -5,8 +5,8 @@
   bounds must bracket and, once the gap closes, equal;
 - Tiger's exact finite-horizon value (value iteration with ``horizon``), which the
   sampled bounds bracket within a few standard errors of the K-scenario mean;
-- monotone bounds over trials, same key same tree, vmap equal to a loop, Listen
-  first on Tiger, and the settings' errors.
+- monotone bounds over trials, same key same tree, vmap equal to a loop (the
+  whole tree), Listen first on Tiger, and the settings' errors.
 """
 from __future__ import annotations
 
@@ -128,30 +128,43 @@ def test_bounds_monotone_over_trials():
     assert all(lo <= hi + 1e-4 for lo, hi in zip(lows, highs))
 
 
-def test_same_key_same_tree_and_listen_first():
-    _, plan = _planner()
-    a1, _, i1 = plan(jax.random.key(11), _belief())
-    a2, _, i2 = plan(jax.random.key(11), _belief())
-    for x, y in zip(jax.tree_util.tree_leaves(i1["tree"]), jax.tree_util.tree_leaves(i2["tree"])):
+def _leaves(tree):
+    out = []
+    for x in jax.tree_util.tree_leaves(tree):
         if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
-            x, y = jax.random.key_data(x), jax.random.key_data(y)
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert int(a1) == int(a2) == LISTEN
-    assert int(i1["num_sims"]) == PLAN.num_sims and not bool(i1["tree_full"])
-    assert float(i1["lower"]) <= float(i1["upper"])
+            x = jax.random.key_data(x)
+        out.append(np.asarray(x))
+    return out
+
+
+def test_same_key_same_tree():
+    init, trials = _exact_fns()
+    t1 = trials(init(jax.random.key(11), _belief()), 6)
+    t2 = trials(init(jax.random.key(11), _belief()), 6)
+    for x, y in zip(_leaves(t1), _leaves(t2)):
+        np.testing.assert_array_equal(x, y)
+    t3 = trials(init(jax.random.key(12), _belief()), 6)
+    assert any(x.shape != y.shape or (x != y).any() for x, y in zip(_leaves(t1), _leaves(t3)))
+
+
+def test_planner_listens_first():
+    _, plan = _planner()
+    action, state, info = plan(jax.random.key(11), _belief())
+    assert int(action) == LISTEN and state == ()
+    assert int(info["num_sims"]) == PLAN.num_sims and not bool(info["tree_full"])
+    assert float(info["lower"]) <= float(info["upper"])
+    assert int(jnp.argmax(info["q_lower"])) == LISTEN
 
 
 def test_vmap_equals_loop():
-    planner, plan = _planner()
+    init, trials = _exact_fns()
     keys = jax.random.split(jax.random.key(5), 2)
     b = _belief()
-    batched = jax.jit(jax.vmap(lambda k: planner.plan(k, TIGER, b, ())))(keys)
+    batched = jax.jit(jax.vmap(lambda k: trials(init(k, b), 8)))(keys)
     for i in range(len(keys)):
-        a, _, info = plan(keys[i], b)
-        assert int(batched[0][i]) == int(a)
-        for name in ("lower", "upper", "q_lower", "q_upper", "num_nodes", "num_sims"):
-            np.testing.assert_allclose(np.asarray(batched[2][name][i]), np.asarray(info[name]),
-                                       rtol=1e-5, atol=1e-4)
+        one = trials(init(keys[i], b), 8)
+        for x, y in zip(_leaves(jax.tree_util.tree_map(lambda v: v[i], batched)), _leaves(one)):
+            np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-4)
 
 
 @pytest.mark.parametrize("setting, value, words", [
