@@ -128,8 +128,8 @@ def test_help_and_list_show_each_solvers_defaults(capsys):
     with pytest.raises(SystemExit):
         cli.main(["eval", "--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert ("--num-sims NUM_SIMS simulations per step (default: pomcp 1000; porollout 1000; "
-            "pouct 1000; search3d-pouct 400)") in text
+    assert ("--num-sims NUM_SIMS simulations per step (default: despot 100; pft 1000; pomcp 1000; "
+            "pomcpow 1000; porollout 1000; pouct 1000; search3d-pouct 400)") in text
     assert "UCB1 exploration constant c (default:" in text
     assert "seconds for the offline solve (default: fib until converged; pbvi 10;" in text
     assert cli.main(["eval", "--list"]) == 0
@@ -180,3 +180,15 @@ def test_time_per_step_plans_by_the_clock(capsys, monkeypatch):
     assert res["settings"]["time_per_step"] == 0.02
     assert cli.main([*job, "--reuse-tree"]) == 2
     assert "drop --reuse-tree" in capsys.readouterr().err
+
+
+def test_a_flag_means_one_thing_across_solvers():
+    """A setting name shared by several solvers has one type and one set of choices:
+    the command line's flag never changes meaning with the solver."""
+    from pomdpjax.solvers import list_solvers, solver_spec
+
+    seen: dict[str, tuple] = {}
+    for name in list_solvers():
+        for s in solver_spec(name).settings:
+            sig = (s.type, s.choices)
+            assert seen.setdefault(s.name, (name,) + sig)[1:] == sig, (s.name, name, seen[s.name])

@@ -326,7 +326,7 @@ def _despot_config(model, cfg):
     return DespotConfig(
         num_sims=cfg.num_sims, max_depth=cfg.max_depth, num_scenarios=cfg.num_scenarios,
         regularization=cfg.regularization, xi=cfg.xi, discount=cfg.discount,
-        upper_bound=cfg.upper_bound, upper_value=cfg.upper_value, r_max=cfg.r_max,
+        upper_bound=cfg.upper_heuristic, upper_value=cfg.upper_value, r_max=cfg.r_max,
         rollout_policy=cfg.rollout_policy, max_nodes=cfg.max_nodes, max_obs=cfg.max_obs)
 
 
@@ -346,23 +346,23 @@ def _despot_timed(model, cfg, seconds):
 
 #: DESPOT's settings; K, depth and xi are DESPOT's C++ defaults, lambda ARDESPOT.jl's
 DESPOT_SETTINGS = (
-    Setting("num_sims", int, 100, "trials per step (descents from the root)", minimum=1),
-    Setting("max_depth", int, 90, "search depth D (the horizon of the objective)", minimum=1),
+    Setting("num_sims", int, 100, "simulations per step", minimum=1),   # DESPOT's trials
+    Setting("max_depth", int, 90, "search depth (steps below the root)", minimum=1),
     Setting("num_scenarios", int, 500, "sampled scenarios K", minimum=1),
     Setting("regularization", float, 0.01, "lambda: the cost of each policy-tree node",
             minimum=0.0),
     Setting("xi", float, 0.95, "gap fraction of the weighted excess uncertainty", minimum=0.0,
             maximum=1.0, exclusive_minimum=True),
-    Setting("upper_bound", str, "auto", "upper-bound heuristic (auto: fib if tabular, else rmax)",
-            choices=("auto", "fib", "rmax")),
+    Setting("upper_heuristic", str, "auto", "upper-bound heuristic of the trials (auto: fib if "
+            "tabular, else rmax)", choices=("auto", "fib", "rmax")),
     Setting("r_max", float, None, "largest one-step reward of the rmax bound",
             auto_doc="the model's reward range"),
-    Setting("max_nodes", int, 4096, "tree capacity in belief nodes", minimum=2),
+    Setting("max_nodes", int, 4096, "tree capacity in nodes", minimum=2),
     Setting("max_obs", int, None, "children per (node, action)", minimum=1,
             auto_doc="min(num_obs, K) when num_obs <= 64, else min(16, K)"),
     _DISCOUNT, _ROLLOUT_POLICY,
     Setting("upper_value", callable, None, "(state, steps_left) -> upper bound on a "
-            "scenario's return", cli=False, auto_doc="upper_bound"),
+            "scenario's return", cli=False, auto_doc="upper_heuristic"),
 )
 
 
