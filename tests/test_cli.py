@@ -139,7 +139,8 @@ def test_list_and_solve_registration(capsys):
      "environment 'tiger' has no domain-knowledge rollout; environments with one: "
      "rocksample-{n}-{k}, search3d-{n}n-{k}k, tag"),
     (["--env", "tag", "--solver", "random", "--rollout", "knowledge"],
-     "--rollout applies to the tree-search solvers (pouct, pomcp, porollout), not 'random'"),
+     "--rollout applies to the tree-search solvers (pouct, pomcp, pomcpow, pft, porollout, "
+     "despot), not 'random'"),
     (["--env", "tiger", "--solver", "porollout", "--reuse-tree"],
      "--reuse-tree does not apply to porollout (its settings: num_sims, max_depth, discount)"),
     (["--env", "tiger", "--solver", "porollout", "--max-obs", "1"],
@@ -148,7 +149,7 @@ def test_list_and_solve_registration(capsys):
      "--belief exact: pomcp needs the particle belief"),
     (["--env", "lightdark", "--solver", "pouct", "--belief", "exact"],
      "environment 'lightdark' has no exact belief; environments with one: loadunload, "
-     "rocksample-{n}-{k}, tag, tiger"),
+     "rocksample-{n}-{k}, simple-lightdark, tag, tiger"),
 ])
 def test_bad_input_is_one_line_and_status_2(argv, needle, capsys, monkeypatch):
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=1")
