@@ -38,14 +38,14 @@ import jax
 import jax.numpy as jnp
 
 from pomdpjax.beliefs.weighted import systematic_resample
-from pomdpjax.policies import Planner, belief_update
+from pomdpjax.policies import Planner
 from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.solvers.tree import search_key
-from pomdpjax.solvers.widening import (TimedWideningPlanner, WideningConfig, WideningTree,
-                                       add_node, apply_path, best_slot,
+from pomdpjax.solvers.widening import (TimedWideningPlanner, widening_planner, WideningConfig,
+                                       WideningTree, add_node, apply_path,
                                        check_widening_model, draw_log_weighted, empty_path,
-                                       init_widening_tree, leaf_estimate, read_node, record_step,
-                                       select_slot, widen_action, widen_limit, widening_info)
+                                       init_widening_tree, leaf_estimate, read_node,
+                                       record_step, select_slot, widen_action, widen_limit)
 
 __all__ = ["pft", "pft_from_config", "pft_timed_from_config", "PftNodes", "simulate",
            "run_simulations", "search", "start_tree", "particle_filter_step"]
@@ -253,16 +253,7 @@ def pft_from_config(cfg: WideningConfig, name: str = "pft") -> Planner:
     merged (``match_obs`` is off: each is its own particle belief)."""
     cfg = dataclasses.replace(cfg, match_obs=False)
 
-    def init(key, model, belief):
-        _check(model, belief, cfg)
-        return ()
-
-    def plan(key, model, belief, state):
-        _check(model, belief, cfg)
-        tree = search(cfg, model, belief, key)
-        return tree.actions[0, best_slot(tree)], state, widening_info(tree)
-
-    return Planner(init, plan, belief_update, name)
+    return widening_planner(cfg, search, _check, name)
 
 
 def pft(num_sims: int = 1000, max_depth: int = 20, **settings: Any) -> Planner:

@@ -47,14 +47,14 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from pomdpjax.policies import Planner, belief_update
+from pomdpjax.policies import Planner
 from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.solvers.tree import search_key
-from pomdpjax.solvers.widening import (TimedWideningPlanner, WideningConfig, WideningTree,
-                                       add_node, apply_path, best_slot,
+from pomdpjax.solvers.widening import (TimedWideningPlanner, widening_planner, WideningConfig,
+                                       WideningTree, add_node, apply_path,
                                        check_widening_model, draw_log_weighted, empty_path,
-                                       init_widening_tree, leaf_estimate, read_node, record_step,
-                                       select_slot, widen_action, widen_limit, widening_info)
+                                       init_widening_tree, leaf_estimate, read_node,
+                                       record_step, select_slot, widen_action, widen_limit)
 
 __all__ = ["pomcpow", "pomcpow_from_config", "pomcpow_timed_from_config", "PomcpowNodes",
            "empty_nodes", "simulate", "run_simulations", "search", "start_tree"]
@@ -291,16 +291,7 @@ def pomcpow_from_config(cfg: WideningConfig, name: str = "pomcpow") -> Planner:
     :func:`~pomdpjax.solvers.widening.widening_info`); ``update`` is the
     belief's own; the planner state is ``()``."""
 
-    def init(key, model, belief):
-        _check(model, belief, cfg)
-        return ()
-
-    def plan(key, model, belief, state):
-        _check(model, belief, cfg)
-        tree = search(cfg, model, belief, key)
-        return tree.actions[0, best_slot(tree)], state, widening_info(tree)
-
-    return Planner(init, plan, belief_update, name)
+    return widening_planner(cfg, search, _check, name)
 
 
 def pomcpow(num_sims: int = 1000, max_depth: int = 20, **settings: Any) -> Planner:

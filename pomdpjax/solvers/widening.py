@@ -42,7 +42,8 @@ from pomdpjax.models.specs import Box, Discrete
 from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.sampling import key_uniform, pick, split_pair
 
-__all__ = ["WideningConfig", "WideningTree", "init_widening_tree", "widen_limit",
+__all__ = ["widening_planner",
+           "WideningConfig", "WideningTree", "init_widening_tree", "widen_limit",
            "check_widening_model", "action_spec_of", "default_action", "widen_action",
            "select_slot", "best_slot", "widening_info", "rollout_any", "leaf_estimate",
            "draw_log_weighted", "tree_bound", "NodeView", "read_node", "empty_path",
@@ -641,3 +642,24 @@ class TimedWideningPlanner:
     def update(self, key, model, belief, state, action, observation) -> tuple:
         self._kernels()
         return self._jit["update"](key, model, belief, state, action, observation)
+
+
+def widening_planner(cfg: WideningConfig, search: Callable[..., WideningTree],
+                     check: Callable[..., None], name: str):
+    """The :class:`~pomdpjax.policies.Planner` of a progressive-widening search:
+    ``plan`` checks ``(model, belief, cfg)``, searches a fresh tree with
+    ``search(cfg, model, belief, key)`` and acts on :func:`best_slot` (info:
+    :func:`widening_info`); ``update`` is the belief's own; the planner state is
+    ``()``. POMCPOW's and PFT-DPW's ``*_from_config`` build theirs with it."""
+    from pomdpjax.policies import Planner, belief_update
+
+    def init(key, model, belief):
+        check(model, belief, cfg)
+        return ()
+
+    def plan(key, model, belief, state):
+        check(model, belief, cfg)
+        tree = search(cfg, model, belief, key)
+        return tree.actions[0, best_slot(tree)], state, widening_info(tree)
+
+    return Planner(init, plan, belief_update, name)
