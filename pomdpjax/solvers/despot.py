@@ -64,6 +64,7 @@ import numpy as np
 
 from pomdpjax.policies import Planner, belief_update
 from pomdpjax.sampling import key_uniform, pick, split_pair
+from pomdpjax.solvers.timed import check_time_budget
 from pomdpjax.solvers.tree import check_tree_model, key_vector, search_key
 
 __all__ = ["DespotConfig", "DespotTree", "despot", "despot_from_config", "despot_for_time",
@@ -608,9 +609,7 @@ class DespotTimedPlanner:
     _kernels: dict = dataclasses.field(default_factory=dict, repr=False)
 
     def __post_init__(self):
-        t = self.time_limit_s
-        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating)) or not t > 0:
-            raise ValueError(f"time_limit_s must be a positive number of seconds, got {t!r}")
+        check_time_budget(self.time_limit_s)
         c = self.chunk_trials
         if isinstance(c, bool) or not isinstance(c, (int, np.integer)) or c <= 0:
             raise ValueError(f"chunk_trials must be a positive integer, got {c!r}")

@@ -49,7 +49,15 @@ from pomdpjax.solvers.tree import (LeafEvaluation, SearchTree, SelectionRule, St
                                    TreeSearchConfig, best_action, init_tree, reset_tree,
                                    root_info, run_simulations, search_key)
 
-__all__ = ["TimedSearch", "TimedPlanner", "cached_planner"]
+__all__ = ["TimedSearch", "TimedPlanner", "cached_planner", "check_time_budget"]
+
+
+def check_time_budget(seconds: Any, name: str = "time_limit_s") -> None:
+    """A timed planner's budget: a positive int or float (not a bool); else a
+    ``ValueError`` naming ``name``."""
+    if (isinstance(seconds, bool) or not isinstance(seconds, (int, float, np.floating))
+            or not seconds > 0):
+        raise ValueError(f"{name} must be a positive number of seconds, got {seconds!r}")
 
 
 def _structure_key(*trees: Any) -> tuple:
@@ -191,9 +199,7 @@ class TimedPlanner:
     _jit: dict = dataclasses.field(default_factory=dict, repr=False)
 
     def __post_init__(self):
-        t = self.time_limit_s
-        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating)) or not t > 0:
-            raise ValueError(f"time_limit_s must be a positive number of seconds, got {t!r}")
+        check_time_budget(self.time_limit_s)
 
     def _fn(self, name: str, fn: Callable) -> Callable:
         if name not in self._jit:

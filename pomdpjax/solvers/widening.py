@@ -41,6 +41,7 @@ import numpy as np
 from pomdpjax.models.specs import Box, Discrete
 from pomdpjax.pytree import pytree_dataclass
 from pomdpjax.sampling import key_uniform, pick, split_pair
+from pomdpjax.solvers.timed import check_time_budget
 
 __all__ = ["widening_planner",
            "WideningConfig", "WideningTree", "init_widening_tree", "widen_limit",
@@ -598,9 +599,7 @@ class TimedWideningPlanner:
     _jit: dict = dataclasses.field(default_factory=dict, repr=False)
 
     def __post_init__(self):
-        t = self.time_limit_s
-        if isinstance(t, bool) or not isinstance(t, (int, float, np.floating)) or not t > 0:
-            raise ValueError(f"time_limit_s must be a positive number of seconds, got {t!r}")
+        check_time_budget(self.time_limit_s)
         _pos_int("chunk_sims", self.chunk_sims)
 
     def _kernels(self) -> tuple:
