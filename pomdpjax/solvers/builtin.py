@@ -153,7 +153,7 @@ def _solve_pbvi(model, cfg):
 
     return pbvi(model, cfg.time_limit, max_beliefs=cfg.max_beliefs, seed=cfg.seed,
                 upper_bound=cfg.upper_bound, policy_vectors=cfg.policy_vectors,
-                target_lower=cfg.target_lower)
+                target_lower=cfg.target_lower, backend=cfg.backend)
 
 
 def _offline_factory(name, solve):
@@ -430,7 +430,9 @@ def _register() -> None:
             Setting("policy_vectors", str, "all", "vectors kept in the policy",
                     choices=("all", "final")),
             Setting("target_lower", float, None, "stop once the lower bound at b0 reaches this",
-                    auto_doc="none (run to the time limit or the bounds' gap)")),
+                    auto_doc="none (run to the time limit or the bounds' gap)"),
+            Setting("backend", str, "auto", "numpy (host, nothing compiled) or xla; auto: numpy "
+                    "for small dense models", choices=("auto", "xla", "numpy"))),
                  "point-based value iteration with a sawtooth / FIB upper bound"),
     }
     for name, (solve, settings, text) in offline.items():

@@ -67,9 +67,17 @@ Belief and vector arrays are padded to power-of-two capacities (padding rows are
 copies of ``b0`` and of an existing vector, harmless duplicates), so the compiled
 sweep is reused until a capacity doubles.
 
+Two backends run this algorithm (``pbvi(..., backend=...)``): ``"xla"``, the
+compiled kernels described above, and ``"numpy"``, the same steps as host array
+operations in float64 (:func:`pbvi_host`), which compiles nothing; ``"auto"``
+(default) takes numpy for small dense models (:func:`choose_backend`), where a
+first solve would otherwise wait mostly for the compiler.
+
 Layout (the package's names are its public surface; the modules are internal):
 
-- :mod:`.driver`: :func:`pbvi`, the loop of expansions and sweeps;
+- :mod:`.driver`: :func:`pbvi`, the loop of expansions and sweeps, and
+  :func:`choose_backend`;
+- :mod:`.host`: :func:`pbvi_host`, the NumPy backend;
 - :mod:`.expansion`: the belief set (forward simulation, initial beliefs, keys,
   widths and the static sizes chosen from them);
 - :mod:`.kernels`: the point-based backup and its gathers;
@@ -87,12 +95,14 @@ import jax
 from pomdpjax.solvers.pbvi import kernels as _kernels
 from pomdpjax.solvers.pbvi.bounds import blind_lower_bound
 from pomdpjax.solvers.pbvi.compiles import CompileCount
-from pomdpjax.solvers.pbvi.driver import DEFAULT_TIME_LIMIT, pbvi
+from pomdpjax.solvers.pbvi.driver import DEFAULT_TIME_LIMIT, choose_backend, pbvi
 from pomdpjax.solvers.pbvi.expansion import default_max_beliefs
+from pomdpjax.solvers.pbvi.host import AUTO_MAX_STATES, pbvi_host
 from pomdpjax.solvers.pbvi.structure import observations_per_state, transition_groups
 
 __all__ = ["pbvi", "DEFAULT_TIME_LIMIT", "blind_lower_bound", "point_backup",
-           "default_max_beliefs", "transition_groups", "observations_per_state", "CompileCount"]
+           "default_max_beliefs", "transition_groups", "observations_per_state", "CompileCount",
+           "choose_backend", "pbvi_host", "AUTO_MAX_STATES"]
 
 #: :func:`pomdpjax.solvers.pbvi.kernels.point_backup` as one program (its static
 #: sizes as static arguments).

@@ -42,7 +42,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
          upper_bound: str = "auto",
          upper_share: float = 0.2, upper_trajectories: int = 4,
          target_lower: float | None = None, optimize_programs: bool | str = "auto",
-         tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False) -> OfflineResult:
+         tol: float = 1e-4, max_sweeps: int = 100_000, verbose: bool = False,
+         backend: str = "auto") -> OfflineResult:
     """Point-based value iteration within a time limit.
 
     (Long for its docstring, the reference of every setting; the body is the
@@ -172,6 +173,19 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       tol: stop when ``upper - lower <= tol``, or when the belief set is full and a
         sweep improves the lower bound by less than ``tol * (1 - g)``.
       max_sweeps: cap on backups.
+      backend: ``"xla"`` (the compiled kernels above), ``"numpy"`` (the same
+        algorithm on the host in float64, nothing compiled:
+        :mod:`pomdpjax.solvers.pbvi.host`), or ``"auto"`` (default): numpy for
+        a dense model of at most :data:`~pomdpjax.solvers.pbvi.host.AUTO_MAX_STATES`
+        states (and ``A O S^2`` within
+        :data:`~pomdpjax.solvers.pbvi.host.HOST_MAX_ELEMENTS`) whose XLA-only
+        settings (``sparse_beliefs``, ``sparse_observations``,
+        ``sparse_transitions``, ``optimize_programs``) are at their defaults,
+        xla otherwise: on such models the compiler's wait is most of what a
+        first solve costs, and NumPy reaches the same bounds sooner. With
+        ``"numpy"``: a sparse model, one too large, or an XLA-only setting away
+        from its default is a ``ValueError``; ``time_limit`` counts wall
+        seconds (nothing compiles), and ``info["backend"]`` says which ran.
 
     Returns:
       :class:`OfflineResult` with the vectors of ``policy_vectors`` as the policy, ``lower``,
@@ -195,6 +209,25 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
     tl = check_settings(time_limit, num_trajectories, sweeps_per_expansion, batch, max_sweeps,
                         max_beliefs, upper_share, upper_trajectories, policy_vectors, upper_bound,
                         eps_random, p_upper)
+    if backend not in ("auto", "xla", "numpy"):     # before any model conversion
+        raise ValueError(f"backend must be 'auto', 'xla' or 'numpy', got {backend!r}")
+    model = linear_model(model)
+    if choose_backend(model, backend, sparse_beliefs=sparse_beliefs,
+                      sparse_observations=sparse_observations,
+                      sparse_transitions=sparse_transitions,
+                      optimize_programs=optimize_programs) == "numpy":
+        from pomdpjax.solvers.pbvi.host import pbvi_host
+
+        return pbvi_host(model, tl, policy_vectors=policy_vectors, seed=seed,
+                         max_beliefs=max_beliefs, num_trajectories=num_trajectories, depth=depth,
+                         sweeps_per_expansion=sweeps_per_expansion, batch=batch,
+                         trajectory_backups=trajectory_backups,
+                         keep_all_vectors=keep_all_vectors, eps_random=eps_random,
+                         p_upper=p_upper, root_children=root_children,
+                         corner_beliefs=corner_beliefs, upper_bound=upper_bound,
+                         upper_share=upper_share, upper_trajectories=upper_trajectories,
+                         target_lower=target_lower, tol=tol, max_sweeps=max_sweeps,
+                         verbose=verbose)
     optimized = optimize_programs_for(model, optimize_programs)
     with xla_optimizations(optimized), SolveClock() as clock, CompileCount() as programs:
         run = Run(model, tl, clock, seed=seed, max_beliefs=max_beliefs,
@@ -217,10 +250,40 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
             if run.stalled():
                 break
         res = run.result(policy_vectors)
-    res.info.update(optimized=optimized, programs=programs.programs,
+    res.info.update(backend="xla", optimized=optimized, programs=programs.programs,
                     programs_cached=programs.cached,
                     programs_by_function=programs.by_function())
     return res
+
+
+#: The settings only the XLA path takes, with their defaults.
+XLA_ONLY = {"sparse_beliefs": True, "sparse_observations": True, "sparse_transitions": True,
+            "optimize_programs": "auto"}
+
+
+def choose_backend(model: Any, backend: str, **xla_settings: Any) -> str:
+    """``"numpy"`` or ``"xla"``: the backend a :func:`pbvi` run with ``backend``
+    takes on ``model`` (its linear-algebra interface), given its XLA-only
+    settings ``xla_settings`` (the keys of :data:`XLA_ONLY`); see
+    :func:`pbvi`'s ``backend`` for the rule. A ``ValueError`` names
+    ``backend`` when it is misspelt, and the offending setting or the model
+    when ``"numpy"`` cannot run."""
+    from pomdpjax.solvers.pbvi.host import AUTO_MAX_STATES, host_fits, host_model
+
+    if backend not in ("auto", "xla", "numpy"):
+        raise ValueError(f"backend must be 'auto', 'xla' or 'numpy', got {backend!r}")
+    moved = [k for k, v in xla_settings.items() if v != XLA_ONLY[k]]
+    if backend == "numpy":
+        if moved:
+            raise ValueError(f"backend='numpy' does not take {moved[0]} (an XLA-only setting); "
+                             f"leave it at its default {XLA_ONLY[moved[0]]!r} or use "
+                             f"backend='xla'")
+        if not host_fits(model):
+            host_model(model)          # raises the reason (sparse, or too large)
+        return "numpy"
+    if backend == "xla" or moved or not host_fits(model):
+        return "xla"
+    return "numpy" if int(model.num_states) <= AUTO_MAX_STATES else "xla"
 
 
 #: ``optimize_programs="auto"`` leaves XLA's optimisations off for models of

@@ -1,0 +1,833 @@
+"""PBVI on the host: the same algorithm as the XLA driver, in NumPy (float64),
+for small dense models, with nothing compiled.
+
+On a model of a few hundred states a backup costs microseconds to milliseconds,
+while the XLA path waits seconds per program for the compiler; this path runs
+the whole solve as NumPy array operations, so a fresh process answers without
+waiting for any compilation (``compile_s`` 0, ``programs`` 0).
+
+The algorithm is the XLA driver's (:mod:`pomdpjax.solvers.pbvi.driver`):
+
+- **lower bound**: the set ``Gamma`` starts from the blind-policy vectors; every
+  iteration expands the belief set by forward simulation (random, FIB-greedy or
+  lower-greedy actions, observations drawn from ``P(o | b, a)``), backs the new
+  trajectories up from their last step to their first, and runs Perseus sweeps
+  over the whole set (batches of beliefs drawn among those whose value has not
+  yet reached its old value, backed up at once). A backup is vectorised over its
+  beliefs: the successors ``predict(b, a) * O[a, :, o]`` of a block of beliefs,
+  every action and observation, are scored against every vector in one matrix
+  product.
+- **upper bound**: the fast informed bound (iterated down from ``max R / (1 -
+  g)``, an upper bound at every iterate), a one-step lookahead at ``b0``, and a
+  sawtooth bound (:mod:`pomdpjax.solvers.sawtooth`'s definition) tightened by
+  upper backups along HSVI-guided trajectories (upper-greedy action, observation
+  drawn in proportion to its weighted gap), at ``b0`` and at the point masses.
+
+Random draws come from ``numpy.random.default_rng(seed)``: the same seed gives
+the same run, except that the sawtooth rounds are budgeted in seconds
+(``upper_share``), as on the XLA path; with ``upper_bound="fib"`` the run
+depends on the seed alone.
+
+Guarantees: ``lower`` is the value at ``b0`` of the returned policy's vectors
+(float32, each rounded towards ``-inf`` from the float64 vector built, so it
+stays a lower bound); with ``policy_vectors="all"`` the policy holds every
+distinct vector built, whose value function is uniformly improvable up to that
+rounding (as on the XLA path); ``upper`` is an upper bound on ``V*(b0)``.
+
+Limits: dense :class:`~pomdpjax.models.tabular.TabularPOMDP` models whose
+``T`` and ``O`` fit :data:`HOST_MAX_ELEMENTS` (float64 copies are held);
+sparse models are solved on the XLA path. Its arithmetic is dense: a backup
+costs ``O(A O S N)`` per belief (``N`` vectors) whatever the beliefs' supports,
+so large models with concentrated beliefs are the XLA path's.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from contextlib import contextmanager
+from typing import Any, Iterator
+
+import numpy as np
+
+from pomdpjax.pytree import device_array
+from pomdpjax.solvers.alpha import AlphaVectorPolicy, OfflineResult, check_discount, linear_model
+from pomdpjax.solvers.pbvi.buffers import VectorArchive
+from pomdpjax.solvers.pbvi.expansion import default_exploration, default_max_beliefs
+from pomdpjax.solvers.pbvi.structure import observations_per_state
+
+__all__ = ["HostModel", "host_model", "host_fits", "pbvi_host", "HOST_MAX_ELEMENTS",
+           "AUTO_MAX_STATES"]
+
+#: The most entries of ``T`` (``A S^2``) or ``O`` (``A S O``) the host path takes.
+HOST_MAX_ELEMENTS = 1 << 24
+#: ``backend="auto"`` picks the host path for dense models of at most this many states.
+AUTO_MAX_STATES = 256
+#: Entries of the largest temporary array of a block of backups or ratios.
+CHUNK = 1 << 21
+#: The least time a sawtooth round's passes over its points get (seconds).
+MIN_ROUND_S = 0.02
+#: Upper backups at every point mass up to this many states.
+MAX_CORNER_STATES = 1024
+
+
+@dataclasses.dataclass(frozen=True)
+class HostModel:
+    """A dense model's arrays on the host, in float64.
+
+    Attributes:
+      T: float64[A, S, S'] transitions; O: float64[A, S', O] observations.
+      O_t: float64[A, O, S'] ``O`` with its last two axes swapped.
+      R: float64[A, S] expected rewards, 0 at terminal states.
+      b0: float64[S]; term: bool[S] terminal states; gamma: the discount.
+    """
+
+    T: np.ndarray
+    O: np.ndarray
+    O_t: np.ndarray
+    R: np.ndarray
+    b0: np.ndarray
+    term: np.ndarray
+    gamma: float
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """``(A, O, S)``."""
+        return self.T.shape[0], self.O.shape[2], self.T.shape[1]
+
+    def live(self, b: np.ndarray) -> np.ndarray:
+        """``b`` float64[..., S] without its terminal-state mass (worth 0)."""
+        return np.where(self.term, 0.0, b)
+
+
+def host_fits(model: Any) -> bool:
+    """Whether ``model`` is dense (no successor lists) with ``A S^2`` and ``A O
+    S`` within :data:`HOST_MAX_ELEMENTS` (host side; a model without sizes: False)."""
+    if hasattr(model, "num_successors") or not hasattr(model, "T"):
+        return False
+    try:
+        A, S, O = int(model.num_actions), int(model.num_states), int(model.num_obs)
+    except (AttributeError, TypeError, ValueError):
+        return False
+    return A * S * max(S, O) <= HOST_MAX_ELEMENTS
+
+
+def host_model(model: Any) -> HostModel:
+    """The :class:`HostModel` of a dense tabular model (``as_tabular()`` taken
+    where needed). Raises ``ValueError`` for a sparse model or one above
+    :data:`HOST_MAX_ELEMENTS`."""
+    model = linear_model(model)
+    gamma = check_discount(model, "pbvi")
+    if hasattr(model, "num_successors") or not hasattr(model, "T"):
+        raise ValueError(f"backend='numpy' needs a dense tabular model; got "
+                         f"{type(model).__name__} (use backend='xla' or 'auto')")
+    if not host_fits(model):
+        A, S, O = model.num_actions, model.num_states, model.num_obs
+        raise ValueError(f"backend='numpy' holds A S max(S, O) = {A * S * max(S, O)} entries, "
+                         f"more than HOST_MAX_ELEMENTS = {HOST_MAX_ELEMENTS} (S={S}, A={A}, "
+                         f"O={O}); use backend='xla' or 'auto'")
+    T = np.asarray(model.T, np.float64)
+    O = np.asarray(model.O, np.float64)
+    t = getattr(model, "terminal", None)
+    term = np.zeros(T.shape[1], bool) if t is None else np.asarray(t, bool)
+    R = np.where(term[None], 0.0, np.einsum("ast,ast->as", T, np.asarray(model.R, np.float64)))
+    O_t = np.ascontiguousarray(np.swapaxes(O, 1, 2))
+    return HostModel(T, O, O_t, R, np.asarray(model.b0, np.float64), term, gamma)
+
+
+def _openblas_threads() -> tuple[Any, Any] | None:
+    """``(get, set)`` of the thread count of the OpenBLAS that NumPy loaded
+    (its bundled ``scipy_openblas`` or a system one), through ``ctypes``;
+    ``None`` when there is none to find (another BLAS: left as it is)."""
+    import ctypes
+    import glob
+    import os
+
+    libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs",
+                                  "*openblas*"))
+    try:
+        with open("/proc/self/maps") as f:
+            libs += sorted({ln.split()[-1] for ln in f if "openblas" in ln and ".so" in ln})
+    except OSError:
+        pass
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for get, put in (("scipy_openblas_get_num_threads64_", "scipy_openblas_set_num_threads64_"),
+                         ("openblas_get_num_threads64_", "openblas_set_num_threads64_"),
+                         ("openblas_get_num_threads", "openblas_set_num_threads")):
+            if hasattr(lib, get) and hasattr(lib, put):
+                return getattr(lib, get), getattr(lib, put)
+    return None
+
+
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Within the block, NumPy's OpenBLAS runs its matrix products on one
+    thread (restored after). The host path's products are small (a few
+    hundred rows by ``S`` columns): OpenBLAS's threads cost more than they
+    give on them, several times more where other work shares the cores."""
+    fns = _openblas_threads()
+    if fns is None:
+        yield
+        return
+    get, put = fns
+    before = int(get())
+    put(1)
+    try:
+        yield
+    finally:
+        put(before)
+
+
+def round_down(a: np.ndarray) -> np.ndarray:
+    """float32 copy of ``a`` with every entry rounded towards ``-inf`` (so at most ``a``)."""
+    f = a.astype(np.float32)
+    up = f.astype(np.float64) > a
+    f[up] = np.nextafter(f[up], np.float32(-np.inf))
+    return f
+
+
+def blind_vectors(m: HostModel, tol: float = 1e-4, max_iter: int = 10_000) -> np.ndarray:
+    """float64[A, S]: "always do ``a``" iterated up from ``min_s R(a, s) / (1 - g)``
+    (each iterate at most its policy's value, and at most the next), until an
+    iteration moves every vector by at most ``tol``."""
+    lo = np.min(m.R, axis=1) / (1.0 - m.gamma)
+    al = np.repeat(lo[:, None], m.R.shape[1], axis=1)
+    for _ in range(max_iter):
+        nxt = np.where(m.term, 0.0, m.R + m.gamma * np.einsum("ast,at->as", m.T, al))
+        done = np.max(np.abs(nxt - al)) <= tol
+        al = nxt
+        if done:
+            break
+    return al
+
+
+def fib_vectors(m: HostModel, tol: float = 1e-4, max_iter: int = 100_000) -> np.ndarray:
+    """float64[A, S]: the fast informed bound's vectors, iterated down from the
+    constant ``max R / (1 - g)`` (``max(R, 0)`` with terminal states): one
+    backup of it can only lower it, so every iterate is an upper bound."""
+    A, O, S = m.shape
+    rmax = float(np.max(m.R))
+    if m.term.any():
+        rmax = max(rmax, 0.0)
+    q = np.full((A, S), rmax / (1.0 - m.gamma))
+    for _ in range(max_iter):
+        # fut[a, s, o, a'] = sum_s' T[a, s, s'] O[a, s', o] q[a', s']
+        w = (m.O[:, :, :, None] * q.T[None, :, None, :]).reshape(A, S, O * A)
+        fut = np.matmul(m.T, w).reshape(A, S, O, A)
+        nxt = np.where(m.term, 0.0, m.R + m.gamma * fut.max(axis=-1).sum(axis=-1))
+        done = np.max(np.abs(nxt - q)) <= tol
+        q = nxt
+        if done:
+            break
+    return q
+
+
+def lookahead(m: HostModel, q: np.ndarray, b: np.ndarray) -> float:
+    """``max_a R(b, a) + g sum_o max_a' q[a'] . (predict(b, a) * O[a, :, o])``: a
+    one-step lookahead on the upper vectors ``q`` float64[A, S] at ``b`` float64[S]."""
+    bl = m.live(b)
+    po = np.einsum("s,ast,ato->aot", bl, m.T, m.O)                  # [A, O, S']
+    return float(np.max(m.R @ bl + m.gamma * np.max(po @ q.T, axis=-1).sum(axis=1)))
+
+
+class VectorSet:
+    """The lower bound's vectors ``alphas`` float64[N, S] with ``actions``
+    int32[N] and a float32 copy ``alphas32`` (the backups' scoring), held in
+    buffers whose capacity doubles as vectors join (:meth:`add` and
+    :meth:`merge` grow the set in place and return it)."""
+
+    def __init__(self, m: HostModel, alphas: np.ndarray, actions: np.ndarray) -> None:
+        self.m = m
+        self.n = 0
+        self._a = np.zeros((0, m.shape[2]))
+        self._u = np.zeros(0, np.int32)
+        self._a32 = np.zeros((0, m.shape[2]), np.float32)
+        self._append(np.asarray(alphas, np.float64), np.asarray(actions, np.int32))
+
+    @property
+    def alphas(self) -> np.ndarray:
+        return self._a[:self.n]
+
+    @property
+    def actions(self) -> np.ndarray:
+        return self._u[:self.n]
+
+    @property
+    def alphas32(self) -> np.ndarray:
+        return self._a32[:self.n]
+
+    def __len__(self) -> int:
+        return self.n
+
+    def _append(self, al: np.ndarray, ac: np.ndarray) -> None:
+        k = al.shape[0]
+        if self.n + k > self._a.shape[0]:
+            cap = max(64, 1 << (self.n + k - 1).bit_length())
+            for name in ("_a", "_u", "_a32"):
+                old = getattr(self, name)
+                new = np.zeros((cap,) + old.shape[1:], old.dtype)
+                new[:self.n] = old[:self.n]
+                setattr(self, name, new)
+        self._a[self.n:self.n + k] = al
+        self._u[self.n:self.n + k] = ac
+        self._a32[self.n:self.n + k] = al
+        self.n += k
+
+    def add(self, al: np.ndarray, ac: np.ndarray) -> "VectorSet":
+        """Adds the rows of ``al`` float64[k, S] (actions ``ac``) the set lacks."""
+        keep = new_rows(self.alphas, al)
+        if keep.size:
+            self._append(al[keep], np.asarray(ac)[keep])
+        return self
+
+    def merge(self, other: "VectorSet") -> "VectorSet":
+        """Adds the rows of ``other`` the set lacks."""
+        return self.add(other.alphas, other.actions)
+
+    def values(self, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(value float64[M], best row int[M])`` at beliefs ``B`` float64[M, S]."""
+        sc = B @ self.alphas.T
+        best = np.argmax(sc, axis=1)
+        return sc[np.arange(B.shape[0]), best], best
+
+
+def row_keys(a: np.ndarray) -> np.ndarray:
+    """A hashable, sortable key per row of ``a`` float[n, S] (its bytes, ``-0.0``
+    folded into ``0.0``): equal rows, equal keys."""
+    a = np.ascontiguousarray(a + 0.0)
+    return a.view(np.dtype((np.void, a.dtype.itemsize * a.shape[1]))).reshape(a.shape[0])
+
+
+def new_rows(held: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Indices of the rows of ``rows`` that are neither in ``held`` nor repeat an
+    earlier row of ``rows`` (ascending)."""
+    _, first = np.unique(row_keys(rows), return_index=True)
+    first = np.sort(first)
+    if held.shape[0] == 0 or first.size == 0:
+        return first
+    return first[~np.isin(row_keys(rows[first]), row_keys(held))]
+
+
+def successors(m: HostModel, B: np.ndarray) -> np.ndarray:
+    """float64[M, A, O, S']: the unnormalised successors ``predict(b, a) *
+    O[a, :, o]`` of beliefs ``B`` float64[M, S] (``P(o | b, a) b^{a,o}``)."""
+    A, O, S = m.shape
+    pred = (B @ m.T.transpose(1, 0, 2).reshape(S, A * S)).reshape(-1, A, 1, S)
+    return pred * m.O_t[None]
+
+
+def backup(vs: VectorSet, B: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Point-based backups at beliefs ``B`` float64[M, S] against ``vs``:
+    ``(vectors float64[M, S], actions int32[M], values float64[M])``, each the
+    best action's ``R_a + g T_a sum_o O[a, :, o] alpha_{i*(b, a, o)}`` (0 at
+    terminal states, ``i*`` the vector best at the successor ``b^{a,o}``) and
+    its value at ``b``. Vectorised over the beliefs: every successor of a
+    block of beliefs is scored against every vector in one float32 matrix
+    product (blocks of at most :data:`CHUNK` scores or successor entries).
+    The scores only choose ``a`` and ``i*``; the vector is then built, and
+    its value taken, in float64, so it is exactly the value of the
+    conditional plan it stands for (up to float64 rounding), whatever a
+    float32 near-tie chose."""
+    m = vs.m
+    A, O, S = m.shape
+    N = len(vs)
+    al_t = vs.alphas32.T
+    step = max(1, CHUNK // (A * O * max(N, S)))
+    vecs, acts, vals = [], [], []
+    for lo in range(0, B.shape[0], step):
+        bl = m.live(B[lo:lo + step])
+        n = bl.shape[0]
+        succ = successors(m, bl).astype(np.float32).reshape(-1, S)
+        sc = (succ @ al_t).reshape(n, A, O, N)
+        idx = np.argmax(sc, axis=-1)                                  # [n, A, O]
+        best = np.take_along_axis(sc, idx[..., None], axis=-1)[..., 0]
+        q = bl @ m.R.T + m.gamma * best.sum(axis=-1, dtype=np.float64)   # [n, A]
+        a = np.argmax(q, axis=1)
+        ii = idx[np.arange(n), a]                                     # [n, O]
+        w = np.einsum("nos,nos->ns", m.O_t[a], vs.alphas[ii])        # [n, S']
+        fut = np.einsum("nst,nt->ns", m.T[a], w)
+        vec = np.where(m.term, 0.0, m.R[a] + m.gamma * fut)
+        vecs.append(vec)
+        acts.append(a.astype(np.int32))
+        vals.append(np.einsum("ns,ns->n", B[lo:lo + step], vec))
+    return np.concatenate(vecs), np.concatenate(acts), np.concatenate(vals)
+
+
+def perseus_sweep(vs: VectorSet, B: np.ndarray, rng: np.random.Generator, batch: int,
+                  always: np.ndarray) -> VectorSet:
+    """One Perseus sweep over beliefs ``B`` float64[M, S]: batches of ``batch``
+    beliefs drawn among those whose value under the new set is still below their
+    value under ``vs`` (the rows ``always`` int[k] in the first batch), backed up
+    at once against ``vs``; a backup's vector is kept where it is at least as
+    good at its belief, the belief's old best vector otherwise. Returns the new
+    set (every belief's value at least its old one)."""
+    M = B.shape[0]
+    v_old, best_old = vs.values(B)
+    new_v = np.full(M, -np.inf)
+    pending = np.ones(M, bool)
+    parts_a, parts_u, old_rows = [], [], []
+    first = np.unique(np.asarray(always, np.int64))
+    while pending.any():
+        cand = np.flatnonzero(pending)
+        if first.size:
+            cand = np.setdiff1d(cand, first)
+            pick = np.concatenate([first, rng.permutation(cand)[:max(0, batch - first.size)]])
+            first = first[:0]
+        else:
+            pick = rng.permutation(cand)[:batch]
+        vec, act, val = backup(vs, B[pick])
+        good = val >= v_old[pick]
+        old_rows.append(best_old[pick[~good]])
+        parts_a.append(vec[good])
+        parts_u.append(act[good])
+        got = np.concatenate([vec[good], vs.alphas[best_old[pick[~good]]]])
+        new_v = np.maximum(new_v, np.max(B @ got.T, axis=1))
+        pending = new_v < v_old
+        pending[pick] = False
+    keep = np.unique(np.concatenate(old_rows))
+    new = VectorSet(vs.m, vs.alphas[:0], vs.actions[:0])
+    return new.add(np.concatenate(parts_a + [vs.alphas[keep]]),
+                   np.concatenate(parts_u + [vs.actions[keep]]))
+
+
+class HostSawtooth:
+    """The sawtooth upper bound (:mod:`pomdpjax.solvers.sawtooth`'s definition)
+    in float64: FIB vectors ``q`` float64[A, S], corner values ``corner``
+    float64[S] (at most ``max_a q[a]``) and points ``pts`` float64[U, S] with
+    upper values ``vals`` float64[U]."""
+
+    def __init__(self, m: HostModel, q: np.ndarray) -> None:
+        self.m = m
+        self.q = q
+        self.corner = np.max(q, axis=0)
+        S = q.shape[1]
+        self.pts = np.zeros((0, S))
+        self.vals = np.zeros(0)
+        self.inv = np.zeros((0, S))       # 1 / pts on their supports, inf elsewhere
+        self.supp = np.zeros((0, S), np.float32)
+        self.index: dict[bytes, int] = {}     # point keys (:func:`belief_keys`)
+
+    def __len__(self) -> int:
+        return self.pts.shape[0]
+
+    def values(self, p: np.ndarray) -> np.ndarray:
+        """float64[n]: the bound at non-negative vectors ``p`` float64[n, S] (it is
+        positively homogeneous: unnormalised successors give ``P(o) V(b^{a,o})``).
+        A point counts only where ``p`` covers its support (a matrix product of
+        the zero patterns finds those pairs); its ratio ``min_s p(s) / b_i(s)``
+        is computed for those pairs alone, in blocks of :data:`CHUNK` entries."""
+        fib = np.max(p @ self.q.T, axis=1)
+        lin = p @ self.corner
+        if not len(self):
+            return np.minimum(fib, lin)
+        delta = np.minimum(self.vals - self.pts @ self.corner, 0.0)          # [U]
+        miss = (p <= 0).astype(np.float32) @ self.supp.T                      # [n, U]
+        ni, ui = np.nonzero((miss < 0.5) & (delta < 0)[None])
+        term = np.zeros(p.shape[0])
+        step = max(1, CHUNK // p.shape[1])
+        with np.errstate(invalid="ignore"):
+            for lo in range(0, ni.size, step):
+                n_, u_ = ni[lo:lo + step], ui[lo:lo + step]
+                r = np.fmin.reduce(p[n_] * self.inv[u_], axis=1)               # nan ignored
+                np.minimum.at(term, n_, r * delta[u_])
+        return np.minimum(fib, lin + term)
+
+    def q_values(self, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(Q float64[n, A], V float64[n, A, O])``: upper Q-values
+        ``R(b, a) + g sum_o V(p_{a,o})`` at beliefs ``B`` float64[n, S], and the
+        bound at each unnormalised successor ``p_{a,o} = predict(b_live, a) *
+        O[a, :, o]``."""
+        m = self.m
+        A, O, S = m.shape
+        bl = m.live(B)
+        po = successors(m, bl)                                                  # [n, A, O, S']
+        v = self.values(po.reshape(-1, S)).reshape(-1, A, O)
+        return bl @ m.R.T + m.gamma * v.sum(axis=-1), v
+
+    def add(self, B: np.ndarray, v: np.ndarray) -> None:
+        """Adds the points ``(B[i], v[i])`` (beliefs float64[n, S], upper values)
+        that lower the bound at their own belief; a belief held already (same
+        entries to 6 decimals) keeps the smaller value."""
+        keep = v < self.values(B) - 1e-12
+        B, v = B[keep], v[keep]
+        fresh: dict[bytes, int] = {}
+        for i, k in enumerate(belief_keys(B)):
+            j = self.index.get(k)
+            if j is not None:
+                self.vals[j] = min(self.vals[j], v[i])
+            elif k not in fresh or v[i] < v[fresh[k]]:
+                fresh[k] = i
+        if not fresh:
+            return
+        for n, k in enumerate(fresh):
+            self.index[k] = len(self) + n
+        B, v = B[list(fresh.values())], v[list(fresh.values())]
+        inv = np.full(B.shape, np.inf)
+        pos = B > 0
+        inv[pos] = 1.0 / B[pos]
+        self.pts = np.concatenate([self.pts, B])
+        self.vals = np.concatenate([self.vals, v])
+        self.inv = np.concatenate([self.inv, inv])
+        self.supp = np.concatenate([self.supp, pos.astype(np.float32)])
+
+    def backup_points(self) -> float:
+        """One upper backup at every point and every live point mass at once
+        (Jacobi: all against the bound before the pass), each value lowered
+        where its backup is smaller; returns the largest change."""
+        live = np.flatnonzero(~self.m.term)
+        E = np.zeros((live.size, self.q.shape[1]))
+        E[np.arange(live.size), live] = 1.0
+        v = np.max(self.q_values(np.concatenate([E, self.pts]))[0], axis=1)
+        vc, vp = v[:live.size], v[live.size:]
+        change = float(np.max(self.corner[live] - vc, initial=0.0))
+        self.corner[live] = np.minimum(self.corner[live], vc)
+        if len(self):
+            change = max(change, float(np.max(self.vals - vp, initial=0.0)))
+            self.vals = np.minimum(self.vals, vp)
+        return change
+
+
+def simulate(m: HostModel, rng: np.random.Generator, vs: VectorSet, q_up: np.ndarray,
+             num_traj: int, depth: int, eps_random: float, p_upper: float,
+             saw: HostSawtooth | None = None, guided: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``(beliefs float64[depth, K, S], live bool[depth, K])`` along ``K =
+    num_traj`` trajectories from ``b0`` simulated together (a loop over the
+    steps): each step takes a random action (``eps_random``), the FIB's greedy
+    action (``p_upper``) or the lower bound's, and draws the observation from
+    ``P(o | b, a)``. With ``saw``, the first ``guided`` trajectories follow
+    HSVI's rule instead (the largest upper Q-value's action, except for the
+    random ones; the observation drawn in proportion to ``V_up(p_{a,o}) -
+    V_lo(p_{a,o})``). A trajectory ends at a belief without live mass."""
+    A, O, S = m.shape
+    K = num_traj
+    G = min(guided, K) if saw is not None else 0
+    u = rng.random((depth, K, 3))
+    b = np.broadcast_to(m.b0, (K, S)).copy()
+    alive = np.ones(K, bool)
+    out_b, out_ok = np.zeros((depth, K, S)), np.zeros((depth, K), bool)
+    for t in range(depth):
+        a_low = vs.actions[vs.values(b)[1]]
+        a_up = np.argmax(b @ q_up.T, axis=1)
+        up_v = None
+        if G:
+            qg, up_v = saw.q_values(b[:G])
+            a_low[:G] = a_up[:G] = np.argmax(qg, axis=1)
+        a_rand = np.minimum((u[t, :, 1] * A).astype(np.int64), A - 1)
+        a = np.where(u[t, :, 0] < eps_random, a_rand,
+                     np.where(u[t, :, 0] < eps_random + p_upper, a_up, a_low))
+        pred = np.einsum("ks,kst->kt", b, m.T[a])                                # [K, S']
+        po = pred[:, :, None] * m.O[a]                                           # [K, S', O]
+        p_obs = np.maximum(po.sum(axis=1), 0.0)                                  # [K, O]
+        w = p_obs.copy()
+        if G:
+            pg = np.swapaxes(po[:G], 1, 2)                                       # [G, O, S']
+            lo = np.max(pg @ vs.alphas.T, axis=-1)                               # [G, O]
+            gap = np.where(p_obs[:G] > 0,
+                           np.maximum(up_v[np.arange(G), a[:G]] - lo, 0.0), 0.0)
+            w[:G] = np.where(gap.sum(axis=1, keepdims=True) > 0, gap, p_obs[:G])
+        cdf = np.cumsum(w, axis=1)
+        o = np.minimum(np.sum(cdf < u[t, :, 2:3] * cdf[:, -1:], axis=1), O - 1)
+        p_o = p_obs[np.arange(K), o]
+        nb = po[np.arange(K), :, o] / np.maximum(p_o, 1e-300)[:, None]
+        alive = alive & (m.live(nb).sum(axis=1) > 1e-6) & (p_o > 0)
+        b = np.where(alive[:, None], nb, b)
+        out_b[t], out_ok[t] = b, alive
+    return out_b, out_ok
+
+
+def initial_beliefs(m: HostModel, max_beliefs: int, root_children: bool,
+                    corner_beliefs: bool | None) -> np.ndarray:
+    """float64[k, S]: ``b0``'s children (every action and observation of
+    non-zero probability, a live belief, where they fill at most a quarter of
+    ``max_beliefs``) and the point mass of every live state (``None``: where
+    they fill at most half of it), as the XLA path's
+    :func:`~pomdpjax.solvers.pbvi.expansion.initial_beliefs`."""
+    A, O, S = m.shape
+    live = np.flatnonzero(~m.term)
+    rows = []
+    if root_children and 4 * A * O <= max_beliefs:
+        po = np.einsum("s,ast,ato->aot", m.b0, m.T, m.O)                        # [A, O, S']
+        p_o = po.sum(axis=-1)
+        kids = po / np.maximum(p_o, 1e-300)[..., None]
+        keep = (p_o > 0) & (m.live(kids).sum(axis=-1) > 1e-6)
+        rows.append(kids[keep])
+    if corner_beliefs is None:
+        corner_beliefs = 2 * live.size <= max_beliefs
+    if corner_beliefs:
+        if live.size + 1 > max_beliefs:
+            raise ValueError(f"corner_beliefs=True needs max_beliefs of at least "
+                             f"{live.size + 1} (b0 and a point mass per live state), "
+                             f"got {max_beliefs}")
+        eye = np.zeros((live.size, S))
+        eye[np.arange(live.size), live] = 1.0
+        rows.append(eye)
+    return np.concatenate(rows) if rows else np.zeros((0, S))
+
+
+def belief_keys(B: np.ndarray) -> list[bytes]:
+    """A key per belief row (its entries rounded to 6 decimals)."""
+    return [k.tobytes() for k in row_keys(np.round(B, 6))]
+
+
+class HostRun:
+    """One host PBVI run: its state and the steps of :func:`pbvi_host`'s loop
+    (:meth:`expand`, :meth:`sweep`, :meth:`stalled`), as the XLA driver's ``Run``."""
+
+    def __init__(self, model: Any, time_limit: float, *, seed: int, max_beliefs: int | None,
+                 num_trajectories: int | None, depth: int | None,
+                 sweeps_per_expansion: int | str | None, batch: int, trajectory_backups: bool,
+                 keep_all_vectors: bool, eps_random: float, p_upper: float | None,
+                 root_children: bool, corner_beliefs: bool | None, upper_bound: str,
+                 upper_share: float, upper_trajectories: int, target_lower: float | None,
+                 tol: float, max_sweeps: int, verbose: bool) -> None:
+        self.t0 = time.perf_counter()
+        self.m = m = host_model(model)
+        A, O, S = m.shape
+        obs_k = observations_per_state(linear_model(model))
+        traj_default, p_default, spe_default, horizons = default_exploration(obs_k)
+        if depth is None:
+            depth = int(min(100, max(1, round(horizons / (1.0 - m.gamma)))))
+        if int(depth) <= 0:
+            raise ValueError(f"depth must be a positive integer, got {depth}")
+        self.depth = int(depth)
+        self.num_trajectories = int(traj_default if num_trajectories is None
+                                    else num_trajectories)
+        self.p_upper = min(p_default, 1.0 - eps_random) if p_upper is None else p_upper
+        self.eps_random, self.tl, self.batch = eps_random, time_limit, int(batch)
+        self.trajectory_backups, self.keep_all = trajectory_backups, keep_all_vectors
+        self.upper_share, self.n_up = upper_share, int(upper_trajectories)
+        self.target_lower, self.tol, self.max_sweeps = target_lower, tol, max_sweeps
+        self.verbose = verbose
+        self.max_b = (int(max_beliefs) if max_beliefs is not None
+                      else default_max_beliefs(linear_model(model)))
+        self.rng = np.random.default_rng(seed)
+        # upper: FIB, its lookahead at b0, and the sawtooth where on
+        self.q_up = fib_vectors(m)
+        self.upper = min(float(np.max(self.q_up @ m.b0)), lookahead(m, self.q_up, m.b0))
+        self.saw = HostSawtooth(m, self.q_up) if upper_bound in ("auto", "sawtooth") else None
+        self.upper_s = 0.0
+        # lower: the blind vectors, the archive, the belief set
+        blind = blind_vectors(m)
+        self.vs = VectorSet(m, blind, np.arange(A, dtype=np.int32))
+        self.archive = VectorArchive()
+        self.lower = -np.inf
+        self.archive_add(self.vs.alphas, self.vs.actions)
+        self.B = m.b0[None].copy()
+        self.seen = set(belief_keys(self.B))
+        self.full = self.saturated = False
+        self.add_beliefs(initial_beliefs(m, self.max_b, root_children, corner_beliefs))
+        if sweeps_per_expansion is None:
+            sweeps_per_expansion = spe_default
+        self.spe_auto = sweeps_per_expansion == "auto"
+        self.spe = 2 if self.spe_auto else int(sweeps_per_expansion)
+        self.since_expansion = self.spe
+        self.sweeps = self.stalls = self.upper_stalls = 0
+        self.improved = 0.0
+        self.hist = [(self.wall(), self.lower, self.upper)]
+        self.time_to_target = (0.0 if target_lower is not None and self.lower >= target_lower
+                               else None)
+
+    def wall(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def archive_add(self, al: np.ndarray, ac: np.ndarray) -> None:
+        """Adds vectors (float64[k, S]) to the archive, as float32 rounded down,
+        and raises ``lower`` to their best value at ``b0``."""
+        if al.shape[0]:
+            f = round_down(al)
+            self.archive.add(f, ac)
+            self.lower = max(self.lower, float(np.max(f.astype(np.float64) @ self.m.b0)))
+
+    def add_beliefs(self, rows: np.ndarray) -> int:
+        """Adds the new rows (beliefs float64[k, S]) until the set holds ``max_b``;
+        returns how many were added (``full`` set when the cap stopped it)."""
+        take = []
+        for i, k in enumerate(belief_keys(rows)):
+            if self.B.shape[0] + len(take) >= self.max_b:
+                self.full = True
+                break
+            if k not in self.seen:
+                self.seen.add(k)
+                take.append(i)
+        if take:
+            new = rows[take]
+            self.B = np.concatenate([self.B, new / new.sum(axis=1, keepdims=True)])
+        return len(take)
+
+    def record(self, what: str) -> bool:
+        """Appends ``(seconds, lower, upper)`` to the history; True when the
+        lower bound meets ``target_lower`` for the first time."""
+        now = self.wall()
+        self.hist.append((now, self.lower, self.upper))
+        if self.verbose:
+            print(f"[pbvi numpy] t={now:.2f}s {what} lower={self.lower:.4f} "
+                  f"upper={self.upper:.4f}")
+        if (self.target_lower is not None and self.lower >= self.target_lower
+                and self.time_to_target is None):
+            self.time_to_target = now
+            return True
+        return False
+
+    def out_of_time(self) -> bool:
+        return self.sweeps > 0 and self.wall() >= self.tl
+
+    def finished(self) -> bool:
+        if self.out_of_time() or self.sweeps >= self.max_sweeps:
+            return True
+        if self.time_to_target is not None:
+            return True
+        return self.upper - self.lower <= self.tol
+
+    def expand(self) -> bool:
+        """One expansion: trajectories (the first ``upper_trajectories`` guided
+        by the sawtooth when its round is due: at most ``upper_share`` of the
+        time so far, or always once the lower bound stalls), their lower backup
+        last step first, the sawtooth round, and their beliefs joining the set.
+        True when the run stops here (target met, or out of time)."""
+        self.since_expansion = 0
+        tighten = self.saw is not None and (self.stalls > 0 or self.upper_s
+                                            <= self.upper_share * self.wall())
+        tu = self.wall()
+        traj, ok = simulate(self.m, self.rng, self.vs, self.q_up, self.num_trajectories,
+                            self.depth, self.eps_random, self.p_upper,
+                            self.saw if tighten else None, self.n_up)
+        if tighten:
+            self.upper_s += self.wall() - tu
+        if self.out_of_time():
+            return True
+        if self.trajectory_backups and self.backup_trajectories(traj, ok):
+            return True
+        if tighten:
+            if self.out_of_time():
+                return True
+            tu = self.wall()
+            # the share's balance, at least MIN_ROUND_S; the time left once the
+            # lower bound has stalled (the sweeps then change nothing)
+            budget = (self.tl - self.wall() if self.stalls > 0 else
+                      max(MIN_ROUND_S, self.upper_share * self.wall() - self.upper_s))
+            self.tighten_upper(traj[:, :self.n_up], ok[:, :self.n_up], budget)
+            self.upper_s += self.wall() - tu
+        rows = np.swapaxes(traj, 0, 1)[np.swapaxes(ok, 0, 1)]     # trajectory by trajectory
+        self.saturated = self.add_beliefs(rows) == 0
+        return False
+
+    def backup_trajectories(self, traj: np.ndarray, ok: np.ndarray) -> bool:
+        """Backs up the trajectories' beliefs (float64[H, K, S], live where
+        ``ok``) step by step from the last, then ``b0``, each step's vectors
+        joining the set where they raise their belief's value; True when the
+        lower bound meets ``target_lower``."""
+        before = self.lower
+        got_a, got_u = [], []
+        for rows in [traj[t][ok[t]] for t in range(traj.shape[0] - 1, -1, -1)] + [self.m.b0[None]]:
+            if rows.shape[0] == 0:
+                continue
+            vec, act, val = backup(self.vs, rows)
+            up = val > self.vs.values(rows)[0] + 1e-12
+            if up.any():
+                self.vs = self.vs.add(vec[up], act[up])
+                got_a.append(vec[up])
+                got_u.append(act[up])
+        if got_a:
+            self.archive_add(np.concatenate(got_a), np.concatenate(got_u))
+        if self.lower > before:
+            return self.record(f"trajectory backup |Gamma|={len(self.vs)}")
+        return False
+
+    def tighten_upper(self, traj: np.ndarray, ok: np.ndarray, budget: float) -> None:
+        """Upper backups along guided trajectories (float64[H, G, S], live where
+        ``ok``) from the last step and at ``b0``, their beliefs joining the
+        sawtooth's points; then passes of backups at every point and point mass
+        (the latter up to :data:`MAX_CORNER_STATES` states) until a pass
+        changes no value by more than ``tol (1 - g)`` or ``budget`` seconds
+        have passed; ``upper`` follows."""
+        saw, t_end = self.saw, self.wall() + budget
+        for rows in [traj[t][ok[t]] for t in range(traj.shape[0] - 1, -1, -1)] + [self.m.b0[None]]:
+            if rows.shape[0]:
+                saw.add(rows, np.max(saw.q_values(rows)[0], axis=1))
+        if self.m.b0.shape[0] <= MAX_CORNER_STATES:
+            while saw.backup_points() > self.tol * (1.0 - self.m.gamma) and self.wall() < t_end:
+                pass
+        self.upper = min(self.upper, float(saw.values(self.m.b0[None])[0]))
+
+    def sweep(self) -> None:
+        """One Perseus sweep over the belief set (``b0`` always backed up); the
+        new set replaces the old (joins it with ``keep_all_vectors``)."""
+        new = perseus_sweep(self.vs, self.B, self.rng, self.batch, np.zeros(1, np.int64))
+        self.vs = self.vs.merge(new) if self.keep_all else new      # (merge: in place)
+        if not np.all(np.isfinite(self.vs.alphas)):
+            raise FloatingPointError("pbvi produced non-finite alpha vectors (check the model)")
+        start = self.lower
+        self.archive_add(self.vs.alphas, self.vs.actions)
+        self.sweeps += 1
+        self.improved = self.lower - start
+        self.record(f"sweep={self.sweeps} |B|={self.B.shape[0]} |Gamma|={len(self.vs)}")
+        self.since_expansion += 1
+
+    def stalled(self, lower_start: float, upper_before: float, expanded: bool) -> bool:
+        """Whether the run has stalled (set full or adding nothing, the lower
+        bound not moving for three sweeps, and the sawtooth's last two rounds
+        not moving the upper bound); drops ``"auto"`` sweeps per expansion to 1
+        after a sweep alone that left the lower bound unchanged."""
+        thr = self.tol * (1.0 - self.m.gamma)
+        moved = self.lower - lower_start
+        if self.spe_auto and not expanded and moved < thr:
+            self.spe = 1
+        self.stalls = self.stalls + 1 if (self.full or self.saturated) and moved < thr else 0
+        if self.saw is not None:
+            self.upper_stalls = self.upper_stalls + 1 if upper_before - self.upper < thr else 0
+        return self.stalls >= 3 and (self.saw is None or self.full or self.upper_stalls >= 2)
+
+    def result(self, policy_vectors: str) -> OfflineResult:
+        """The run's :class:`OfflineResult` (see :func:`pbvi_host`)."""
+        if policy_vectors == "all":
+            pol_a, pol_u = self.archive.arrays()
+        else:
+            pol_a, pol_u = round_down(self.vs.alphas), self.vs.actions
+        value = float(np.max(pol_a.astype(np.float64) @ self.m.b0))
+        # uploaded with device_put: jnp.asarray would compile a small program
+        policy = AlphaVectorPolicy(device_array(pol_a, np.float32),
+                                   device_array(pol_u, np.int32))
+        return OfflineResult(
+            policy=policy, lower=value, upper=self.upper, value=value, wall_s=self.wall(),
+            iterations=self.sweeps, history=tuple(self.hist),
+            info={"solver": "pbvi", "backend": "numpy", "beliefs": int(self.B.shape[0]),
+                  "vectors": len(self.vs), "policy_vectors": int(pol_a.shape[0]),
+                  "time_to_target": self.time_to_target, "sweeps_per_expansion": self.spe,
+                  "trajectories": self.num_trajectories, "depth": self.depth,
+                  "p_upper": float(self.p_upper), "support": None, "obs_support": None,
+                  "upper_points": 0 if self.saw is None else len(self.saw),
+                  "upper_s": self.upper_s, "compile_s": 0.0, "optimized": False,
+                  "programs": 0, "programs_cached": 0, "programs_by_function": {},
+                  "upper_kind": "fib+lookahead" if self.saw is None else "sawtooth"})
+
+
+def pbvi_host(model: Any, time_limit: float, *, policy_vectors: str = "all",
+              **settings: Any) -> OfflineResult:
+    """:func:`~pomdpjax.solvers.pbvi.pbvi` with ``backend="numpy"`` (its
+    settings, checked there, less the XLA-only ones): the loop of expansions and
+    sweeps on a :class:`HostRun`. ``time_limit`` counts wall seconds (nothing
+    compiles); the clock is read after each phase, as on the XLA path.
+
+    Returns an :class:`OfflineResult` as the XLA path's (``info["backend"]``
+    ``"numpy"``, ``compile_s`` 0.0, ``programs`` 0), ``lower`` equal to the
+    returned policy's value at ``b0`` (see the module doc)."""
+    with single_threaded_blas():
+        return _solve(HostRun(model, time_limit, **settings), policy_vectors)
+
+
+def _solve(run: HostRun, policy_vectors: str) -> OfflineResult:
+    """:func:`pbvi_host`'s loop on ``run``."""
+    while not run.finished():
+        lower_start, upper_before = run.lower, run.upper
+        expanded = not run.full and run.since_expansion >= run.spe
+        if expanded and run.expand():
+            break
+        if run.out_of_time():
+            break
+        run.sweep()
+        if run.stalled(lower_start, upper_before, expanded):
+            break
+    return run.result(policy_vectors)
