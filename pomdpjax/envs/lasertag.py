@@ -57,6 +57,7 @@ from pomdpjax.models.protocol import POMDP, check_action, is_concrete
 from pomdpjax.pytree import pytree_dataclass, static_field
 
 __all__ = ["LaserTag", "LaserTagState", "make_lasertag", "DESPOT_OBSTACLES", "BEAM_DIRS",
+           "mdp_q_values", "mdp_values", "mdp_leaf", "mdp_policy",
            "NORTH", "EAST", "SOUTH", "WEST", "TAG", "SAME_LOC"]
 
 NORTH, EAST, SOUTH, WEST, TAG = 0, 1, 2, 3, 4
@@ -178,20 +179,34 @@ class LaserTag(POMDP):
         cells = jnp.stack([i % cols, i // cols], axis=-1).astype(jnp.int32)
         return LaserTagState(cells[0], cells[1], jnp.asarray(False))
 
-    def transition(self, key: jax.Array, state: LaserTagState, action: jax.Array) -> LaserTagState:
-        check_action(action, self.num_actions)
+    def successors(self, state: LaserTagState,
+                   action: jax.Array) -> tuple[LaserTagState, jax.Array]:
+        """Every successor of ``(state, action)`` with its probability: (a
+        :class:`LaserTagState` of int32[5, 2] cells and bool[5] ``terminal``,
+        float32[5]), one per opponent move of :meth:`opponent_moves`. A tag on the
+        opponent's cell (and a terminal state) gives five equal successors whose
+        probabilities sum to 1. :meth:`transition` draws from these."""
         a = jnp.asarray(action, jnp.int32)
         robot, opp = state.robot, state.opponent
         caught = (a == TAG) & jnp.all(robot == opp)
         dest, prob = self.opponent_moves(robot, opp)
+        robot2 = self._step_if_clear(robot, jnp.asarray(ACTION_DIRS)[a])
+        r5 = jnp.broadcast_to(jnp.where(caught, robot, robot2), (5, 2))
+        o5 = jnp.where(caught, opp[None, :], dest)
+        nxt = LaserTagState(r5.astype(jnp.int32), o5.astype(jnp.int32),
+                            jnp.broadcast_to(caught, (5,)))
+        same = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (5,) + jnp.shape(x)), state)
+        succ = jax.tree_util.tree_map(lambda old, new: jnp.where(state.terminal, old, new),
+                                      same, nxt)
+        return succ, prob
+
+    def transition(self, key: jax.Array, state: LaserTagState, action: jax.Array) -> LaserTagState:
+        check_action(action, self.num_actions)
+        succ, prob = self.successors(state, action)
         u = jax.random.uniform(key)
         cdf = sampling.prefix_sum(prob)
         pick = jnp.minimum(jnp.sum(u >= cdf[:-1]), 4)
-        robot2 = self._step_if_clear(robot, jnp.asarray(ACTION_DIRS)[a])
-        nxt = LaserTagState(jnp.where(caught, robot, robot2), jnp.where(caught, opp, dest[pick]),
-                            caught)
-        return jax.tree_util.tree_map(lambda old, new: jnp.where(state.terminal, old, new),
-                                      state, nxt)
+        return jax.tree_util.tree_map(lambda x: x[pick], succ)
 
     def observe(self, key: jax.Array, next_state: LaserTagState, action: jax.Array) -> jax.Array:
         noise = jnp.abs(self.reading_std * jax.random.normal(key, (8,), jnp.float32))
@@ -305,3 +320,93 @@ def make_lasertag(obstacles: Sequence[Sequence[int]] | None = None, seed: int | 
     return LaserTag(jnp.asarray(grid), f(reading_std), f(tag_reward), f(step_cost),
                     discount=float(discount))
 
+
+
+# ----- the fully observable MDP (leaf values and rollout policies) ----------------------
+def _cell_index(model: LaserTag, cell: jax.Array) -> jax.Array:
+    """int32: ``row * n_cols + col`` of ``cell`` (int32[..., 2]), clipped to the floor."""
+    rows, cols = model.shape
+    return (jnp.clip(cell[..., 1], 0, rows - 1) * cols
+            + jnp.clip(cell[..., 0], 0, cols - 1)).astype(jnp.int32)
+
+
+def mdp_q_values(model: LaserTag, tol: float = 1e-6, max_iters: int = 5000) -> jax.Array:
+    """The fully observable MDP's optimal Q of every state and action, by value
+    iteration (float64 on the host) over all ``C² `` robot / opponent cell pairs,
+    ``C = n_rows n_cols``, from the model's own :meth:`LaserTag.successors` and
+    :meth:`LaserTag.reward` (the terminal state's value is 0).
+
+    Returns:
+      float32[C, C, 5]: ``Q[robot_cell, opponent_cell, action]``, cells indexed
+      ``row * n_cols + col``.
+
+    Raises:
+      ValueError: ``tol`` not > 0 or ``max_iters`` not a positive int.
+      RuntimeError: the sweeps did not reach ``tol`` within ``max_iters``.
+    """
+    if not float(tol) > 0:
+        raise ValueError(f"tol must be > 0, got {tol}")
+    if isinstance(max_iters, bool) or not isinstance(max_iters, int) or max_iters <= 0:
+        raise ValueError(f"max_iters must be a positive int, got {max_iters!r}")
+    rows, cols = model.shape
+    c = rows * cols
+    idx = np.arange(c)
+    cells = np.stack([idx % cols, idx // cols], -1).astype(np.int32)
+    states = LaserTagState(jnp.asarray(np.repeat(cells, c, 0)), jnp.asarray(np.tile(cells, (c, 1))),
+                           jnp.zeros((c * c,), bool))
+    acts = jnp.arange(model.num_actions, dtype=jnp.int32)
+
+    @jax.jit
+    def tables(m, s):
+        def one(st, a):
+            succ, prob = m.successors(st, a)
+            nxt = jnp.where(succ.terminal, c * c,
+                            _cell_index(m, succ.robot) * c + _cell_index(m, succ.opponent))
+            return nxt, prob, m.reward(st, a, st)
+        return jax.vmap(jax.vmap(one, (None, 0)), (0, None))(s, acts)
+
+    nxt, prob, rew = (np.asarray(x) for x in tables(model, states))   # [S, A, 5], [S, A]
+    prob, rew = prob.astype(np.float64), rew.astype(np.float64)
+    gamma = float(model.discount)
+    v = np.zeros(c * c + 1)
+    for _ in range(max_iters):
+        q = rew + gamma * np.sum(prob * v[nxt], axis=-1)
+        v_new = np.append(q.max(-1), 0.0)
+        delta = np.max(np.abs(v_new - v))
+        v = v_new
+        if delta < tol:
+            return jnp.asarray(q.reshape(c, c, -1), jnp.float32)
+    raise RuntimeError(f"Laser Tag value iteration did not reach tol={tol} in "
+                       f"max_iters={max_iters} sweeps (last change {delta:.3g})")
+
+
+def mdp_values(model: LaserTag, q: jax.Array | None = None) -> jax.Array:
+    """float32[C, C]: the fully observable MDP's optimal value ``V[robot_cell,
+    opponent_cell]`` (``max_a`` of :func:`mdp_q_values`, or of ``q`` when given)."""
+    q = mdp_q_values(model) if q is None else jnp.asarray(q, jnp.float32)
+    return jnp.max(q, axis=-1)
+
+
+def mdp_leaf(model: LaserTag, q: jax.Array | None = None):
+    """``(state, steps_left) -> float32``: the MDP value of ``state`` (0 when
+    terminal; ``steps_left`` is ignored, as POMCPOW.jl's ``FOValue``), for the
+    widening solvers' ``leaf_value`` setting."""
+    v = mdp_values(model, q)
+
+    def leaf(state: LaserTagState, steps_left: jax.Array) -> jax.Array:
+        del steps_left
+        val = v[_cell_index(model, state.robot), _cell_index(model, state.opponent)]
+        return jnp.where(state.terminal, 0.0, val).astype(jnp.float32)
+    return leaf
+
+
+def mdp_policy(model: LaserTag, q: jax.Array | None = None):
+    """``(key, state) -> int32 action``: greedy on the MDP's Q (the QMDP policy on a
+    known state; ties to the lowest action; ``key`` unused), for ``rollout_policy``."""
+    q = mdp_q_values(model) if q is None else jnp.asarray(q, jnp.float32)
+    greedy = jnp.argmax(q, axis=-1).astype(jnp.int32)
+
+    def policy(key: jax.Array, state: LaserTagState) -> jax.Array:
+        del key
+        return greedy[_cell_index(model, state.robot), _cell_index(model, state.opponent)]
+    return policy

@@ -52,12 +52,16 @@ from pomdpjax.models.specs import Box
 from pomdpjax.pytree import pytree_dataclass, static_field
 
 __all__ = ["SubHunt", "SubState", "make_subhunt", "beam_index", "hash_bins", "DIRS", "PING",
-           "ENGAGE", "NORTH", "EAST", "SOUTH", "WEST"]
+           "ENGAGE", "NORTH", "EAST", "SOUTH", "WEST", "TARGET_MOVE_PROBS", "mdp_q_values",
+           "mdp_values", "mdp_leaf", "mdp_policy"]
 
 NORTH, EAST, SOUTH, WEST, PING, ENGAGE = 0, 1, 2, 3, 4, 5
 ACTIONS = ("north", "east", "south", "west", "ping", "engage")
 #: int32[4, 2]: the unit step of each direction ``(dx, dy)``.
 DIRS = np.array([[0, 1], [1, 0], [0, -1], [-1, 0]], np.int32)
+#: The probabilities of :meth:`SubHunt.target_moves`' three successors.
+TARGET_MOVE_PROBS = (0.5, 0.25, 0.25)
+_TARGET_CDF = tuple(float(c) for c in np.cumsum(TARGET_MOVE_PROBS)[:-1])
 _LOG_SQRT_2PI = float(0.5 * np.log(2 * np.pi))
 _KEY_LIMIT = float(2 ** 30)
 
@@ -155,9 +159,16 @@ class SubHunt(POMDP):
         progress = jnp.sum(d * state.target)
         return jnp.where(jnp.sum(d) == 1, progress == self.size, progress == -1)
 
+    def own_move(self, own: jax.Array, action: jax.Array) -> jax.Array:
+        """int32[2]: the own ship after ``action``: ``ownspeed`` cells in a move's
+        direction (clamped to the sea); PING and ENGAGE stay."""
+        a = jnp.asarray(action, jnp.int32)
+        move = jnp.asarray(DIRS)[jnp.clip(a, 0, 3)] * self.ownspeed
+        return jnp.where(a < PING, self._clamp(own + move), own).astype(jnp.int32)
+
     def target_moves(self, state: SubState) -> jax.Array:
         """int32[3, 2]: the target's three successors (``+2 dir``, ``dir + left``,
-        ``dir + right``), drawn w.p. 1/2, 1/4, 1/4."""
+        ``dir + right``), drawn w.p. :data:`TARGET_MOVE_PROBS` (1/2, 1/4, 1/4)."""
         dirs = jnp.asarray(DIRS)
         g = state.goal
         d, left, right = dirs[g], dirs[(g + 3) % 4], dirs[(g + 1) % 4]
@@ -187,12 +198,11 @@ class SubHunt(POMDP):
         check_action(action, self.num_actions)
         a = jnp.asarray(action, jnp.int32)
         k_kill, k_move = jax.random.split(key)
-        move = jnp.asarray(DIRS)[jnp.clip(a, 0, 3)] * self.ownspeed
-        own = jnp.where(a < PING, self._clamp(state.own + move), state.own)
+        own = self.own_move(state.own, a)
         aware = state.aware | (a == PING)
         kill = jax.random.uniform(k_kill) < self.kill_probability(state, a)
         u = jax.random.uniform(k_move)
-        pick = (u >= 0.5).astype(jnp.int32) + (u >= 0.75).astype(jnp.int32)
+        pick = jnp.sum(u >= jnp.asarray(_TARGET_CDF)).astype(jnp.int32)
         target = self.target_moves(state)[pick]
         nxt = SubState(own, target, state.goal, aware, kill)
         done = self.is_terminal(state)
@@ -274,3 +284,128 @@ def make_subhunt(size: int = 20, ownspeed: int = 3, kill_radius: float = 2.0,
     return SubHunt(f(kill_radius), f(p_aware_kill), f(passive_detect_radius), f(passive_std),
                    f(passive_detected_std), f(active_std), f(kill_reward), size=int(size),
                    ownspeed=int(ownspeed), discount=float(discount), obs_bin=float(obs_bin))
+
+
+# ----- the fully observable MDP (leaf values and rollout policies) ----------------------
+def _pos_index(model: SubHunt, pos: jax.Array) -> jax.Array:
+    """int32: ``(x - 1) size + (y - 1)`` of ``pos`` (int32[..., 2]), clipped to the sea."""
+    p = jnp.clip(pos, 1, model.size) - 1
+    return (p[..., 0] * model.size + p[..., 1]).astype(jnp.int32)
+
+
+def _mdp_tables(model: SubHunt) -> tuple[np.ndarray, ...]:
+    """The model's own moves over every position: own_next int32[P, 6], target_next
+    int32[P, 4, 3], kill float32[P, P, 2] (ENGAGE's kill probability by own, target,
+    aware) and done bool[P, 4] (target on its goal edge), ``P = size²``."""
+    n = model.size
+    p = np.arange(n * n)
+    pos = jnp.asarray(np.stack([p // n + 1, p % n + 1], -1), jnp.int32)
+    acts = jnp.arange(model.num_actions, dtype=jnp.int32)
+    goals = jnp.arange(4, dtype=jnp.int32)
+    f = jnp.asarray(False)
+
+    def st(own, target, goal, aware):
+        return SubState(own, target, goal, aware, f)
+
+    @jax.jit
+    def tables(m):
+        own = jax.vmap(lambda o: jax.vmap(lambda a: _pos_index(m, m.own_move(o, a)))(acts))(pos)
+        tgt = jax.vmap(lambda t: jax.vmap(lambda g: _pos_index(
+            m, m.target_moves(st(t, t, g, f))))(goals))(pos)
+        done = jax.vmap(lambda t: jax.vmap(lambda g: m.reached_goal(st(t, t, g, f)))(goals))(pos)
+        kill = jax.vmap(lambda o: jax.vmap(lambda t: jax.vmap(lambda w: m.kill_probability(
+            st(o, t, goals[0], w), ENGAGE))(jnp.asarray([False, True])))(pos))(pos)
+        return own, tgt, kill, done
+
+    return tuple(np.asarray(x) for x in tables(model))
+
+
+def mdp_q_values(model: SubHunt, tol: float = 1e-6, max_iters: int = 5000) -> jax.Array:
+    """The fully observable MDP's optimal Q of every live state and action, by value
+    iteration (float64 NumPy over all states at once) from the model's own
+    :meth:`SubHunt.own_move`, :meth:`SubHunt.target_moves` (w.p.
+    :data:`TARGET_MOVE_PROBS`), :meth:`SubHunt.kill_probability` and
+    :meth:`SubHunt.reached_goal`; PING makes the target aware; a kill pays
+    ``kill_reward``; killed and goal states are worth 0.
+
+    Returns:
+      float32[P, P, 4, 2, 6], ``P = size²``: ``Q[own, target, goal, aware, action]``,
+      positions indexed ``(x - 1) size + (y - 1)``.
+
+    Raises:
+      ValueError: ``tol`` not > 0 or ``max_iters`` not a positive int.
+      RuntimeError: the sweeps did not reach ``tol`` within ``max_iters``.
+    """
+    if not float(tol) > 0:
+        raise ValueError(f"tol must be > 0, got {tol}")
+    if isinstance(max_iters, bool) or not isinstance(max_iters, int) or max_iters <= 0:
+        raise ValueError(f"max_iters must be a positive int, got {max_iters!r}")
+    own_next, tgt_next, kill, done = _mdp_tables(model)
+    n_pos = own_next.shape[0]
+    # (target, goal) flattened; tg_next[k]: the k-th successor's flat (target, goal).
+    tg_next = [(tgt_next[..., k] * 4 + np.arange(4)[None, :]).reshape(-1) for k in range(3)]
+    kill = kill.astype(np.float64)[:, :, None, :]                     # [P, P, 1, 2]
+    live = ~done[None, :, :, None]                                     # [1, P, 4, 1]
+    gamma, reward = float(model.discount), float(model.kill_reward)
+    shape = (n_pos, n_pos, 4, 2)
+
+    def backup(v):
+        """Q's pieces from V: gamma E[V'] and the actions' Q, float64[P, P, 4, 2] each."""
+        vr = v.reshape(n_pos, n_pos * 4, 2)
+        ev = gamma * sum(pk * np.take(vr, tg_next[k], axis=1)
+                         for k, pk in enumerate(TARGET_MOVE_PROBS)).reshape(shape)
+        moves = [np.take(ev, own_next[:, a], axis=0) for a in range(4)]
+        ping = np.broadcast_to(ev[..., 1:], shape)
+        return moves + [ping, kill * reward + (1.0 - kill) * ev]
+
+    v = np.zeros(shape)
+    for _ in range(max_iters):
+        qs = backup(v)
+        v_new = qs[0]
+        for qa in qs[1:]:
+            v_new = np.maximum(v_new, qa)
+        v_new = np.where(live, v_new, 0.0)
+        delta = np.max(np.abs(v_new - v))
+        v = v_new
+        if delta < tol:
+            q = np.where(live[..., None], np.stack(backup(v), -1), 0.0)
+            return jnp.asarray(q, jnp.float32)
+    raise RuntimeError(f"Sub Hunt value iteration did not reach tol={tol} in "
+                       f"max_iters={max_iters} sweeps (last change {delta:.3g})")
+
+
+def mdp_values(model: SubHunt, q: jax.Array | None = None) -> jax.Array:
+    """float32[P, P, 4, 2]: the fully observable MDP's optimal value ``V[own, target,
+    goal, aware]`` (``max_a`` of :func:`mdp_q_values`, or of ``q`` when given)."""
+    q = mdp_q_values(model) if q is None else jnp.asarray(q, jnp.float32)
+    return jnp.max(q, axis=-1)
+
+
+def _lookup(model: SubHunt, table: jax.Array, state: SubState) -> jax.Array:
+    return table[_pos_index(model, state.own), _pos_index(model, state.target),
+                 jnp.clip(state.goal, 0, 3), state.aware.astype(jnp.int32)]
+
+
+def mdp_leaf(model: SubHunt, q: jax.Array | None = None):
+    """``(state, steps_left) -> float32``: the MDP value of ``state`` (0 when
+    terminal; ``steps_left`` ignored, as POMCPOW.jl's ``FOValue``), for the widening
+    solvers' ``leaf_value`` setting."""
+    v = mdp_values(model, q)
+
+    def leaf(state: SubState, steps_left: jax.Array) -> jax.Array:
+        del steps_left
+        return jnp.where(model.is_terminal(state), 0.0, _lookup(model, v, state)).astype(
+            jnp.float32)
+    return leaf
+
+
+def mdp_policy(model: SubHunt, q: jax.Array | None = None):
+    """``(key, state) -> int32 action``: greedy on the MDP's Q (the QMDP policy on a
+    known state; ties to the lowest action; ``key`` unused), for ``rollout_policy``."""
+    q = mdp_q_values(model) if q is None else jnp.asarray(q, jnp.float32)
+    greedy = jnp.argmax(q, axis=-1).astype(jnp.int8)
+
+    def policy(key: jax.Array, state: SubState) -> jax.Array:
+        del key
+        return _lookup(model, greedy, state).astype(jnp.int32)
+    return policy
