@@ -1393,7 +1393,7 @@ def test_pbvi_policy_vectors_are_uniformly_improvable():
     # sweep's set is a witness)
     runs = {pv: pbvi(m, 60.0, seed=0, max_beliefs=20, upper_bound="fib", max_sweeps=40,
                      num_trajectories=16, p_upper=0.3, sweeps_per_expansion="auto",
-                     policy_vectors=pv)
+                     policy_vectors=pv, backend="xla")
             for pv in ("all", "final")}
     gaps = {}
     for pv, r in runs.items():

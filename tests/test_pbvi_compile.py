@@ -73,7 +73,7 @@ def test_tiger_solve_builds_a_bounded_number_of_programs(monkeypatch):
     monkeypatch.setattr(driver, "perseus_sweep", Counted())
     m = load_model(_file("Tiger.pomdp"))
     jax.clear_caches()
-    res = pbvi(m, time_limit=1e6, max_sweeps=40, seed=0)
+    res = pbvi(m, time_limit=1e6, max_sweeps=40, seed=0, backend="xla")
     info = res.info
     assert len(built) == res.iterations and built[0] == 0 and sum(built) == 0, built
     assert info["programs_by_function"]["jit(perseus_sweep)"] == 1
@@ -93,7 +93,7 @@ def test_hallway_solve_builds_a_bounded_number_of_programs():
     capacities."""
     m = load_model(_file("Hallway.pomdp"))
     jax.clear_caches()
-    res = pbvi(m, time_limit=1e6, max_sweeps=6, seed=0, upper_bound="fib")
+    res = pbvi(m, time_limit=1e6, max_sweeps=6, seed=0, upper_bound="fib", backend="xla")
     assert res.iterations == 6
     assert np.isfinite(res.lower) and res.lower <= res.upper
     assert res.info["programs"] <= MAX_PROGRAMS_HALLWAY, res.info["programs_by_function"]

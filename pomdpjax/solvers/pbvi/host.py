@@ -473,22 +473,31 @@ class HostSawtooth:
         self.inv = np.concatenate([self.inv, inv])
         self.supp = np.concatenate([self.supp, pos.astype(np.float32)])
 
-    def backup_points(self) -> float:
-        """One upper backup at every point and every live point mass at once
-        (Jacobi: all against the bound before the pass), each value lowered
-        where its backup is smaller; returns the largest change."""
-        live = np.flatnonzero(~self.m.term)
-        E = np.zeros((live.size, self.q.shape[1]))
-        E[np.arange(live.size), live] = 1.0
-        v = np.max(self.q_values(np.concatenate([E, self.pts]))[0], axis=1)
-        vc, vp = v[:live.size], v[live.size:]
-        change = float(np.max(self.corner[live] - vc, initial=0.0))
-        self.corner[live] = np.minimum(self.corner[live], vc)
-        if len(self):
-            change = max(change, float(np.max(self.vals - vp, initial=0.0)))
-            self.vals = np.minimum(self.vals, vp)
+    def backup_points(self, deadline: float) -> float:
+        """Upper backups at every live point mass, then every point, in blocks
+        (each block against the bound as it stands), each value lowered where
+        its backup is smaller, until done or ``time.perf_counter()`` passes
+        ``deadline`` (a partial pass leaves valid bounds); returns the largest
+        change (``inf`` when stopped short)."""
+        S = self.q.shape[1]
+        rows = np.concatenate([np.flatnonzero(~self.m.term), S + np.arange(len(self))])
+        A, O, _ = self.m.shape
+        step = max(1, CHUNK // (A * O * max(1, len(self)) * 4))
+        change = 0.0
+        for lo in range(0, rows.size, step):
+            if time.perf_counter() > deadline:
+                return np.inf
+            r = rows[lo:lo + step]
+            corner, point = r[r < S], r[r >= S] - S
+            E = np.zeros((corner.size, S))
+            E[np.arange(corner.size), corner] = 1.0
+            v = np.max(self.q_values(np.concatenate([E, self.pts[point]]))[0], axis=1)
+            vc, vp = v[:corner.size], v[corner.size:]
+            change = max(change, float(np.max(self.corner[corner] - vc, initial=0.0)),
+                         float(np.max(self.vals[point] - vp, initial=0.0)))
+            self.corner[corner] = np.minimum(self.corner[corner], vc)
+            self.vals[point] = np.minimum(self.vals[point], vp)
         return change
-
 
 def simulate(m: HostModel, rng: np.random.Generator, vs: VectorSet, q_up: np.ndarray,
              num_traj: int, depth: int, eps_random: float, p_upper: float,
@@ -738,19 +747,26 @@ class HostRun:
 
     def tighten_upper(self, traj: np.ndarray, ok: np.ndarray, budget: float) -> None:
         """Upper backups along guided trajectories (float64[H, G, S], live where
-        ``ok``) from the last step and at ``b0``, their beliefs joining the
-        sawtooth's points; then passes of backups at every point and point mass
-        (the latter up to :data:`MAX_CORNER_STATES` states) until a pass
-        changes no value by more than ``tol (1 - g)`` or ``budget`` seconds
-        have passed; ``upper`` follows."""
-        saw, t_end = self.saw, self.wall() + budget
-        for rows in [traj[t][ok[t]] for t in range(traj.shape[0] - 1, -1, -1)] + [self.m.b0[None]]:
+        ``ok``) from the last step, their beliefs joining the sawtooth's
+        points, then at ``b0``, then passes of backups at every point mass (up
+        to :data:`MAX_CORNER_STATES` states) and point until a pass changes no
+        value by more than ``tol (1 - g)``; all within ``budget`` seconds
+        (checked between steps and blocks; ``b0``'s backup always runs), and
+        ``upper`` follows."""
+        saw, t_end = self.saw, time.perf_counter() + budget
+        for t in range(traj.shape[0] - 1, -1, -1):
+            rows = traj[t][ok[t]]
+            if time.perf_counter() > t_end:
+                break
             if rows.shape[0]:
                 saw.add(rows, np.max(saw.q_values(rows)[0], axis=1))
+        b0 = self.m.b0[None]
+        saw.add(b0, np.max(saw.q_values(b0)[0], axis=1))
         if self.m.b0.shape[0] <= MAX_CORNER_STATES:
-            while saw.backup_points() > self.tol * (1.0 - self.m.gamma) and self.wall() < t_end:
+            thr = self.tol * (1.0 - self.m.gamma)
+            while time.perf_counter() < t_end and saw.backup_points(t_end) > thr:
                 pass
-        self.upper = min(self.upper, float(saw.values(self.m.b0[None])[0]))
+        self.upper = min(self.upper, float(saw.values(b0)[0]))
 
     def sweep(self) -> None:
         """One Perseus sweep over the belief set (``b0`` always backed up); the
