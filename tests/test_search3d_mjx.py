@@ -59,22 +59,23 @@ def test_frustum_and_occlusion_against_hand_geometry(wall_scene, seen_fn):
                       jnp.float32)
     far_target = jnp.asarray([1.0, 1.75, 1.75])    # the target out of the way
     none = jnp.full((5,), -1, jnp.int32)
+    # every call below has the same shapes (five points), so seen_fn compiles once
     got = np.asarray(seen_fn(jnp.asarray(q), far_target, pts, 3.0, none))
     np.testing.assert_array_equal(got, [False, True, False, False, False])
     # the far plane: depth 1.5 is seen with far 2, not with far 1.4
-    got = np.asarray(seen_fn(jnp.asarray(q), far_target, pts[1:2], 1.4, none[:1]))
-    assert not got[0]
+    got = np.asarray(seen_fn(jnp.asarray(q), far_target, pts, 1.4, none))
+    assert not got[1]
     # a target box around the point: seen as its own geom, hidden when not named
     tgt = jnp.asarray([1.75, 0.75, 0.75])
-    own = np.asarray(seen_fn(jnp.asarray(q), tgt, pts[1:2], 3.0, jnp.asarray([gid], jnp.int32)))
-    anon = np.asarray(seen_fn(jnp.asarray(q), tgt, pts[1:2], 3.0, none[:1]))
-    assert own[0] and not anon[0]
+    own = np.asarray(seen_fn(jnp.asarray(q), tgt, pts, 3.0, none.at[1].set(gid)))
+    anon = np.asarray(seen_fn(jnp.asarray(q), tgt, pts, 3.0, none))
+    assert own[1] and not anon[1]
     # turn the camera to +y (pan pi/2): the point at 45 deg now lies 45 deg right: out;
     # one straight along +y is in
     q2 = [0.25, 0.25, 0.0, 0.75, math.pi / 2, 0.0]
-    got = np.asarray(seen_fn(jnp.asarray(q2), far_target,
-                             jnp.asarray([[1.25, 1.25, 0.75], [0.25, 1.75, 0.75]]), 3.0, none[:2]))
-    np.testing.assert_array_equal(got, [False, True])
+    pts2 = pts.at[:2].set(jnp.asarray([[1.25, 1.25, 0.75], [0.25, 1.75, 0.75]]))
+    got = np.asarray(seen_fn(jnp.asarray(q2), far_target, pts2, 3.0, none))
+    np.testing.assert_array_equal(got[:2], [False, True])
 
 
 def test_in_frustum_matches_angles():
@@ -289,7 +290,7 @@ def test_occlusion_agent_sees_what_the_camera_sees(env):
     assert not blocked[np.arange(c), np.arange(c)].any()
 
 
-def test_view_blocked_replaces_the_obstacle_march_and_is_checked():
+def test_view_blocked_replaces_the_obstacle_march_and_is_checked(env):
     world = search3d.Search3DWorld(4, ((3, 0, 0),), (0, 0, 0), ((1, 0, 0),))
     m = search3d.search3d_model(world)
     robot = search3d.Search3DRobot(jnp.asarray([0, 0, 0], jnp.int32), jnp.int32(0))
@@ -304,4 +305,4 @@ def test_view_blocked_replaces_the_obstacle_march_and_is_checked():
     with pytest.raises(ValueError, match="view_blocked must be a bool"):
         menv.dataclasses.replace(m, view_blocked=jnp.zeros((64, 64), jnp.int32))
     with pytest.raises(TypeError, match="occlusion"):
-        menv.agent(menv.make_search3d_mjx("small", seed=0), occlusion=1)
+        menv.agent(env, occlusion=1)
