@@ -11,9 +11,12 @@ settings the paper tuned for the problem
 (:data:`pomdpjax.solvers.builtin.WIDENING_PAPER_SETTINGS`), over ``--set``
 overrides. The agent's belief is a weighted particle filter of
 ``--belief-particles`` particles (every problem defines ``obs_log_prob``). With
-``--leaf mdp`` (the default) a new leaf is valued by the fully observable MDP's
-value where this script computes it (SimpleLightDark, by value iteration: the
-paper's choice), else by a random rollout; the paper's search depth is 20.
+``--leaf paper`` (the default) new leaves are valued as the paper's experiment
+scripts do (:data:`LEAF_VALUES`: POMCPOW by the fully observable MDP's value on
+Laser Tag, Sub Hunt and SimpleLightDark, PFT-DPW by rollouts of the MDP-greedy
+policy, both by ToNextML rollouts on VDP Tag); ``--leaf rollout`` uses random
+rollouts. The search depth defaults to the paper's per problem (:data:`PAPER_DEPTH`).
+Each row records its ``leaf`` and ``settings``.
 
 Published figures: the issue's, recomputed from the paper's result files
 (Sunberg & Kochenderfer, ICAPS 2018, Table 1); ``ratio`` is ours over theirs and
@@ -79,8 +82,50 @@ def simple_lightdark_value(model, iters: int = 300):
     return lambda s, steps_left: v[jnp.clip(jnp.asarray(s, jnp.int32) + r, 0, 2 * r + 1)]
 
 
-#: Leaf values the paper used (its POMCPOW's ``estimate_value``), by problem.
-LEAF_VALUES = {"simple-lightdark": simple_lightdark_value}
+def _lasertag_leaf(solver: str):
+    def build(model) -> dict:
+        from pomdpjax.envs import lasertag
+
+        q = lasertag.mdp_q_values(model)
+        if solver == "pomcpow":
+            return {"leaf_value": lasertag.mdp_leaf(model, q)}
+        return {"rollout_policy": lasertag.mdp_policy(model, q)}
+    return build
+
+
+def _subhunt_leaf(solver: str):
+    def build(model) -> dict:
+        from pomdpjax.envs import subhunt
+
+        q = subhunt.mdp_q_values(model)
+        if solver == "pomcpow":
+            return {"leaf_value": subhunt.mdp_leaf(model, q)}
+        return {"rollout_policy": subhunt.mdp_policy(model, q)}
+    return build
+
+
+def _vdptag_leaf(model) -> dict:
+    from pomdpjax.envs.vdptag import to_next_ml
+
+    return {"rollout_policy": to_next_ml(model)}
+
+
+#: The leaf estimators of the paper's experiment scripts, by problem and solver:
+#: ``(label, model -> settings)``. POMCPOW's ``estimate_value=FOValue(...)`` is the
+#: MDP value (``leaf_value``); PFT-DPW's ``RolloutEstimator(QMDP)`` is a rollout of
+#: the MDP-greedy policy; VDP Tag's ``FORollout(ToNextML)`` a ToNextML rollout.
+LEAF_VALUES = {
+    "simple-lightdark": {s: ("mdp-value", lambda m: {"leaf_value": simple_lightdark_value(m)})
+                         for s in ("pomcpow", "pft")},
+    "lasertag": {"pomcpow": ("mdp-value", _lasertag_leaf("pomcpow")),
+                 "pft": ("mdp-greedy-rollout", _lasertag_leaf("pft"))},
+    "subhunt": {"pomcpow": ("mdp-value", _subhunt_leaf("pomcpow")),
+                "pft": ("mdp-greedy-rollout", _subhunt_leaf("pft"))},
+    "vdptag": {s: ("to-next-ml-rollout", _vdptag_leaf) for s in ("pomcpow", "pft")},
+}
+
+#: The paper's search depth per problem (its scripts' ``max_depth``); 20 elsewhere.
+PAPER_DEPTH = {"lasertag": 90, "simple-lightdark": 20, "subhunt": 20, "vdptag": 10}
 
 
 def _belief_factory(model, n: int):
@@ -90,10 +135,12 @@ def _belief_factory(model, n: int):
 def run_one(problem: str, solver: str, args: argparse.Namespace, extra: dict) -> dict:
     """One (problem, solver) row."""
     model = pj.make(problem)
-    settings = {**paper_settings(solver, problem), "max_depth": args.max_depth, **extra}
-    leaf = "rollout"
-    if args.leaf == "mdp" and problem in LEAF_VALUES and solver in ("pomcpow", "pft"):
-        settings["leaf_value"], leaf = LEAF_VALUES[problem](model), "mdp"
+    depth = args.max_depth if args.max_depth is not None else PAPER_DEPTH.get(problem, 20)
+    settings = {**paper_settings(solver, problem), "max_depth": depth, **extra}
+    leaf = "random-rollout"
+    if args.leaf == "paper" and solver in LEAF_VALUES.get(problem, {}):
+        leaf, build = LEAF_VALUES[problem][solver]
+        settings.update(build(model))
     key = jax.random.key(args.seed)
     belief0 = _belief_factory(model, args.belief_particles)
     t0 = time.perf_counter()
@@ -145,11 +192,12 @@ def main(argv=None) -> int:
     p.add_argument("--solvers", default="pomcpow,pft")
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--max-steps", type=int, default=100)
-    p.add_argument("--max-depth", type=int, default=20,
-                   help="search depth (tree + rollout; the paper's 20)")
-    p.add_argument("--leaf", choices=("mdp", "rollout"), default="mdp",
-                   help="leaf values: the fully observable MDP's value where this script "
-                        "has it (the paper's choice), else random rollouts")
+    p.add_argument("--max-depth", type=int, default=None,
+                   help="search depth (tree + rollout); default the paper's per problem "
+                        "(PAPER_DEPTH: Laser Tag 90, Sub Hunt 20, VDP Tag 10, else 20)")
+    p.add_argument("--leaf", choices=("paper", "rollout"), default="paper",
+                   help="leaf estimators: the paper's per problem and solver (LEAF_VALUES: "
+                        "MDP values, MDP-greedy or ToNextML rollouts), or random rollouts")
     p.add_argument("--num-sims", type=int, default=1000, help="simulations per step")
     p.add_argument("--time-per-step", type=float, default=None,
                    help="plan each step for this many seconds instead (one episode at a time)")
@@ -160,7 +208,7 @@ def main(argv=None) -> int:
                    help="a solver setting over the paper's (repeatable)")
     args = p.parse_args(argv)
     for name in ("episodes", "max_steps", "max_depth", "num_sims", "belief_particles"):
-        if getattr(args, name) <= 0:
+        if getattr(args, name) is not None and getattr(args, name) <= 0:
             p.error(f"--{name.replace('_', '-')} must be positive")
     if args.time_per_step is not None and not args.time_per_step > 0:
         p.error("--time-per-step must be positive")

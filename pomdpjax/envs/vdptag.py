@@ -48,7 +48,7 @@ from pomdpjax.models.protocol import POMDP, ContinuousActionsError, check_action
 from pomdpjax.models.specs import Box, Discrete
 from pomdpjax.pytree import pytree_dataclass, static_field
 
-__all__ = ["VDPTag", "VDPTagState", "make_vdptag", "vdp_dynamics", "barrier_stop"]
+__all__ = ["VDPTag", "VDPTagState", "make_vdptag", "vdp_dynamics", "barrier_stop", "to_next_ml"]
 
 _LOG_SQRT_2PI = float(0.5 * np.log(2 * np.pi))
 _KEY_LIMIT = float(2 ** 30)
@@ -288,3 +288,27 @@ def make_vdptag(num_angles: int = 0, barriers: bool = True, mu: float = 2.0,
                   num_steps=num_steps, barriers=bool(barriers), num_angles=int(num_angles),
                   obs_bin=float(obs_bin))
 
+
+
+def to_next_ml(model: VDPTag):
+    """VDPTag2.jl's ``ToNextML`` rollout policy, ``(key, state) -> action``: move
+    straight at the target's next most likely position
+    (:meth:`VDPTag.next_ml_target`), without looking; ``key`` unused.
+
+    Continuous actions: ``float32[2] = (angle, 0)``, the angle of ``next_ml -
+    agent`` in ``[0, 2π)``. Discretised (``num_angles = n``): the int32 move (no
+    look) whose angle ``(i + 0.5) 2π / n`` is nearest (VDPTag2.jl translates the
+    continuous action to the nearest discrete one). For ``rollout_policy``.
+    """
+    n = int(model.num_angles)
+    two_pi = 2.0 * math.pi
+
+    def policy(key: jax.Array, state: VDPTagState) -> jax.Array:
+        del key
+        diff = model.next_ml_target(state.target) - state.agent
+        angle = jnp.mod(jnp.arctan2(diff[1], diff[0]), two_pi)
+        if n > 0:
+            i = jnp.round(angle / (two_pi / n) - 0.5).astype(jnp.int32)
+            return jnp.mod(i, n).astype(jnp.int32)
+        return jnp.stack([angle, jnp.zeros_like(angle)]).astype(jnp.float32)
+    return policy
