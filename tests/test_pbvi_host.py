@@ -150,7 +150,7 @@ def test_same_seed_same_result(tiger):
 def test_backend_choice_and_bad_settings(tiger):
     assert choose_backend(tiger, "auto") == "numpy"
     assert pbvi(tiger, 30.0, max_sweeps=1).info["backend"] == "numpy"
-    big, _ = _random_model(0, S=host.AUTO_MAX_STATES + 1, A=2, nO=2)
+    big, _ = _random_model(0, S=host.AUTO_MAX_SIZE // 16 + 1, A=2, nO=8)    # S A O above it
     assert choose_backend(big, "auto") == "xla"
     assert choose_backend(big, "numpy") == "numpy"
     sparse = to_sparse(tiger)

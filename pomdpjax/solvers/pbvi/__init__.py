@@ -97,12 +97,12 @@ from pomdpjax.solvers.pbvi.bounds import blind_lower_bound
 from pomdpjax.solvers.pbvi.compiles import CompileCount
 from pomdpjax.solvers.pbvi.driver import DEFAULT_TIME_LIMIT, choose_backend, pbvi
 from pomdpjax.solvers.pbvi.expansion import default_max_beliefs
-from pomdpjax.solvers.pbvi.host import AUTO_MAX_STATES, pbvi_host
+from pomdpjax.solvers.pbvi.host import AUTO_MAX_SIZE, pbvi_host
 from pomdpjax.solvers.pbvi.structure import observations_per_state, transition_groups
 
 __all__ = ["pbvi", "DEFAULT_TIME_LIMIT", "blind_lower_bound", "point_backup",
            "default_max_beliefs", "transition_groups", "observations_per_state", "CompileCount",
-           "choose_backend", "pbvi_host", "AUTO_MAX_STATES"]
+           "choose_backend", "pbvi_host", "AUTO_MAX_SIZE"]
 
 #: :func:`pomdpjax.solvers.pbvi.kernels.point_backup` as one program (its static
 #: sizes as static arguments).

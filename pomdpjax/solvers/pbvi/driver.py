@@ -176,8 +176,8 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       backend: ``"xla"`` (the compiled kernels above), ``"numpy"`` (the same
         algorithm on the host in float64, nothing compiled:
         :mod:`pomdpjax.solvers.pbvi.host`), or ``"auto"`` (default): numpy for
-        a dense model of at most :data:`~pomdpjax.solvers.pbvi.host.AUTO_MAX_STATES`
-        states (and ``A O S^2`` within
+        a dense model with ``S A O`` at most
+        :data:`~pomdpjax.solvers.pbvi.host.AUTO_MAX_SIZE` (and ``T`` within
         :data:`~pomdpjax.solvers.pbvi.host.HOST_MAX_ELEMENTS`) whose XLA-only
         settings (``sparse_beliefs``, ``sparse_observations``,
         ``sparse_transitions``, ``optimize_programs``) are at their defaults,
@@ -268,7 +268,7 @@ def choose_backend(model: Any, backend: str, **xla_settings: Any) -> str:
     :func:`pbvi`'s ``backend`` for the rule. A ``ValueError`` names
     ``backend`` when it is misspelt, and the offending setting or the model
     when ``"numpy"`` cannot run."""
-    from pomdpjax.solvers.pbvi.host import AUTO_MAX_STATES, host_fits, host_model
+    from pomdpjax.solvers.pbvi.host import AUTO_MAX_SIZE, host_fits, host_model
 
     if backend not in ("auto", "xla", "numpy"):
         raise ValueError(f"backend must be 'auto', 'xla' or 'numpy', got {backend!r}")
@@ -283,7 +283,8 @@ def choose_backend(model: Any, backend: str, **xla_settings: Any) -> str:
         return "numpy"
     if backend == "xla" or moved or not host_fits(model):
         return "xla"
-    return "numpy" if int(model.num_states) <= AUTO_MAX_STATES else "xla"
+    size = int(model.num_states) * int(model.num_actions) * int(model.num_obs)
+    return "numpy" if size <= AUTO_MAX_SIZE else "xla"
 
 
 #: ``optimize_programs="auto"`` leaves XLA's optimisations off for models of

@@ -56,12 +56,13 @@ from pomdpjax.solvers.pbvi.expansion import default_exploration, default_max_bel
 from pomdpjax.solvers.pbvi.structure import observations_per_state
 
 __all__ = ["HostModel", "host_model", "host_fits", "pbvi_host", "HOST_MAX_ELEMENTS",
-           "AUTO_MAX_STATES"]
+           "AUTO_MAX_SIZE"]
 
 #: The most entries of ``T`` (``A S^2``) or ``O`` (``A S O``) the host path takes.
 HOST_MAX_ELEMENTS = 1 << 24
-#: ``backend="auto"`` picks the host path for dense models of at most this many states.
-AUTO_MAX_STATES = 256
+#: ``backend="auto"`` picks the host path for dense models of at most this ``S A O``
+#: (a backup's cost per belief and vector).
+AUTO_MAX_SIZE = 1 << 14
 #: Entries of the largest temporary array of a block of backups or ratios.
 CHUNK = 1 << 21
 #: The least time a sawtooth round's passes over its points get (seconds).
@@ -348,7 +349,10 @@ def backup(vs: VectorSet, B: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
         a = np.argmax(q, axis=1)
         ii = idx[np.arange(n), a]                                     # [n, O]
         w = np.einsum("nos,nos->ns", m.O_t[a], vs.alphas[ii])        # [n, S']
-        fut = np.einsum("nst,nt->ns", m.T[a], w)
+        fut = np.zeros((n, S))
+        for act in np.unique(a):          # T[a] w, action by action (no [n, S, S] gather)
+            rows = a == act
+            fut[rows] = w[rows] @ m.T[act].T
         vec = np.where(m.term, 0.0, m.R[a] + m.gamma * fut)
         vecs.append(vec)
         acts.append(a.astype(np.int32))
@@ -527,7 +531,7 @@ def simulate(m: HostModel, rng: np.random.Generator, vs: VectorSet, q_up: np.nda
         a_rand = np.minimum((u[t, :, 1] * A).astype(np.int64), A - 1)
         a = np.where(u[t, :, 0] < eps_random, a_rand,
                      np.where(u[t, :, 0] < eps_random + p_upper, a_up, a_low))
-        pred = np.einsum("ks,kst->kt", b, m.T[a])                                # [K, S']
+        pred = (b @ m.T.transpose(1, 0, 2).reshape(S, A * S)).reshape(K, A, S)[np.arange(K), a]
         po = pred[:, :, None] * m.O[a]                                           # [K, S', O]
         p_obs = np.maximum(po.sum(axis=1), 0.0)                                  # [K, O]
         w = p_obs.copy()
