@@ -1,6 +1,8 @@
 """SparseTabularPOMDP against the dense TabularPOMDP and against numpy ground truth."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -207,3 +209,65 @@ def test_episode_runner_on_sparse_model(tiger_pair):
     assert r[0] == -1 and r[1] == -1 and r[3] == -1 and r[4] == -1
     assert r[2] in (-100.0, 10.0) and r[5] in (-100.0, 10.0)
     assert np.asarray(ep_s.actions).tolist() == [0, 0, 1, 0, 0, 1]
+
+
+# ----- tabulate_sparse: successor lists straight from a generative model -------------------------
+@pytest.mark.parametrize("name", ["rocksample-4-2", "rocksample-5-3"])
+def test_tabulate_sparse_equals_the_dense_export(name):
+    import pomdpjax as pj
+
+    m = pj.make(name)
+    got, want = m.as_sparse_tabular(), to_sparse(m.as_tabular())
+    for field in ("next_states", "next_probs", "O", "R", "b0", "terminal"):
+        np.testing.assert_array_equal(np.asarray(getattr(got, field)),
+                                      np.asarray(getattr(want, field)), err_msg=field)
+    # each listed successor is the one transition_log_prob gives probability one
+    states = m.enumerate_states()
+    s = jax.tree_util.tree_map(lambda x: x[::7], states)
+    for a in range(m.num_actions):
+        nxt, p = jax.vmap(lambda st: m.transition_support(st, jnp.int32(a)))(s)
+        lp = jax.vmap(lambda n, st: m.transition_log_prob(
+            jax.tree_util.tree_map(lambda x: x[0], n), st, jnp.int32(a)))(nxt, s)
+        np.testing.assert_array_equal(np.asarray(lp), 0.0)
+        np.testing.assert_array_equal(np.asarray(p), 1.0)
+
+
+def test_large_rocksample_solves_sparse_and_agrees_with_the_pomdpx_file():
+    """rocksample-7-8 (12,545 states) is past as_tabular's limit: the offline
+    solvers get its successor lists, and its QMDP bound at b0 equals the one of
+    SARSOP's RockSample_7_8.pomdpx (whose -100 moves end the episode where ours
+    keep the rover in place: never an optimal action, so the MDP values agree)."""
+    import pomdpjax as pj
+    from pomdpjax.solvers import solver_spec
+    from pomdpjax.solvers.alpha import linear_model
+
+    m = pj.make("rocksample-7-8")
+    with pytest.raises(ValueError, match="at most 2048"):
+        m.as_tabular()
+    lin = linear_model(m)
+    assert isinstance(lin, SparseTabularPOMDP) and lin.num_states == 12545
+    qmdp = solver_spec("qmdp")
+    ours = qmdp.solve(m, qmdp.config({}))
+    path = Path(__file__).parents[1] / ".." / "shared" / "data" / "pomdp" / "RockSample_7_8.pomdpx"
+    if not path.exists():
+        pytest.skip(f"shared data not found: {path}")
+    from pomdpjax.models.io import load_model
+
+    theirs = qmdp.solve(load_model(path), qmdp.config({}))
+    assert ours.upper == pytest.approx(theirs.upper, abs=1e-3)
+    assert 27.0 < ours.upper < 28.0
+
+
+def test_tabulate_sparse_errors():
+    from pomdpjax.models.sparse import tabulate_sparse
+    import pomdpjax as pj
+
+    m = pj.make("rocksample-4-2")
+    names = ("enumerate_states", "state_index", "transition_support", "obs_log_prob",
+             "init_log_prob", "reward", "is_terminal")
+    like = lambda drop, **extra: type("Partial", (), {  # noqa: E731
+        **{k: getattr(m, k) for k in names if k != drop}, **extra})()
+    with pytest.raises(AttributeError, match=r"needs model.transition_support\(\)"):
+        tabulate_sparse(like("transition_support", num_obs=3))
+    with pytest.raises(ValueError, match="num_obs"):
+        tabulate_sparse(like(None))

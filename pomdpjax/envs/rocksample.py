@@ -249,6 +249,14 @@ class RockSample(POMDP):
         prob = jnp.where(informative, p_check, jnp.where(o == OBS_NONE, 1.0, 0.0))
         return jnp.log(prob).astype(jnp.float32)
 
+    def transition_support(self, state: RockSampleState,
+                           action: jax.Array) -> tuple[RockSampleState, jax.Array]:
+        """``(next states with leading axis 1, float32[1] = [1.0])``: the one
+        successor (the transition is deterministic), for
+        :func:`~pomdpjax.models.sparse.tabulate_sparse`."""
+        nxt = self._next(state, action)
+        return jax.tree_util.tree_map(lambda x: x[None], nxt), jnp.ones((1,), jnp.float32)
+
     def state_index(self, state: RockSampleState) -> jax.Array:
         """int32 index of ``state`` in ``enumerate_states()``:
         ``(y * n + x) * 2**k + Σ_i rocks[i] 2**i``, the terminal state last."""
@@ -288,6 +296,16 @@ class RockSample(POMDP):
         from pomdpjax.models.tabular import tabulate
 
         return tabulate(self, num_obs=3)
+
+    def as_sparse_tabular(self):
+        """:class:`~pomdpjax.models.sparse.SparseTabularPOMDP` of any size (states in
+        ``state_index`` order, one successor per row), built without an ``S x S``
+        array: the model offline solvers use where :meth:`as_tabular` refuses the
+        size (:func:`~pomdpjax.solvers.alpha.linear_model`). RockSample(11, 11),
+        247,809 states and 16 actions, takes about 60 MB."""
+        from pomdpjax.models.sparse import tabulate_sparse
+
+        return tabulate_sparse(self, num_obs=3)
 
     @property
     def action_names(self) -> tuple[str, ...]:

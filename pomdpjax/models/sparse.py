@@ -28,6 +28,7 @@ episode runner and the particle filters work too.
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Sequence
 
@@ -45,7 +46,8 @@ from pomdpjax import sampling
 #: its sum out term by term (see there).
 _UNROLL_SUCCESSORS = 16
 
-__all__ = ["SparseTabularPOMDP", "sparse_tabular_pomdp", "sparse_from_triples", "to_sparse"]
+__all__ = ["SparseTabularPOMDP", "sparse_tabular_pomdp", "sparse_from_triples", "to_sparse",
+           "tabulate_sparse"]
 
 
 @pytree_dataclass
@@ -381,3 +383,73 @@ def to_sparse(model: TabularPOMDP, K: int | None = None) -> SparseTabularPOMDP:
                                 np.asarray(model.terminal), atol=1e-5,
                                 state_names=model.state_names, action_names=model.action_names,
                                 obs_names=model.obs_names)
+
+
+def tabulate_sparse(model: Any, num_obs: int | None = None, *, atol: float = 1e-4,
+                    chunk: int = 65536) -> SparseTabularPOMDP:
+    """Export an enumerable model to successor lists without any ``S x S`` array.
+
+    The model lists each row's successors itself, so the export costs
+    ``O(A S K)`` time and memory (RockSample(11, 11): 247,809 states, one
+    successor each) where :func:`~pomdpjax.models.tabular.tabulate` builds a
+    dense ``[A, S, S]`` ``T``.
+
+    Needs ``enumerate_states()`` (a state pytree with leading axis ``S``),
+    ``state_index(state)`` (its inverse), ``transition_support(state, action) ->
+    (next_states, probs)`` (a state pytree with leading axis ``K`` and float32[K]
+    probabilities summing to one, zeros for padding), ``reward``,
+    ``obs_log_prob`` over integer observations ``0..num_obs-1``,
+    ``init_log_prob`` and ``is_terminal``. States are numbered in the order of
+    ``enumerate_states()``; ``R[a, s]`` is the expectation of ``reward(s, a, s')``
+    over the successors.
+
+    Args:
+      model: the model.
+      num_obs: number of observations (default ``model.num_obs``).
+      atol: tolerance on the probability rows (checked by
+        :func:`sparse_tabular_pomdp`; rows within it are renormalised).
+      chunk: states per compiled call (bounds the peak memory of the export).
+
+    Raises:
+      ValueError: num_obs missing; a row that is not a distribution, or a
+        successor that ``state_index`` maps out of range (naming the entry).
+      AttributeError: naming the method the model lacks.
+    """
+    for name in ("enumerate_states", "state_index", "transition_support", "obs_log_prob",
+                 "init_log_prob", "reward", "is_terminal"):
+        if not hasattr(model, name):
+            raise AttributeError(f"tabulate_sparse needs model.{name}(); "
+                                 f"{type(model).__name__} has none")
+    n_obs = num_obs if num_obs is not None else getattr(model, "num_obs", None)
+    if n_obs is None:
+        raise ValueError("tabulate_sparse needs num_obs (observations must be 0..num_obs-1)")
+    states = model.enumerate_states()
+    S = int(jax.tree_util.tree_leaves(states)[0].shape[0])
+    rows = jax.jit(functools.partial(_sparse_rows, model, int(n_obs)))
+    parts = [rows(jax.tree_util.tree_map(lambda x: x[i:i + chunk], states))
+             for i in range(0, S, chunk)]               # a few calls: bounded memory
+    cat = lambda j, axis: np.concatenate([np.asarray(p[j]) for p in parts], axis=axis)  # noqa: E731
+    ns, P, O, R = (cat(j, 1) for j in range(4))          # [A, S, ...]: states on axis 1
+    b0, term = cat(4, 0), cat(5, 0)
+    return sparse_tabular_pomdp(ns, P, O, R, b0, model.discount, term, atol=atol,
+                                renormalize=True)
+
+
+def _sparse_rows(model: Any, n_obs: int, states: Any) -> tuple:
+    """The export's arrays for a chunk of ``C`` states: next_states int32[A, C, K],
+    next_probs [A, C, K], O [A, C, O], R [A, C], b0 [C], terminal bool[C]."""
+    actions = jnp.arange(model.num_actions, dtype=jnp.int32)
+    obs = jnp.arange(n_obs, dtype=jnp.int32)
+
+    def row(s, a):
+        nxt, p = model.transition_support(s, a)
+        r = jax.vmap(lambda s2: model.reward(s, a, s2))(nxt)
+        idx = jax.vmap(model.state_index)(nxt)
+        o = jnp.exp(jax.vmap(lambda o_: model.obs_log_prob(o_, s, a))(obs))
+        p = jnp.asarray(p, jnp.float32)
+        return idx, p, o, jnp.sum(p * r)
+
+    per_action = jax.vmap(jax.vmap(row, (0, None)), (None, 0))   # [A, C, ...]
+    ns, P, O, R = per_action(states, actions)
+    b0 = jnp.exp(jax.vmap(model.init_log_prob)(states))
+    return ns, P, O, R, b0, jax.vmap(model.is_terminal)(states)

@@ -246,7 +246,10 @@ def linear_model(model: Any) -> Any:
     """The model's linear-algebra interface (dense ``TabularPOMDP`` or sparse).
 
     A model that provides ``expected_reward``, ``predict``, ``expect_next`` and ``O``
-    is returned as is; otherwise ``model.as_tabular()`` is used.
+    is returned as is; otherwise ``model.as_tabular()`` is used, or
+    ``model.as_sparse_tabular()`` (successor lists, no ``S x S`` array) where
+    ``as_tabular`` refuses the model's size with a ``ValueError``, as
+    RockSample's does past 2,048 states.
 
     Raises:
       TypeError: when the model has neither.
@@ -257,6 +260,10 @@ def linear_model(model: Any) -> Any:
     if hasattr(model, "as_tabular"):
         try:
             tab = model.as_tabular()
+        except ValueError:
+            if not hasattr(model, "as_sparse_tabular"):
+                raise
+            tab = model.as_sparse_tabular()
         except NotImplementedError as e:
             raise TypeError(f"offline solvers need an enumerable model; "
                             f"{type(model).__name__}.as_tabular() failed: {e}") from e
