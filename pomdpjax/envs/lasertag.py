@@ -170,6 +170,17 @@ class LaserTag(POMDP):
         p = jnp.where(r == 0, p_zero, jnp.where((r >= 1) & (hi > 0), p_pos, 0.0))
         return jnp.log(jnp.maximum(p, 0.0)).astype(jnp.float32)
 
+    def paper_leaf(self, solver: str) -> dict:
+        """The POMCPOW paper's leaf estimator of ``solver`` on this model, as widening
+        settings: ``pomcpow``: ``{"leaf_value": mdp_leaf(self)}``; ``pft``:
+        ``{"rollout_policy": mdp_policy(self)}`` (value iteration on the host); ``{}``
+        for another solver or a traced model."""
+        if solver not in ("pomcpow", "pft") or not is_concrete(self.obstacles):
+            return {}
+        q = mdp_q_values(self)
+        return ({"leaf_value": mdp_leaf(self, q)} if solver == "pomcpow"
+                else {"rollout_policy": mdp_policy(self, q)})
+
     # ----- generative interface ------------------------------------------------------
     def init_state(self, key: jax.Array) -> LaserTagState:
         """Robot and opponent independently uniform over all the floor's cells

@@ -181,6 +181,17 @@ class SubHunt(POMDP):
         pk = jnp.where(state.aware, self.p_aware_kill, 1.0)
         return jnp.where((jnp.asarray(action) == ENGAGE) & near, pk, 0.0).astype(jnp.float32)
 
+    def paper_leaf(self, solver: str) -> dict:
+        """The POMCPOW paper's leaf estimator of ``solver`` on this model, as widening
+        settings: ``pomcpow``: ``{"leaf_value": mdp_leaf(self)}``; ``pft``:
+        ``{"rollout_policy": mdp_policy(self)}`` (value iteration on the host); ``{}``
+        for another solver or a traced model."""
+        if solver not in ("pomcpow", "pft") or not is_concrete(self.kill_radius):
+            return {}
+        q = mdp_q_values(self)
+        return ({"leaf_value": mdp_leaf(self, q)} if solver == "pomcpow"
+                else {"rollout_policy": mdp_policy(self, q)})
+
     # ----- generative interface ------------------------------------------------------
     def init_state(self, key: jax.Array) -> SubState:
         k_g, k_s = jax.random.split(key)

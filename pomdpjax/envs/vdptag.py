@@ -177,6 +177,12 @@ class VDPTag(POMDP):
         d = state.agent - state.target
         return jnp.sqrt(jnp.sum(d * d)) < self.tag_radius
 
+    def paper_leaf(self, solver: str) -> dict:
+        """The POMCPOW paper's leaf estimator of ``solver`` on this model, as widening
+        settings: ``{"rollout_policy": to_next_ml(self)}`` for ``pomcpow`` and
+        ``pft``, ``{}`` for another solver."""
+        return {"rollout_policy": to_next_ml(self)} if solver in ("pomcpow", "pft") else {}
+
     # ----- generative interface ------------------------------------------------------
     def init_state(self, key: jax.Array) -> VDPTagState:
         target = jax.random.uniform(key, (2,), jnp.float32, -4.0, 4.0)

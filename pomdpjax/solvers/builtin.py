@@ -263,14 +263,28 @@ def _widening_settings(particles: int, particles_help: str) -> tuple:
                 auto_doc="num_sims + 1"),
         _DISCOUNT, _ROLLOUT_POLICY,
         Setting("leaf_value", callable, None, "(state, steps_left) -> value of a new leaf",
-                cli=False, auto_doc="a rollout"))
+                cli=False, auto_doc="a rollout"),
+        Setting("leaf", str, "paper", "paper: when neither leaf_value nor rollout_policy is "
+                "given, the model's paper_leaf(solver) where it has one (the POMCPOW paper's "
+                "leaf estimator); rollout: random rollouts", choices=("paper", "rollout")))
 
 
 POMCPOW_SETTINGS = _widening_settings(32, "weighted particles kept per observation node")
 PFT_SETTINGS = _widening_settings(20, "particles m of every belief node")
 
 
-def _widening_config(model, cfg):
+def _paper_leaf(model, cfg, solver: str) -> dict:
+    """``leaf_value`` / ``rollout_policy``: the config's, or with ``leaf='paper'`` and
+    neither given, the model's ``paper_leaf(solver)`` (Laser Tag, Sub Hunt, VDP Tag)."""
+    given = {"leaf_value": cfg.leaf_value, "rollout_policy": cfg.rollout_policy}
+    hook = getattr(model, "paper_leaf", None)
+    if cfg.leaf != "paper" or cfg.leaf_value is not None or cfg.rollout_policy is not None \
+            or hook is None:
+        return given
+    return {**given, **hook(solver)}
+
+
+def _widening_config(model, cfg, solver: str):
     from pomdpjax.solvers.widening import WideningConfig
 
     try:
@@ -284,40 +298,40 @@ def _widening_config(model, cfg):
         alpha_action=cfg.alpha_action, k_observation=cfg.k_observation,
         alpha_observation=cfg.alpha_observation, action_widening=cfg.action_widening,
         num_particles=cfg.num_particles, max_actions=cfg.max_actions, max_obs=cfg.max_obs,
-        max_nodes=cfg.max_nodes, rollout_policy=cfg.rollout_policy, leaf_value=cfg.leaf_value)
+        max_nodes=cfg.max_nodes, **_paper_leaf(model, cfg, solver))
 
 
 def _pomcpow(model, cfg):
     from pomdpjax.solvers.pomcpow import pomcpow_from_config
 
-    return pomcpow_from_config(_widening_config(model, cfg))
+    return pomcpow_from_config(_widening_config(model, cfg, "pomcpow"))
 
 
 def _pft(model, cfg):
     from pomdpjax.solvers.pft import pft_from_config
 
-    return pft_from_config(_widening_config(model, cfg))
+    return pft_from_config(_widening_config(model, cfg, "pft"))
 
 
-def _widening_timed_config(model, cfg):
+def _widening_timed_config(model, cfg, solver: str):
     import dataclasses
 
     from pomdpjax.solvers.widening import TIMED_MAX_SIMS
 
-    c = _widening_config(model, cfg)
+    c = _widening_config(model, cfg, solver)
     return dataclasses.replace(c, num_sims=min(int(c.num_sims), TIMED_MAX_SIMS))
 
 
 def _pomcpow_timed(model, cfg, seconds):
     from pomdpjax.solvers.pomcpow import pomcpow_timed_from_config
 
-    return pomcpow_timed_from_config(_widening_timed_config(model, cfg), seconds)
+    return pomcpow_timed_from_config(_widening_timed_config(model, cfg, "pomcpow"), seconds)
 
 
 def _pft_timed(model, cfg, seconds):
     from pomdpjax.solvers.pft import pft_timed_from_config
 
-    return pft_timed_from_config(_widening_timed_config(model, cfg), seconds)
+    return pft_timed_from_config(_widening_timed_config(model, cfg, "pft"), seconds)
 
 
 def _despot_config(model, cfg):
