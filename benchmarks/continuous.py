@@ -141,6 +141,8 @@ def run_one(problem: str, solver: str, args: argparse.Namespace, extra: dict) ->
     if args.leaf == "paper" and solver in LEAF_VALUES.get(problem, {}):
         leaf, build = LEAF_VALUES[problem][solver]
         settings.update(build(model))
+    elif args.leaf == "rollout" and solver in ("pomcpow", "pft"):
+        settings["leaf"] = "rollout"          # not the registry's default paper leaf
     key = jax.random.key(args.seed)
     belief0 = _belief_factory(model, args.belief_particles)
     t0 = time.perf_counter()
