@@ -209,3 +209,28 @@ def test_pomcpow_plans_with_the_paper_leaf(name, laser, sub):
     a1, a2 = plan(jax.random.key(5)), plan(jax.random.key(5))
     assert np.array_equal(np.asarray(a1), np.asarray(a2))
     assert np.all(np.isfinite(np.asarray(a1, np.float64)))
+
+
+def test_registry_takes_the_paper_leaf_from_the_model():
+    from pomdpjax.solvers import registry
+    from pomdpjax.solvers.builtin import _widening_config
+
+    def cfg(env, solver, **kw):
+        spec = registry.solver_spec(solver)
+        return _widening_config(pj.make(env), spec.config({"exploration_const": 1.0, **kw}),
+                                solver)
+
+    c = cfg("lasertag", "pomcpow")
+    assert callable(c.leaf_value) and c.rollout_policy is None
+    c = cfg("lasertag", "pft")
+    assert c.leaf_value is None and callable(c.rollout_policy)
+    c = cfg("vdptag", "pomcpow")
+    assert c.leaf_value is None and callable(c.rollout_policy)
+    c = cfg("lasertag", "pomcpow", leaf="rollout")
+    assert c.leaf_value is None and c.rollout_policy is None
+    mine = lambda s, n: jnp.zeros(())  # noqa: E731
+    assert cfg("lasertag", "pomcpow", leaf_value=mine).leaf_value is mine
+    c = cfg("tiger", "pomcpow")
+    assert c.leaf_value is None and c.rollout_policy is None
+    with pytest.raises(ValueError, match="leaf"):
+        registry.solver_spec("pomcpow").config({"leaf": "mdp"})
