@@ -15,8 +15,9 @@ The algorithm is the XLA driver's (:mod:`pomdpjax.solvers.pbvi.driver`):
   over the whole set (batches of beliefs drawn among those whose value has not
   yet reached its old value, backed up at once). A backup is vectorised over its
   beliefs: the successors ``predict(b, a) * O[a, :, o]`` of a block of beliefs,
-  every action and observation, are scored against every vector in one matrix
-  product.
+  every action and observation, are scored against every vector in one float32
+  matrix product (the scores only choose; the vector is built and valued in
+  float64).
 - **upper bound**: the fast informed bound (iterated down from ``max R / (1 -
   g)``, an upper bound at every iterate), a one-step lookahead at ``b0``, and a
   sawtooth bound (:mod:`pomdpjax.solvers.sawtooth`'s definition) tightened by
@@ -38,7 +39,9 @@ Limits: dense :class:`~pomdpjax.models.tabular.TabularPOMDP` models whose
 ``T`` and ``O`` fit :data:`HOST_MAX_ELEMENTS` (float64 copies are held);
 sparse models are solved on the XLA path. Its arithmetic is dense: a backup
 costs ``O(A O S N)`` per belief (``N`` vectors) whatever the beliefs' supports,
-so large models with concentrated beliefs are the XLA path's.
+and a FIB iteration ``O(A^2 O S^2)``, so large models (TagAvoid's 870 states
+and 30 observations) are the XLA path's. During a solve NumPy's OpenBLAS runs
+on one thread (:func:`single_threaded_blas`).
 """
 from __future__ import annotations
 
