@@ -185,7 +185,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
         first solve costs, and NumPy reaches the same bounds sooner. With
         ``"numpy"``: a sparse model, one too large, or an XLA-only setting away
         from its default is a ``ValueError``; ``time_limit`` counts wall
-        seconds (nothing compiles), and ``info["backend"]`` says which ran.
+        seconds (nothing compiles), ``upper_bound="auto"`` is the sawtooth
+        (its rounds kept to ``upper_share``), and ``info["backend"]`` says
+        which ran.
 
     Returns:
       :class:`OfflineResult` with the vectors of ``policy_vectors`` as the policy, ``lower``,
@@ -203,8 +205,9 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       ``optimized`` (whether XLA optimised the run's programs),
       ``programs`` (XLA programs the run built: compiled, or loaded from the
       persistent compilation cache; :class:`CompileCount`), ``programs_cached``
-      (of those, the ones loaded) and ``programs_by_function`` (``{jitted
-      function: programs}``).
+      (of those, the ones loaded), ``programs_by_function`` (``{jitted
+      function: programs}``) and ``backend`` (``"xla"`` or ``"numpy"``; the
+      numpy backend reports 0 programs and ``compile_s`` 0.0).
     """
     tl = check_settings(time_limit, num_trajectories, sweeps_per_expansion, batch, max_sweeps,
                         max_beliefs, upper_share, upper_trajectories, policy_vectors, upper_bound,
