@@ -203,7 +203,8 @@ def test_pomcpow_plans_with_the_paper_leaf(name, laser, sub):
     else:
         model = pj.make("vdptag")
         extra = {"rollout_policy": to_next_ml(model), "exploration_const": 110.0}
-    planner = pj.make_solver("pomcpow", model, {"num_sims": 12, "max_depth": 4, **extra})
+    planner = pj.make_solver("pomcpow", model, {"num_sims": 12, "max_depth": 4, "max_obs": 4,
+                                                "num_particles": 8, **extra})
     belief = WeightedParticles.from_model(jax.random.key(0), model, 16)
     plan = jax.jit(lambda k: planner.plan(k, model, belief, planner.init(k, model, belief))[0])
     a1, a2 = plan(jax.random.key(5)), plan(jax.random.key(5))
