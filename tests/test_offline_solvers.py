@@ -116,8 +116,11 @@ def test_prune_keeps_exactly_the_useful_vectors():
 
 @pytest.mark.slow
 def test_tiger_converges_to_sarsop_value(tiger):
-    warm = pbvi(tiger, 60.0, tol=1e-3)
-    res = pruned_value_iteration(tiger, tol=0.01, init=warm.policy)
+    # bounded by iterations, not seconds; the warm start is the last sweep's few
+    # vectors (the archive's thousand near-duplicates make the pruning's LPs
+    # slow, and how many there are depends on the sawtooth's seconds)
+    warm = pbvi(tiger, 1e6, tol=1e-3, max_sweeps=40, policy_vectors="final")
+    res = pruned_value_iteration(tiger, tol=0.01, init=warm.policy, max_iter=40)
     assert res.info["converged"]
     assert res.lower <= 19.3711 + 1e-3 and res.upper >= 19.3711 - 1e-3
     assert res.upper - res.lower <= 0.01

@@ -126,3 +126,17 @@ def test_optimize_programs_auto_follows_the_model_size_and_is_restored():
             assert jax.config.read(flag) is False
     finally:
         jax.config.update(flag, before)
+
+
+def test_auto_upper_bound_rule():
+    """``upper_bound="auto"``: the sawtooth on concentrated beliefs or small models,
+    the FIB on spread beliefs over many states (TagAvoid) and past
+    MAX_SAWTOOTH_STATES (RockSample(11, 11)), whatever the beliefs."""
+    from pomdpjax.solvers.pbvi.bounds import MAX_SAWTOOTH_STATES, UPPER_K, auto_upper_bound
+
+    assert auto_upper_bound(None, 60) == "sawtooth"                 # Hallway: dense, small
+    assert auto_upper_bound(None, UPPER_K) == "sawtooth"
+    assert auto_upper_bound(None, 870) == "fib"                    # TagAvoid: spread beliefs
+    assert auto_upper_bound(2048, 12545) == "sawtooth"             # RockSample_7_8
+    assert auto_upper_bound(2048, MAX_SAWTOOTH_STATES) == "sawtooth"
+    assert auto_upper_bound(2048, 247809) == "fib"                 # RockSample(11, 11)

@@ -89,6 +89,18 @@ UPPER_START_S = 2.0
 upper_trajectory = jax.jit(trajectory_update, static_argnames=(
     "support", "window", "sequential", "k", "tail_support", "tail_k"))
 UPPER_K = 256                 # dense beliefs: sawtooth ratios on each successor's 256 largest entries (exact below 256 states)
+MAX_SAWTOOTH_STATES = 1 << 16  # upper_bound="auto" keeps the FIB above this many states
+
+
+def auto_upper_bound(support: int | None, num_states: int) -> str:
+    """``upper_bound="auto"``'s choice: ``"sawtooth"`` where beliefs are
+    concentrated (a sparse ``support``, or ``num_states <= UPPER_K``) and
+    ``num_states <= MAX_SAWTOOTH_STATES``, else ``"fib"``. The sawtooth's ratios
+    cost ``O(U S)`` per successor: on TagAvoid's spread beliefs over 870 states, and
+    over RockSample(11, 11)'s 247,809 states, one round outlasts a usual time limit
+    (``benchmarks/offline.py``; BENCHMARKS.md)."""
+    concentrated = support is not None or num_states <= UPPER_K
+    return "sawtooth" if concentrated and num_states <= MAX_SAWTOOTH_STATES else "fib"
 UPPER_WINDOW = 4              # steps of new points scored along with the bound in a pass
 
 

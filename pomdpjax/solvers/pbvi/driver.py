@@ -11,9 +11,9 @@ import numpy as np
 from pomdpjax.pytree import device_array
 from pomdpjax.solvers.alpha import (AlphaVectorPolicy, OfflineResult, SolveClock,
                                     check_discount, check_time_limit, linear_model)
-from pomdpjax.solvers.pbvi.bounds import (MAX_CORNER_STATES, UPPER_K, UPPER_START_S,
-                                          blind_lower_bound, lookahead_upper, sequential_upper,
-                                          tighten_upper, upper_k)
+from pomdpjax.solvers.pbvi.bounds import (MAX_CORNER_STATES, UPPER_START_S,
+                                          auto_upper_bound, blind_lower_bound, lookahead_upper,
+                                          sequential_upper, tighten_upper, upper_k)
 from pomdpjax.solvers.pbvi.compiles import CompileCount
 from pomdpjax.solvers.pbvi.buffers import (VectorArchive, belief_buffer, capacity, dedupe,
                                            pad_set, split_key, support_buffer, transpose,
@@ -142,9 +142,11 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       upper_bound: ``"sawtooth"`` (the FIB and a sawtooth bound that tightens
         as the solver runs), ``"fib"`` (the FIB with a lookahead at ``b0`` only)
         or ``"auto"`` (default: the sawtooth where beliefs are concentrated, a
-        predicted support of at most ``S / 2``, or ``S <= 256``; TagAvoid's spread
-        beliefs over 870 states keep the FIB: there a sawtooth round, whose
-        ratios cost ``O(U S)`` per successor, outlasts a usual time limit).
+        predicted support of at most ``S / 2``, or ``S <= 256``, and ``S <=``
+        :data:`~pomdpjax.solvers.pbvi.bounds.MAX_SAWTOOTH_STATES`; TagAvoid's
+        spread beliefs over 870 states keep the FIB: there a sawtooth round, whose
+        ratios cost ``O(U S)`` per successor, outlasts a usual time limit, and
+        so does one round over RockSample(11, 11)'s 247,809 states).
       upper_share: the largest share of the solving time (compilation
         excluded; counted from the end of the first sweep, and at least 2 s of
         solving from the start) spent on the
@@ -445,9 +447,7 @@ class Run:
         self.max_support = self.widths[0]
         self.support = support_bucket(self.max_support, S) if self.sparse_beliefs else None
         if upper_bound == "auto":
-            # the sawtooth's ratios cost O(U S) per successor on spread beliefs over
-            # many states: a TagAvoid round outlasts a usual time limit (its FIB stays)
-            upper_bound = "sawtooth" if (self.support is not None or S <= UPPER_K) else "fib"
+            upper_bound = auto_upper_bound(self.support, S)
         self.saw = UpperPoints(self.q_up) if upper_bound == "sawtooth" else None
         self.upper_s = 0.0         # seconds spent on sawtooth backups
         self.upper_from = None     # they are budgeted from the first sweep's end (>= 2 s)
