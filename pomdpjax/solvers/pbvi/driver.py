@@ -18,7 +18,7 @@ from pomdpjax.solvers.pbvi.compiles import CompileCount
 from pomdpjax.solvers.pbvi.buffers import (VectorArchive, belief_buffer, capacity, dedupe,
                                            pad_set, split_key, support_buffer, transpose,
                                            zero_rows)
-from pomdpjax.solvers.pbvi.expansion import (default_exploration, default_max_beliefs,
+from pomdpjax.solvers.pbvi.expansion import (default_max_beliefs, exploration_settings,
                                              initial_beliefs, keys_to_int, lower_support,
                                              max_pred_support, obs_bucket, simulate_beliefs,
                                              support_bucket, widths_and_keys)
@@ -392,15 +392,8 @@ class Run:
         self.S = model.num_states
         self.groups = transition_groups(model)
         self.obs_k = observations_per_state(model) if sparse_observations else None
-        traj_default, p_default, spe_default, horizons = default_exploration(self.obs_k)
-        if depth is None:
-            depth = int(min(100, max(1, round(horizons / (1.0 - self.gamma)))))
-        if int(depth) <= 0:
-            raise ValueError(f"depth must be a positive integer, got {depth}")
-        self.depth = int(depth)
-        self.num_trajectories = int(traj_default if num_trajectories is None
-                                    else num_trajectories)
-        self.p_upper = min(p_default, 1.0 - eps_random) if p_upper is None else p_upper
+        self.depth, self.num_trajectories, self.p_upper, spe_default = exploration_settings(
+            self.obs_k, self.gamma, depth, num_trajectories, p_upper, eps_random)
         self.eps_random = eps_random
         self.user_max_beliefs = max_beliefs
         self.max_b = int(max_beliefs) if max_beliefs is not None else default_max_beliefs(model)

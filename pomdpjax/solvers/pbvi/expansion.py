@@ -343,16 +343,7 @@ def initial_beliefs(model: Any, b0: jax.Array, max_beliefs: int, root_children: 
         kids = np.swapaxes(po / np.maximum(p_o, 1e-30)[:, None], 1, 2)     # [A, O, S']
         keep = (p_o > 0) & (kids[..., ~term].sum(axis=-1) > 1e-6)
         rows.append(kids[keep])
-    if corner_beliefs is None:
-        corner_beliefs = 2 * live.size <= max_beliefs
-    if corner_beliefs:
-        if live.size + 1 > max_beliefs:
-            raise ValueError(f"corner_beliefs=True needs max_beliefs of at least "
-                             f"{live.size + 1} (b0 and a point mass per live state), "
-                             f"got {max_beliefs}")
-        eye = np.zeros((live.size, S))
-        eye[np.arange(live.size), live] = 1.0
-        rows.append(eye)
+    rows += corner_rows(live, S, max_beliefs, corner_beliefs)
     if not rows:
         return np.zeros((0, S), np.float32)
     return np.concatenate(rows).astype(np.float32)
@@ -394,3 +385,46 @@ def default_exploration(obs_per_state: int | None) -> tuple[int, float, int | st
       (Hallway and Hallway2 are level either way); "auto" on TagAvoid, whose
       sweeps alone do move its bound."""
     return (8, 0.5, 1, 2.0) if obs_per_state is None else (24, 0.3, "auto", 1.5)
+
+
+def corner_rows(live: np.ndarray, num_states: int, max_beliefs: int,
+                corner_beliefs: bool | None) -> list[np.ndarray]:
+    """``[float64[L, S]]``: the point mass of every live state (``live``, int[L]),
+    or ``[]`` when ``corner_beliefs`` is off (``None``: on where they fill at
+    most half of ``max_beliefs``). Shared by both backends' initial beliefs.
+
+    Raises:
+      ValueError: ``corner_beliefs=True`` with ``max_beliefs < L + 1``.
+    """
+    if corner_beliefs is None:
+        corner_beliefs = 2 * live.size <= max_beliefs
+    if not corner_beliefs:
+        return []
+    if live.size + 1 > max_beliefs:
+        raise ValueError(f"corner_beliefs=True needs max_beliefs of at least "
+                         f"{live.size + 1} (b0 and a point mass per live state), "
+                         f"got {max_beliefs}")
+    eye = np.zeros((live.size, num_states))
+    eye[np.arange(live.size), live] = 1.0
+    return [eye]
+
+
+def exploration_settings(obs_k: Any, gamma: float, depth: int | None,
+                         num_trajectories: int | None, p_upper: float | None,
+                         eps_random: float) -> tuple[int, int, float, Any]:
+    """``(depth, num_trajectories, p_upper, sweeps_per_expansion default)``: the
+    expansion's settings with :func:`default_exploration`'s defaults filled in
+    (``depth``: ``min(100, horizons / (1 - gamma))``; ``p_upper`` at most
+    ``1 - eps_random``). Shared by both backends.
+
+    Raises:
+      ValueError: ``depth`` not positive.
+    """
+    traj_default, p_default, spe_default, horizons = default_exploration(obs_k)
+    if depth is None:
+        depth = int(min(100, max(1, round(horizons / (1.0 - gamma)))))
+    if int(depth) <= 0:
+        raise ValueError(f"depth must be a positive integer, got {depth}")
+    trajectories = int(traj_default if num_trajectories is None else num_trajectories)
+    p_up = min(p_default, 1.0 - eps_random) if p_upper is None else p_upper
+    return int(depth), trajectories, p_up, spe_default

@@ -55,7 +55,8 @@ import numpy as np
 from pomdpjax.pytree import device_array
 from pomdpjax.solvers.alpha import AlphaVectorPolicy, OfflineResult, check_discount, linear_model
 from pomdpjax.solvers.pbvi.buffers import VectorArchive
-from pomdpjax.solvers.pbvi.expansion import default_exploration, default_max_beliefs
+from pomdpjax.solvers.pbvi.expansion import (corner_rows, default_max_beliefs,
+                                             exploration_settings)
 from pomdpjax.solvers.pbvi.structure import observations_per_state
 
 __all__ = ["HostModel", "host_model", "host_fits", "pbvi_host", "HOST_MAX_ELEMENTS",
@@ -570,16 +571,7 @@ def initial_beliefs(m: HostModel, max_beliefs: int, root_children: bool,
         kids = po / np.maximum(p_o, 1e-300)[..., None]
         keep = (p_o > 0) & (m.live(kids).sum(axis=-1) > 1e-6)
         rows.append(kids[keep])
-    if corner_beliefs is None:
-        corner_beliefs = 2 * live.size <= max_beliefs
-    if corner_beliefs:
-        if live.size + 1 > max_beliefs:
-            raise ValueError(f"corner_beliefs=True needs max_beliefs of at least "
-                             f"{live.size + 1} (b0 and a point mass per live state), "
-                             f"got {max_beliefs}")
-        eye = np.zeros((live.size, S))
-        eye[np.arange(live.size), live] = 1.0
-        rows.append(eye)
+    rows += corner_rows(live, S, max_beliefs, corner_beliefs)
     return np.concatenate(rows) if rows else np.zeros((0, S))
 
 
@@ -603,15 +595,8 @@ class HostRun:
         self.m = m = host_model(model)
         A, O, S = m.shape
         obs_k = observations_per_state(linear_model(model))
-        traj_default, p_default, spe_default, horizons = default_exploration(obs_k)
-        if depth is None:
-            depth = int(min(100, max(1, round(horizons / (1.0 - m.gamma)))))
-        if int(depth) <= 0:
-            raise ValueError(f"depth must be a positive integer, got {depth}")
-        self.depth = int(depth)
-        self.num_trajectories = int(traj_default if num_trajectories is None
-                                    else num_trajectories)
-        self.p_upper = min(p_default, 1.0 - eps_random) if p_upper is None else p_upper
+        self.depth, self.num_trajectories, self.p_upper, spe_default = exploration_settings(
+            obs_k, m.gamma, depth, num_trajectories, p_upper, eps_random)
         self.eps_random, self.tl, self.batch = eps_random, time_limit, int(batch)
         self.trajectory_backups, self.keep_all = trajectory_backups, keep_all_vectors
         self.upper_share, self.n_up = upper_share, int(upper_trajectories)
