@@ -45,6 +45,7 @@ map (``obstacles`` is an array leaf, so a batch of maps is a ``vmap`` over model
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, Sequence
 
@@ -53,6 +54,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax import sampling
+from pomdpjax.envs._mdp_tables import table_leaf, table_policy
 from pomdpjax.models.protocol import POMDP, check_action, is_concrete
 from pomdpjax.pytree import pytree_dataclass, static_field
 
@@ -398,26 +400,20 @@ def mdp_values(model: LaserTag, q: jax.Array | None = None) -> jax.Array:
     return jnp.max(q, axis=-1)
 
 
+def _lookup(model: LaserTag, table: jax.Array, state: LaserTagState) -> jax.Array:
+    return table[_cell_index(model, state.robot), _cell_index(model, state.opponent)]
+
+
 def mdp_leaf(model: LaserTag, q: jax.Array | None = None):
     """``(state, steps_left) -> float32``: the MDP value of ``state`` (0 when
     terminal; ``steps_left`` is ignored, as POMCPOW.jl's ``FOValue``), for the
     widening solvers' ``leaf_value`` setting."""
-    v = mdp_values(model, q)
-
-    def leaf(state: LaserTagState, steps_left: jax.Array) -> jax.Array:
-        del steps_left
-        val = v[_cell_index(model, state.robot), _cell_index(model, state.opponent)]
-        return jnp.where(state.terminal, 0.0, val).astype(jnp.float32)
-    return leaf
+    return table_leaf(mdp_values(model, q), functools.partial(_lookup, model),
+                      lambda state: state.terminal)
 
 
 def mdp_policy(model: LaserTag, q: jax.Array | None = None):
     """``(key, state) -> int32 action``: greedy on the MDP's Q (the QMDP policy on a
     known state; ties to the lowest action; ``key`` unused), for ``rollout_policy``."""
     q = mdp_q_values(model) if q is None else jnp.asarray(q, jnp.float32)
-    greedy = jnp.argmax(q, axis=-1).astype(jnp.int32)
-
-    def policy(key: jax.Array, state: LaserTagState) -> jax.Array:
-        del key
-        return greedy[_cell_index(model, state.robot), _cell_index(model, state.opponent)]
-    return policy
+    return table_policy(q, functools.partial(_lookup, model))

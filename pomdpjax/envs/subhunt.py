@@ -43,10 +43,13 @@ probability about 2^-32).
 """
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pomdpjax.envs._mdp_tables import table_leaf, table_policy
 from pomdpjax.models.protocol import POMDP, check_action, is_concrete
 from pomdpjax.models.specs import Box
 from pomdpjax.pytree import pytree_dataclass, static_field
@@ -401,22 +404,12 @@ def mdp_leaf(model: SubHunt, q: jax.Array | None = None):
     """``(state, steps_left) -> float32``: the MDP value of ``state`` (0 when
     terminal; ``steps_left`` ignored, as POMCPOW.jl's ``FOValue``), for the widening
     solvers' ``leaf_value`` setting."""
-    v = mdp_values(model, q)
-
-    def leaf(state: SubState, steps_left: jax.Array) -> jax.Array:
-        del steps_left
-        return jnp.where(model.is_terminal(state), 0.0, _lookup(model, v, state)).astype(
-            jnp.float32)
-    return leaf
+    return table_leaf(mdp_values(model, q), functools.partial(_lookup, model),
+                      model.is_terminal)
 
 
 def mdp_policy(model: SubHunt, q: jax.Array | None = None):
     """``(key, state) -> int32 action``: greedy on the MDP's Q (the QMDP policy on a
     known state; ties to the lowest action; ``key`` unused), for ``rollout_policy``."""
     q = mdp_q_values(model) if q is None else jnp.asarray(q, jnp.float32)
-    greedy = jnp.argmax(q, axis=-1).astype(jnp.int8)
-
-    def policy(key: jax.Array, state: SubState) -> jax.Array:
-        del key
-        return _lookup(model, greedy, state).astype(jnp.int32)
-    return policy
+    return table_policy(q, functools.partial(_lookup, model))
