@@ -29,6 +29,14 @@ SARSOP_LOWER = {"Tiger.pomdp": 19.3711, "Tiger.pomdpx": 19.3711, "Hallway.pomdp"
                 "RockSample_7_8.pomdpx": 21.1127}
 
 
+def _point_backup(model, beliefs, alphas, actions, *args, **kw):
+    """``kernels.point_backup`` as one compiled program (a fresh ``jit`` per call,
+    so settings monkeypatched before the call apply): called eagerly, it would
+    dispatch and compile op by op."""
+    return jax.jit(lambda b, al, ac: kernels.point_backup(model, b, al, ac, *args, **kw))(
+        beliefs, alphas, actions)
+
+
 @pytest.fixture(scope="module")
 def tiger():
     return pomdpjax.make("tiger").as_tabular()
@@ -439,8 +447,8 @@ def test_support_restricted_backup_is_exact():
     assert k <= 6
     sup = expansion.support_bucket(k, S)
     assert sup == 16
-    dense = kernels.point_backup(m, B, al, ac)
-    sparse = kernels.point_backup(m, B, al, ac, sup)
+    dense = _point_backup(m, B, al, ac)
+    sparse = _point_backup(m, B, al, ac, sup)
     for x, y in zip(dense, sparse):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
     # the whole sweep and the trajectory backup, which hold the transposed set
@@ -719,8 +727,8 @@ def test_observation_restricted_backup_is_exact():
     assert expansion.obs_bucket(np.array([7, 8]), nO) is None          # 8 > 12 / 2: dense
     for B in (narrow, wide):
         B = jnp.asarray(B)
-        dense = kernels.point_backup(m, B, al, ac)
-        few = kernels.point_backup(m, B, al, ac, obs_support=4)
+        dense = _point_backup(m, B, al, ac)
+        few = _point_backup(m, B, al, ac, obs_support=4)
         for x, y in zip(dense, few):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
     B = jnp.asarray(wide)
@@ -765,8 +773,8 @@ def test_vectors_built_from_each_states_observations_are_exact():
     al = jnp.asarray(rng.normal(size=(9, S)), jnp.float32)
     ac = jnp.asarray(rng.integers(0, 3, 9), jnp.int32)
     for obs_support in (None, 4):
-        full = kernels.point_backup(m, jnp.asarray(B), al, ac, obs_support=obs_support)
-        few = kernels.point_backup(m, jnp.asarray(B), al, ac, obs_support=obs_support, obs_per_state=2)
+        full = _point_backup(m, jnp.asarray(B), al, ac, obs_support=obs_support)
+        few = _point_backup(m, jnp.asarray(B), al, ac, obs_support=obs_support, obs_per_state=2)
         np.testing.assert_allclose(np.asarray(full[0]), np.asarray(few[0]), atol=1e-5)
         for x, y in zip(full[1:], few[1:]):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
@@ -793,8 +801,8 @@ def test_one_successor_support_counts_merged_states_once():
     B[3, 7] = 1.0
     al = jnp.asarray(rng.normal(size=(7, S)), jnp.float32)
     ac = jnp.asarray(rng.integers(0, A, 7), jnp.int32)
-    dense = kernels.point_backup(m, jnp.asarray(B), al, ac)
-    sparse = kernels.point_backup(m, jnp.asarray(B), al, ac, 16)
+    dense = _point_backup(m, jnp.asarray(B), al, ac)
+    sparse = _point_backup(m, jnp.asarray(B), al, ac, 16)
     for x, y in zip(dense, sparse):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
     # with predecessor lists the prediction is taken at the successors only
@@ -805,7 +813,7 @@ def test_one_successor_support_counts_merged_states_once():
     mp = structure.with_predecessor_lists(m)
     assert isinstance(mp, structure.Predecessors) and mp.prev_exact
     for obs_support in (None, nO):
-        got = kernels.point_backup(mp, jnp.asarray(B), al, ac, 16, obs_support=obs_support)
+        got = _point_backup(mp, jnp.asarray(B), al, ac, 16, obs_support=obs_support)
         for x, y in zip(dense, got):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
     T2 = T.copy()
@@ -820,9 +828,9 @@ def test_one_successor_support_counts_merged_states_once():
     mp2 = structure.with_predecessor_lists(m2)
     assert isinstance(mp2, structure.Predecessors) and not mp2.prev_exact
     al2 = jnp.where(jnp.asarray(term)[None], 0.0, al)
-    want = kernels.point_backup(m2, jnp.asarray(B), al2, ac)
+    want = _point_backup(m2, jnp.asarray(B), al2, ac)
     for obs_support in (None, nO):
-        got = kernels.point_backup(mp2, jnp.asarray(B), al2, ac, 16, obs_support=obs_support)
+        got = _point_backup(mp2, jnp.asarray(B), al2, ac, 16, obs_support=obs_support)
         for x, y in zip(want, got):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
 
@@ -1055,7 +1063,7 @@ def test_point_backup_matches_brute_force_with_terminal_states(vectorised, monke
     B = rng.dirichlet(np.ones(S), size=8)
     al = np.where(term, 0.0, rng.normal(size=(6, S)))       # vectors are 0 on terminal states
     ac = rng.integers(0, A, 6)
-    got = kernels.point_backup(m, jnp.asarray(B, jnp.float32), jnp.asarray(al, jnp.float32),
+    got = _point_backup(m, jnp.asarray(B, jnp.float32), jnp.asarray(al, jnp.float32),
                                  jnp.asarray(ac, jnp.int32))
     want = _brute_force_backup(T, Om, np.asarray(masked_reward(m)), term, gamma, B, al)
     np.testing.assert_allclose(np.asarray(got[0]), want[0], atol=1e-4)
@@ -1119,8 +1127,8 @@ def test_actions_with_the_same_transitions_share_their_prediction():
     al = jnp.asarray(rng.normal(size=(6, S)), jnp.float32)
     ac = jnp.asarray(rng.integers(0, A, 6), jnp.int32)
     for support in (None, 8):     # dense scoring, and on each belief's 8 largest entries
-        plain = kernels.point_backup(m, B, al, ac, support)
-        grouped = kernels.point_backup(m, B, al, ac, support, groups=groups)
+        plain = _point_backup(m, B, al, ac, support)
+        grouped = _point_backup(m, B, al, ac, support, groups=groups)
         for x, y in zip(plain, grouped):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
@@ -1145,8 +1153,8 @@ def test_rows_dot_loop_and_einsum_agree_with_numpy(monkeypatch):
         assert one.shape == (M, N)
         np.testing.assert_allclose(np.asarray(one), want[:, 0], rtol=1e-5, atol=1e-5)
     m, B, al, ac = _ring_problem(rng)
-    dense = kernels.point_backup(m, B, al, ac)
-    looped = kernels.point_backup(m, B, al, ac, 16)
+    dense = _point_backup(m, B, al, ac)
+    looped = _point_backup(m, B, al, ac, 16)
     for x, y in zip(dense, looped):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), atol=1e-5)
 
@@ -1177,10 +1185,10 @@ def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
     for support in (None, 8):
         monkeypatch.setattr(kernels, "vectorise_actions",
                             lambda *a, **k: orig(*a, **k, max_elements=limit))
-        grouped = kernels.point_backup(m, B, al, ac, support, groups=groups)
+        grouped = _point_backup(m, B, al, ac, support, groups=groups)
         monkeypatch.setattr(kernels, "vectorise_actions", lambda *a, **k: False)
-        looped = kernels.point_backup(m, B, al, ac, support, groups=groups)
-        plain = kernels.point_backup(m, B, al, ac, support)
+        looped = _point_backup(m, B, al, ac, support, groups=groups)
+        plain = _point_backup(m, B, al, ac, support)
         for x, y, z in zip(grouped, looped, plain):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-6)
             np.testing.assert_allclose(np.asarray(x), np.asarray(z), rtol=1e-6, atol=1e-6)
@@ -1193,7 +1201,7 @@ def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
             assert orig(m, 6, 7, support, groups, max_elements=small)
             monkeypatch.setattr(kernels, "vectorise_actions",
                                 lambda *a, **k: orig(*a, **k, max_elements=small))
-            batched = kernels.point_backup(m, B, al, ac, support, groups=groups)
+            batched = _point_backup(m, B, al, ac, support, groups=groups)
             for x, y in zip(grouped, batched):
                 np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
             monkeypatch.undo()
@@ -1207,9 +1215,9 @@ def test_backup_by_groups_matches_the_loop_over_actions(monkeypatch):
     g2 = pbvi_mod.transition_groups(m2)
     assert g2 == ((0, 2), (1,), (3,), (4,))
     zero = jnp.zeros((3, S), jnp.float32)
-    got = kernels.point_backup(m2, B, zero, ac[:3], None, groups=g2)
+    got = _point_backup(m2, B, zero, ac[:3], None, groups=g2)
     monkeypatch.setattr(kernels, "vectorise_actions", orig)
-    want = kernels.point_backup(m2, B, zero, ac[:3], None)
+    want = _point_backup(m2, B, zero, ac[:3], None)
     np.testing.assert_array_equal(np.asarray(want[1]), 0)
     np.testing.assert_array_equal(np.asarray(got[1]), np.asarray(want[1]))
 
@@ -1262,7 +1270,7 @@ def test_live_predecessor_lists_serve_the_backups():
                                    np.asarray(kernels.predict_all(m, B, a))[:, :S - 1], atol=1e-6)
     al = jnp.asarray(np.where(term, 0.0, rng.normal(size=(9, S))), jnp.float32)
     ac = jnp.asarray(rng.integers(0, A, 9), jnp.int32)
-    for x, y in zip(kernels.point_backup(mp, B, al, ac), kernels.point_backup(m, B, al, ac)):
+    for x, y in zip(_point_backup(mp, B, al, ac), _point_backup(m, B, al, ac)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
 
 
