@@ -273,9 +273,12 @@ def test_occlusion_agent_sees_what_the_camera_sees(env):
                           jnp.zeros((env.scene.mj.nv,)), jnp.zeros((2,), bool))
         return env._observe_pose(env.data(r, voxels), voxels)[2]
 
-    want = np.asarray(jax.vmap(seen)(pos, d))                              # [384, 2]
-    view = lambda m: np.asarray(jax.vmap(lambda p, di: m.in_view(        # noqa: E731
-        search3d.Search3DRobot(p, di), voxels))(pos, d))
+    want = np.asarray(jax.jit(jax.vmap(seen))(pos, d))                     # [384, 2]
+    # one jitted program per model structure (the models are arguments): view(occ)
+    # and view(plain) compile once each instead of dispatching op by op
+    in_view = jax.jit(lambda m, p, di: jax.vmap(lambda p, di: m.in_view(
+        search3d.Search3DRobot(p, di), voxels))(p, di))
+    view = lambda m: np.asarray(in_view(m, pos, d))                        # noqa: E731
     np.testing.assert_array_equal(view(occ), want)
     # target 1 at (2, 0, 2) above the table: from (2, 0, 0) looking +z the top hides it
     row = (2 * 6 + 4)                                                      # voxel (2, 0, 0), +z
@@ -294,12 +297,14 @@ def test_view_blocked_replaces_the_obstacle_march_and_is_checked(env):
     world = search3d.Search3DWorld(4, ((3, 0, 0),), (0, 0, 0), ((1, 0, 0),))
     m = search3d.search3d_model(world)
     robot = search3d.Search3DRobot(jnp.asarray([0, 0, 0], jnp.int32), jnp.int32(0))
-    assert not bool(m.in_view(robot, jnp.int32(2)))                     # behind the obstacle
+    # jitted with the model as an argument: m2 and m3 share one program
+    in_view = jax.jit(lambda m, v: m.in_view(robot, v))
+    assert not bool(in_view(m, jnp.int32(2)))                           # behind the obstacle
     none = jnp.zeros((64, 64), bool)
     m2 = menv.dataclasses.replace(m, view_blocked=none)
-    assert bool(m2.in_view(robot, jnp.int32(2)))                        # the table rules
+    assert bool(in_view(m2, jnp.int32(2)))                              # the table rules
     m3 = menv.dataclasses.replace(m, view_blocked=none.at[0, 1].set(True))
-    assert not bool(m3.in_view(robot, jnp.int32(1))) and bool(m3.in_view(robot, jnp.int32(2)))
+    assert not bool(in_view(m3, jnp.int32(1))) and bool(in_view(m3, jnp.int32(2)))
     with pytest.raises(ValueError, match="view_blocked"):
         menv.dataclasses.replace(m, view_blocked=jnp.zeros((64, 63), bool))
     with pytest.raises(ValueError, match="view_blocked must be a bool"):

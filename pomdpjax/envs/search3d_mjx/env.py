@@ -249,9 +249,15 @@ class MjxSearch3D(POMDP):
 
     def transition(self, key: jax.Array, state: ObjectState, action: jax.Array) -> ObjectState:
         """Command the abstract model's next pose, execute it through physics, read
-        the pose reached; DETECT finds the unfound targets seen before the step."""
+        the pose reached; DETECT finds the unfound targets seen before the step.
+
+        Jitted (one traced program per scene and shapes): the physics is traced
+        once however often a step is traced (a single episode, a ``vmap``-ed batch,
+        ``eval_shape``), and an eager call does not dispatch op by op."""
         check_action(action, self.num_actions)
-        a = jnp.asarray(action, jnp.int32)
+        return _transition(self, key, state, jnp.asarray(action, jnp.int32))
+
+    def _transition(self, key: jax.Array, state: ObjectState, a: jax.Array) -> ObjectState:
         r = state.robot
         goal = self.abstract.robot_transition(key, Search3DRobot(r.pos, r.direction), a)
         voxels = state.objects.voxel
@@ -291,6 +297,7 @@ class MjxSearch3D(POMDP):
 
 
 _start_state = jax.jit(MjxSearch3D._start_state)
+_transition = jax.jit(MjxSearch3D._transition)
 
 
 def agent(env: MjxSearch3D, occlusion: bool = True) -> search3d.Search3DPOMDP:
