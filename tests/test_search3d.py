@@ -185,8 +185,8 @@ def test_factored_belief_equals_joint_bayes_n3_k2():
     v = int(states.voxel.shape[0])
     pairs = np.array(list(itertools.product(range(v), range(v))))
     joint = jax.tree_util.tree_map(lambda x: jnp.stack([x[pairs[:, 0]], x[pairs[:, 1]]], 1), states)
-    log_joint = np.asarray(jax.vmap(lambda o: m.init_log_prob(ObjectState(m.init_robot(), o)))(joint),
-                           np.float64)
+    log_joint = np.asarray(jax.jit(jax.vmap(lambda o: m.init_log_prob(
+        ObjectState(m.init_robot(), o))))(joint), np.float64)
 
     @jax.jit
     def successors(robot, a):
@@ -220,7 +220,8 @@ def test_obs_keys_are_exact():
     robot = s3.Search3DRobot(jax.random.randint(k[0], (n, 3), 0, 2), jax.random.randint(k[1], (n,), 0, 6))
     vox = jax.random.randint(k[2], (n, 2), -1, 2)
     found = jax.random.bernoulli(k[3], 0.5, (n, 2))
-    keys = np.asarray(jax.vmap(m.obs_key)(ObjectObservation(robot, s3.Search3DObjectObs(vox, found))))
+    keys = np.asarray(jax.jit(jax.vmap(m.obs_key))(
+        ObjectObservation(robot, s3.Search3DObjectObs(vox, found))))
     raw = np.concatenate([np.asarray(robot.pos), np.asarray(robot.direction)[:, None], np.asarray(vox),
                           np.asarray(found)], 1)
     assert keys.shape == (n, 3) and len({tuple(r) for r in keys}) == len({tuple(r) for r in raw}) > 100
@@ -357,19 +358,20 @@ def test_look_moves_table_honours_view_blocked():
     pose but one is valued at the Manhattan distance to that pose plus one LOOK."""
     n, c = 3, 27
     m = s3.search3d_model(world(n, [(2, 2, 2)], (0, 0, 0)), far=3.0)
-    plain = np.asarray(jax.jit(heuristic.look_moves_table)(m))
+    table = jax.jit(heuristic.look_moves_table)          # the model is an argument
+    plain = np.asarray(table(m))
     coords = np.array([[v % n, v // n % n, v // (n * n)] for v in range(c)], np.int32)
-    want = np.stack([np.asarray(heuristic.look_moves(m, jnp.asarray(p))) for p in coords])
+    moves = jax.jit(heuristic.look_moves)                  # one program for the 27 rows
+    want = np.stack([np.asarray(moves(m, jnp.asarray(p))) for p in coords])
     np.testing.assert_array_equal(plain, want)
     clear = dataclasses.replace(m, view_blocked=jnp.zeros((c, c), bool))
-    np.testing.assert_array_equal(np.asarray(heuristic.look_moves_table(clear)), want)
+    np.testing.assert_array_equal(np.asarray(table(clear)), want)
     target, only = m.world.index((1, 1, 2)), m.world.index((1, 1, 0))   # seen from below only
     blocked = np.ones((c, c), bool)
     blocked[:, :] = False
     blocked[:, target] = True
     blocked[only, target] = False
-    got = np.asarray(heuristic.look_moves_table(dataclasses.replace(
-        m, view_blocked=jnp.asarray(blocked))))
+    got = np.asarray(table(dataclasses.replace(m, view_blocked=jnp.asarray(blocked))))
     np.testing.assert_array_equal(got[:, target], np.abs(coords - coords[only]).sum(1) + 1)
     others = np.arange(c) != target
     np.testing.assert_array_equal(got[:, others], want[:, others])
@@ -382,7 +384,7 @@ def test_heuristic_value_hand_case_and_distance():
     value = jax.jit(lambda s: heuristic.heuristic_value(m, s))
     s = s3.true_state(m)
     np.testing.assert_allclose(float(value(s)), 1000.0 * 0.99 - 1.0, rtol=1e-6)
-    now = heuristic.heuristic_value(m, s, look_first=False)
+    now = jax.jit(lambda s: heuristic.heuristic_value(m, s, look_first=False))(s)
     np.testing.assert_allclose(float(now), 1000.0, rtol=1e-6)
     vals = [float(value(ObjectState(s3.Search3DRobot(jnp.array([0, 1, z], jnp.int32), jnp.int32(0)),
                                     s.objects))) for z in (1, 2, 3)]       # 0, 1, 2 moves off
@@ -391,7 +393,8 @@ def test_heuristic_value_hand_case_and_distance():
     assert float(value(ObjectState(far_away, s.objects))) < float(value(s))
     found = ObjectState(s.robot, s3.Search3DObject(s.objects.voxel, jnp.array([True])))
     assert float(value(found)) == 0.0
-    short = heuristic.heuristic_value(m, s, jnp.int32(1), horizon="steps_left")
+    short = jax.jit(lambda s, t: heuristic.heuristic_value(m, s, t, horizon="steps_left"))(
+        s, jnp.int32(1))
     assert float(short) == 0.0                 # the detection (step 1) is past a 1-step horizon
     batch = jax.vmap(value)(jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), s))
     assert batch.shape == (2,)
@@ -406,22 +409,26 @@ def test_coverage_value_one_voxel_belief_and_distance():
     marg = jnp.zeros((1, 64)).at[0, v].set(1.0)
     s = s3.true_state(m)
     none = jnp.zeros((64,), bool)
-    known = heuristic.coverage_value(m, marg, s, none, known=jnp.array([True]))
+    # every call below is jitted (one program each): eagerly, the per-voxel vmaps
+    # would dispatch, and compile, op by op
+    known = jax.jit(lambda s, viewed: heuristic.coverage_value(
+        m, marg, s, viewed, known=jnp.array([True])))(s, none)
     np.testing.assert_allclose(float(known), 1000.0 * 0.99 ** 2, rtol=1e-5)   # 1 move + look
     f = jax.jit(lambda s, viewed: heuristic.coverage_value(m, marg, s, viewed))
     assert float(f(s, none)) < float(known)
-    assert np.asarray(heuristic.look_moves(m, s.robot.pos))[v] == 2
+    assert np.asarray(jax.jit(heuristic.look_moves)(m, s.robot.pos))[v] == 2
     vals = [float(f(ObjectState(s3.Search3DRobot(jnp.array([x, 3, 3], jnp.int32), jnp.int32(0)),
                                 s.objects), none)) for x in (3, 2, 1, 0)]
     assert all(a > b for a, b in zip(vals, vals[1:]))                  # further: smaller
     uniform = jnp.ones((1, 64))
     g = jax.jit(lambda s, viewed: heuristic.coverage_value(m, uniform, s, viewed))
-    seen = m.view_mask(s.robot)
+    seen = view_fn(m, s.robot)
     assert float(g(s, seen)) > float(g(s, none))       # fewer voxels left to cover: sooner
-    tracked = heuristic.ViewTracking(m, heuristic.view_table(m))
+    table = jax.jit(heuristic.view_table)(m)
+    tracked = heuristic.ViewTracking(m, table)
     out = jax.jit(tracked.step)(jax.random.key(0), tracked.wrap(s), jnp.int32(LOOK_PX))
     np.testing.assert_array_equal(np.asarray(out.next_state.viewed), np.asarray(seen))
-    assert np.asarray(heuristic.view_table(m)).shape == (6 * 64, 64)
+    assert np.asarray(table).shape == (6 * 64, 64)
 
 
 def test_coverage_pouct_finds_both_targets_and_errors():
