@@ -156,13 +156,16 @@ def test_vmap_over_beliefs_and_keys_equals_loop(small_plan):
     beliefs = jax.vmap(lambda p: Histogram(p, jnp.arange(2, dtype=jnp.int32), jnp.zeros(())))(probs)
     ks = keys(3, 9)
     a_b, _, i_b = jax.jit(jax.vmap(lambda k, b: planner.plan(k, model, b, ())))(ks, beliefs)
+    # rows sliced on the host (eager slices compile one by one)
+    a_b, i_b = np.asarray(a_b), jax.tree_util.tree_map(np.asarray, i_b)
     for i in range(3):
-        b = jax.tree_util.tree_map(lambda x: x[i], beliefs)
+        b = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[i]), beliefs)
         a, _, info = plan(ks[i], b)
         assert int(a) == int(a_b[i])
         np.testing.assert_array_equal(info["visit_counts"], i_b["visit_counts"][i])
         np.testing.assert_allclose(info["q_values"], i_b["q_values"][i], rtol=1e-5, atol=1e-4)
-        np.testing.assert_array_equal(info["tree"].children, i_b["tree"].children[i])
+        np.testing.assert_array_equal(jax.tree_util.tree_map(np.asarray, info["tree"]).children,
+                                      i_b["tree"].children[i])
 
 
 def test_info_contract(small_plan):
@@ -307,20 +310,37 @@ def test_uniform_legal_action_is_uniform_over_legal():
     assert counts[0] == counts[3] == 0
     np.testing.assert_allclose(counts[[1, 2, 4]] / 6000, 1 / 3, atol=0.03)
     one = jnp.array([False, False, True])
-    assert np.all(np.asarray(jax.vmap(lambda k: uniform_legal_action(k, one))(keys(50))) == 2)
+    assert np.all(np.asarray(jax.jit(jax.vmap(lambda k: uniform_legal_action(k, one)))(keys(50))) == 2)
 
 
-@pytest.mark.parametrize("depth", [1, 2, 3, 4, 7, 8, 10, 30, 31, 32, 33, 100])
-@pytest.mark.parametrize("gamma", [0.95, 0.5, 1.0])
-def test_returns_to_go_equals_the_recurrence(depth, gamma):
+_DEPTHS = (1, 2, 3, 4, 7, 8, 10, 30, 31, 32, 33, 100)
+_GAMMAS = (0.95, 0.5, 1.0)
+
+
+def _rewards(depth):
+    return np.random.default_rng(depth).normal(size=depth + 1).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=None)
+def _all_returns_to_go():
+    """``_returns_to_go`` of every (depth, gamma) case below, from one compiled
+    program (eager calls compile op by op, for every depth)."""
     from pomdpjax.solvers.tree import _returns_to_go
 
-    r = np.random.default_rng(depth).normal(size=depth + 1).astype(np.float32)
+    run = jax.jit(lambda rs: [[_returns_to_go(r, g) for g in _GAMMAS] for r in rs])
+    out = run([jnp.asarray(_rewards(d)) for d in _DEPTHS])
+    return {(d, g): np.asarray(out[i][j]) for i, d in enumerate(_DEPTHS) for j, g in enumerate(_GAMMAS)}
+
+
+@pytest.mark.parametrize("depth", _DEPTHS)
+@pytest.mark.parametrize("gamma", _GAMMAS)
+def test_returns_to_go_equals_the_recurrence(depth, gamma):
+    r = _rewards(depth)
     want, g = np.zeros(depth), float(r[depth])
     for t in range(depth - 1, -1, -1):      # G_t = r_t + gamma G_(t+1), float64
         g = float(r[t]) + gamma * g
         want[t] = g
-    got = np.asarray(_returns_to_go(jnp.asarray(r), gamma))
+    got = _all_returns_to_go()[(depth, gamma)]
     assert got.shape == (depth,)
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-4)
 
@@ -353,11 +373,16 @@ def test_reroot_keeps_exactly_the_subtree():
     b = Histogram.from_model(model)
     cfg = TreeSearchConfig(num_sims=300, max_depth=6, exploration_const=50.0, reuse_tree=True)
     assert cfg.capacity == 601
-    tree = init_tree(cfg, model, b.sample(jax.random.key(0)))
-    tree = run_simulations(cfg, model, tree, jax.random.key(1), b.sample, 0, cfg.num_sims)
+    # one compiled program each for the search and the two re-rootings (eager
+    # calls would compile op by op)
+    search = jax.jit(lambda k0, k1: run_simulations(
+        cfg, model, init_tree(cfg, model, b.sample(k0)), k1, b.sample, 0, cfg.num_sims))
+    tree = search(jax.random.key(0), jax.random.key(1))
+    reroot_all = jax.jit(reroot)
+    reroot_few = jax.jit(functools.partial(reroot, max_keep=5))
     old = _subtree(tree, 0)
     for (a, o), sub in old["kids"].items():
-        new, found = jax.jit(reroot)(tree, a, o)
+        new, found = reroot_all(tree, a, o)
         assert bool(found)
         assert _subtree(new, 0) == sub
         m = int(new.num_nodes)
@@ -369,13 +394,13 @@ def test_reroot_keeps_exactly_the_subtree():
         d = np.asarray(new.node_depth)
         np.testing.assert_array_equal(d[1:m], d[par[1:m]] + 1)
         # at most max_keep nodes: an index-order prefix, still a consistent tree
-        small, _ = reroot(tree, a, o, max_keep=5)
+        small, _ = reroot_few(tree, a, o)
         k = int(small.num_nodes)
         assert k == min(5, m)
         ch = np.asarray(small.children)
         assert np.all(ch[:k] < k) and np.all(ch[k:] == -1)
         np.testing.assert_array_equal(np.asarray(small.node_visits)[:k], np.asarray(new.node_visits)[:k])
-    _, found = reroot(tree, OPEN_LEFT, 7)          # an observation key never seen
+    _, found = reroot_all(tree, OPEN_LEFT, 7)      # an observation key never seen
     assert not bool(found)
 
 
@@ -389,14 +414,15 @@ def test_reuse_tree_plans_on_the_kept_subtree():
     planner = pouct(num_sims=200, max_depth=6, exploration_const=50.0, reuse_tree=True)
     st = planner.init(jax.random.key(0), model, b0)
     assert not bool(st.valid)
-    a, st, info = jax.jit(planner.plan)(jax.random.key(1), model, b0, st)
+    plan = jax.jit(planner.plan)         # one program for both searches
+    a, st, info = plan(jax.random.key(1), model, b0, st)
     assert int(info["num_sims"]) == 200
     tree = info["tree"]
     o = 0
     kid = _subtree(tree, 0)["kids"][(int(a), o)]
-    b1, st1 = planner.update(jax.random.key(2), model, b0, st, a, jnp.int32(o))
+    b1, st1 = jax.jit(planner.update)(jax.random.key(2), model, b0, st, a, jnp.int32(o))
     assert bool(st1.valid) and int(st1.tree.node_visits[0]) == kid["visits"]
-    _, _, info1 = planner.plan(jax.random.key(3), model, b1, st1)
+    _, _, info1 = plan(jax.random.key(3), model, b1, st1)
     assert int(info1["tree"].node_visits[0]) == kid["visits"] + 200
     assert int(info1["num_sims"]) == 200
     # same key, same episode; the runner carries the kept tree
@@ -429,9 +455,9 @@ def test_exact_leaf_value_gives_the_enumerated_root_q_at_depth_one():
     leaf = value_leaf(lambda s, steps: v[steps, s])
     cfg = TreeSearchConfig(num_sims=30, max_depth=3, exploration_const=1e5, max_nodes=1)
     planner = pouct_from_config(cfg, leaf=leaf)
+    plan = jax.jit(lambda k, b: planner.plan(k, make_tiger(), b, ()))    # one program, two beliefs
     for probs in ([1.0, 0.0], [0.0, 1.0]):
-        _, _, info = jax.jit(lambda k, b: planner.plan(k, make_tiger(), b, ()))(
-            jax.random.key(0), Histogram.create(probs))
+        _, _, info = plan(jax.random.key(0), Histogram.create(probs))
         np.testing.assert_array_equal(info["visit_counts"], [10, 10, 10])
         np.testing.assert_allclose(info["q_values"], exact_q(probs, 3, tail="uniform"),
                                    rtol=1e-5, atol=1e-4)
