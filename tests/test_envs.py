@@ -76,6 +76,17 @@ class Compiled:
 
         self.single = jax.jit(episode)
         self.batched = jax.jit(jax.vmap(episode))
+        self.keys = jax.random.split(jax.random.key(7), BATCH)
+        self._episodes = None
+
+    @property
+    def episodes(self):
+        """``batched(keys)``, run once and shared by the tests that read it (a
+        particle belief's episodes take seconds to run on the suite's unoptimised
+        programs)."""
+        if self._episodes is None:
+            self._episodes = self.batched(self.keys)
+        return self._episodes
 
 
 _CACHE: dict[str, Compiled] = {}
@@ -96,8 +107,7 @@ def test_registry_lists_every_domain():
 
 # ----- conformance -----------------------------------------------------------------
 def test_episode_single_equals_batched_and_is_deterministic(env):
-    keys = jax.random.split(jax.random.key(7), BATCH)
-    batch = env.batched(keys)
+    keys, batch = env.keys, env.episodes
     for i in (0, BATCH - 1):
         one = env.single(keys[i])
         again = env.single(keys[i])
@@ -119,7 +129,7 @@ def test_episode_single_equals_batched_and_is_deterministic(env):
 def test_terminal_handling(env):
     """Once an episode stops being active it stays inactive with zero rewards; an
     episode ends early only when it reached a terminal state."""
-    ep = env.batched(jax.random.split(jax.random.key(3), BATCH))
+    ep = env.episodes
     active = np.asarray(ep.active)
     rewards = np.asarray(ep.rewards)
     assert np.all(np.diff(active.astype(int), axis=1) <= 0)
