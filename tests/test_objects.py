@@ -108,14 +108,21 @@ def _joint_posterior(actions, observations):
     return joint
 
 
+# The model is an argument of these jitted steps: every test's LookGrid() shares one
+# program each (eager, the steps and updates would dispatch op by op).
+_step = jax.jit(lambda m, k, s, a: m.step(k, s, a))
+_update = jax.jit(lambda m, b, a, o: b.update(None, m, a, o))
+_pupdate = jax.jit(lambda m, p, k, a, o: p.update(k, m, a, o))
+
+
 def _play(model, key, actions):
     """A true episode: (observations per step, the final histogram belief)."""
     state = ObjectState(jnp.int32(0), jnp.asarray([4, 8], jnp.int32))
     belief = ObjectHistograms.from_model(model)
     obs = []
     for t, a in enumerate(actions):
-        out = model.step(jax.random.fold_in(key, t), state, jnp.int32(a))
-        belief = belief.update(None, model, jnp.int32(a), out.observation)
+        out = _step(model, jax.random.fold_in(key, t), state, jnp.int32(a))
+        belief = _update(model, belief, jnp.int32(a), out.observation)
         state = out.next_state
         obs.append(tuple(int(v) for v in out.observation.objects))
     return obs, belief
@@ -136,7 +143,7 @@ def test_impossible_observation_keeps_prediction_not_nan():
     model = LookGrid()
     b = ObjectHistograms.from_model(model)
     z = ObjectObservation(jnp.int32(0), jnp.asarray([3, -1], jnp.int32))   # a cell without Look
-    b2 = b.update(None, model, jnp.int32(RIGHT), z)
+    b2 = _update(model, b, jnp.int32(RIGHT), z)
     assert np.isneginf(np.asarray(b2.log_evidence[0])) and np.isfinite(b2.log_evidence[1])
     assert np.all(np.isfinite(np.asarray(b2.probs)))
 
@@ -145,7 +152,7 @@ def test_sample_draws_objects_independently():
     model = LookGrid()
     probs = jnp.zeros((2, CELLS)).at[0, 2].set(0.5).at[0, 7].set(0.5).at[1, 5].set(1.0)
     b = ObjectHistograms.create(jnp.int32(0), probs, model.enumerate_object_states())
-    draws = jax.vmap(b.sample)(jax.random.split(jax.random.key(0), 4000)).objects
+    draws = jax.jit(jax.vmap(b.sample))(jax.random.split(jax.random.key(0), 4000)).objects
     assert set(np.unique(draws[:, 0]).tolist()) == {2, 7} and np.all(draws[:, 1] == 5)
     assert abs(float(np.mean(draws[:, 0] == 2)) - 0.5) < 0.03
 
@@ -159,8 +166,8 @@ def test_particles_track_the_histogram():
     for t, (a, z) in enumerate(zip(actions, obs)):
         robot = model.robot_transition(None, robot, jnp.int32(a))
         o = ObjectObservation(robot, jnp.asarray(z, jnp.int32))
-        parts = parts.update(jax.random.key(10 + t), model, jnp.int32(a), o)
-    freq = jax.vmap(lambda p: jnp.bincount(p, length=CELLS) / p.shape[0])(parts.particles)
+        parts = _pupdate(model, parts, jax.random.key(10 + t), jnp.int32(a), o)
+    freq = jax.jit(jax.vmap(lambda p: jnp.bincount(p, length=CELLS) / p.shape[0]))(parts.particles)
     np.testing.assert_allclose(np.asarray(freq), np.asarray(hist.probs), atol=0.04)
     assert parts.particles.shape == (2, 4000) and np.all(np.isfinite(parts.log_evidence))
 
