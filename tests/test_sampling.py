@@ -10,6 +10,7 @@ from pomdpjax import sampling
 
 _draws = jax.jit(jax.vmap(sampling.categorical, in_axes=(0, None)))
 _picks = jax.jit(jax.vmap(sampling.pick, in_axes=(0, None)))
+_picks_rows = jax.jit(jax.vmap(sampling.pick))     # one mask per draw
 
 
 @settings(max_examples=25, deadline=None)
@@ -61,7 +62,7 @@ def test_pick_is_the_floor_u_count_th_true_entry(a, density, seed):
     for m, x in zip(masks, u):
         on = np.flatnonzero(m)
         want.append(0 if len(on) == 0 else on[min(int(np.floor(np.float32(x) * np.float32(len(on)))), len(on) - 1)])
-    got = np.asarray(jax.vmap(sampling.pick)(jnp.asarray(u), jnp.asarray(masks)))
+    got = np.asarray(_picks_rows(jnp.asarray(u), jnp.asarray(masks)))
     np.testing.assert_array_equal(got, want)
 
 
