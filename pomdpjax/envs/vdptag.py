@@ -38,6 +38,7 @@ clipped to ±2^30); the key is the scalar
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -48,7 +49,8 @@ from pomdpjax.models.protocol import POMDP, ContinuousActionsError, check_action
 from pomdpjax.models.specs import Box, Discrete
 from pomdpjax.pytree import pytree_dataclass, static_field
 
-__all__ = ["VDPTag", "VDPTagState", "make_vdptag", "vdp_dynamics", "barrier_stop", "to_next_ml"]
+__all__ = ["VDPTag", "VDPTagState", "make_vdptag", "vdp_dynamics", "barrier_stop", "to_next_ml",
+           "root_to_next_ml"]
 
 _LOG_SQRT_2PI = float(0.5 * np.log(2 * np.pi))
 _KEY_LIMIT = float(2 ** 30)
@@ -182,6 +184,12 @@ class VDPTag(POMDP):
         settings: ``{"rollout_policy": to_next_ml(self)}`` for ``pomcpow`` and
         ``pft``, ``{}`` for another solver."""
         return {"rollout_policy": to_next_ml(self)} if solver in ("pomcpow", "pft") else {}
+
+    def paper_root_action(self, solver: str):
+        """The POMCPOW paper's first root action of ``solver`` on this model:
+        :func:`root_to_next_ml` for ``pomcpow`` and ``pft`` (its
+        ``RootToNextMLFirst``), ``None`` for another solver."""
+        return root_to_next_ml(self) if solver in ("pomcpow", "pft") else None
 
     # ----- generative interface ------------------------------------------------------
     def init_state(self, key: jax.Array) -> VDPTagState:
@@ -318,3 +326,23 @@ def to_next_ml(model: VDPTag):
             return jnp.mod(i, n).astype(jnp.int32)
         return jnp.stack([angle, jnp.zeros_like(angle)]).astype(jnp.float32)
     return policy
+
+
+def root_to_next_ml(model: VDPTag):
+    """The POMCPOW paper's ``RootToNextMLFirst`` root action, ``(key, belief) ->
+    action``: :func:`to_next_ml` at the belief's mean state (the mean agent and
+    target positions of ``belief.states``, weighted by ``exp(belief.log_weights)``
+    where the belief has them; a belief without ``states``: one state drawn with
+    ``key``). For a widening search's ``root_action``."""
+    policy = to_next_ml(model)
+
+    def root_action(key: jax.Array, belief: Any) -> jax.Array:
+        states = getattr(belief, "states", None)
+        if states is None:
+            return policy(key, belief.sample(key))
+        log_w = getattr(belief, "log_weights", None)
+        n = jax.tree_util.tree_leaves(states)[0].shape[0]
+        w = jnp.full((n,), 1.0 / n, jnp.float32) if log_w is None else jax.nn.softmax(log_w)
+        mean = jax.tree_util.tree_map(lambda x: jnp.tensordot(w, x.astype(jnp.float32), 1), states)
+        return policy(key, mean)
+    return root_action

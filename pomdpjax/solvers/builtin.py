@@ -266,7 +266,11 @@ def _widening_settings(particles: int, particles_help: str) -> tuple:
                 cli=False, auto_doc="a rollout"),
         Setting("leaf", str, "paper", "paper: when neither leaf_value nor rollout_policy is "
                 "given, the model's paper_leaf(solver) where it has one (the POMCPOW paper's "
-                "leaf estimator); rollout: random rollouts", choices=("paper", "rollout")))
+                "leaf estimator); rollout: random rollouts", choices=("paper", "rollout")),
+        Setting("root_action", str, "paper", "paper: the model's paper_root_action(solver) "
+                "where it has one (VDP Tag: the first root action moves at the target's next "
+                "most likely position); none: the root's actions are widened as any node's",
+                choices=("paper", "none")))
 
 
 POMCPOW_SETTINGS = _widening_settings(32, "weighted particles kept per observation node")
@@ -298,7 +302,15 @@ def _widening_config(model, cfg, solver: str):
         alpha_action=cfg.alpha_action, k_observation=cfg.k_observation,
         alpha_observation=cfg.alpha_observation, action_widening=cfg.action_widening,
         num_particles=cfg.num_particles, max_actions=cfg.max_actions, max_obs=cfg.max_obs,
-        max_nodes=cfg.max_nodes, **_paper_leaf(model, cfg, solver))
+        max_nodes=cfg.max_nodes, root_action=_paper_root_action(model, cfg, solver),
+        **_paper_leaf(model, cfg, solver))
+
+
+def _paper_root_action(model, cfg, solver: str):
+    """With ``root_action='paper'``, the model's ``paper_root_action(solver)``
+    where it has one (VDP Tag), else ``None``."""
+    hook = getattr(model, "paper_root_action", None)
+    return hook(solver) if cfg.root_action == "paper" and hook is not None else None
 
 
 def _pomcpow(model, cfg):

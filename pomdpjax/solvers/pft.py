@@ -45,6 +45,7 @@ from pomdpjax.solvers.widening import (TimedWideningPlanner, widening_planner, W
                                        WideningTree, add_node, apply_path,
                                        check_widening_model, draw_log_weighted, empty_path,
                                        init_widening_tree, leaf_estimate, read_node,
+                                       seed_root_action,
                                        record_step, select_slot, widen_action, widen_limit)
 
 __all__ = ["pft", "pft_from_config", "pft_timed_from_config", "PftNodes", "simulate",
@@ -223,7 +224,8 @@ def run_simulations(cfg: WideningConfig, model: Any, tree: WideningTree, key: ja
 
 def start_tree(cfg: WideningConfig, model: Any, belief: Any, key: jax.Array) -> tuple:
     """``(tree, sims_key)``: the tree holding the root belief, ``m`` states drawn
-    from ``belief`` with equal weights."""
+    from ``belief`` with equal weights (the root's first action
+    ``cfg.root_action``'s where set: :func:`seed_root_action`)."""
     m, n = int(cfg.num_particles), cfg.capacity
     k_init, k_sims = jax.random.split(search_key(key))
     root = jax.vmap(belief.sample)(jax.random.split(k_init, m))
@@ -231,7 +233,8 @@ def start_tree(cfg: WideningConfig, model: Any, belief: Any, key: jax.Array) -> 
         lambda x: jnp.zeros((n,) + x.shape, x.dtype).at[0].set(x), root)
     log_w = jnp.full((n, m), -jnp.log(float(m)), jnp.float32)
     nodes = PftNodes(states, log_w, jnp.zeros((n,), jnp.float32))
-    return init_widening_tree(cfg, model, _take(root, 0), nodes), k_sims
+    tree = init_widening_tree(cfg, model, _take(root, 0), nodes)
+    return seed_root_action(cfg, model, tree, jax.random.fold_in(key, 1), belief), k_sims
 
 
 def search(cfg: WideningConfig, model: Any, belief: Any, key: jax.Array) -> WideningTree:

@@ -54,6 +54,7 @@ from pomdpjax.solvers.widening import (TimedWideningPlanner, widening_planner, W
                                        WideningTree, add_node, apply_path,
                                        check_widening_model, draw_log_weighted, empty_path,
                                        init_widening_tree, leaf_estimate, read_node,
+                                       seed_root_action,
                                        record_step, select_slot, widen_action, widen_limit)
 
 __all__ = ["pomcpow", "pomcpow_from_config", "pomcpow_timed_from_config", "PomcpowNodes",
@@ -264,11 +265,13 @@ def run_simulations(cfg: WideningConfig, model: Any, tree: WideningTree, key: ja
 
 
 def start_tree(cfg: WideningConfig, model: Any, belief: Any, key: jax.Array) -> tuple:
-    """``(tree, sims_key)``: the empty tree of a search from ``belief``."""
+    """``(tree, sims_key)``: the empty tree of a search from ``belief`` (the root's
+    first action ``cfg.root_action``'s where set: :func:`seed_root_action`)."""
     k_init, k_sims = jax.random.split(search_key(key))
     s0 = belief.sample(k_init)
     a0 = init_widening_tree(cfg, model, s0).actions[0, 0]
-    return init_widening_tree(cfg, model, s0, empty_nodes(cfg, model, s0, a0)), k_sims
+    tree = init_widening_tree(cfg, model, s0, empty_nodes(cfg, model, s0, a0))
+    return seed_root_action(cfg, model, tree, jax.random.fold_in(key, 1), belief), k_sims
 
 
 def search(cfg: WideningConfig, model: Any, belief: Any, key: jax.Array) -> WideningTree:

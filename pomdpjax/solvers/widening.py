@@ -34,6 +34,7 @@ import dataclasses
 import math
 from typing import Any, Callable
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -48,7 +49,7 @@ __all__ = ["widening_planner",
            "check_widening_model", "action_spec_of", "default_action", "widen_action",
            "select_slot", "best_slot", "widening_info", "rollout_any", "leaf_estimate",
            "draw_log_weighted", "tree_bound", "NodeView", "read_node", "empty_path",
-           "record_step", "apply_path", "add_node",
+           "record_step", "apply_path", "add_node", "seed_root_action",
            "TimedWideningPlanner",
            "TIMED_MAX_SIMS"]
 
@@ -104,6 +105,10 @@ class WideningConfig:
         -> float32``, a value estimate used instead (POMCPOW.jl's
         ``estimate_value``, e.g. the fully observable MDP's value); PFT-DPW averages
         it over the new node's particles by weight.
+      root_action: ``None``, or ``(key, belief) -> action``: the first action the
+        root holds, before any widening (POMCPOW.jl's ``next_action`` at a root
+        without children, e.g. VDP Tag's ``RootToNextMLFirst``); later actions
+        are widened as at any node. Used only where actions are widened.
     """
 
     num_sims: int
@@ -122,6 +127,7 @@ class WideningConfig:
     rollout_policy: Callable | None = None
     match_obs: bool = True
     leaf_value: Callable | None = None
+    root_action: Callable | None = None
 
     def __post_init__(self):
         _pos_int("num_sims", self.num_sims)
@@ -147,6 +153,8 @@ class WideningConfig:
             raise TypeError("rollout_policy must be a function (key, state) -> action")
         if self.leaf_value is not None and not callable(self.leaf_value):
             raise TypeError("leaf_value must be a function (state, steps_left) -> value")
+        if self.root_action is not None and not callable(self.root_action):
+            raise TypeError("root_action must be a function (key, belief) -> action")
 
     @property
     def capacity(self) -> int:
@@ -334,6 +342,20 @@ def init_widening_tree(cfg: WideningConfig, model: Any, root_state: Any,
         parent_slot=jnp.full((n,), -1, jnp.int32),
         num_nodes=jnp.ones((), jnp.int32), num_sims=z, node_overflow=z, obs_overflow=z,
         extra=extra)
+
+
+def seed_root_action(cfg: WideningConfig, model: Any, tree: WideningTree, key: jax.Array,
+                     belief: Any) -> WideningTree:
+    """``tree`` with ``cfg.root_action(key, belief)`` in the root's first action
+    slot (no visits yet, ``num_actions`` 1), where ``root_action`` is set and
+    actions are widened; else ``tree`` unchanged. Call it on an empty tree."""
+    if cfg.root_action is None or not cfg.widens_actions(model):
+        return tree
+    a = jnp.asarray(cfg.root_action(key, belief), tree.actions.dtype)
+    chex.assert_shape(a, tree.actions.shape[2:])
+    return dataclasses.replace(tree, actions=tree.actions.at[0, 0].set(a),
+                               stats=tree.stats.at[0, 0].set(0.0),
+                               num_actions=tree.num_actions.at[0].set(1))
 
 
 @pytree_dataclass

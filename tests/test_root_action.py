@@ -1,0 +1,77 @@
+"""The widening searches' first root action (``WideningConfig.root_action``) and VDP
+Tag's ``root_to_next_ml`` (the POMCPOW paper's ``RootToNextMLFirst``)."""
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pomdpjax as pj
+from pomdpjax.envs import vdptag
+from pomdpjax.solvers import make_solver
+from pomdpjax.solvers import pomcpow
+from pomdpjax.solvers.builtin import WIDENING_PAPER_SETTINGS
+from pomdpjax.solvers.widening import WideningConfig, tree_bound
+
+
+@pytest.fixture(scope="module")
+def tag():
+    model = pj.make("vdptag")
+    return model, pj.make_belief("vdptag", jax.random.key(0), model)
+
+
+def test_next_ml_root_action_by_hand(tag):
+    model, belief = tag
+    a = np.asarray(vdptag.root_to_next_ml(model)(jax.random.key(1), belief))
+    agent = np.asarray(belief.states.agent).mean(0)
+    target = np.asarray(belief.states.target, np.float64).mean(0)
+    h = float(model.dt)
+
+    def f(p):   # the Van der Pol flow, written out here
+        x, y = p
+        return np.array([float(model.mu) * (x - x ** 3 / 3 - y), x / float(model.mu)])
+
+    for _ in range(int(model.num_steps)):   # RK4, as VDPTag2.jl's next_ml_target
+        k1 = f(target)
+        k2 = f(target + h / 2 * k1)
+        k3 = f(target + h / 2 * k2)
+        k4 = f(target + h * k3)
+        target = target + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    d = target - agent
+    assert a[1] == 0.0                                       # it never looks
+    np.testing.assert_allclose(a[0], math.atan2(d[1], d[0]) % (2 * math.pi), atol=1e-4)
+
+
+@pytest.mark.parametrize("solver", ["pomcpow", "pft"])
+def test_the_root_holds_the_paper_action_first(tag, solver):
+    model, belief = tag
+    want = np.asarray(vdptag.root_to_next_ml(model)(jax.random.key(0), belief))
+    settings = {"num_sims": 24, "max_depth": 6, **WIDENING_PAPER_SETTINGS[solver]["vdptag"]}
+    # "none" (the root widened as any node) once, on POMCPOW: the same tree code
+    for root, first in (("paper", True),) + ((("none", False),) if solver == "pomcpow" else ()):
+        planner = make_solver(solver, model, {**settings, "root_action": root})
+        _, _, info = jax.jit(lambda k: planner.plan(k, model, belief, ()))(jax.random.key(5))
+        tree = info["tree"]
+        got = np.asarray(tree.actions[0, 0])
+        assert np.allclose(got, want, atol=1e-5) == first, (root, got, want)
+        visits = np.asarray(tree.stats[0, :, 0])
+        n_root, m = int(visits[-1]), int(tree.num_actions[0])
+        assert n_root == 24 and 1 <= m <= max(1, tree_bound(settings["k_action"],
+                                                            settings["alpha_action"], n_root))
+        if first:
+            assert visits[0] >= 1                            # the seeded action is searched
+
+
+def test_root_action_is_checked_and_ignored_without_action_widening():
+    with pytest.raises(TypeError, match="root_action"):
+        WideningConfig(num_sims=4, max_depth=2, root_action=3)
+    tiger = pj.make("tiger")
+    b0 = pj.make_belief("tiger", jax.random.key(0), tiger)
+    cfg = WideningConfig(num_sims=4, max_depth=2, root_action=lambda k, b: jnp.int32(2))
+    tree, _ = pomcpow.start_tree(cfg, tiger, b0, jax.random.key(0))
+    np.testing.assert_array_equal(np.asarray(tree.actions[0]), np.arange(3))   # every action, in order
+    with pytest.raises(Exception, match="root_action"):
+        make_solver("pomcpow", tiger, {"root_action": "first"})
