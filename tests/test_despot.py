@@ -119,7 +119,9 @@ def test_bounds_monotone_over_trials():
     tree = init(jax.random.key(7), _belief())
     lows, highs = [], []
     for _ in range(12):
-        tree = trials(tree, tree.num_trials + 1)
+        # a Python int, as the other tests pass: the same compiled trials (a traced
+        # int32 array would compile them again)
+        tree = trials(tree, int(tree.num_trials) + 1)
         lows.append(float(tree.lower[0]))
         highs.append(float(tree.upper[0]))
     assert all(b >= a for a, b in zip(lows, lows[1:]))
@@ -163,7 +165,8 @@ def test_vmap_equals_loop():
     batched = jax.jit(jax.vmap(lambda k: trials(init(k, b), 8)))(keys)
     for i in range(len(keys)):
         one = trials(init(keys[i], b), 8)
-        for x, y in zip(_leaves(jax.tree_util.tree_map(lambda v: v[i], batched)), _leaves(one)):
+        # row i of each batched leaf, sliced on the host (eager slices compile one by one)
+        for x, y in zip([v[i] for v in _leaves(batched)], _leaves(one)):
             np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-4)
 
 

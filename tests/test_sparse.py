@@ -224,10 +224,16 @@ def test_tabulate_sparse_equals_the_dense_export(name):
     # each listed successor is the one transition_log_prob gives probability one
     states = m.enumerate_states()
     s = jax.tree_util.tree_map(lambda x: x[::7], states)
-    for a in range(m.num_actions):
-        nxt, p = jax.vmap(lambda st: m.transition_support(st, jnp.int32(a)))(s)
+
+    @jax.jit            # one program for every action (eager calls compile op by op)
+    def support(s, a):
+        nxt, p = jax.vmap(lambda st: m.transition_support(st, a))(s)
         lp = jax.vmap(lambda n, st: m.transition_log_prob(
-            jax.tree_util.tree_map(lambda x: x[0], n), st, jnp.int32(a)))(nxt, s)
+            jax.tree_util.tree_map(lambda x: x[0], n), st, a))(nxt, s)
+        return lp, p
+
+    for a in range(m.num_actions):
+        lp, p = support(s, jnp.int32(a))
         np.testing.assert_array_equal(np.asarray(lp), 0.0)
         np.testing.assert_array_equal(np.asarray(p), 1.0)
 
