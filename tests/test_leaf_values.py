@@ -87,10 +87,13 @@ def test_lasertag_bellman_and_hand_case(laser):
     same = lt.LaserTagState(jnp.asarray([5, 3]), jnp.asarray([5, 3]), jnp.asarray(False))
     i = 3 * 11 + 5
     assert float(q[i, i, lt.TAG]) == pytest.approx(10.0)
-    assert float(lt.mdp_leaf(model, q)(same, 3)) == pytest.approx(10.0)
-    assert int(lt.mdp_policy(model, q)(jax.random.key(0), same)) == lt.TAG
+    # compiled once each, the table an argument (eager calls compile op by op)
+    leaf = jax.jit(lambda q, s, n: lt.mdp_leaf(model, q)(s, n))
+    assert float(leaf(q, same, 3)) == pytest.approx(10.0)
+    assert int(jax.jit(lambda q, k, s: lt.mdp_policy(model, q)(k, s))(
+        q, jax.random.key(0), same)) == lt.TAG
     done = lt.LaserTagState(same.robot, same.opponent, jnp.asarray(True))
-    assert float(lt.mdp_leaf(model, q)(done, 3)) == 0.0
+    assert float(leaf(q, done, 3)) == 0.0
     # elsewhere TAG is worse than some move (it costs 10, a move 1)
     assert np.all(np.asarray(q)[r, o, lt.TAG][r != o] < np.asarray(q)[r, o, :4].max(-1)[r != o])
 
@@ -117,13 +120,15 @@ def test_subhunt_bellman_and_hand_case(sub):
     _check_bellman(np.asarray(q)[idx(own), idx(target), goal, aware.astype(int)], mean, se)
     # hand cases: the target one step from its north edge, so every move ends it
     near, far = [5, 18], [15, 4]
-    assert float(leaf(_sub_state(near, [5, 19], sh.NORTH, False), 0)) == pytest.approx(100.0)
-    assert float(leaf(_sub_state(near, [5, 19], sh.NORTH, True), 0)) == pytest.approx(60.0)
-    assert float(leaf(_sub_state(far, [5, 19], sh.NORTH, False), 0)) == pytest.approx(0.0)
-    pol = sh.mdp_policy(model, q)
-    assert int(pol(jax.random.key(0), _sub_state(near, [5, 19], sh.NORTH, False))) == sh.ENGAGE
+    # compiled once each, the table an argument (eager calls compile op by op)
+    leaf_at = jax.jit(lambda q, s, n: sh.mdp_leaf(model, q)(s, n))
+    assert float(leaf_at(q, _sub_state(near, [5, 19], sh.NORTH, False), 0)) == pytest.approx(100.0)
+    assert float(leaf_at(q, _sub_state(near, [5, 19], sh.NORTH, True), 0)) == pytest.approx(60.0)
+    assert float(leaf_at(q, _sub_state(far, [5, 19], sh.NORTH, False), 0)) == pytest.approx(0.0)
+    pol = jax.jit(lambda q, k, s: sh.mdp_policy(model, q)(k, s))
+    assert int(pol(q, jax.random.key(0), _sub_state(near, [5, 19], sh.NORTH, False))) == sh.ENGAGE
     # on the goal edge (terminal) the value is 0
-    assert float(leaf(_sub_state(near, [5, 20], sh.NORTH, False), 0)) == 0.0
+    assert float(leaf_at(q, _sub_state(near, [5, 20], sh.NORTH, False), 0)) == 0.0
 
 
 def _returns(model, greedy, key, episodes, steps):
@@ -161,9 +166,13 @@ def test_greedy_policy_attains_v_and_beats_random(name, laser, sub):
     se = math.sqrt(greedy.var(ddof=1) / n + rand.var(ddof=1) / n)
     assert greedy.mean() > rand.mean() + 5 * se
     # V(s0) averaged over the same initial states (split as _returns does)
-    s0 = jax.vmap(lambda k: model.init_state(jax.random.split(k)[0]))(
-        jax.random.split(key, n))
-    v0 = np.asarray(jax.vmap(lambda s: mod.mdp_leaf(model, q)(s, 1))(s0), np.float64)
+    # (one compiled program, the table an argument: eager calls compile op by op)
+    @jax.jit
+    def v_init(q, keys):
+        s0 = jax.vmap(lambda k: model.init_state(jax.random.split(k)[0]))(keys)
+        return jax.vmap(lambda s: mod.mdp_leaf(model, q)(s, 1))(s0)
+
+    v0 = np.asarray(v_init(q, jax.random.split(key, n)), np.float64)
     tail = 20.0 * 0.95 ** steps if name == "lasertag" else 0.0       # the cut-off horizon
     assert abs(greedy.mean() - v0.mean()) <= 5 * greedy.std(ddof=1) / math.sqrt(n) + tail + 1e-3
 
