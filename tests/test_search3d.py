@@ -62,7 +62,8 @@ def test_grazing_a_corner_does_not_occlude():
 
 def _pyramid_inside(p, d, fov, near, far):
     """Independent float64 frustum: mos3d-style planes from the corners of the near and
-    far rectangles (camera at the origin), a point inside when behind all six."""
+    far rectangles (camera at the origin), a point inside when behind all six.
+    ``p``: one point [3] or many [m, 3] (NumPy, the planes built once)."""
     axis = camera.DIRECTIONS[d].astype(float)
     u, v = np.eye(3)[[i for i in range(3) if axis[i] == 0]]
     t = np.tan(np.radians(fov) / 2)
@@ -74,6 +75,7 @@ def _pyramid_inside(p, d, fov, near, far):
         b = corners[(far, su or -1, sv or -1)]
         faces.append((a, b, "apex"))
     centre = (near + far) / 2 * axis
+    inside = np.ones(np.shape(p)[:-1], bool)
     for f in faces:
         if f[2] == "apex":
             a, b, c = f[0], f[1], np.zeros(3)
@@ -81,9 +83,8 @@ def _pyramid_inside(p, d, fov, near, far):
             a, b, c = (corners[k] for k in f)
         nrm = np.cross(b - a, c - a)
         nrm = nrm if np.dot(centre - a, nrm) < 0 else -nrm     # pointing out of the frustum
-        if np.dot(np.asarray(p, float) - a, nrm) >= 0:
-            return False
-    return True
+        inside &= (np.asarray(p, float) - a) @ nrm < 0
+    return inside
 
 
 def test_frustum_equals_an_independent_plane_test():
@@ -93,7 +94,7 @@ def test_frustum_equals_an_independent_plane_test():
         t = np.float32(np.tan(np.radians(fov) / 2))
         for d in range(6):
             got = np.asarray(test(jnp.asarray(offs), jnp.int32(d), t, jnp.float32(near), jnp.float32(far)))
-            want = [_pyramid_inside(o, d, fov, near, far) for o in offs]
+            want = _pyramid_inside(offs, d, fov, near, far)          # [729]
             np.testing.assert_array_equal(got, want, err_msg=f"fov {fov} direction {d}")
 
 
