@@ -111,6 +111,21 @@ def _slab_meets(o, c):
     return lo < hi
 
 
+def _slabs_meet(o, cs):
+    """:func:`_slab_meets` for many cubes ``cs`` [m, 3] at once (NumPy, the same
+    slab intervals): bool[m]."""
+    cs = np.asarray(cs, float).reshape(-1, 3)
+    lo, hi = np.zeros(len(cs)), np.ones(len(cs))
+    ok = np.ones(len(cs), bool)
+    for oi, ci in zip(o, cs.T):
+        if oi == 0:
+            ok &= ci == 0
+            continue
+        a, b = (ci - 0.5) / oi, (ci + 0.5) / oi
+        lo, hi = np.maximum(lo, np.minimum(a, b)), np.minimum(hi, np.maximum(a, b))
+    return ok & (lo < hi)
+
+
 def test_occlusion_equals_brute_force():
     """``occluded`` (the march) equals a brute force over every voxel of random maps."""
     rng = np.random.default_rng(0)
@@ -129,11 +144,12 @@ def test_occlusion_equals_brute_force():
         got = np.asarray(occl(jnp.asarray(flat), jnp.asarray(pos, jnp.int32), jnp.asarray(offs, jnp.int32)))
         obst = cells[mask3[tuple(cells.T)]] - pos
         for o, g in zip(offs, got):
-            want = any(_slab_meets(o, c) for c in obst if tuple(c) != tuple(o))
+            others = obst[np.any(obst != o, axis=1)]
+            want = bool(_slabs_meet(o, others).any())
             assert g == want, (trial, pos, o)
         o = offs[rng.integers(len(offs))]
         np.testing.assert_array_equal(np.asarray(meets(jnp.asarray(o), jnp.asarray(offs))),
-                                      [_slab_meets(o, c) for c in offs])
+                                      _slabs_meet(o, offs))
 
 
 # ----- the model ---------------------------------------------------------------------
