@@ -74,6 +74,7 @@ WIDE = dict(exploration_const=10.0, k_action=2.0, alpha_action=0.3, k_observatio
 
 
 def _check_bounds(tree, cfg):
+    tree = jax.tree_util.tree_map(np.asarray, tree)     # the properties read on the host
     nv, na = np.asarray(tree.node_visits), np.asarray(tree.num_actions)
     av, nc = np.asarray(tree.action_visits), np.asarray(tree.num_children)
     used = np.asarray(tree.action_used)
@@ -93,9 +94,10 @@ def test_widening_bounds_same_key_and_vmap(solver, continuous_lightdark):
     for i in range(len(keys)):
         a, _, info = one(keys[i])
         _check_bounds(info["tree"], WIDE)
+        # row i of the batched arrays, sliced on the host (eager slices compile one by one)
         for x, y in zip(jax.tree_util.tree_leaves((a, info["tree"])),
-                        jax.tree_util.tree_leaves((batch[0][i], jax.tree_util.tree_map(
-                            lambda t: t[i], batch[2]["tree"])))):
+                        jax.tree_util.tree_leaves((np.asarray(batch[0])[i], jax.tree_util.tree_map(
+                            lambda t: np.asarray(t)[i], batch[2]["tree"])))):
             np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-5)
         assert int(info["num_sims"]) == 150
         box = model.action_spec
