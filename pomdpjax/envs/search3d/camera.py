@@ -22,6 +22,8 @@ vmap-able with no loop over voxels.
 """
 from __future__ import annotations
 
+import functools
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -126,11 +128,15 @@ def occluded(obstacle_mask: jax.Array, n: int, layers: int, pos: jax.Array,
     return jnp.any(meets & inside & blocked & (s < mag[a])[:, None])
 
 
+@functools.partial(jax.jit, static_argnums=(1, 2))
 def visible(obstacle_mask: jax.Array, n: int, layers: int, tan_half: jax.Array,
             near: jax.Array, far: jax.Array, pos: jax.Array, direction: jax.Array,
             voxel: jax.Array) -> jax.Array:
     """bool: voxel ``voxel`` (int32 flat index) is in the frustum of the camera at
-    ``pos`` (int32[3]) looking along ``direction`` and not occluded."""
+    ``pos`` (int32[3]) looking along ``direction`` and not occluded.
+
+    Jitted (``n`` and ``layers`` static): a search traces it once per grid and
+    argument shapes, not at every step, belief update and tree node that asks."""
     chex.assert_shape(obstacle_mask, (n ** 3,))
     chex.assert_shape(pos, (3,))
     chex.assert_rank(voxel, 0)
