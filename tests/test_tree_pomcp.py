@@ -65,7 +65,8 @@ def test_few_states_are_topped_up_and_counted(tiger):
     okey = int(st.obs_keys[act, slot])
     m = int(counts[act, slot])
     assert 0 < m < 50
-    nb = reservoir_belief(jax.random.key(6), tiger, belief, st, jnp.int32(act), jnp.int32(okey))
+    nb = jax.jit(lambda k, s, a, o: reservoir_belief(k, tiger, belief, s, a, o))(
+        jax.random.key(6), st, jnp.int32(act), jnp.int32(okey))
     assert int(nb.num_invented) == 50 - m
     kept = np.asarray(st.reservoir[act, slot, :m])
     np.testing.assert_array_equal(np.asarray(nb.states)[:m], kept)
@@ -84,8 +85,10 @@ def test_unseen_observation_falls_back_to_rejection(tiger):
     seen = int(st.obs_keys[LISTEN, 0])
     unseen = 1 - seen
     key = jax.random.key(9)
-    nb = reservoir_belief(key, tiger, belief, st, jnp.int32(LISTEN), jnp.int32(unseen))
-    want = belief.update(jax.random.split(key, 3)[2], tiger, jnp.int32(LISTEN), jnp.int32(unseen))
+    nb = jax.jit(lambda k, s, o: reservoir_belief(k, tiger, belief, s, jnp.int32(LISTEN), o))(
+        key, st, jnp.int32(unseen))
+    want = jax.jit(lambda k, o: belief.update(k, tiger, jnp.int32(LISTEN), o))(
+        jax.random.split(key, 3)[2], jnp.int32(unseen))
     np.testing.assert_array_equal(nb.states, want.states)
     assert int(nb.num_invented) == int(want.num_invented)
 
@@ -203,10 +206,13 @@ def test_illegal_actions_get_no_prior_counts_and_are_never_chosen():
     from pomdpjax.envs.rocksample import SAMPLE, WEST
 
     rs = pj.make("rocksample-7-8", legal_moves_only=True)
-    belief = Particles.from_model(jax.random.key(0), rs, 32)
-    planner = pomcp(num_sims=60, max_depth=4, exploration_const=5.0, num_visits_init=1)
-    s0 = planner.init(jax.random.key(0), rs, belief)
-    a, _, info = jax.jit(lambda k: planner.plan(k, rs, belief, s0))(jax.random.key(1))
+    # the search of test_pomcp_results_equal_the_recorded_ones (the same settings,
+    # belief and compiled function, which then loads this program from the cache)
+    belief = Particles.from_model(jax.random.key(0), rs, 64)
+    planner = pomcp(num_sims=200, max_depth=10, exploration_const=5.0, num_visits_init=1)
+    s0 = planner.init(jax.random.key(100), rs, belief)
+    plan = jax.jit(lambda k, b, s: planner.plan(k, rs, b, s))
+    a, _, info = plan(jax.random.key(1), belief, s0)
     n = np.asarray(info["visit_counts"])
     assert n[WEST] == 0 and n[SAMPLE] == 0 and int(a) not in (WEST, SAMPLE)
     assert np.all(n[[i for i in range(rs.num_actions) if i not in (WEST, SAMPLE)]] >= 1)
@@ -220,7 +226,7 @@ def test_illegal_actions_get_no_prior_counts_and_are_never_chosen():
     legal, av, nv = t.legal[:m], t.action_visits[:m], t.node_visits[:m]
     np.testing.assert_array_equal(av.sum(1), nv + legal.sum(1))
     assert np.all(av[~legal] == 0) and np.all(t.q_values[:m][~legal] == 0)
-    assert nv[0] == 60 and t.node_depth[0] == 0 and t.parent[0] == -1
+    assert nv[0] == 200 and t.node_depth[0] == 0 and t.parent[0] == -1
     for node, act, k in zip(*np.nonzero(t.children[:m] >= 0)):
         c = t.children[node, act, k]
         assert (t.parent[c], t.parent_action[c], t.parent_obs[c], t.node_depth[c]) == (
@@ -232,29 +238,37 @@ def test_illegal_actions_get_no_prior_counts_and_are_never_chosen():
 def test_pomcp_reuse_tree_keeps_subtree_and_same_belief(tiger):
     """POMCP with reuse_tree: the first step's search and next belief equal the
     fresh-tree planner's (same key); the next search starts from the kept subtree."""
-    b0 = Particles.from_model(jax.random.key(0), tiger, 200)
-    fresh = pomcp(num_sims=150, max_depth=5, exploration_const=50.0)
-    reuse = pomcp(num_sims=150, max_depth=5, exploration_const=50.0, reuse_tree=True)
+    # the reuse planner, belief and compiled functions of
+    # test_pomcp_results_equal_the_recorded_ones (which then loads them from the cache)
+    b0 = Particles.from_model(jax.random.key(1), tiger, 100)
+    fresh = pomcp(num_sims=200, max_depth=4, exploration_const=50.0)
+    reuse = pomcp(num_sims=200, max_depth=4, exploration_const=50.0, reuse_tree=True)
     out = []
     for p in (fresh, reuse):
+        # compiled as _check_recorded compiles them (eager calls compile op by op);
+        # the reuse planner's plan once for both of its searches
+        plan = jax.jit(lambda k, b, s, p=p: p.plan(k, tiger, b, s))
+        update = jax.jit(lambda k, b, s, a, o, p=p: p.update(k, tiger, b, s, a, o))
         st = p.init(jax.random.key(1), tiger, b0)
-        a, st, info = p.plan(jax.random.key(2), tiger, b0, st)
-        t = info["tree"]
-        kids = np.asarray(t.children[0, LISTEN])
+        a, st, info = plan(jax.random.key(2), b0, st)
+        t = jax.tree_util.tree_map(np.asarray, info["tree"])
+        kids = t.children[0, LISTEN]
         slot = int(np.argmax(kids >= 0))          # an observation the search saw
         o = int(t.obs_keys[0, LISTEN, slot])
-        b1, st = p.update(jax.random.key(3), tiger, b0, st, LISTEN, jnp.int32(o))
-        out.append((a, info, b1, st))
-    (a_f, i_f, b_f, _), (a_r, i_r, b_r, st_r) = out
+        b1, st = update(jax.random.key(3), b0, st, jnp.int32(LISTEN), jnp.int32(o))
+        out.append((a, info, b1, st, plan))
+    (a_f, i_f, b_f, _, _), (a_r, i_r, b_r, st_r, plan_r) = out
     assert int(a_f) == int(a_r)
     np.testing.assert_array_equal(np.asarray(i_f["visit_counts"]), np.asarray(i_r["visit_counts"]))
     np.testing.assert_array_equal(np.asarray(b_f.states), np.asarray(b_r.states))
-    t = i_r["tree"]
-    child = int(np.asarray(t.children[0, LISTEN])[slot])
+    t = jax.tree_util.tree_map(np.asarray, i_r["tree"])
+    child = int(t.children[0, LISTEN][slot])
     assert bool(st_r.kept.valid)
-    assert int(st_r.kept.tree.node_visits[0]) == int(t.node_visits[child])
-    _, _, info2 = reuse.plan(jax.random.key(4), tiger, b_r, st_r)
-    assert int(info2["tree"].node_visits[0]) == int(t.node_visits[child]) + 150
+    kept = jax.tree_util.tree_map(np.asarray, st_r.kept.tree)
+    assert int(kept.node_visits[0]) == int(t.node_visits[child])
+    _, _, info2 = plan_r(jax.random.key(4), b_r, st_r)
+    t2 = jax.tree_util.tree_map(np.asarray, info2["tree"])
+    assert int(t2.node_visits[0]) == int(t.node_visits[child]) + 200
 
 
 # ----- the reservoirs as a per-step hook: results unchanged, key for key -----------
@@ -329,13 +343,16 @@ def test_the_reservoir_hook_changes_only_the_extra(tiger):
     trees are equal array for array, and only POMCP's carries reservoirs."""
     from pomdpjax.solvers.pouct import pouct
 
-    b = Particles.from_model(jax.random.key(1), tiger, 50)
-    kw = dict(num_sims=120, max_depth=5, exploration_const=50.0)
+    # the planner, belief and compiled function of the recorded Tiger searches of
+    # test_pomcp_results_equal_the_recorded_ones (one program for both tests)
+    b = Particles.from_model(jax.random.key(1), tiger, 100)
+    kw = dict(num_sims=300, max_depth=4, exploration_const=50.0)
     p, u = pomcp(**kw), pouct(**kw)
-    _, _, ip = jax.jit(lambda k: p.plan(k, tiger, b, p.init(k, tiger, b)))(jax.random.key(4))
-    _, _, iu = jax.jit(lambda k: u.plan(k, tiger, b, ()))(jax.random.key(4))
+    k = jax.random.key(4)
+    _, _, ip = jax.jit(lambda k, b, s: p.plan(k, tiger, b, s))(k, b, p.init(k, tiger, b))
+    _, _, iu = jax.jit(lambda k: u.plan(k, tiger, b, ()))(k)
     tp, tu = ip["tree"], iu["tree"]
-    assert tu.extra == () and int(tp.extra.count.sum()) == 120
+    assert tu.extra == () and int(tp.extra.count.sum()) == 300
     for f in ("stats", "branches", "links", "num_nodes", "num_sims"):
         np.testing.assert_array_equal(np.asarray(getattr(tp, f)), np.asarray(getattr(tu, f)))
 
