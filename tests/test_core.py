@@ -147,12 +147,14 @@ def test_rejection_reports_invented_particles_and_reinvigorates():
     T = np.array([[[1.0, 0.0], [0.0, 1.0]]])
     O = np.array([[[0.999, 0.001], [0.0, 1.0]]])
     m = tabular_pomdp(T, O, np.zeros((1, 2)), [0.999, 0.001], 0.9)
+    # each update compiled whole (eager calls compile op by op)
+    update = jax.jit(lambda b: b.update(jax.random.key(0), m, 0, 1))
     b = Particles.from_states(jnp.zeros(100, jnp.int32), max_rounds=2)
-    out = b.update(jax.random.key(0), m, 0, 1)     # obs 1 is (nearly) impossible from state 0
+    out = update(b)     # obs 1 is (nearly) impossible from state 0
     assert 98 <= int(out.num_invented) <= 100
     bad = Particles.from_states(jnp.zeros(100, jnp.int32), max_rounds=2,
                                 reinvigorate=lambda k, s, a, o: jnp.int32(1))
-    out = bad.update(jax.random.key(0), m, 0, 1)
+    out = update(bad)
     # Slots not filled by accepted proposals are reinvigorated into state 1.
     assert int((np.asarray(out.states) == 1).sum()) >= int(out.num_invented)
 
