@@ -12,7 +12,7 @@ import pytest
 import pomdpjax as pj
 from pomdpjax.envs import vdptag
 from pomdpjax.solvers import make_solver
-from pomdpjax.solvers import pomcpow
+from pomdpjax.solvers import pft, pomcpow
 from pomdpjax.solvers.builtin import WIDENING_PAPER_SETTINGS
 from pomdpjax.solvers.widening import WideningConfig, tree_bound
 
@@ -45,24 +45,33 @@ def test_next_ml_root_action_by_hand(tag):
     np.testing.assert_allclose(a[0], math.atan2(d[1], d[0]) % (2 * math.pi), atol=1e-4)
 
 
-@pytest.mark.parametrize("solver", ["pomcpow", "pft"])
-def test_the_root_holds_the_paper_action_first(tag, solver):
+def test_the_registry_root_holds_the_paper_action_first(tag):
     model, belief = tag
     want = np.asarray(vdptag.root_to_next_ml(model)(jax.random.key(0), belief))
-    settings = {"num_sims": 24, "max_depth": 6, **WIDENING_PAPER_SETTINGS[solver]["vdptag"]}
-    # "none" (the root widened as any node) once, on POMCPOW: the same tree code
-    for root, first in (("paper", True),) + ((("none", False),) if solver == "pomcpow" else ()):
-        planner = make_solver(solver, model, {**settings, "root_action": root})
-        _, _, info = jax.jit(lambda k: planner.plan(k, model, belief, ()))(jax.random.key(5))
-        tree = info["tree"]
-        got = np.asarray(tree.actions[0, 0])
-        assert np.allclose(got, want, atol=1e-5) == first, (root, got, want)
-        visits = np.asarray(tree.stats[0, :, 0])
-        n_root, m = int(visits[-1]), int(tree.num_actions[0])
-        assert n_root == 24 and 1 <= m <= max(1, tree_bound(settings["k_action"],
-                                                            settings["alpha_action"], n_root))
-        if first:
-            assert visits[0] >= 1                            # the seeded action is searched
+    settings = {"num_sims": 24, "max_depth": 6, **WIDENING_PAPER_SETTINGS["pomcpow"]["vdptag"]}
+    planner = make_solver("pomcpow", model, settings)          # root_action "paper"
+    _, _, info = jax.jit(lambda k: planner.plan(k, model, belief, ()))(jax.random.key(5))
+    tree = info["tree"]
+    np.testing.assert_allclose(np.asarray(tree.actions[0, 0]), want, atol=1e-5)
+    visits = np.asarray(tree.stats[0, :, 0])
+    n_root, m = int(visits[-1]), int(tree.num_actions[0])
+    assert n_root == 24 and 1 <= m <= tree_bound(settings["k_action"], settings["alpha_action"],
+                                                 n_root)
+    assert visits[0] >= 1                                    # the seeded action is searched
+
+
+@pytest.mark.parametrize("module", [pomcpow, pft], ids=["pomcpow", "pft"])
+def test_start_tree_seeds_the_root_only_when_asked(tag, module):
+    model, belief = tag
+    root = vdptag.root_to_next_ml(model)
+    want = np.asarray(root(jax.random.key(0), belief))
+    for fn, seeded in ((root, True), (None, False)):
+        cfg = WideningConfig(num_sims=8, max_depth=4, k_action=30.0, alpha_action=1 / 30,
+                             root_action=fn)
+        tree, _ = jax.jit(lambda k: module.start_tree(cfg, model, belief, k))(jax.random.key(2))
+        assert int(tree.num_actions[0]) == int(seeded)
+        assert np.allclose(np.asarray(tree.actions[0, 0]), want, atol=1e-5) == seeded
+        assert float(tree.stats[0, 0, 0]) == (0.0 if seeded else -1.0)   # no visits / empty slot
 
 
 def test_root_action_is_checked_and_ignored_without_action_widening():
