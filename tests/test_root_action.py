@@ -11,8 +11,7 @@ import pytest
 
 import pomdpjax as pj
 from pomdpjax.envs import vdptag
-from pomdpjax.solvers import make_solver
-from pomdpjax.solvers import pft, pomcpow
+from pomdpjax.solvers import make_solver, pft, pomcpow
 from pomdpjax.solvers.builtin import WIDENING_PAPER_SETTINGS
 from pomdpjax.solvers.widening import WideningConfig, tree_bound
 

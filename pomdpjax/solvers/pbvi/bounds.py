@@ -90,6 +90,7 @@ upper_trajectory = jax.jit(trajectory_update, static_argnames=(
     "support", "window", "sequential", "k", "tail_support", "tail_k"))
 UPPER_K = 256                 # dense beliefs: sawtooth ratios on each successor's 256 largest entries (exact below 256 states)
 MAX_SAWTOOTH_STATES = 1 << 16  # upper_bound="auto" keeps the FIB above this many states
+UPPER_WINDOW = 4              # steps of new points scored along with the bound in a pass
 
 
 def auto_upper_bound(support: int | None, num_states: int) -> str:
@@ -101,7 +102,6 @@ def auto_upper_bound(support: int | None, num_states: int) -> str:
     (``benchmarks/offline.py``; BENCHMARKS.md)."""
     concentrated = support is not None or num_states <= UPPER_K
     return "sawtooth" if concentrated and num_states <= MAX_SAWTOOTH_STATES else "fib"
-UPPER_WINDOW = 4              # steps of new points scored along with the bound in a pass
 
 
 def upper_k(support: int | None, S: int) -> int | None:
