@@ -3,6 +3,7 @@ bounds against exact values, the returned policy's guarantees, determinism,
 the backend choice, and a fresh ``solve`` process on Tiger."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -14,7 +15,7 @@ import pytest
 
 import pomdpjax
 from pomdpjax.models.sparse import to_sparse
-from pomdpjax.solvers.pbvi import choose_backend, host, pbvi
+from pomdpjax.solvers.pbvi import choose_backend, host, hostmodel, pbvi
 from pomdpjax.solvers.vi import exact_value_iteration
 
 REPO = Path(__file__).resolve().parents[1]
@@ -153,14 +154,15 @@ def test_backend_choice_and_bad_settings(tiger):
     big, _ = _random_model(0, S=host.AUTO_MAX_SIZE // 16 + 1, A=2, nO=8)    # S A O above it
     assert choose_backend(big, "auto") == "xla"
     assert choose_backend(big, "numpy") == "numpy"
-    sparse = to_sparse(tiger)
-    assert choose_backend(sparse, "auto") == "xla"
+    sparse = to_sparse(tiger)                     # successor lists: the host path takes them
+    assert choose_backend(sparse, "auto") == "numpy"
+    assert pbvi(sparse, 30.0, max_sweeps=1).info["backend"] == "numpy"
     assert choose_backend(tiger, "auto", sparse_beliefs=False) == "xla"
     assert choose_backend(tiger, "xla") == "xla"
     with pytest.raises(ValueError, match="backend"):
         pbvi(tiger, 1.0, backend="gpu")
-    with pytest.raises(ValueError, match="dense"):
-        pbvi(sparse, 1.0, backend="numpy")
+    with pytest.raises(TypeError, match="tabular"):
+        pbvi(object(), 1.0, backend="numpy")
     with pytest.raises(ValueError, match="optimize_programs"):
         pbvi(tiger, 1.0, backend="numpy", optimize_programs=True)
     from pomdpjax.cli.solve import solve
@@ -169,6 +171,98 @@ def test_backend_choice_and_bad_settings(tiger):
     assert r.info["backend"] == "numpy"
     with pytest.raises(ValueError, match="backend"):
         solve(tiger, "pbvi", backend="jax")
+
+
+def test_numpy_backend_refuses_a_model_past_its_size(tiger, monkeypatch):
+    monkeypatch.setattr(hostmodel, "HOST_MAX_ELEMENTS", 4)
+    assert choose_backend(tiger, "auto") == "xla"
+    with pytest.raises(ValueError, match="HOST_MAX_ELEMENTS"):
+        pbvi(tiger, 1.0, backend="numpy")
+
+
+def _sparse_model(seed: int, S: int = 160, A: int = 3, nO: int = 12, K: int = 3):
+    """A random model of ``S`` states whose rows have ``K`` successors and
+    whose states emit at most 2 of ``nO`` observations (the sparse form's)."""
+    rng = np.random.default_rng(seed)
+    T = np.zeros((A, S, S))
+    for a in range(A):
+        for s in range(S):
+            T[a, s, rng.choice(S, K, replace=False)] = rng.dirichlet(np.ones(K))
+    Om = np.zeros((A, S, nO))
+    for a in range(A):
+        for s in range(S):
+            Om[a, s, rng.choice(nO, 2, replace=False)] = rng.dirichlet(np.ones(2))
+    R = rng.normal(size=(A, S))
+    b0 = np.zeros(S)
+    b0[:4] = 0.25
+    return pomdpjax.tabular_pomdp(T, Om, R, b0, 0.95)
+
+
+def test_sparse_form_computes_what_the_dense_form_does(monkeypatch):
+    """The sparse form (CSR and successor lists) against the dense form of the
+    same model: the MDP-started FIB, the blind vectors, the lookahead and
+    backups at random beliefs (vectors, actions, values), and the sawtooth's
+    successors; a model of successor lists takes the same form."""
+    model = _sparse_model(0)
+    sp_m = host.host_model(model)
+    with_csr = dataclasses.replace(sp_m, succ=None, obs=None)
+    monkeypatch.setattr(hostmodel, "SPARSE_MIN_STATES", 10**9)
+    dn_m = host.host_model(model)
+    assert sp_m.sparse and sp_m.succ is not None and not dn_m.sparse
+    assert host.host_model(to_sparse(model)).sparse is False      # (min states patched)
+    monkeypatch.undo()
+    assert host.host_model(to_sparse(model)).sparse
+    q = host.fib_vectors(dn_m)
+    for m in (sp_m, with_csr):
+        np.testing.assert_allclose(host.fib_vectors(m), q, atol=1e-7)
+        np.testing.assert_allclose(host.blind_vectors(m), host.blind_vectors(dn_m), atol=1e-7)
+        assert host.lookahead(m, q, m.b0) == pytest.approx(host.lookahead(dn_m, q, dn_m.b0))
+    rng = np.random.default_rng(1)
+    B = np.zeros((40, 160))
+    for i in range(40):
+        B[i, rng.choice(160, 6, replace=False)] = rng.dirichlet(np.ones(6))
+    al = rng.normal(size=(25, 160))
+    outs = [host.backup(host.VectorSet(m, al, np.zeros(25, np.int32)), B)
+            for m in (dn_m, sp_m, with_csr)]
+    for vec, act, val in outs[1:]:
+        np.testing.assert_array_equal(act, outs[0][1])
+        np.testing.assert_allclose(vec, outs[0][0], atol=1e-9)
+        np.testing.assert_allclose(val, outs[0][2], atol=1e-9)
+    np.testing.assert_allclose(sp_m.sparse_successors(B).toarray().reshape(40, 3, 12, 160),
+                               dn_m.successors(B), atol=1e-12)
+
+
+def test_row_keys_equal_rows_equal_keys():
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(300, 37))
+    a[7], a[9] = a[3], 0.0
+    b = a.copy()
+    b[9] = -0.0                                    # -0.0 and 0.0: the same row
+    b[11, 5] = np.nextafter(b[11, 5], np.inf)      # one ulp apart: another row
+    ka, kb = host.row_keys(a), host.row_keys(b)
+    assert ka[7] == ka[3] and ka[9] == kb[9] and ka[11] != kb[11]
+    assert len({k.tobytes() for k in ka}) == 299
+    np.testing.assert_array_equal(host.new_rows(ka[:5], kb), np.r_[5:7, 8:300])
+
+
+@pytest.mark.parametrize("name, sarsop", [("TagAvoid.pomdp", (-6.2007, -1.9537)),
+                                          ("RockSample_7_8.pomdpx", (21.1127, 24.6137))])
+def test_sparse_files_take_the_host_path(name, sarsop):
+    """TagAvoid (870 states) and RockSample_7_8 (12,545) go to the host path's
+    sparse form under ``auto``; a sweep gives bounds consistent with SARSOP's
+    60 s bounds and a lower bound that is the policy's value."""
+    path = DATA / name
+    if not path.exists():
+        pytest.skip(f"{path} absent (the shared data folder)")
+    from pomdpjax.cli.common import load_model
+
+    m, _ = load_model(str(path), False)
+    assert choose_backend(m, "auto") == "numpy" and host.host_model(m).sparse
+    r = pbvi(m, 1e6, seed=0, max_sweeps=1)
+    lo, up = sarsop
+    assert r.info["backend"] == "numpy" and r.info["programs"] == 0
+    assert r.lower <= up and r.upper >= lo and r.lower <= r.upper
+    assert r.lower == pytest.approx(float(r.policy.value(m.b0)), abs=1e-4)
 
 
 @pytest.mark.parametrize("name", sorted(SARSOP_60))

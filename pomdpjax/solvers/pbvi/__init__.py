@@ -70,14 +70,16 @@ sweep is reused until a capacity doubles.
 Two backends run this algorithm (``pbvi(..., backend=...)``): ``"xla"``, the
 compiled kernels described above, and ``"numpy"``, the same steps as host array
 operations in float64 (:func:`pbvi_host`), which compiles nothing; ``"auto"``
-(default) takes numpy for small dense models (:func:`choose_backend`), where a
-first solve would otherwise wait mostly for the compiler.
+(default) takes numpy for small models and for models with sparse transitions up
+to RockSample_7_8's size (:func:`choose_backend`), where a first solve would
+otherwise wait mostly for the compiler.
 
 Layout (the package's names are its public surface; the modules are internal):
 
 - :mod:`.driver`: :func:`pbvi`, the loop of expansions and sweeps, and
   :func:`choose_backend`;
-- :mod:`.host`: :func:`pbvi_host`, the NumPy backend;
+- :mod:`.host`: :func:`pbvi_host`, the NumPy backend, on :mod:`.hostmodel`'s
+  dense or sparse host copy of the model;
 - :mod:`.expansion`: the belief set (forward simulation, initial beliefs, keys,
   widths and the static sizes chosen from them);
 - :mod:`.kernels`: the point-based backup and its gathers;

@@ -273,7 +273,8 @@ def choose_backend(model: Any, backend: str, **xla_settings: Any) -> str:
     :func:`pbvi`'s ``backend`` for the rule. A ``ValueError`` names
     ``backend`` when it is misspelt, and the offending setting or the model
     when ``"numpy"`` cannot run."""
-    from pomdpjax.solvers.pbvi.host import AUTO_MAX_SIZE, host_fits, host_model
+    from pomdpjax.solvers.pbvi.host import (AUTO_MAX_SIZE, AUTO_MAX_SPARSE_SIZE, host_fits,
+                                            host_model, sparse_form)
 
     if backend not in ("auto", "xla", "numpy"):
         raise ValueError(f"backend must be 'auto', 'xla' or 'numpy', got {backend!r}")
@@ -289,7 +290,9 @@ def choose_backend(model: Any, backend: str, **xla_settings: Any) -> str:
     if backend == "xla" or moved or not host_fits(model):
         return "xla"
     size = int(model.num_states) * int(model.num_actions) * int(model.num_obs)
-    return "numpy" if size <= AUTO_MAX_SIZE else "xla"
+    if size <= AUTO_MAX_SIZE or (size <= AUTO_MAX_SPARSE_SIZE and sparse_form(model)):
+        return "numpy"
+    return "xla"
 
 
 #: ``optimize_programs="auto"`` leaves XLA's optimisations off for models of

@@ -45,7 +45,7 @@ on one thread (:func:`single_threaded_blas`).
 """
 from __future__ import annotations
 
-import dataclasses
+import functools
 import time
 from contextlib import contextmanager
 from typing import Any, Iterator
@@ -53,90 +53,27 @@ from typing import Any, Iterator
 import numpy as np
 
 from pomdpjax.pytree import device_array
-from pomdpjax.solvers.alpha import AlphaVectorPolicy, OfflineResult, check_discount, linear_model
+from pomdpjax.solvers.alpha import AlphaVectorPolicy, OfflineResult, linear_model
 from pomdpjax.solvers.pbvi.buffers import VectorArchive
 from pomdpjax.solvers.pbvi.expansion import (corner_rows, default_max_beliefs,
                                              exploration_settings)
+from pomdpjax.solvers.pbvi.hostmodel import (HOST_MAX_ELEMENTS, HostModel, host_fits, host_model,
+                                             sparse_form)
 from pomdpjax.solvers.pbvi.structure import observations_per_state
 
-__all__ = ["HostModel", "host_model", "host_fits", "pbvi_host", "HOST_MAX_ELEMENTS",
-           "AUTO_MAX_SIZE"]
+__all__ = ["HostModel", "host_model", "host_fits", "sparse_form", "pbvi_host",
+           "HOST_MAX_ELEMENTS", "AUTO_MAX_SIZE", "AUTO_MAX_SPARSE_SIZE"]
 
-#: The most entries of ``T`` (``A S^2``) or ``O`` (``A S O``) the host path takes.
-HOST_MAX_ELEMENTS = 1 << 24
-#: ``backend="auto"`` picks the host path for dense models of at most this ``S A O``
-#: (a backup's cost per belief and vector).
+#: ``backend="auto"`` picks the host path for models of at most this ``S A O``...
 AUTO_MAX_SIZE = 1 << 14
+#: ... and for models in the sparse form (:mod:`.hostmodel`) of at most this ``S A O``.
+AUTO_MAX_SPARSE_SIZE = 1 << 20
 #: Entries of the largest temporary array of a block of backups or ratios.
 CHUNK = 1 << 21
 #: The least time a sawtooth round's passes over its points get (seconds).
 MIN_ROUND_S = 0.02
 #: Upper backups at every point mass up to this many states.
 MAX_CORNER_STATES = 1024
-
-
-@dataclasses.dataclass(frozen=True)
-class HostModel:
-    """A dense model's arrays on the host, in float64.
-
-    Attributes:
-      T: float64[A, S, S'] transitions; O: float64[A, S', O] observations.
-      O_t: float64[A, O, S'] ``O`` with its last two axes swapped.
-      R: float64[A, S] expected rewards, 0 at terminal states.
-      b0: float64[S]; term: bool[S] terminal states; gamma: the discount.
-    """
-
-    T: np.ndarray
-    O: np.ndarray
-    O_t: np.ndarray
-    R: np.ndarray
-    b0: np.ndarray
-    term: np.ndarray
-    gamma: float
-
-    @property
-    def shape(self) -> tuple[int, int, int]:
-        """``(A, O, S)``."""
-        return self.T.shape[0], self.O.shape[2], self.T.shape[1]
-
-    def live(self, b: np.ndarray) -> np.ndarray:
-        """``b`` float64[..., S] without its terminal-state mass (worth 0)."""
-        return np.where(self.term, 0.0, b)
-
-
-def host_fits(model: Any) -> bool:
-    """Whether ``model`` is dense (no successor lists) with ``A S^2`` and ``A O
-    S`` within :data:`HOST_MAX_ELEMENTS` (host side; a model without sizes: False)."""
-    if hasattr(model, "num_successors") or not hasattr(model, "T"):
-        return False
-    try:
-        A, S, O = int(model.num_actions), int(model.num_states), int(model.num_obs)
-    except (AttributeError, TypeError, ValueError):
-        return False
-    return A * S * max(S, O) <= HOST_MAX_ELEMENTS
-
-
-def host_model(model: Any) -> HostModel:
-    """The :class:`HostModel` of a dense tabular model (``as_tabular()`` taken
-    where needed). Raises ``ValueError`` for a sparse model or one above
-    :data:`HOST_MAX_ELEMENTS`."""
-    model = linear_model(model)
-    gamma = check_discount(model, "pbvi")
-    if hasattr(model, "num_successors") or not hasattr(model, "T"):
-        raise ValueError(f"backend='numpy' needs a dense tabular model; got "
-                         f"{type(model).__name__} (use backend='xla' or 'auto')")
-    if not host_fits(model):
-        A, S, O = model.num_actions, model.num_states, model.num_obs
-        raise ValueError(f"backend='numpy' holds A S max(S, O) = {A * S * max(S, O)} entries, "
-                         f"more than HOST_MAX_ELEMENTS = {HOST_MAX_ELEMENTS} (S={S}, A={A}, "
-                         f"O={O}); use backend='xla' or 'auto'")
-    T = np.asarray(model.T, np.float64)
-    O = np.asarray(model.O, np.float64)
-    t = getattr(model, "terminal", None)
-    term = np.zeros(T.shape[1], bool) if t is None else np.asarray(t, bool)
-    R = np.where(term[None], 0.0, np.einsum("ast,ast->as", T, np.asarray(model.R, np.float64)))
-    O_t = np.ascontiguousarray(np.swapaxes(O, 1, 2))
-    return HostModel(T, O, O_t, R, np.asarray(model.b0, np.float64), term, gamma)
 
 
 def _openblas_threads() -> tuple[Any, Any] | None:
@@ -201,7 +138,10 @@ def blind_vectors(m: HostModel, tol: float = 1e-4, max_iter: int = 10_000) -> np
     lo = np.min(m.R, axis=1) / (1.0 - m.gamma)
     al = np.repeat(lo[:, None], m.R.shape[1], axis=1)
     for _ in range(max_iter):
-        nxt = np.where(m.term, 0.0, m.R + m.gamma * np.einsum("ast,at->as", m.T, al))
+        nxt = np.empty_like(al)
+        for a in range(al.shape[0]):
+            nxt[a] = m.expect(al[a], a)
+        nxt = np.where(m.term, 0.0, m.R + m.gamma * nxt)
         done = np.max(np.abs(nxt - al)) <= tol
         al = nxt
         if done:
@@ -210,19 +150,34 @@ def blind_vectors(m: HostModel, tol: float = 1e-4, max_iter: int = 10_000) -> np
 
 
 def fib_vectors(m: HostModel, tol: float = 1e-4, max_iter: int = 100_000) -> np.ndarray:
-    """float64[A, S]: the fast informed bound's vectors, iterated down from the
-    constant ``max R / (1 - g)`` (``max(R, 0)`` with terminal states): one
-    backup of it can only lower it, so every iterate is an upper bound."""
+    """float64[A, S]: the fast informed bound's vectors. The MDP's Q-values are
+    iterated down from the constant ``max R / (1 - g)`` (``max(R, 0)`` with
+    terminal states) until an iteration moves them by at most ``tol``, then
+    the FIB's backup from there until one moves them by at most ``tol``.
+    Each MDP iterate ``q`` has ``H_mdp q <= q``, and the FIB's backup is at most
+    the MDP's (``sum_o max_a' <= max_a'`` inside), so every iterate of either is
+    an upper bound; the MDP's iterations cost ``O(A S K)`` against the FIB's
+    ``O(A S K O A)``, and the FIB is usually a few of its own iterations from
+    the MDP's values (TagAvoid 30 instead of 226, RockSample_7_8 1 of 104)."""
     A, O, S = m.shape
     rmax = float(np.max(m.R))
     if m.term.any():
         rmax = max(rmax, 0.0)
     q = np.full((A, S), rmax / (1.0 - m.gamma))
     for _ in range(max_iter):
-        # fut[a, s, o, a'] = sum_s' T[a, s, s'] O[a, s', o] q[a', s']
-        w = (m.O[:, :, :, None] * q.T[None, :, None, :]).reshape(A, S, O * A)
-        fut = np.matmul(m.T, w).reshape(A, S, O, A)
-        nxt = np.where(m.term, 0.0, m.R + m.gamma * fut.max(axis=-1).sum(axis=-1))
+        v, nxt = q.max(axis=0), np.empty_like(q)
+        for a in range(A):
+            nxt[a] = m.expect(v, a)
+        nxt = np.where(m.term, 0.0, m.R + m.gamma * nxt)
+        done = np.max(np.abs(nxt - q)) <= tol
+        q = nxt
+        if done:
+            break
+    for _ in range(max_iter):
+        qt, nxt = np.ascontiguousarray(q.T), np.empty_like(q)
+        for a in range(A):
+            nxt[a] = _fib_future(m, qt, a)
+        nxt = np.where(m.term, 0.0, m.R + m.gamma * nxt)
         done = np.max(np.abs(nxt - q)) <= tol
         q = nxt
         if done:
@@ -230,26 +185,50 @@ def fib_vectors(m: HostModel, tol: float = 1e-4, max_iter: int = 100_000) -> np.
     return q
 
 
+def _fib_future(m: HostModel, qt: np.ndarray, a: int) -> np.ndarray:
+    """float64[S]: ``sum_o max_a' sum_s' T[a, s, s'] O[a, s', o] q[a', s']`` for
+    ``qt`` float64[S', A'] (``q.T``). With successor and observation lists,
+    over the ``M = K J`` (successor, observation) slots of each state: slots
+    with the same observation are summed (an ``[S, M, M]`` equality), each
+    group's max over ``a'`` counted once (divided among its slots), so the cost
+    is ``O(S M^2 A)`` instead of ``O(S K O A)`` (taken where ``M^2 < K O``)."""
+    if m.succ is None or (m.succ[0].shape[2] * m.obs[0].shape[2]) ** 2 >= m.succ[0].shape[2] * m.shape[1]:
+        return m.expect(m.O[a][:, :, None] * qt[:, None, :], a).max(axis=-1).sum(axis=-1)
+    ns, ps = m.succ[0][a], m.succ[1][a]                                   # [S, K]
+    ob, op = m.obs[0][a][ns], m.obs[1][a][ns]                             # [S, K, J]
+    S, K, J = ob.shape
+    o = ob.reshape(S, K * J)
+    w = (ps[:, :, None] * op).reshape(S, K * J)
+    c = w[:, :, None] * np.repeat(qt[ns], J, axis=1)                      # [S, M, A']
+    eq = (o[:, :, None] == o[:, None, :]).astype(np.float64)              # [S, M, M]
+    g = np.matmul(eq, c).max(axis=-1)                                     # [S, M]
+    return np.sum(g / eq.sum(axis=-1), axis=-1)
+
+
 def lookahead(m: HostModel, q: np.ndarray, b: np.ndarray) -> float:
     """``max_a R(b, a) + g sum_o max_a' q[a'] . (predict(b, a) * O[a, :, o])``: a
     one-step lookahead on the upper vectors ``q`` float64[A, S] at ``b`` float64[S]."""
     bl = m.live(b)
-    po = np.einsum("s,ast,ato->aot", bl, m.T, m.O)                  # [A, O, S']
+    po = m.successors(bl[None])[0]                                  # [A, O, S']
     return float(np.max(m.R @ bl + m.gamma * np.max(po @ q.T, axis=-1).sum(axis=1)))
 
 
 class VectorSet:
     """The lower bound's vectors ``alphas`` float64[N, S] with ``actions``
-    int32[N] and a float32 copy ``alphas32`` (the backups' scoring), held in
-    buffers whose capacity doubles as vectors join (:meth:`add` and
-    :meth:`merge` grow the set in place and return it)."""
+    int32[N], held in buffers whose capacity doubles as vectors join
+    (:meth:`add` and :meth:`merge` grow the set in place and return it),
+    beside transposed copies (float64 and float32 ``[S, capacity]``, zero past
+    ``N``) that products ``B @ alphas.T`` read without copying the set: the
+    scores of :func:`best_at_successors` (float32) and :meth:`values`."""
 
     def __init__(self, m: HostModel, alphas: np.ndarray, actions: np.ndarray) -> None:
+        S = m.shape[2]
         self.m = m
         self.n = 0
-        self._a = np.zeros((0, m.shape[2]))
+        self._a = np.zeros((0, S))
         self._u = np.zeros(0, np.int32)
-        self._a32 = np.zeros((0, m.shape[2]), np.float32)
+        self._k = np.zeros(0, np.dtype((np.void, 16)))        # row_keys of the rows
+        self._t, self._t32 = np.zeros((S, 0)), np.zeros((S, 0), np.float32)
         self._append(np.asarray(alphas, np.float64), np.asarray(actions, np.int32))
 
     @property
@@ -260,68 +239,138 @@ class VectorSet:
     def actions(self) -> np.ndarray:
         return self._u[:self.n]
 
-    @property
-    def alphas32(self) -> np.ndarray:
-        return self._a32[:self.n]
-
     def __len__(self) -> int:
         return self.n
 
-    def _append(self, al: np.ndarray, ac: np.ndarray) -> None:
-        k = al.shape[0]
-        if self.n + k > self._a.shape[0]:
-            cap = max(64, 1 << (self.n + k - 1).bit_length())
-            for name in ("_a", "_u", "_a32"):
+    def scores(self, B: Any, f32: bool = False) -> np.ndarray:
+        """``B @ alphas.T`` float64[M, N] (float32 with ``f32``) for beliefs or
+        successors ``B`` [M, S], dense or CSR (a CSR product runs over the
+        whole transposed buffer, contiguous, and is then cut to ``N``)."""
+        t = self._t32 if f32 else self._t
+        if isinstance(B, np.ndarray):
+            return B @ t[:, :self.n]
+        return (B @ t)[:, :self.n]
+
+    def _append(self, al: np.ndarray, ac: np.ndarray, keys: np.ndarray | None = None) -> None:
+        k, n = al.shape[0], self.n
+        if n + k > self._a.shape[0]:
+            cap = max(64, 1 << (n + k - 1).bit_length())
+            for name in ("_a", "_u", "_k"):
                 old = getattr(self, name)
                 new = np.zeros((cap,) + old.shape[1:], old.dtype)
-                new[:self.n] = old[:self.n]
+                new[:n] = old[:n]
                 setattr(self, name, new)
-        self._a[self.n:self.n + k] = al
-        self._u[self.n:self.n + k] = ac
-        self._a32[self.n:self.n + k] = al
+            for name in ("_t", "_t32"):
+                old = getattr(self, name)
+                new = np.zeros((old.shape[0], cap), old.dtype)
+                new[:, :n] = old[:, :n]
+                setattr(self, name, new)
+        self._a[n:n + k] = al
+        self._u[n:n + k] = ac
+        self._k[n:n + k] = row_keys(al) if keys is None else keys
+        self._t[:, n:n + k] = al.T
+        self._t32[:, n:n + k] = al.T
         self.n += k
 
     def add(self, al: np.ndarray, ac: np.ndarray) -> "VectorSet":
         """Adds the rows of ``al`` float64[k, S] (actions ``ac``) the set lacks."""
-        keep = new_rows(self.alphas, al)
+        keys = row_keys(al)
+        keep = new_rows(self._k[:self.n], keys)
         if keep.size:
-            self._append(al[keep], np.asarray(ac)[keep])
+            self._append(al[keep], np.asarray(ac)[keep], keys[keep])
         return self
 
     def merge(self, other: "VectorSet") -> "VectorSet":
         """Adds the rows of ``other`` the set lacks."""
         return self.add(other.alphas, other.actions)
 
-    def values(self, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(value float64[M], best row int[M])`` at beliefs ``B`` float64[M, S]."""
-        sc = B @ self.alphas.T
+    def values(self, B: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``(value float64[M], best row int[M])`` at beliefs ``B`` float64[M, S]
+        (or their :meth:`HostModel.rows`)."""
+        sc = self.scores(B)
         best = np.argmax(sc, axis=1)
         return sc[np.arange(B.shape[0]), best], best
 
 
 def row_keys(a: np.ndarray) -> np.ndarray:
-    """A hashable, sortable key per row of ``a`` float[n, S] (its bytes, ``-0.0``
-    folded into ``0.0``): equal rows, equal keys."""
-    a = np.ascontiguousarray(a + 0.0)
-    return a.view(np.dtype((np.void, a.dtype.itemsize * a.shape[1]))).reshape(a.shape[0])
+    """A hashable, sortable 16-byte key per row of ``a`` float[n, S] (a void
+    array [n]): two 64-bit hashes of the row's float64 bits (``-0.0`` folded
+    into ``0.0``), each entry's bits mixed (SplitMix64's finaliser) and summed
+    with random odd weights modulo 2^64. Equal rows, equal keys; two distinct
+    rows share a key with probability about 2^-64 (the repeat then dropped, a
+    vector or a belief, which only costs that row). Hashing costs ``O(n S)``;
+    keying a row by all its bytes made ``np.unique`` and ``np.isin`` sort keys
+    of ``8 S`` bytes (RockSample_7_8: 100 kB a row)."""
+    bits = np.ascontiguousarray(np.asarray(a, np.float64) + 0.0).view(np.uint64)
+    n, S = bits.shape
+    w = _hash_weights(S)
+    out = np.empty((n, 2), np.uint64)
+    step = max(1, CHUNK // max(S, 1))
+    for lo in range(0, n, step):
+        z = bits[lo:lo + step].copy()
+        z ^= z >> np.uint64(30)
+        z *= np.uint64(0xBF58476D1CE4E5B9)
+        z ^= z >> np.uint64(27)
+        z *= np.uint64(0x94D049BB133111EB)
+        z ^= z >> np.uint64(31)
+        out[lo:lo + step, 0] = (z * w[:, 0]).sum(axis=1)
+        out[lo:lo + step, 1] = (z * w[:, 1]).sum(axis=1)
+    return out.view(np.dtype((np.void, 16))).reshape(n)
+
+
+@functools.lru_cache(maxsize=8)
+def _hash_weights(S: int) -> np.ndarray:
+    """uint64[S, 2]: :func:`row_keys`' fixed random odd weights for rows of ``S``."""
+    return np.random.default_rng(0x5EED).integers(0, 2**63, (S, 2), np.uint64) * 2 + 1
 
 
 def new_rows(held: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Indices of the rows of ``rows`` that are neither in ``held`` nor repeat an
-    earlier row of ``rows`` (ascending)."""
-    _, first = np.unique(row_keys(rows), return_index=True)
+    """Indices of the rows whose keys ``rows`` (:func:`row_keys`) are neither
+    in ``held`` (keys) nor repeat an earlier row's (ascending)."""
+    _, first = np.unique(rows, return_index=True)
     first = np.sort(first)
     if held.shape[0] == 0 or first.size == 0:
         return first
-    return first[~np.isin(row_keys(rows[first]), row_keys(held))]
+    return first[~np.isin(rows[first], held)]
 
 
 def successors(m: HostModel, B: np.ndarray) -> np.ndarray:
     """float64[M, A, O, S']: the unnormalised successors ``predict(b, a) *
     O[a, :, o]`` of beliefs ``B`` float64[M, S] (``P(o | b, a) b^{a,o}``)."""
+    return m.successors(B)
+
+
+def best_at_successors(vs: VectorSet, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(index int[M, A, O], score float32[M, A, O])``: the vector of ``vs``
+    best at each unnormalised successor of beliefs ``B`` float64[M, S] (live
+    mass only) and its score ``alpha . P(o | b, a) b^{a,o}`` (float32). Dense
+    form: every successor of a block of beliefs against every vector, one
+    matrix product per block. Sparse form: only the successors of non-zero
+    probability, as sparse rows (:meth:`HostModel.sparse_successors`). A
+    successor of probability 0 scores 0 and takes vector 0 in both."""
+    m = vs.m
     A, O, S = m.shape
-    pred = (B @ m.T.transpose(1, 0, 2).reshape(S, A * S)).reshape(-1, A, 1, S)
-    return pred * m.O_t[None]
+    M, N = B.shape[0], len(vs)
+    if not m.sparse:
+        idx, best = [], []
+        step = max(1, CHUNK // (A * O * max(N, S)))
+        for lo in range(0, M, step):
+            succ = m.successors(B[lo:lo + step]).astype(np.float32).reshape(-1, S)
+            sc = vs.scores(succ, f32=True).reshape(-1, A, O, N)
+            k = np.argmax(sc, axis=-1)
+            idx.append(k)
+            best.append(np.take_along_axis(sc, k[..., None], axis=-1)[..., 0])
+        return np.concatenate(idx), np.concatenate(best)
+    succ = m.sparse_successors(B)
+    rows = np.flatnonzero(np.diff(succ.indptr))                     # non-zero probability
+    idx, best = np.zeros(M * A * O, np.int64), np.zeros(M * A * O, np.float32)
+    step = max(1, CHUNK // max(N, 1))
+    for lo in range(0, rows.size, step):
+        r = rows[lo:lo + step]
+        sc = vs.scores(succ[r].astype(np.float32), f32=True)            # [r, N]
+        k = np.argmax(sc, axis=1)
+        idx[r], best[r] = k, sc[np.arange(r.size), k]
+    return idx.reshape(M, A, O), best.reshape(M, A, O)
 
 
 def backup(vs: VectorSet, B: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -329,39 +378,32 @@ def backup(vs: VectorSet, B: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nda
     ``(vectors float64[M, S], actions int32[M], values float64[M])``, each the
     best action's ``R_a + g T_a sum_o O[a, :, o] alpha_{i*(b, a, o)}`` (0 at
     terminal states, ``i*`` the vector best at the successor ``b^{a,o}``) and
-    its value at ``b``. Vectorised over the beliefs: every successor of a
-    block of beliefs is scored against every vector in one float32 matrix
-    product (blocks of at most :data:`CHUNK` scores or successor entries).
-    The scores only choose ``a`` and ``i*``; the vector is then built, and
-    its value taken, in float64, so it is exactly the value of the
-    conditional plan it stands for (up to float64 rounding), whatever a
-    float32 near-tie chose."""
+    its value at ``b``. Vectorised over the beliefs: the successors are scored
+    against every vector in float32 matrix products
+    (:func:`best_at_successors`). The scores only choose ``a`` and ``i*``; the
+    vector is then built (in blocks of at most :data:`CHUNK` entries), and its
+    value taken, in float64, so it is exactly the value of the conditional
+    plan it stands for (up to float64 rounding), whatever a float32 near-tie
+    chose."""
     m = vs.m
     A, O, S = m.shape
-    N = len(vs)
-    al_t = vs.alphas32.T
-    step = max(1, CHUNK // (A * O * max(N, S)))
-    vecs, acts, vals = [], [], []
-    for lo in range(0, B.shape[0], step):
-        bl = m.live(B[lo:lo + step])
-        n = bl.shape[0]
-        succ = successors(m, bl).astype(np.float32).reshape(-1, S)
-        sc = (succ @ al_t).reshape(n, A, O, N)
-        idx = np.argmax(sc, axis=-1)                                  # [n, A, O]
-        best = np.take_along_axis(sc, idx[..., None], axis=-1)[..., 0]
-        q = bl @ m.R.T + m.gamma * best.sum(axis=-1, dtype=np.float64)   # [n, A]
-        a = np.argmax(q, axis=1)
-        ii = idx[np.arange(n), a]                                     # [n, O]
-        w = np.einsum("nos,nos->ns", m.O_t[a], vs.alphas[ii])        # [n, S']
-        fut = np.zeros((n, S))
-        for act in np.unique(a):          # T[a] w, action by action (no [n, S, S] gather)
-            rows = a == act
-            fut[rows] = w[rows] @ m.T[act].T
-        vec = np.where(m.term, 0.0, m.R[a] + m.gamma * fut)
-        vecs.append(vec)
-        acts.append(a.astype(np.int32))
-        vals.append(np.einsum("ns,ns->n", B[lo:lo + step], vec))
-    return np.concatenate(vecs), np.concatenate(acts), np.concatenate(vals)
+    M = B.shape[0]
+    bl = m.live(B)
+    idx, best = best_at_successors(vs, bl)
+    q = bl @ m.R.T + m.gamma * best.sum(axis=-1, dtype=np.float64)      # [M, A]
+    a = np.argmax(q, axis=1)
+    ii = idx[np.arange(M), a]                                           # [M, O]
+    vec = np.empty((M, S))
+    step = max(1, CHUNK // (O * S))
+    for lo in range(0, M, step):
+        al, il = a[lo:lo + step], ii[lo:lo + step]
+        w = np.einsum("nos,nos->ns", m.O_t[al], vs.alphas[il])          # [n, S']
+        fut = np.zeros_like(w)
+        for act in np.unique(al):         # T[a] w, action by action (no [n, S, S] gather)
+            rows = al == act
+            fut[rows] = m.expect_rows(w[rows], act)
+        vec[lo:lo + step] = np.where(m.term, 0.0, m.R[al] + m.gamma * fut)
+    return vec, a.astype(np.int32), np.einsum("ns,ns->n", B, vec)
 
 
 def perseus_sweep(vs: VectorSet, B: np.ndarray, rng: np.random.Generator, batch: int,
@@ -373,7 +415,8 @@ def perseus_sweep(vs: VectorSet, B: np.ndarray, rng: np.random.Generator, batch:
     good at its belief, the belief's old best vector otherwise. Returns the new
     set (every belief's value at least its old one)."""
     M = B.shape[0]
-    v_old, best_old = vs.values(B)
+    Bq = vs.m.rows(B)                     # a CSR copy in the sparse form
+    v_old, best_old = vs.values(Bq)
     new_v = np.full(M, -np.inf)
     pending = np.ones(M, bool)
     parts_a, parts_u, old_rows = [], [], []
@@ -392,7 +435,7 @@ def perseus_sweep(vs: VectorSet, B: np.ndarray, rng: np.random.Generator, batch:
         parts_a.append(vec[good])
         parts_u.append(act[good])
         got = np.concatenate([vec[good], vs.alphas[best_old[pick[~good]]]])
-        new_v = np.maximum(new_v, np.max(B @ got.T, axis=1))
+        new_v = np.maximum(new_v, np.max(Bq @ got.T, axis=1))
         pending = new_v < v_old
         pending[pick] = False
     keep = np.unique(np.concatenate(old_rows))
@@ -535,7 +578,9 @@ def simulate(m: HostModel, rng: np.random.Generator, vs: VectorSet, q_up: np.nda
         a_rand = np.minimum((u[t, :, 1] * A).astype(np.int64), A - 1)
         a = np.where(u[t, :, 0] < eps_random, a_rand,
                      np.where(u[t, :, 0] < eps_random + p_upper, a_up, a_low))
-        pred = (b @ m.T.transpose(1, 0, 2).reshape(S, A * S)).reshape(K, A, S)[np.arange(K), a]
+        pred = np.zeros((K, S))
+        for act in np.unique(a):
+            pred[a == act] = m.predict(b[a == act], act)
         po = pred[:, :, None] * m.O[a]                                           # [K, S', O]
         p_obs = np.maximum(po.sum(axis=1), 0.0)                                  # [K, O]
         w = p_obs.copy()
@@ -566,7 +611,7 @@ def initial_beliefs(m: HostModel, max_beliefs: int, root_children: bool,
     live = np.flatnonzero(~m.term)
     rows = []
     if root_children and 4 * A * O <= max_beliefs:
-        po = np.einsum("s,ast,ato->aot", m.b0, m.T, m.O)                        # [A, O, S']
+        po = m.successors(m.b0[None])[0]                                        # [A, O, S']
         p_o = po.sum(axis=-1)
         kids = po / np.maximum(p_o, 1e-300)[..., None]
         keep = (p_o > 0) & (m.live(kids).sum(axis=-1) > 1e-6)
@@ -576,7 +621,7 @@ def initial_beliefs(m: HostModel, max_beliefs: int, root_children: bool,
 
 
 def belief_keys(B: np.ndarray) -> list[bytes]:
-    """A key per belief row (its entries rounded to 6 decimals)."""
+    """A key per belief row: :func:`row_keys` of its entries rounded to 6 decimals."""
     return [k.tobytes() for k in row_keys(np.round(B, 6))]
 
 
