@@ -178,18 +178,19 @@ def pbvi(model: Any, time_limit: float = 10.0, *, seed: int = 0, max_beliefs: in
       backend: ``"xla"`` (the compiled kernels above), ``"numpy"`` (the same
         algorithm on the host in float64, nothing compiled:
         :mod:`pomdpjax.solvers.pbvi.host`), or ``"auto"`` (default): numpy for
-        a dense model with ``S A O`` at most
-        :data:`~pomdpjax.solvers.pbvi.host.AUTO_MAX_SIZE` (and ``T`` within
-        :data:`~pomdpjax.solvers.pbvi.host.HOST_MAX_ELEMENTS`) whose XLA-only
-        settings (``sparse_beliefs``, ``sparse_observations``,
+        a model with ``S A O`` at most
+        :data:`~pomdpjax.solvers.pbvi.host.AUTO_MAX_SIZE`, or at most
+        :data:`~pomdpjax.solvers.pbvi.host.AUTO_MAX_SPARSE_SIZE` in the host
+        path's sparse form (:mod:`pomdpjax.solvers.pbvi.hostmodel`), within
+        :data:`~pomdpjax.solvers.pbvi.hostmodel.HOST_MAX_ELEMENTS`, whose
+        XLA-only settings (``sparse_beliefs``, ``sparse_observations``,
         ``sparse_transitions``, ``optimize_programs``) are at their defaults,
         xla otherwise: on such models the compiler's wait is most of what a
         first solve costs, and NumPy reaches the same bounds sooner. With
-        ``"numpy"``: a sparse model, one too large, or an XLA-only setting away
-        from its default is a ``ValueError``; ``time_limit`` counts wall
-        seconds (nothing compiles), ``upper_bound="auto"`` is the sawtooth
-        (its rounds kept to ``upper_share``), and ``info["backend"]`` says
-        which ran.
+        ``"numpy"``: a model too large or an XLA-only setting away from its
+        default is a ``ValueError``; ``time_limit`` counts wall seconds
+        (nothing compiles), ``upper_bound="auto"`` is the sawtooth (its rounds
+        kept to ``upper_share``), and ``info["backend"]`` says which ran.
 
     Returns:
       :class:`OfflineResult` with the vectors of ``policy_vectors`` as the policy, ``lower``,

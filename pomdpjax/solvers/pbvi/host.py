@@ -1,5 +1,5 @@
-"""PBVI on the host: the same algorithm as the XLA driver, in NumPy (float64),
-for small dense models, with nothing compiled.
+"""PBVI on the host: the same algorithm as the XLA driver, in NumPy and SciPy
+(float64), with nothing compiled.
 
 On a model of a few hundred states a backup costs microseconds to milliseconds,
 while the XLA path waits seconds per program for the compiler; this path runs
@@ -15,11 +15,13 @@ The algorithm is the XLA driver's (:mod:`pomdpjax.solvers.pbvi.driver`):
   over the whole set (batches of beliefs drawn among those whose value has not
   yet reached its old value, backed up at once). A backup is vectorised over its
   beliefs: the successors ``predict(b, a) * O[a, :, o]`` of a block of beliefs,
-  every action and observation, are scored against every vector in one float32
-  matrix product (the scores only choose; the vector is built and valued in
+  every action and observation (in the sparse form only those of non-zero
+  probability, as sparse rows), are scored against every vector in float32
+  matrix products (the scores only choose; the vector is built and valued in
   float64).
-- **upper bound**: the fast informed bound (iterated down from ``max R / (1 -
-  g)``, an upper bound at every iterate), a one-step lookahead at ``b0``, and a
+- **upper bound**: the fast informed bound (:func:`fib_vectors`: iterated down
+  from the MDP's values, an upper bound at every iterate), a one-step
+  lookahead at ``b0``, and a
   sawtooth bound (:mod:`pomdpjax.solvers.sawtooth`'s definition) tightened by
   upper backups along HSVI-guided trajectories (upper-greedy action, observation
   drawn in proportion to its weighted gap), at ``b0`` and at the point masses.
@@ -35,13 +37,13 @@ stays a lower bound); with ``policy_vectors="all"`` the policy holds every
 distinct vector built, whose value function is uniformly improvable up to that
 rounding (as on the XLA path); ``upper`` is an upper bound on ``V*(b0)``.
 
-Limits: dense :class:`~pomdpjax.models.tabular.TabularPOMDP` models whose
-``T`` and ``O`` fit :data:`HOST_MAX_ELEMENTS` (float64 copies are held);
-sparse models are solved on the XLA path. Its arithmetic is dense: a backup
-costs ``O(A O S N)`` per belief (``N`` vectors) whatever the beliefs' supports,
-and a FIB iteration ``O(A^2 O S^2)``, so large models (TagAvoid's 870 states
-and 30 observations) are the XLA path's. During a solve NumPy's OpenBLAS runs
-on one thread (:func:`single_threaded_blas`).
+Limits: tabular models (a dense ``T`` or successor lists) whose ``T`` and
+``O`` fit :data:`HOST_MAX_ELEMENTS`, held as :mod:`.hostmodel` describes
+(dense, or sparse where ``T`` is); beliefs and vectors are dense float64 rows
+of ``S``. In the dense form a backup costs ``O(A O S N)`` per belief (``N``
+vectors), in the sparse form ``O(nnz N)`` for its successors' ``nnz``
+non-zero entries. During a solve NumPy's OpenBLAS runs on one thread
+(:func:`single_threaded_blas`).
 """
 from __future__ import annotations
 
