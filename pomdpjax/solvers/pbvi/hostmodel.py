@@ -201,8 +201,6 @@ def host_model(model: Any) -> HostModel:
     needed; dense ``T`` or successor lists), in the sparse form where ``T`` is
     sparse enough (module doc). Raises ``ValueError`` for a model without
     either, or one above :data:`HOST_MAX_ELEMENTS`."""
-    import scipy.sparse as sp
-
     model = linear_model(model)
     gamma = check_discount(model, "pbvi")
     if not hasattr(model, "num_successors") and not hasattr(model, "T"):
@@ -215,29 +213,35 @@ def host_model(model: Any) -> HostModel:
                          f"use backend='xla' or 'auto'")
     t = getattr(model, "terminal", None)
     term = np.zeros(S, bool) if t is None else np.asarray(t, bool)
-    if hasattr(model, "num_successors"):
-        ns = np.asarray(model.next_states)
-        p = np.asarray(model.next_probs, np.float64)
-        Ts = tuple(sp.csr_matrix((p[a].ravel(), (np.repeat(np.arange(S), ns.shape[2]),
-                                                 ns[a].ravel())), shape=(S, S))
-                   for a in range(A))                 # duplicates summed, zeros dropped below
-        R = np.asarray(model.R, np.float64)
-        T = None
+    lists = hasattr(model, "num_successors")
+    if lists:
+        ns, p = np.asarray(model.next_states), np.asarray(model.next_probs, np.float64)
+        R, T = np.asarray(model.R, np.float64), None
     else:
         T = np.asarray(model.T, np.float64)
         R = np.einsum("ast,ast->as", T, np.asarray(model.R, np.float64))
+    Om = np.asarray(model.O, np.float64)
+    O_t = np.ascontiguousarray(np.swapaxes(Om, 1, 2))
+    R, b0 = np.where(term[None], 0.0, R), np.asarray(model.b0, np.float64)
+    sparse = sparse_form(model) if lists else takes_sparse_form(A, S, int(np.count_nonzero(T)))
+    if not sparse:                        # (SciPy not imported: a small model's solve skips it)
+        if lists:
+            T = np.zeros((A, S, S))
+            np.add.at(T, (np.arange(A)[:, None, None], np.arange(S)[None, :, None], ns), p)
+        return HostModel(T, None, None, None, None, None, Om, O_t, R, b0, term, gamma)
+    import scipy.sparse as sp
+
+    if lists:
+        rows = np.repeat(np.arange(S), ns.shape[2])
+        Ts = tuple(sp.csr_matrix((p[a].ravel(), (rows, ns[a].ravel())), shape=(S, S))
+                   for a in range(A))                 # duplicates summed; zeros dropped below
+    else:
         Ts = tuple(sp.csr_matrix(T[a]) for a in range(A))
     for m in Ts:
         m.eliminate_zeros()
-    if takes_sparse_form(A, S, sum(m.nnz for m in Ts)):
-        T, Tt, succ = None, tuple(m.T.tocsr() for m in Ts), successor_lists(Ts)
-        Tcat = sp.hstack(Ts, format="csr")
-    else:
-        T = T if T is not None else np.stack([m.toarray() for m in Ts])
-        Ts = Tt = Tcat = succ = None
-    Om = np.asarray(model.O, np.float64)
-    return HostModel(T, Ts, Tt, Tcat, succ, None if succ is None else observation_lists(Om), Om, np.ascontiguousarray(np.swapaxes(Om, 1, 2)),
-                     np.where(term[None], 0.0, R), np.asarray(model.b0, np.float64), term, gamma)
+    succ = successor_lists(Ts)
+    return HostModel(None, Ts, tuple(m.T.tocsr() for m in Ts), sp.hstack(Ts, format="csr"), succ,
+                     None if succ is None else observation_lists(Om), Om, O_t, R, b0, term, gamma)
 
 
 def successor_lists(Ts: tuple) -> tuple[np.ndarray, np.ndarray] | None:
