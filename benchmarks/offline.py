@@ -22,6 +22,10 @@ reached. Then the final policy is simulated
 (``pomdpjax.simulate.evaluate`` with a Histogram belief) and its mean discounted
 return is compared with the bound.
 
+``--backend`` sets ``pbvi``'s backend (default ``auto``: the NumPy host path for
+the files up to RockSample_7_8's size, which compiles nothing, so its warm and
+cold runs differ only by the seed's path; ``xla`` for the compiled kernels).
+
 The path to a bound depends on the seed (which beliefs the trajectories find,
 and so when the lower bound jumps): TagAvoid's 1 s bound took 1.0-3.2 s warm
 over seeds 0-5 on one host. So ``--seeds N`` (default 5) also runs seeds 1 to
@@ -42,7 +46,7 @@ process's start to the solver's start, ``wall_s - solve wall_s``, plus the
 history's seconds), beside SARSOP's own time to it. Each process stops at the
 60 s bound or at ``--cap`` seconds of solving.
 
-    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--episodes 1000] [--cores 1] [--warm-tries 4] [--seeds 5] [--default-allocator]
+    python benchmarks/offline.py [--cap 60] [--files Hallway.pomdp ...] [--backend auto|xla|numpy] [--episodes 1000] [--cores 1] [--warm-tries 4] [--seeds 5] [--default-allocator]
     python benchmarks/offline.py --cold [--cap 60] [--files Tiger.pomdp ...] [--cores 1]
 """
 from __future__ import annotations
@@ -85,13 +89,16 @@ def _count_compiles() -> None:
     jax.monitoring.register_event_duration_secs_listener(listen)
 
 
+BACKEND = ["auto"]             # --backend
+
+
 def one_run(model, cap, target, seed):
     """``(result, wall seconds, compilations, their seconds)`` of one PBVI run."""
     from pomdpjax.solvers.pbvi import pbvi
 
     c0, s0 = _COMPILES
     t0 = time.perf_counter()
-    res = pbvi(model, cap, seed=seed, target_lower=target)
+    res = pbvi(model, cap, seed=seed, target_lower=target, backend=BACKEND[0])
     wall = time.perf_counter() - t0
     return res, wall, _COMPILES[0] - c0, _COMPILES[1] - s0
 
@@ -204,9 +211,12 @@ def main(argv=None) -> int:
     ap.add_argument("--default-allocator", action="store_true",
                     help="leave malloc as it is (default: pomdpjax.runtime.tune_allocator, "
                          "as python -m pomdpjax does)")
+    ap.add_argument("--backend", choices=("auto", "xla", "numpy"), default="auto",
+                    help="pbvi's backend in the warm runs (default auto)")
     ap.add_argument("--cold", action="store_true",
                     help="fresh solve processes, empty then filled compilation cache")
     args = ap.parse_args(argv)
+    BACKEND[0] = args.backend
     if not DATA.is_dir():
         print(json.dumps({"error": f"data folder {DATA} is absent"}))
         return 1
@@ -233,7 +243,7 @@ def main(argv=None) -> int:
                        "jax": jax.__version__,
                        "device": str(jax.devices()[0]),
                        "allocator": "tuned" if tuned else "default"},
-           "cap_s": args.cap, "results": []}
+           "cap_s": args.cap, "backend": args.backend, "results": []}
     for name in args.files:
         if name not in SARSOP or not (DATA / name).exists():
             continue
