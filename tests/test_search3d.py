@@ -460,7 +460,10 @@ def test_coverage_pouct_finds_both_targets_and_errors():
         heuristic.coverage_pouct(rollout_policy=lambda k, s: 0)
     with pytest.raises(ValueError, match="horizon must be"):
         heuristic.heuristic_leaf(horizon="forever")
+    state = planner.init(jax.random.key(0), m, b0)      # (its tables, the kept tree)
     with pytest.raises(TypeError, match="belief must be an ObjectHistograms"):
-        planner.plan(jax.random.key(0), m, b0.probs, ())
+        planner.plan(jax.random.key(0), m, b0.probs, state)
     with pytest.raises(TypeError, match="model must be a Search3DPOMDP"):
-        planner.plan(jax.random.key(0), pj.make("tiger"), b0, ())
+        planner.plan(jax.random.key(0), pj.make("tiger"), b0, state)
+    with pytest.raises(TypeError, match="model must be a Search3DPOMDP"):
+        planner.init(jax.random.key(0), pj.make("tiger"), b0)

@@ -39,47 +39,62 @@ def _check_belief(belief: Any, name: str) -> None:
 def pouct_from_config(cfg: TreeSearchConfig, name: str = "pouct", *,
                       select: SelectionRule | None = None,
                       leaf: LeafEvaluation | None = None,
-                      search: Callable[[Any, Any], tuple] | None = None) -> Planner:
+                      search: Callable[..., tuple] | None = None,
+                      prepare: Callable[[Any], Any] | None = None) -> Planner:
     """A PO-UCT :class:`Planner` from a :class:`TreeSearchConfig`.
 
     ``plan(key, model, belief, state) -> (action, state, info)`` with the info of
-    :func:`pomdpjax.solvers.tree.root_info`; the planner state is ``()``.
-    ``select`` and ``leaf`` replace UCB1 and the rollout (the seams of
-    :func:`pomdpjax.solvers.tree.simulate`). ``search(model, belief) ->
-    (search_model, sample, leaf, cfg)``, called by ``init`` and ``plan``, sets up
-    each search from the belief (it checks its arguments itself): the tree is
-    searched on ``search_model`` from root states ``sample(key)``, with that leaf
-    evaluation and config (e.g. an action prior built from the belief).
+    :func:`pomdpjax.solvers.tree.root_info`; the planner state is ``()`` (the
+    kept tree with ``reuse_tree``). ``select`` and ``leaf`` replace UCB1 and
+    the rollout (the seams of :func:`pomdpjax.solvers.tree.simulate`).
+    ``search(model, belief) -> (search_model, sample, leaf, cfg)``, called by
+    ``init`` and ``plan``, sets up each search from the belief (it checks its
+    arguments itself): the tree is searched on ``search_model`` from root
+    states ``sample(key)``, with that leaf evaluation and config (e.g. an
+    action prior built from the belief). ``prepare(model) -> aux`` (a pytree)
+    is computed once, by ``init``, and kept in the planner state (``(aux,
+    tree state)``); ``search`` is then called as ``search(model, belief, aux)``:
+    the place for what depends on the model alone (tables), so that ``plan``
+    does not rebuild it every step.
     """
-    def setup(model, belief):
+    def setup(model, belief, aux):
         if search is not None:
-            return search(model, belief)
+            return search(model, belief) if prepare is None else search(model, belief, aux)
         check_tree_model(model, "PO-UCT")
         _check_belief(belief, "PO-UCT")
         return model, belief.sample, leaf, cfg
 
+    def split(state):
+        return (None, state) if prepare is None else state
+
+    def join(aux, tree_state):
+        return tree_state if prepare is None else (aux, tree_state)
+
     def init(key, model, belief):
-        search_model, sample, _, run_cfg = setup(model, belief)
+        aux = None if prepare is None else prepare(model)
+        search_model, sample, _, run_cfg = setup(model, belief, aux)
         if not cfg.reuse_tree:
-            return ()
-        return KeptTree.of(init_tree(run_cfg, search_model, sample(key)), False)
+            return join(aux, ())
+        return join(aux, KeptTree.of(init_tree(run_cfg, search_model, sample(key)), False))
 
     def plan(key, model, belief, state):
-        search_model, sample, run_leaf, run_cfg = setup(model, belief)
+        aux, kept = split(state)
+        search_model, sample, run_leaf, run_cfg = setup(model, belief, aux)
         k_init, k_sims = jax.random.split(search_key(key))
         tree = init_tree(run_cfg, search_model, sample(k_init))
         if cfg.reuse_tree:
-            tree = state.resume(tree)
+            tree = kept.resume(tree)
         tree = run_simulations(run_cfg, search_model, tree, k_sims, sample, 0, cfg.num_sims,
                                select, run_leaf)
-        new_state = KeptTree.of(tree) if cfg.reuse_tree else state
-        return best_action(tree), new_state, root_info(tree)
+        new = KeptTree.of(tree) if cfg.reuse_tree else kept
+        return best_action(tree), join(aux, new), root_info(tree)
 
     def update(key, model, belief, state, action, observation):
-        belief, state = belief_update(key, model, belief, state, action, observation)
+        aux, kept = split(state)
+        belief, kept = belief_update(key, model, belief, kept, action, observation)
         if cfg.reuse_tree:
-            state = KeptTree.subtree(cfg, state.tree, action, model.obs_key(observation))
-        return belief, state
+            kept = KeptTree.subtree(cfg, kept.tree, action, model.obs_key(observation))
+        return belief, join(aux, kept)
 
     return Planner(init, plan, update, name)
 

@@ -47,8 +47,9 @@ view (:func:`detect_prior`), and the greedy-coverage action on the node's belief
 (:func:`node_probs`: the root marginals off ``viewed``, known and found targets
 at their voxels) starts with 200 visits at the node's leaf value. With at most
 :data:`TABLE_VOXELS` voxels the view masks and ``look_moves`` of every pose are
-tabulated once per ``plan`` call (``O(C^2)``; :func:`look_moves_table`, which
-honours a model's ``view_blocked``: ``O(C^3)``).
+tabulated once an episode, by the planner's ``init``, and kept in its state
+(``O(C^2)``; :func:`look_moves_table`, which honours a model's
+``view_blocked``: ``O(C^3)``).
 """
 from __future__ import annotations
 
@@ -469,13 +470,21 @@ def coverage_pouct(num_sims: int = 400, max_depth: int = 10, exploration_const: 
                             f"got {type(belief).__name__}")
         check_tree_model(model, "coverage_pouct")
 
-    def parts(model, belief):
+    def prepare(model):
+        """The view and move tables (up to TABLE_VOXELS voxels), once an episode."""
+        if not isinstance(model, Search3DPOMDP):
+            raise TypeError(f"coverage_pouct: model must be a Search3DPOMDP, got {type(model).__name__}")
+        if model.num_voxels > TABLE_VOXELS:
+            return None
+        views = view_table(model)
+        return views, look_moves_table(model, views)
+
+    def parts(model, belief, aux):
         c = model.num_voxels
-        tables = c <= TABLE_VOXELS
-        views = view_table(model) if tables else None
+        tables = aux is not None
+        views, taus = aux if tables else (None, None)
         wm = ViewTracking(model, views)
         marg = belief.probs[:, :c]
-        taus = look_moves_table(model, views) if tables else None
 
         def value(s):
             tau = taus[camera.voxel_index(s.state.robot.pos, model.n)] if tables else None
@@ -491,8 +500,8 @@ def coverage_pouct(num_sims: int = 400, max_depth: int = 10, exploration_const: 
 
         return wm, (lambda k: wm.wrap(belief.sample(k))), leaf, run_cfg
 
-    def search(model, belief):
+    def search(model, belief, aux):
         check(model, belief)
-        return parts(model, belief)
+        return parts(model, belief, aux)
 
-    return pouct_from_config(cfg, "pouct-coverage", search=search)
+    return pouct_from_config(cfg, "pouct-coverage", search=search, prepare=prepare)
