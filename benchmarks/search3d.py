@@ -17,7 +17,9 @@ plane of the IROS grid: 3, 4, 7 for n = 4, 8, 16), world ``i`` is
 ``make_search3d(n, k, seed=i)`` for ``i < --seeds``; the environment starts
 from the world's true state, the agent from a uniform prior per target
 (``ObjectHistograms``). Each policy runs every world's episode in one jitted
-``vmap`` of :func:`pomdpjax.run_episode` (compile time reported apart):
+``vmap`` of :func:`pomdpjax.run_episode` (``--batch B``: chunks of ``B``
+worlds vmapped, the chunks one after another by ``lax.map``; compile time
+reported apart):
 
 * ``pouct``: PO-UCT, ``--sims`` simulations a step, depth 10, exploration
   constant 1000, discount 0.99, random rollouts over the legal actions, the tree
@@ -137,7 +139,11 @@ def run_cell(n: int, k: int, name: str, args, models) -> dict:
     pl = policy(name, args.sims, agent0, args.preferred_visits)
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.key(args.seed), i))(
         np.arange(args.seeds))
-    run = jax.jit(jax.vmap(lambda key, e, a, b: pj.run_episode(key, e, a, b, pl, args.max_steps)))
+    one = lambda x: pj.run_episode(*x, pl, args.max_steps)  # noqa: E731
+    if args.batch is None or args.batch >= args.seeds:
+        run = jax.jit(lambda *x: jax.vmap(one)(x))
+    else:           # vmapped chunks of --batch worlds, one chunk after another
+        run = jax.jit(lambda *x: jax.lax.map(one, x, batch_size=args.batch))
     t0 = time.perf_counter()
     run = run.lower(keys, env_s, ag_s, b0).compile()
     compile_s = time.perf_counter() - t0
@@ -165,6 +171,9 @@ def parse_args(argv=None):
     p.add_argument("--sims", type=int, default=400, help="PO-UCT simulations a step")
     p.add_argument("--max-steps", type=int, default=100)
     p.add_argument("--cores", type=int, default=1, help="cores this process runs on")
+    p.add_argument("--batch", type=int, default=None,
+                   help="episodes vmapped together (default: every seed at once); the "
+                        "chunks run one after another in the same program")
     p.add_argument("--seed", type=int, default=0, help="episode key seed")
     p.add_argument("--mjx", default=None, choices=("small", "large"),
                    help="run the MJX scene search3d-mjx-SCENE instead of --grid")
