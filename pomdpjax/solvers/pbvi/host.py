@@ -140,10 +140,7 @@ def blind_vectors(m: HostModel, tol: float = 1e-4, max_iter: int = 10_000) -> np
     lo = np.min(m.R, axis=1) / (1.0 - m.gamma)
     al = np.repeat(lo[:, None], m.R.shape[1], axis=1)
     for _ in range(max_iter):
-        nxt = np.empty_like(al)
-        for a in range(al.shape[0]):
-            nxt[a] = m.expect(al[a], a)
-        nxt = np.where(m.term, 0.0, m.R + m.gamma * nxt)
+        nxt = np.where(m.term, 0.0, m.R + m.gamma * m.expect_each(al))
         done = np.max(np.abs(nxt - al)) <= tol
         al = nxt
         if done:
@@ -167,18 +164,18 @@ def fib_vectors(m: HostModel, tol: float = 1e-4, max_iter: int = 100_000) -> np.
         rmax = max(rmax, 0.0)
     q = np.full((A, S), rmax / (1.0 - m.gamma))
     for _ in range(max_iter):
-        v, nxt = q.max(axis=0), np.empty_like(q)
-        for a in range(A):
-            nxt[a] = m.expect(v, a)
-        nxt = np.where(m.term, 0.0, m.R + m.gamma * nxt)
+        v = np.broadcast_to(q.max(axis=0), q.shape)
+        nxt = np.where(m.term, 0.0, m.R + m.gamma * m.expect_each(v))
         done = np.max(np.abs(nxt - q)) <= tol
         q = nxt
         if done:
             break
+    K, J = (m.succ[0].shape[2], m.obs[0].shape[2]) if m.succ is not None else (0, 0)
+    slots = m.succ is not None and (K * J) ** 2 < K * O
     for _ in range(max_iter):
         qt, nxt = np.ascontiguousarray(q.T), np.empty_like(q)
         for a in range(A):
-            nxt[a] = _fib_future(m, qt, a)
+            nxt[a] = _fib_future(m, qt, a, slots)
         nxt = np.where(m.term, 0.0, m.R + m.gamma * nxt)
         done = np.max(np.abs(nxt - q)) <= tol
         q = nxt
@@ -187,14 +184,15 @@ def fib_vectors(m: HostModel, tol: float = 1e-4, max_iter: int = 100_000) -> np.
     return q
 
 
-def _fib_future(m: HostModel, qt: np.ndarray, a: int) -> np.ndarray:
+def _fib_future(m: HostModel, qt: np.ndarray, a: int, slots: bool) -> np.ndarray:
     """float64[S]: ``sum_o max_a' sum_s' T[a, s, s'] O[a, s', o] q[a', s']`` for
     ``qt`` float64[S', A'] (``q.T``). With successor and observation lists,
     over the ``M = K J`` (successor, observation) slots of each state: slots
     with the same observation are summed (an ``[S, M, M]`` equality), each
     group's max over ``a'`` counted once (divided among its slots), so the cost
-    is ``O(S M^2 A)`` instead of ``O(S K O A)`` (taken where ``M^2 < K O``)."""
-    if m.succ is None or (m.succ[0].shape[2] * m.obs[0].shape[2]) ** 2 >= m.succ[0].shape[2] * m.shape[1]:
+    is ``O(S M^2 A)`` instead of ``O(S K O A)`` (``slots``: the caller's
+    choice, where ``M^2 < K O``)."""
+    if not slots:
         return m.expect(m.O[a][:, :, None] * qt[:, None, :], a).max(axis=-1).sum(axis=-1)
     ns, ps = m.succ[0][a], m.succ[1][a]                                   # [S, K]
     ob, op = m.obs[0][a][ns], m.obs[1][a][ns]                             # [S, K, J]
@@ -334,12 +332,6 @@ def new_rows(held: np.ndarray, rows: np.ndarray) -> np.ndarray:
     if held.shape[0] == 0 or first.size == 0:
         return first
     return first[~np.isin(rows[first], held)]
-
-
-def successors(m: HostModel, B: np.ndarray) -> np.ndarray:
-    """float64[M, A, O, S']: the unnormalised successors ``predict(b, a) *
-    O[a, :, o]`` of beliefs ``B`` float64[M, S] (``P(o | b, a) b^{a,o}``)."""
-    return m.successors(B)
 
 
 def best_at_successors(vs: VectorSet, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -496,7 +488,7 @@ class HostSawtooth:
         m = self.m
         A, O, S = m.shape
         bl = m.live(B)
-        po = successors(m, bl)                                                  # [n, A, O, S']
+        po = m.successors(bl)                                                   # [n, A, O, S']
         v = self.values(po.reshape(-1, S)).reshape(-1, A, O)
         return bl @ m.R.T + m.gamma * v.sum(axis=-1), v
 

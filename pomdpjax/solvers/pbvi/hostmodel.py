@@ -121,6 +121,13 @@ class HostModel:
         T = self.T[a] if self.T is not None else self.Ts[a]
         return (T @ X.reshape(X.shape[0], -1)).reshape((-1,) + X.shape[1:])
 
+    def expect_each(self, X: np.ndarray) -> np.ndarray:
+        """float64[A, S]: ``T[a] @ X[a]`` for every action, ``X`` float64[A, S']."""
+        out = np.empty((X.shape[0], self.shape[2]))
+        for a in range(X.shape[0]):          # into one buffer (np.stack copies it again)
+            out[a] = self.expect(X[a], a)
+        return out
+
     def expect_rows(self, W: np.ndarray, a: int) -> np.ndarray:
         """float64[n, S]: ``W @ T[a].T`` for ``W`` float64[n, S'] (each row's
         expectation under ``a``)."""
