@@ -286,6 +286,33 @@ def test_greedy_gives_up_an_enclosed_voxel():
     assert int(a) == 6 and int(goal) == -1 and np.flatnonzero(np.asarray(banned)).tolist() == [centre]
 
 
+def test_greedy_tables_give_the_same_action():
+    """``greedy_action`` with :func:`greedy_tables` equals it without, on random
+    beliefs and poses of a walled world (an enclosed voxel, obstacles in the way)."""
+    walls = [(1, 1, 0), (1, 1, 2), (1, 0, 1), (1, 2, 1), (0, 1, 1), (2, 1, 1), (3, 3, 3)]
+    m = s3.search3d_model(world(4, [(2, 2, 2), (0, 3, 0)], (0, 0, 0), walls), far=3.0)
+    c = m.num_voxels
+    tables = jax.jit(baselines.greedy_tables, static_argnums=1)(m, 3)
+    free = np.flatnonzero(~np.asarray(m.obstacle_mask))
+    rng = np.random.default_rng(0)
+    n_cases = 40
+    probs = rng.random((n_cases, 2, 2 * c)).astype(np.float32) ** 8      # peaked beliefs
+    probs[:, :, c:] *= rng.random((n_cases, 2, 1)) < 0.3                  # some targets found
+    probs /= probs.sum(-1, keepdims=True)
+    pos = np.stack(np.unravel_index(rng.choice(free, n_cases), (4, 4, 4)), -1).astype(np.int32)
+    robots = s3.model.Search3DRobot(jnp.asarray(pos), jnp.asarray(rng.integers(0, 6, n_cases), jnp.int32))
+    start = (jnp.int32(-1), jnp.zeros((c,), bool))
+    act = jax.jit(jax.vmap(lambda p, r, t: baselines.greedy_action(m, p, r, start, 3, tables=t)[0],
+                           in_axes=(0, 0, None)))
+    with_tables = np.asarray(act(jnp.asarray(probs), robots, tables))
+    without = np.asarray(act(jnp.asarray(probs), robots, None))
+    np.testing.assert_array_equal(with_tables, without)
+    assert len(set(with_tables.tolist())) >= 4                            # moves, looks, detects
+    assert np.asarray(tables.dist).shape == (c, c) and np.asarray(tables.dirs).dtype == np.uint8
+    centre = m.world.index((1, 1, 1))
+    assert int(tables.dist[centre].min()) == c + 1                       # no reachable view
+
+
 def test_pouct_finds_an_object_on_a_tiny_world():
     """PO-UCT (200 simulations, depth 10, c = 1000) on 3^3 voxels, the target out of the
     first view: a failed Detect rules the view out, the next ones find it."""

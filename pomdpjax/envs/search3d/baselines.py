@@ -19,7 +19,10 @@ belief. Each step it
    step LOOKs along the current direction.
 
 Every step is ``jnp`` (jit- and vmap-able): no host tables, so it works for any
-grid size. Its actions are always legal.
+grid size. Its actions are always legal. :func:`greedy_tables` tabulates steps 3-4
+for every goal at once (``O(C^2)`` memory, one distance field per goal): with
+them, :func:`greedy_action` gives the same action at ``O(C)`` a call, which a
+tree search's action prior (many calls on one world) needs.
 
 :func:`random_legal_policy` is :func:`pomdpjax.envs.mos.baselines.random_legal_policy`
 (uniform over the legal actions of the robot as last observed; model-agnostic).
@@ -44,8 +47,9 @@ from pomdpjax.envs.search3d import camera
 from pomdpjax.envs.search3d.model import DETECT, Search3DPOMDP, Search3DRobot
 from pomdpjax.models.specs import is_concrete
 from pomdpjax.policies import Planner, belief_update
+from pomdpjax.pytree import pytree_dataclass
 
-__all__ = ["greedy_action", "greedy_policy", "distance_field", "random_legal_policy",
+__all__ = ["greedy_action", "greedy_tables", "GreedyTables", "view_table", "greedy_policy", "distance_field", "random_legal_policy",
            "smart_rollout", "knowledge"]
 
 
@@ -87,9 +91,56 @@ def _viewing_poses(model: Search3DPOMDP, goal: jax.Array, reach: int):
     return pc, inside & free & sees
 
 
+@pytree_dataclass
+class GreedyTables:
+    """Steps 3-4 of the greedy policy for every goal of one world (:func:`greedy_tables`).
+
+    Attributes:
+      dist: int32[C, C], row ``goal``: :func:`distance_field` to the goal's straight
+        viewing poses (``C + 1``: none reachable).
+      dirs: uint8[C, C], row ``goal``, column ``voxel``: bit ``d`` set when the pose
+        ``(voxel, d)`` is one of the goal's straight views.
+      views: bool[6 C, C], :func:`view_table`: the view mask of every pose.
+    """
+
+    dist: jax.Array
+    dirs: jax.Array
+    views: jax.Array
+
+
+def view_table(model: Search3DPOMDP) -> jax.Array:
+    """bool[6 C, C]: row ``voxel(pos) * 6 + direction`` is ``model.view_mask`` of that
+    pose (frustum and occlusion)."""
+    c = model.num_voxels
+    pose = jnp.arange(6 * c, dtype=jnp.int32)
+    pos = camera.voxel_coords(pose // 6, model.n)
+    return jax.vmap(lambda p, d: model.view_mask(Search3DRobot(p, d)))(pos, pose % 6)
+
+
+def greedy_tables(model: Search3DPOMDP, reach: int, batch_size: int = 64,
+                  views: jax.Array | None = None) -> GreedyTables:
+    """The :class:`GreedyTables` of ``model`` (the straight views up to ``reach``
+    voxels, static), ``batch_size`` goals at a time (``lax.map``); ``views``:
+    :func:`view_table` when computed already."""
+    c, n = model.num_voxels, model.n
+    free = ~model.obstacle_mask
+
+    def one(goal):
+        pos, ok = _viewing_poses(model, goal, reach)                       # [6, S, 3], [6, S]
+        idx = camera.voxel_index(pos, n)                                    # [6, S]
+        per_dir = jax.vmap(lambda i, o: jnp.zeros((c,), jnp.int32).at[i].max(o.astype(jnp.int32)))(
+            idx, ok)                                                        # [6, C]
+        bits = jnp.sum(per_dir << jnp.arange(6, dtype=jnp.int32)[:, None], axis=0)
+        return distance_field(free, jnp.any(per_dir > 0, axis=0), n), bits.astype(jnp.uint8)
+
+    dist, dirs = jax.lax.map(one, jnp.arange(c, dtype=jnp.int32), batch_size=batch_size)
+    return GreedyTables(dist, dirs, view_table(model) if views is None else views)
+
+
 def greedy_action(model: Search3DPOMDP, probs: jax.Array, robot: Search3DRobot,
                   state: tuple[jax.Array, jax.Array], reach: int, find_threshold: float = 0.99,
-                  tie_tol: float = 1e-3) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+                  tie_tol: float = 1e-3, tables: GreedyTables | None = None,
+                  ) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
     """(int32 action, the next planner state); see the module docstring.
 
     Args:
@@ -100,6 +151,8 @@ def greedy_action(model: Search3DPOMDP, probs: jax.Array, robot: Search3DRobot,
       find_threshold: the in-view probability needed to DETECT.
       tie_tol: goals within this relative tolerance of the best are ties, broken by
         the Manhattan distance from the robot.
+      tables: :func:`greedy_tables` of ``model`` at the same ``reach`` (the same
+        action, without a distance field per call); ``None``: computed for the goal.
     """
     c = model.num_voxels
     chex.assert_rank(probs, 2)
@@ -107,7 +160,9 @@ def greedy_action(model: Search3DPOMDP, probs: jax.Array, robot: Search3DRobot,
     goal, unreachable = state
     marg = probs[:, :c] + probs[:, c:]
     unfound = jnp.sum(probs[:, c:], axis=1) < 0.5
-    seen = jnp.sum(marg * model.view_mask(robot)[None, :], axis=1)
+    here = camera.voxel_index(robot.pos, model.n)
+    view = model.view_mask(robot) if tables is None else tables.views[here * 6 + robot.direction]
+    seen = jnp.sum(marg * view[None, :], axis=1)
     detect = jnp.any(unfound & (seen >= find_threshold))
     score = jnp.max(jnp.where(unfound[:, None] & ~unreachable[None, :], marg, -1.0), axis=0)
     best = jnp.max(score)
@@ -117,13 +172,16 @@ def greedy_action(model: Search3DPOMDP, probs: jax.Array, robot: Search3DRobot,
     keep = (goal >= 0) & near[jnp.clip(goal, 0, c - 1)]
     goal = jnp.where(keep, goal, jnp.argmin(jnp.where(near, manhattan, 3 * model.n))).astype(jnp.int32)
     has_goal = best > 0.0
-    pos, ok = _viewing_poses(model, goal, reach)
-    src = jnp.zeros((c,), jnp.int32).at[camera.voxel_index(pos, model.n).reshape(-1)].max(
-        ok.reshape(-1).astype(jnp.int32)) > 0
-    dist = distance_field(~model.obstacle_mask, src, model.n)
-    here = camera.voxel_index(robot.pos, model.n)
-    at_view = ok & jnp.all(pos == robot.pos, axis=-1)                     # [6, S]
-    dirs_here = jnp.any(at_view, axis=1)
+    if tables is None:
+        pos, ok = _viewing_poses(model, goal, reach)
+        src = jnp.zeros((c,), jnp.int32).at[camera.voxel_index(pos, model.n).reshape(-1)].max(
+            ok.reshape(-1).astype(jnp.int32)) > 0
+        dist = distance_field(~model.obstacle_mask, src, model.n)
+        dirs_here = jnp.any(ok & jnp.all(pos == robot.pos, axis=-1), axis=1)   # [6]
+    else:
+        dist = tables.dist[goal]
+        bits = tables.dirs[goal, here].astype(jnp.int32)
+        dirs_here = ((bits >> jnp.arange(6, dtype=jnp.int32)) & 1) > 0
     look_d = jnp.where(dirs_here[robot.direction], robot.direction, jnp.argmax(dirs_here))
     moved, move_ok = model.move_targets(robot.pos)
     step = jnp.argmin(jnp.where(move_ok, dist[camera.voxel_index(moved, model.n)], c + 2))

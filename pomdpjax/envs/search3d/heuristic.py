@@ -49,7 +49,9 @@ at their voxels) starts with 200 visits at the node's leaf value. With at most
 :data:`TABLE_VOXELS` voxels the view masks and ``look_moves`` of every pose are
 tabulated once an episode, by the planner's ``init``, and kept in its state
 (``O(C^2)``; :func:`look_moves_table`, which honours a model's
-``view_blocked``: ``O(C^3)``).
+``view_blocked``: ``O(C^3)``), with the greedy action's distance fields
+(:func:`~pomdpjax.envs.search3d.baselines.greedy_tables`), so a node's prior costs
+``O(C)``.
 """
 from __future__ import annotations
 
@@ -63,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pomdpjax.envs.search3d import camera
+from pomdpjax.envs.search3d.baselines import greedy_action, greedy_tables, view_table
 from pomdpjax.envs.search3d.model import NUM_ACTIONS, Search3DPOMDP
 from pomdpjax.models.objects import ObjectState
 from pomdpjax.models.protocol import Step
@@ -259,17 +262,6 @@ class ViewTracking:
         return self.model.is_terminal(state.state)
 
 
-def view_table(model: Search3DPOMDP) -> jax.Array:
-    """bool[6 C, C]: row ``voxel(pos) * 6 + direction`` is ``model.view_mask`` of that
-    pose (frustum and occlusion)."""
-    c = model.num_voxels
-    pose = jnp.arange(6 * c, dtype=jnp.int32)
-    pos = camera.voxel_coords(pose // 6, model.n)
-    from pomdpjax.envs.search3d.model import Search3DRobot
-
-    return jax.vmap(lambda p, d: model.view_mask(Search3DRobot(p, d)))(pos, pose % 6)
-
-
 def look_moves(model: Search3DPOMDP, pos: jax.Array) -> jax.Array:
     """int32[C]: per voxel, the fewest moves from ``pos`` (int32[3]) to view it plus
     one LOOK (:func:`view_moves`' minimum + 1; ``n ** 3 + 1``: no view fits)."""
@@ -410,12 +402,13 @@ def node_probs(model: Search3DPOMDP, marginals: jax.Array, state: TrackedState,
 
 
 def greedy_prior(model: Search3DPOMDP, marginals: jax.Array, visits: int = 10,
-                 preferred_visits: int = 20, leaf: Any = None):
+                 preferred_visits: int = 20, leaf: Any = None, tables: Any = None):
     """:func:`detect_prior`, and the greedy-coverage action
     (:func:`~pomdpjax.envs.search3d.baselines.greedy_action` on :func:`node_probs`)
     preferred: it starts with ``preferred_visits`` visits at the node's leaf value
-    (``leaf(state)``, float32), pomdp-py's preferred-action prior."""
-    from pomdpjax.envs.search3d.baselines import greedy_action
+    (``leaf(state)``, float32), pomdp-py's preferred-action prior. ``tables``:
+    :func:`~pomdpjax.envs.search3d.baselines.greedy_tables` of ``model`` at reach
+    ``max(1, n - 1)`` (the same action at ``O(C)`` a node)."""
 
     base = detect_prior(model, marginals, visits)
     c, reach = model.num_voxels, max(1, model.n - 1)
@@ -427,7 +420,7 @@ def greedy_prior(model: Search3DPOMDP, marginals: jax.Array, visits: int = 10,
         known = known_targets(model, marginals, s)
         probs = node_probs(model, marginals, s, known)
         a, _ = greedy_action(model, probs, s.state.robot,
-                             (jnp.int32(-1), jnp.zeros((c,), bool)), reach)
+                             (jnp.int32(-1), jnp.zeros((c,), bool)), reach, tables=tables)
         counts = counts.at[a].set(int(preferred_visits))
         values = values.at[a].set(leaf(s))
         return counts, values
@@ -471,19 +464,19 @@ def coverage_pouct(num_sims: int = 400, max_depth: int = 10, exploration_const: 
         check_tree_model(model, "coverage_pouct")
 
     def prepare(model):
-        """The view and move tables (up to TABLE_VOXELS voxels), once an episode."""
+        """The view, move and greedy tables (up to TABLE_VOXELS voxels), once an episode."""
         if not isinstance(model, Search3DPOMDP):
             raise TypeError(f"coverage_pouct: model must be a Search3DPOMDP, got {type(model).__name__}")
         if model.num_voxels > TABLE_VOXELS:
             return None
-        views = view_table(model)
-        return views, look_moves_table(model, views)
+        greedy = greedy_tables(model, max(1, model.n - 1))
+        return look_moves_table(model, greedy.views), greedy
 
     def parts(model, belief, aux):
         c = model.num_voxels
         tables = aux is not None
-        views, taus = aux if tables else (None, None)
-        wm = ViewTracking(model, views)
+        taus, greedy = aux if tables else (None, None)
+        wm = ViewTracking(model, greedy.views if tables else None)
         marg = belief.probs[:, :c]
 
         def value(s):
@@ -496,7 +489,7 @@ def coverage_pouct(num_sims: int = 400, max_depth: int = 10, exploration_const: 
             return value(s)
 
         run_cfg = dataclasses.replace(cfg, action_prior=greedy_prior(
-            model, marg, prior_visits, preferred_visits, value))
+            model, marg, prior_visits, preferred_visits, value, greedy))
 
         return wm, (lambda k: wm.wrap(belief.sample(k))), leaf, run_cfg
 
