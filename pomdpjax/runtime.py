@@ -204,18 +204,18 @@ def _jaxlib_knows_vector_flag() -> bool:
 
 def prefer_wide_vectors(width: int = 512) -> bool:
     """Ask XLA's CPU compiler to vectorise with ``width``-bit registers (AVX-512)
-    instead of its default 256.
+    instead of its default 256. Opt-in: not part of :func:`xla_cpu_defaults`.
 
-    Why: a batched search step is a few dozen element-wise kernels over
-    ``[batch, ...]`` arrays (selects, compares, gathers, Philox rounds), and LLVM's
-    default on AVX-512 machines is to use half the register. Batched tree search
-    gains about 1.2x on Tiger and less on RockSample(7,8) (BENCHMARKS.md); batch 1
-    and PBVI are unchanged, and a POMCP search gives the same tree bit for bit.
+    Batched tree search gains about 1.2x on Tiger with 512 bits, but with jaxlib
+    0.10.2 the flag breaks vmapped MJX physics: the search3d-mjx-small episodes of
+    ``benchmarks/search3d.py --mjx small`` crash the process (segmentation fault)
+    at a batch of 50 and return wrong episodes at 100, where 256 bits run them
+    correctly. Set it only for programs checked against the default width.
 
     Set only when the CPU has AVX-512, JAX's backend does not exist yet, the user
     has not set ``--xla_cpu_prefer_vector_width`` and jaxlib is 0.10 or later (an
     unknown ``XLA_FLAGS`` entry aborts the process, so older releases are left
-    alone). :func:`xla_cpu_defaults` calls it with :func:`compile_small_loops`.
+    alone).
 
     Args:
       width: 128, 256 or 512.
@@ -235,7 +235,8 @@ def prefer_wide_vectors(width: int = 512) -> bool:
 
 def xla_cpu_defaults() -> bool:
     """The XLA:CPU settings that programs running pomdpjax use:
-    :func:`compile_small_loops` and :func:`prefer_wide_vectors`.
+    :func:`compile_small_loops` (not :func:`prefer_wide_vectors`, which breaks
+    vmapped MJX physics).
 
     Importing :mod:`pomdpjax` sets nothing; ``python -m pomdpjax`` and the
     benchmarks call this at their start, and a script or notebook may call it
@@ -253,9 +254,7 @@ def xla_cpu_defaults() -> bool:
     """
     if os.environ.get(XLA_DEFAULTS_ENV, "1").strip() == "0":
         return False
-    loops = compile_small_loops()
-    wide = prefer_wide_vectors()
-    return loops or wide
+    return compile_small_loops()
 
 
 def default_cache_dir() -> Path:

@@ -20,7 +20,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pomdpjax import batch, envs, runtime
+from pomdpjax import batch, envs
 from pomdpjax.policies import Planner, belief_update, random_policy
 from pomdpjax.simulate import episode_keys, evaluate, run_episode
 
@@ -451,16 +451,14 @@ def test_xla_cpu_defaults_reject_bad_arguments():
 
 
 _LOOPS = f"--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold={batch.SMALL_LOOP_BYTES}"
-# the vector-width flag is set only where the CPU has AVX-512 (and jaxlib knows it)
-_WIDE = (" --xla_cpu_prefer_vector_width=512"
-         if runtime._cpu_has_avx512() and runtime._jaxlib_knows_vector_flag() else "")
 
 
+# the defaults never ask for 512-bit vectors: that flag breaks vmapped MJX physics
 @pytest.mark.parametrize("env_extra, expect", [
-    ({}, _LOOPS + _WIDE),
+    ({}, _LOOPS),
     ({"POMDPJAX_XLA_DEFAULTS": "0"}, ""),
     ({"XLA_FLAGS": "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=7"},
-     "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=7" + _WIDE),
+     "--xla_backend_extra_options=xla_cpu_small_while_loop_byte_threshold=7"),
     ({"XLA_FLAGS": "--xla_cpu_prefer_vector_width=256"},
      "--xla_cpu_prefer_vector_width=256 " + _LOOPS),
 ])
