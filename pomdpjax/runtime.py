@@ -10,7 +10,7 @@ CPU backend)::
     import pomdpjax
     from pomdpjax import runtime
 
-    runtime.xla_cpu_defaults()        # XLA:CPU compiler settings (small loops, wide vectors)
+    runtime.xla_cpu_defaults()        # XLA:CPU compiler settings (small loops)
     runtime.tune_allocator()          # keep freed malloc blocks for reuse (glibc)
     runtime.configure_host_devices()  # one XLA CPU device per core (the main job)
     pomdpjax.enable_compilation_cache()  # persistent compilation cache (any time)
