@@ -475,6 +475,33 @@ def test_coverage_value_one_voxel_belief_and_distance():
     assert np.asarray(table).shape == (6 * 64, 64)
 
 
+def test_coverage_pouct_never_undoes_the_last_move():
+    """With ``no_reversal`` (the default) the root action is the best other visited
+    action when the search's own choice is the reverse of the last move; a LOOK
+    clears the ban."""
+    m = s3.search3d_model(world(4, [(3, 3, 3), (0, 3, 0)], (1, 1, 1)), far=3.0)
+    b0 = ObjectHistograms.from_model(m)
+    free = heuristic.coverage_pouct(num_sims=50, no_reversal=False)
+    banned = heuristic.coverage_pouct(num_sims=50)
+    key = jax.random.key(3)
+    inner = free.init(key, m, b0)
+    a, _, info = jax.jit(lambda k, s: free.plan(k, m, b0, s))(key, inner)
+    a = int(a)
+    tree = info["tree"]
+    q, n, legal = (np.asarray(x[0]) for x in (tree.q_values, tree.action_visits, tree.legal))
+    ok = legal & (n > 0)
+    ok[a] = False
+    want = int(np.argmax(np.where(ok, q, -np.inf)))
+    got, (_, ban), _ = jax.jit(lambda k, s: banned.plan(k, m, b0, s))(key, (inner, jnp.int32(a)))
+    assert int(got) == want != a and int(ban) == a
+    state = banned.init(key, m, b0)
+    assert int(state[1]) == -1
+    obs = m.step(key, s3.true_state(m), jnp.int32(2)).observation
+    _, after_move = banned.update(key, m, b0, state, jnp.int32(2), obs)   # +y: -y is banned
+    _, after_look = banned.update(key, m, b0, after_move, jnp.int32(LOOK_PX), obs)
+    assert int(after_move[1]) == 3 and int(after_look[1]) == -1
+
+
 def test_coverage_pouct_finds_both_targets_and_errors():
     m = s3.search3d_model(world(3, [(0, 2, 2), (2, 0, 0)], (1, 1, 1)), far=3.0)
     env, b0 = s3.environment(m), ObjectHistograms.from_model(m)

@@ -431,13 +431,19 @@ def greedy_prior(model: Search3DPOMDP, marginals: jax.Array, visits: int = 10,
 def coverage_pouct(num_sims: int = 400, max_depth: int = 10, exploration_const: float = 1000.0,
                    discount: float | None = None, *, reuse_tree: bool = True,
                    rate: float | None = None, prior_visits: int = 10,
-                   preferred_visits: int = 200,
+                   preferred_visits: int = 200, no_reversal: bool = True,
                    **settings: Any) -> Planner:
     """PO-UCT on :class:`ViewTracking` with :func:`coverage_value` leaves, named
     ``"pouct-coverage"``; the belief must be an
     :class:`~pomdpjax.beliefs.objects.ObjectHistograms` (its marginals feed the
     leaf). ``settings``: other :class:`~pomdpjax.solvers.tree.TreeSearchConfig`
     fields (not ``rollout_policy``).
+
+    ``no_reversal``: the move that undoes the last step's move is not taken while
+    another visited legal root action exists (the next best by Q is). A move
+    changes no belief, so without it the search can return to the same pose and
+    belief and repeat its choice forever (two opposite moves in turn). The
+    planner state is then ``(PO-UCT's state, int32 the banned move or -1)``.
 
     Raises:
       ValueError: a bad setting (naming it).  TypeError: a model that is not a
@@ -497,4 +503,29 @@ def coverage_pouct(num_sims: int = 400, max_depth: int = 10, exploration_const: 
         check(model, belief)
         return parts(model, belief, aux)
 
-    return pouct_from_config(cfg, "pouct-coverage", search=search, prepare=prepare)
+    base = pouct_from_config(cfg, "pouct-coverage", search=search, prepare=prepare)
+    return _without_reversals(base) if no_reversal else base
+
+
+def _without_reversals(base: Planner) -> Planner:
+    """``base`` (a tree planner) whose root action is never the reverse of the last
+    move (see :func:`coverage_pouct`'s ``no_reversal``)."""
+    def init(key, model, belief):
+        return base.init(key, model, belief), jnp.int32(-1)
+
+    def plan(key, model, belief, state):
+        inner, banned = state
+        a, inner, info = base.plan(key, model, belief, inner)
+        tree = info["tree"]
+        q, n, legal = tree.q_values[0], tree.action_visits[0], tree.legal[0]
+        ok = legal & (n > 0) & (jnp.arange(q.shape[0]) != banned)
+        alt = jnp.argmax(jnp.where(ok, q, -jnp.inf)).astype(jnp.int32)
+        return jnp.where((a == banned) & ok.any(), alt, a), (inner, banned), info
+
+    def update(key, model, belief, state, action, observation):
+        inner, _ = state
+        belief, inner = base.update(key, model, belief, inner, action, observation)
+        a = jnp.asarray(action, jnp.int32)
+        return belief, (inner, jnp.where(a < 6, a ^ 1, -1).astype(jnp.int32))  # +d <-> -d
+
+    return Planner(init, plan, update, base.name)
