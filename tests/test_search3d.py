@@ -299,7 +299,7 @@ def test_greedy_tables_give_the_same_action():
     probs = rng.random((n_cases, 2, 2 * c)).astype(np.float32) ** 8      # peaked beliefs
     probs[:, :, c:] *= rng.random((n_cases, 2, 1)) < 0.3                  # some targets found
     probs /= probs.sum(-1, keepdims=True)
-    pos = np.stack(np.unravel_index(rng.choice(free, n_cases), (4, 4, 4)), -1).astype(np.int32)
+    pos = np.asarray(camera.voxel_coords(jnp.asarray(rng.choice(free, n_cases)), 4), np.int32)
     robots = s3.model.Search3DRobot(jnp.asarray(pos), jnp.asarray(rng.integers(0, 6, n_cases), jnp.int32))
     start = (jnp.int32(-1), jnp.zeros((c,), bool))
     act = jax.jit(jax.vmap(lambda p, r, t: baselines.greedy_action(m, p, r, start, 3, tables=t)[0],

@@ -49,8 +49,8 @@ from pomdpjax.models.specs import is_concrete
 from pomdpjax.policies import Planner, belief_update
 from pomdpjax.pytree import pytree_dataclass
 
-__all__ = ["greedy_action", "greedy_tables", "GreedyTables", "view_table", "greedy_policy", "distance_field", "random_legal_policy",
-           "smart_rollout", "knowledge"]
+__all__ = ["greedy_action", "greedy_tables", "GreedyTables", "view_table", "greedy_policy",
+           "distance_field", "random_legal_policy", "smart_rollout", "knowledge"]
 
 
 def distance_field(free: jax.Array, sources: jax.Array, n: int) -> jax.Array:
@@ -117,11 +117,9 @@ def view_table(model: Search3DPOMDP) -> jax.Array:
     return jax.vmap(lambda p, d: model.view_mask(Search3DRobot(p, d)))(pos, pose % 6)
 
 
-def greedy_tables(model: Search3DPOMDP, reach: int, batch_size: int = 64,
-                  views: jax.Array | None = None) -> GreedyTables:
+def greedy_tables(model: Search3DPOMDP, reach: int, batch_size: int = 64) -> GreedyTables:
     """The :class:`GreedyTables` of ``model`` (the straight views up to ``reach``
-    voxels, static), ``batch_size`` goals at a time (``lax.map``); ``views``:
-    :func:`view_table` when computed already."""
+    voxels, static), ``batch_size`` goals at a time (``lax.map``)."""
     c, n = model.num_voxels, model.n
     free = ~model.obstacle_mask
 
@@ -134,7 +132,7 @@ def greedy_tables(model: Search3DPOMDP, reach: int, batch_size: int = 64,
         return distance_field(free, jnp.any(per_dir > 0, axis=0), n), bits.astype(jnp.uint8)
 
     dist, dirs = jax.lax.map(one, jnp.arange(c, dtype=jnp.int32), batch_size=batch_size)
-    return GreedyTables(dist, dirs, view_table(model) if views is None else views)
+    return GreedyTables(dist, dirs, view_table(model))
 
 
 def greedy_action(model: Search3DPOMDP, probs: jax.Array, robot: Search3DRobot,

@@ -66,7 +66,7 @@ import numpy as np
 
 from pomdpjax.envs.search3d import camera
 from pomdpjax.envs.search3d.baselines import greedy_action, greedy_tables, view_table
-from pomdpjax.envs.search3d.model import NUM_ACTIONS, Search3DPOMDP
+from pomdpjax.envs.search3d.model import MOVES, NUM_ACTIONS, Search3DPOMDP
 from pomdpjax.models.objects import ObjectState
 from pomdpjax.models.protocol import Step
 from pomdpjax.policies import Planner
@@ -526,6 +526,7 @@ def _without_reversals(base: Planner) -> Planner:
         inner, _ = state
         belief, inner = base.update(key, model, belief, inner, action, observation)
         a = jnp.asarray(action, jnp.int32)
-        return belief, (inner, jnp.where(a < 6, a ^ 1, -1).astype(jnp.int32))  # +d <-> -d
+        move = a < len(MOVES)                       # moves come in pairs +d, -d: a ^ 1 undoes a
+        return belief, (inner, jnp.where(move, a ^ 1, -1).astype(jnp.int32))
 
     return Planner(init, plan, update, base.name)
